@@ -1,0 +1,215 @@
+"""Pytest plugin: regression tests for certificates against golden JSON files.
+
+Registered through the ``pytest11`` entry point ``toolbox``; without it, enable it with
+``pytest -p toolbox.conformal.pytest_plugin`` (not both: pytest refuses to register a
+plugin twice). It adds the ``--update-certificates`` option and the
+``certificate_regression`` fixture:
+
+    def test_jist_certificate(certificate_regression):
+        certificate = verify(...)  # a Certificate, from a seeded run
+        certificate_regression.check(certificate, min_coverage=0.99)
+
+The golden file is ``<test file dir>/certificates/<test name>.json``. A check fails if the
+golden is missing, if the new certificate's result differs from it (all fields but
+``wall_time_s`` and ``toolbox_version``, compared exactly), or if its coverage 1 − ε falls
+below the golden's (or below ``min_coverage``). ``pytest --update-certificates`` writes
+goldens whose result changed, then passes.
+"""
+
+import re
+from pathlib import Path
+from typing import Optional
+
+import pytest
+
+from toolbox.conformal.certificate import Certificate
+
+__all__ = ["CertificateRegression"]
+
+_UPDATE_OPTION = "--update-certificates"
+_updated_paths_key = pytest.StashKey[list[Path]]()
+_UNSAFE_FILENAME_CHARACTERS = re.compile(r"[^A-Za-z0-9_.-]+")
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    group = parser.getgroup("toolbox", "toolbox certificate regression")
+    group.addoption(
+        _UPDATE_OPTION,
+        action="store_true",
+        default=False,
+        help="rewrite golden certificate files instead of comparing against them",
+    )
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.stash[_updated_paths_key] = []
+
+
+def pytest_terminal_summary(
+    terminalreporter: pytest.TerminalReporter, exitstatus: int, config: pytest.Config
+) -> None:
+    updated = config.stash.get(_updated_paths_key, [])
+    if updated:
+        terminalreporter.write_sep("-", f"updated {len(updated)} golden certificate(s)")
+        for path in updated:
+            terminalreporter.write_line(f"updated golden certificate {path}")
+
+
+class CertificateRegression:
+    """Compares certificates with golden files next to the test (the fixture's value).
+
+    Args:
+        test_path: path of the test module; goldens live in its ``certificates/`` folder.
+        test_name: name of the test item, the default golden name.
+        update: whether to rewrite goldens instead of comparing (``--update-certificates``).
+        updated_paths: list that rewritten golden paths are appended to, for the summary.
+    """
+
+    def __init__(
+        self, *, test_path: Path, test_name: str, update: bool, updated_paths: list[Path]
+    ) -> None:
+        self._directory = Path(test_path).parent / "certificates"
+        self._test_name = test_name
+        self._update = update
+        self._updated_paths = updated_paths
+        self._checked_names: set[Path] = set()
+
+    def golden_path(self, name: Optional[str] = None) -> Path:
+        """Path of the golden file for ``name`` (default: the test's name)."""
+        if name is None:
+            name = _UNSAFE_FILENAME_CHARACTERS.sub("_", self._test_name)
+        elif not name or _UNSAFE_FILENAME_CHARACTERS.search(name) or name.startswith("."):
+            raise ValueError(f"name must be a plain file stem of [A-Za-z0-9_.-], got {name!r}")
+        return self._directory / f"{name}.json"
+
+    def check(
+        self,
+        certificate: Certificate,
+        name: Optional[str] = None,
+        min_coverage: Optional[float] = None,
+    ) -> None:
+        """Fail the test unless ``certificate`` matches its golden file.
+
+        Args:
+            certificate: the certificate just computed.
+            name: golden file stem; defaults to the test's name. Must be unique per test.
+            min_coverage: coverage floor 1 − ε; replaces the golden's coverage as the floor,
+                and is enforced under ``--update-certificates`` too (nothing is written
+                when it fails).
+
+        Raises:
+            TypeError: if ``certificate`` is not a Certificate.
+            ValueError: if ``name`` is not a plain file stem or was already checked.
+        """
+        if not isinstance(certificate, Certificate):
+            raise TypeError(f"certificate must be a Certificate, got {type(certificate).__name__}")
+        if min_coverage is not None and not 0.0 <= min_coverage <= 1.0:
+            raise ValueError(f"min_coverage must be in [0, 1], got {min_coverage!r}")
+        path = self.golden_path(name)
+        if path in self._checked_names:
+            raise ValueError(f"name {path.stem!r} was already checked in this test")
+        self._checked_names.add(path)
+
+        if self._update:
+            self._write(certificate, path, min_coverage)
+            return
+        if not path.exists():
+            pytest.fail(
+                f"no golden certificate at {path}; run pytest with {_UPDATE_OPTION} "
+                f"to create it",
+                pytrace=False,
+            )
+        golden = _read_golden(path)
+        problems = []
+        floor = golden.coverage if min_coverage is None else min_coverage
+        if certificate.coverage < floor:
+            source = "min_coverage" if min_coverage is not None else "golden coverage"
+            new_text, floor_text = _distinct_percents(certificate.coverage, floor)
+            problems.append(
+                f"coverage regressed: 1−ε = {new_text} is below the {source} {floor_text}"
+            )
+        if not golden.same_result_as(certificate):
+            problems.append(_difference_report(golden, certificate, path))
+        if problems:
+            pytest.fail("\n\n".join(problems), pytrace=False)
+
+    def _write(self, certificate: Certificate, path: Path, min_coverage: Optional[float]) -> None:
+        if min_coverage is not None and certificate.coverage < min_coverage:
+            new_text, floor_text = _distinct_percents(certificate.coverage, min_coverage)
+            pytest.fail(
+                f"coverage regressed: 1−ε = {new_text} is below "
+                f"min_coverage {floor_text}; golden {path} not updated",
+                pytrace=False,
+            )
+        if path.exists() and _read_golden(path).same_result_as(certificate):
+            return  # unchanged result: keep the file, avoid churn in wall_time_s
+        path.parent.mkdir(parents=True, exist_ok=True)
+        certificate.to_json(path)
+        self._updated_paths.append(path)
+
+
+@pytest.fixture
+def certificate_regression(request: pytest.FixtureRequest) -> CertificateRegression:
+    """Check certificates against ``certificates/<test name>.json`` next to the test."""
+    return CertificateRegression(
+        test_path=request.path,
+        test_name=request.node.name,
+        update=request.config.getoption(_UPDATE_OPTION),
+        updated_paths=request.config.stash[_updated_paths_key],
+    )
+
+
+def _read_golden(path: Path) -> Certificate:
+    try:
+        return Certificate.from_json(path)
+    except ValueError as error:  # json.JSONDecodeError is a ValueError
+        pytest.fail(f"golden certificate {path} is unreadable: {error}", pytrace=False)
+
+
+def _difference_report(golden: Certificate, new: Certificate, path: Path) -> str:
+    rows = [
+        ("method", golden.method, new.method),
+        ("level δ", golden.level, new.level),
+        ("N", golden.n_samples, new.n_samples),
+        ("k", golden.n_failures, new.n_failures),
+        ("ε", golden.violation, new.violation),
+        ("1−ε", _percent(golden.coverage, digits=4), _percent(new.coverage, digits=4)),
+        ("seed", golden.seed, new.seed),
+    ]
+    label_width = max(len(label) for label, _, _ in rows)
+    old_width = max(len("golden"), *(len(_cell(old)) for _, old, _ in rows))
+    lines = [
+        f"certificate differs from golden {path}",
+        f"  {'':<{label_width}}  {'golden':<{old_width}}  new",
+    ]
+    for label, old, current in rows:
+        marker = "  <- changed" if old != current else ""
+        old_text, new_text = _cell(old), _cell(current)
+        lines.append(f"  {label:<{label_width}}  {old_text:<{old_width}}  {new_text}{marker}")
+    shown = {"method", "level", "n_samples", "n_failures", "violation", "seed"}
+    others = {
+        field: values
+        for field, values in golden.result_differences(new).items()
+        if field not in shown
+    }
+    for field, (old, current) in others.items():
+        lines.append(f"  also changed: {field}: {old!r} -> {current!r}")
+    lines.append(f"run pytest with {_UPDATE_OPTION} to accept the new certificate")
+    return "\n".join(lines)
+
+
+def _cell(value: object) -> str:
+    return value if isinstance(value, str) and value.endswith("%") else repr(value)
+
+
+def _percent(fraction: float, digits: int = 2) -> str:
+    return f"{100.0 * fraction:.{digits}f} %"
+
+
+def _distinct_percents(first: float, second: float) -> tuple[str, str]:
+    """Both fractions as percentages, with enough digits (from 2) to tell them apart."""
+    for digits in range(2, 17):
+        first_text, second_text = _percent(first, digits), _percent(second, digits)
+        if first_text != second_text:
+            break
+    return first_text, second_text

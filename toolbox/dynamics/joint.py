@@ -1,0 +1,115 @@
+"""The joint (information-space) system z' = F(z, u_e, u_o) = (f(x, u_e, u_o), f_L(b, x, y)), paper eq. 3."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import casadi as ca
+
+from toolbox.belief.hypotheses import BoxTypeHypotheses
+from toolbox.dynamics.system import DiscreteSystem
+
+__all__ = ["InteractionSystem"]
+
+
+@dataclass(frozen=True)
+class InteractionSystem:
+    """An ego and an opponent with separate physical dynamics, plus the ego's belief over the opponent's type.
+
+    The information state is z = (x_e, x_o, b); the observation is the opponent's control, y = u_o.
+
+    Attributes:
+        ego: the ego's discrete system (x_e, u_e) -> x_e'.
+        opponent: the opponent's discrete system (x_o, u_o) -> x_o'.
+        hypotheses: the opponent's hidden-type model over the physical state x = (x_e, x_o).
+    """
+
+    ego: DiscreteSystem
+    opponent: DiscreteSystem
+    hypotheses: BoxTypeHypotheses
+    _functions: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if self.hypotheses.physical_dim != self.physical_dim:
+            raise ValueError(
+                f"hypotheses.type_box takes a physical state of size {self.hypotheses.physical_dim}, "
+                f"but ego + opponent have {self.physical_dim} states"
+            )
+        if self.hypotheses.control_dim != self.opponent.control_dim:
+            raise ValueError("hypotheses' control dimension must equal the opponent's")
+        if abs(self.ego.dt_s - self.opponent.dt_s) > 1e-15:
+            raise ValueError("ego and opponent must share dt_s")
+
+    @property
+    def physical_dim(self) -> int:
+        return self.ego.state_dim + self.opponent.state_dim
+
+    @property
+    def state_dim(self) -> int:
+        return self.physical_dim + self.hypotheses.belief_dim
+
+    @property
+    def dt_s(self) -> float:
+        return self.ego.dt_s
+
+    def _cached(self, name: str, build) -> ca.Function:
+        if name not in self._functions:
+            self._functions[name] = build()
+        return self._functions[name]
+
+    def physical_step(self) -> ca.Function:
+        """f: (x, u_e, u_o) -> x'."""
+
+        def build() -> ca.Function:
+            ne = self.ego.state_dim
+            x = ca.SX.sym("x", self.physical_dim)
+            ue = ca.SX.sym("u_e", self.ego.control_dim)
+            uo = ca.SX.sym("u_o", self.opponent.control_dim)
+            (xe,) = self.ego.step.call([x[:ne], ue])
+            (xo,) = self.opponent.step.call([x[ne:], uo])
+            return ca.Function("f", [x, ue, uo], [ca.vertcat(xe, xo)], ["x", "u_e", "u_o"], ["x_next"])
+
+        return self._cached("f", build)
+
+    def joint_step(self) -> ca.Function:
+        """F: (z, u_e, u_o) -> z', the physical step plus the belief update with y = u_o (paper eq. 3)."""
+
+        def build() -> ca.Function:
+            np_ = self.physical_dim
+            z = ca.SX.sym("z", self.state_dim)
+            ue = ca.SX.sym("u_e", self.ego.control_dim)
+            uo = ca.SX.sym("u_o", self.opponent.control_dim)
+            x, b = z[:np_], z[np_:]
+            # the belief update uses the opponent's *applied* (clipped) control, as observed
+            uo_applied = ca.fmin(ca.fmax(uo, ca.DM(self.opponent.control_low)), ca.DM(self.opponent.control_high))
+            (x_next,) = self.physical_step().call([x, ue, uo])
+            (b_next,) = self.hypotheses.belief_update().call([b, x, uo_applied])
+            return ca.Function("F", [z, ue, uo], [ca.vertcat(x_next, b_next)], ["z", "u_e", "u_o"], ["z_next"])
+
+        return self._cached("F", build)
+
+    def ego_step(self) -> ca.Function:
+        """(z, u_e) -> x_e': the part of F that depends on u_e only."""
+
+        def build() -> ca.Function:
+            ne = self.ego.state_dim
+            z = ca.SX.sym("z", self.state_dim)
+            ue = ca.SX.sym("u_e", self.ego.control_dim)
+            (xe,) = self.ego.step.call([z[:ne], ue])
+            return ca.Function("F_ego", [z, ue], [xe], ["z", "u_e"], ["x_e_next"])
+
+        return self._cached("F_ego", build)
+
+    def opponent_step(self) -> ca.Function:
+        """(z, u_o) -> (x_o', b'): the part of F that depends on u_o only."""
+
+        def build() -> ca.Function:
+            ne, np_ = self.ego.state_dim, self.physical_dim
+            z = ca.SX.sym("z", self.state_dim)
+            uo = ca.SX.sym("u_o", self.opponent.control_dim)
+            uo_applied = ca.fmin(ca.fmax(uo, ca.DM(self.opponent.control_low)), ca.DM(self.opponent.control_high))
+            (xo,) = self.opponent.step.call([z[ne:np_], uo])
+            (b_next,) = self.hypotheses.belief_update().call([z[np_:], z[:np_], uo_applied])
+            return ca.Function("F_opponent", [z, uo], [ca.vertcat(xo, b_next)], ["z", "u_o"], ["x_o_b_next"])
+
+        return self._cached("F_opponent", build)

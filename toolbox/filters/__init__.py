@@ -1,0 +1,1 @@
+"""Safety filters: the filter protocol, switch, QP (exact / OSQP / cvxpy) and deployment."""

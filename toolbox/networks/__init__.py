@@ -1,0 +1,15 @@
+"""Networks over symbolic features, and weights-only artifacts with metadata."""
+
+from toolbox.networks.artifacts import ARTIFACT_ROOT, artifact_metadata, load_artifact, load_network, save_network
+from toolbox.networks.modules import (
+    MLP,
+    NetworkSpec,
+    OpponentPolicyNetwork,
+    PolicyNetwork,
+    ScoreNetwork,
+    ValueNetwork,
+    build_network,
+)
+
+__all__ = ["ARTIFACT_ROOT", "artifact_metadata", "load_artifact", "load_network", "save_network", "MLP",
+           "NetworkSpec", "OpponentPolicyNetwork", "PolicyNetwork", "ScoreNetwork", "ValueNetwork", "build_network"]

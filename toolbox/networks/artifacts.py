@@ -1,0 +1,81 @@
+"""Trained networks as weights-only safetensors files with JSON metadata, shipped inside the package.
+
+Each artifact ``<name>`` of scenario ``<scenario>`` is two files under ``toolbox/artifacts/<scenario>/``:
+``<name>.safetensors`` (the weights, plus the metadata as a string) and ``<name>.json`` (the same
+metadata, readable): the network spec, the command, seed and commit that made it, and its metrics.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from toolbox.networks.modules import NetworkSpec, build_network
+
+__all__ = ["ARTIFACT_ROOT", "save_network", "load_network", "load_artifact", "artifact_metadata",
+           "git_commit"]
+
+ARTIFACT_ROOT = Path(__file__).resolve().parent.parent / "artifacts"
+
+
+def git_commit() -> str:
+    """The current git commit of the toolbox checkout, or "unknown"."""
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ARTIFACT_ROOT.parent, capture_output=True,
+                             text=True, timeout=10)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ARTIFACT_ROOT.parent,
+                               capture_output=True, text=True, timeout=10)
+        return out.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "") if out.returncode == 0 else "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def save_network(module: torch.nn.Module, path: str | Path, metadata: dict) -> Path:
+    """Write ``module``'s weights to ``path`` (.safetensors) and its metadata beside it (.json)."""
+    path = Path(path).with_suffix(".safetensors")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    meta = dict(metadata)
+    meta["spec"] = module.spec.to_dict()
+    tensors = {k: v.detach().to(torch.float32).contiguous().cpu() for k, v in module.state_dict().items()}
+    save_file(tensors, str(path), metadata={"toolbox": json.dumps(meta, sort_keys=True)})
+    path.with_suffix(".json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    return path
+
+
+def load_network(path: str | Path, features, *, dtype: torch.dtype = torch.float32,
+                 device: str | torch.device = "cpu") -> torch.nn.Module:
+    """Rebuild the network saved at ``path`` reading ``features``; weights only, never unpickled."""
+    from safetensors import safe_open
+
+    path = Path(path).with_suffix(".safetensors")
+    if not path.exists():
+        raise FileNotFoundError(f"no trained network at {path}; run `toolbox train` to make one")
+    with safe_open(str(path), framework="pt") as f:
+        meta = json.loads(f.metadata()["toolbox"])
+    module = build_network(NetworkSpec.from_dict(meta["spec"]), features)
+    module.load_state_dict(load_file(str(path)))
+    module.metadata = meta
+    return module.to(device=device, dtype=dtype).eval().requires_grad_(False)
+
+
+def artifact_metadata(scenario: str, name: str) -> dict:
+    """The metadata JSON of a shipped artifact."""
+    return json.loads((ARTIFACT_ROOT / scenario / f"{name}.json").read_text())
+
+
+def load_artifact(scenario: str, name: str, *, dtype: torch.dtype = torch.float32,
+                  device: str | torch.device = "cpu") -> torch.nn.Module:
+    """Load shipped artifact ``name`` of ``scenario``, wired to that scenario's feature Functions."""
+    from toolbox import scenarios
+
+    sc = scenarios.get(scenario)
+    path = ARTIFACT_ROOT / scenario / f"{name}.safetensors"
+    meta = json.loads((path.with_suffix(".json")).read_text()) if path.with_suffix(".json").exists() else None
+    if meta is None:
+        raise FileNotFoundError(f"no shipped artifact {name!r} for scenario {scenario!r} under {ARTIFACT_ROOT}")
+    features = sc.feature_function(meta["spec"]["features"])
+    return load_network(path, features, dtype=dtype, device=device)

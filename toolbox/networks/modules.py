@@ -1,0 +1,140 @@
+"""Value, policy and classifier networks over symbolic features of the information state."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Callable
+
+import torch
+from torch import nn
+
+__all__ = ["NetworkSpec", "MLP", "ValueNetwork", "PolicyNetwork", "OpponentPolicyNetwork", "ScoreNetwork",
+           "build_network"]
+
+_ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "silu": nn.SiLU}
+
+
+@dataclass(frozen=True)
+class NetworkSpec:
+    """What a shipped network is: enough to rebuild it before loading its weights.
+
+    Attributes:
+        kind: "value" | "policy" | "opponent_policy" | "score".
+        features: name of the scenario's feature Function the network reads (e.g. "belief_features").
+        input_dim: size of the feature vector (plus n_types for "opponent_policy").
+        output_dim: 1 for value and score, the control dimension for policies.
+        width: hidden width.
+        depth: number of hidden layers.
+        activation: "relu" | "tanh" | "silu".
+        action_low: lower corner of the action box (policies only).
+        action_high: upper corner of the action box (policies only).
+        n_types: number of joint types (opponent policies only).
+    """
+
+    kind: str
+    features: str
+    input_dim: int
+    output_dim: int
+    width: int = 128
+    depth: int = 3
+    activation: str = "relu"
+    action_low: tuple[float, ...] = ()
+    action_high: tuple[float, ...] = ()
+    n_types: int = 0
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("value", "policy", "opponent_policy", "score"):
+            raise ValueError(f"kind must be value|policy|opponent_policy|score, got {self.kind!r}")
+        if self.activation not in _ACTIVATIONS:
+            raise ValueError(f"activation must be one of {sorted(_ACTIVATIONS)}, got {self.activation!r}")
+        if self.width <= 0 or self.depth <= 0:
+            raise ValueError("width and depth must be positive")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "NetworkSpec":
+        d = dict(d)
+        d["action_low"] = tuple(d.get("action_low", ()))
+        d["action_high"] = tuple(d.get("action_high", ()))
+        return cls(**d)
+
+
+class MLP(nn.Module):
+    """Fully connected network: input → (width, activation) × depth → output."""
+
+    def __init__(self, input_dim: int, output_dim: int, width: int, depth: int, activation: str = "relu"):
+        super().__init__()
+        layers: list[nn.Module] = []
+        d = input_dim
+        for _ in range(depth):
+            layers += [nn.Linear(d, width), _ACTIVATIONS[activation]()]
+            d = width
+        layers.append(nn.Linear(d, output_dim))
+        self.layers = nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.layers(x)
+
+
+class _FeatureNetwork(nn.Module):
+    def __init__(self, spec: NetworkSpec, features: Callable[[torch.Tensor], torch.Tensor]):
+        super().__init__()
+        self.spec = spec
+        self._features = features
+        self.body = MLP(spec.input_dim, spec.output_dim, spec.width, spec.depth, spec.activation)
+
+    def features(self, states: torch.Tensor) -> torch.Tensor:
+        return self._features(states)
+
+    def describe(self) -> str:
+        s = self.spec
+        return f"{s.kind} MLP {s.depth}×{s.width} {s.activation} on {s.features}"
+
+
+class ValueNetwork(_FeatureNetwork):
+    """V(z): (…, n) -> (…). V ≥ δ is the learned safe set Ω_δ."""
+
+    def forward(self, states: torch.Tensor) -> torch.Tensor:
+        return self.body(self._features(states).to(self.body.layers[0].weight.dtype))[..., 0].to(states.dtype)
+
+
+class ScoreNetwork(_FeatureNetwork):
+    """h_L(z): a logit, ≥ 0 where inference is predicted to hold (paper Sec. 4.2)."""
+
+    def forward(self, states: torch.Tensor) -> torch.Tensor:
+        return self.body(self._features(states).to(self.body.layers[0].weight.dtype))[..., 0].to(states.dtype)
+
+
+class PolicyNetwork(_FeatureNetwork):
+    """π(z): actions squashed into the box [action_low, action_high]."""
+
+    def __init__(self, spec: NetworkSpec, features):
+        super().__init__(spec, features)
+        self.register_buffer("low", torch.tensor(spec.action_low, dtype=torch.float32))
+        self.register_buffer("high", torch.tensor(spec.action_high, dtype=torch.float32))
+
+    def squash(self, raw: torch.Tensor) -> torch.Tensor:
+        return self.low + (self.high - self.low) * (torch.tanh(raw) + 1.0) / 2.0
+
+    def forward(self, states: torch.Tensor) -> torch.Tensor:
+        raw = self.body(self._features(states).to(self.low.dtype))
+        return self.squash(raw).to(states.dtype)
+
+
+class OpponentPolicyNetwork(PolicyNetwork):
+    """π_o(z, θ*): the opponent's action from the information state and its one-hot true type."""
+
+    def forward(self, states: torch.Tensor, true_types: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        onehot = torch.nn.functional.one_hot(true_types.long(), self.spec.n_types).to(self.low.dtype)
+        raw = self.body(torch.cat([self._features(states).to(self.low.dtype), onehot], dim=-1))
+        return self.squash(raw).to(states.dtype)
+
+
+def build_network(spec: NetworkSpec, features: Callable[[torch.Tensor], torch.Tensor]) -> nn.Module:
+    """The module for ``spec``, reading ``features(states)``."""
+    cls = {"value": ValueNetwork, "policy": PolicyNetwork, "opponent_policy": OpponentPolicyNetwork,
+           "score": ScoreNetwork}[spec.kind]
+    return cls(spec, features)

@@ -1,0 +1,48 @@
+"""Scenarios by name: the 18-D running example and small systems with known values.
+
+>>> import toolbox as tb
+>>> sc = tb.scenarios.get("vehicle_pedestrian")
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+from toolbox.scenarios.base import FullBound, InferredBound, InitialStates, InteractionScenario, OpponentBound
+
+__all__ = ["get", "register", "names", "InteractionScenario", "InitialStates", "OpponentBound",
+           "InferredBound", "FullBound"]
+
+_REGISTRY: dict[str, Callable[..., InteractionScenario]] = {}
+_CACHE: dict[tuple, InteractionScenario] = {}
+
+
+def register(name: str, factory: Callable[..., InteractionScenario]) -> None:
+    """Register a scenario factory under ``name`` (keyword arguments pass through :func:`get`)."""
+    if not name or not isinstance(name, str):
+        raise ValueError(f"name must be a nonempty string, got {name!r}")
+    _REGISTRY[name] = factory
+
+
+def names() -> list[str]:
+    """Registered scenario names."""
+    return sorted(_REGISTRY)
+
+
+def get(name: str, **options) -> InteractionScenario:
+    """The scenario registered as ``name`` (built once per distinct options, then cached)."""
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown scenario {name!r}; registered: {names()}")
+    key = (name, tuple(sorted((k, repr(v)) for k, v in options.items())))
+    if key not in _CACHE:
+        _CACHE[key] = _REGISTRY[name](**options)
+    return _CACHE[key]
+
+
+def _vehicle_pedestrian(**options) -> InteractionScenario:
+    from toolbox.scenarios.vehicle_pedestrian import VehiclePedestrian
+
+    return VehiclePedestrian(**options)
+
+
+register("vehicle_pedestrian", _vehicle_pedestrian)

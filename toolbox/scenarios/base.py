@@ -1,0 +1,358 @@
+"""A scenario: a symbolic interaction system plus margin, task policy and P_0, with batched torch numerics.
+
+Every batched number here comes from lowering a CasADi Function (``toolbox.symbolic.lowering``);
+nothing is re-typed by hand.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+import torch
+
+from toolbox.dynamics.joint import InteractionSystem
+from toolbox.scenarios.validation import check_batch, check_beliefs
+from toolbox.symbolic.lowering import lower
+
+__all__ = ["InteractionScenario", "InitialStates", "OpponentBound", "InferredBound", "FullBound"]
+
+
+def _outputs(result: Any) -> tuple[torch.Tensor, ...]:
+    return tuple(result) if isinstance(result, (tuple, list)) else (result,)
+
+
+@dataclass(frozen=True)
+class InitialStates:
+    """A batch of initial information states and the opponent's latent true types.
+
+    Attributes:
+        states: (n, state_dim) information states z_0.
+        true_types: (n,) joint-type index θ* of each trial.
+        n_drawn: how many raw draws were made to get them (rejection sampling).
+    """
+
+    states: torch.Tensor
+    true_types: torch.Tensor
+    n_drawn: int
+
+    def __len__(self) -> int:
+        return int(self.states.shape[0])
+
+    def subset(self, index: torch.Tensor) -> "InitialStates":
+        return InitialStates(self.states[index], self.true_types[index], self.n_drawn)
+
+
+class OpponentBound(abc.ABC):
+    """A set of opponent actions that a filter guards against, given as finite candidates per state."""
+
+    @abc.abstractmethod
+    def candidates(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, K, m_o) candidate actions and a (B, K) bool mask of the valid ones."""
+
+    @abc.abstractmethod
+    def contains(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """(B,) bool: whether each action lies in the bound at its state."""
+
+    def describe(self) -> str:
+        return type(self).__name__
+
+
+def compact_candidates(candidates: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Drop invalid and duplicate candidates; keep the first K_max columns (K_max = most valid in a row).
+
+    The set of valid candidates per row is unchanged, so min over it is unchanged.
+    """
+    B, K, m = candidates.shape
+    big = torch.finfo(candidates.dtype).max
+    keyed = torch.where(mask[..., None], candidates, torch.full_like(candidates, big))
+    order = torch.arange(K, device=candidates.device).expand(B, K)
+    for j in reversed(range(m)):  # lexicographic sort by stable sorts, last key first
+        col = torch.gather(keyed[..., j], 1, order)
+        idx = torch.sort(col, dim=1, stable=True).indices
+        order = torch.gather(order, 1, idx)
+    sorted_c = torch.gather(keyed, 1, order[..., None].expand(B, K, m))
+    sorted_m = torch.gather(mask, 1, order)
+    duplicate = torch.zeros_like(sorted_m)
+    duplicate[:, 1:] = (sorted_c[:, 1:] == sorted_c[:, :-1]).all(dim=-1)
+    keep = sorted_m & ~duplicate
+    k_max = max(int(keep.sum(dim=1).max()), 1)
+    front = torch.sort((~keep).to(torch.int8), dim=1, stable=True).indices[:, :k_max]
+    return (
+        torch.gather(sorted_c, 1, front[..., None].expand(B, k_max, m)),
+        torch.gather(keep, 1, front),
+    )
+
+
+class InteractionScenario(abc.ABC):
+    """Batched numerics for an :class:`~toolbox.dynamics.joint.InteractionSystem`.
+
+    Subclasses declare the margin, task policy and initial-state distribution; this base class
+    lowers them all to torch once and validates every public input.
+
+    States are (B, state_dim) tensors of ``dtype`` on ``device``; actions (B, m).
+    """
+
+    name: str = "scenario"
+
+    def __init__(
+        self,
+        system: InteractionSystem,
+        margin: ca.Function,
+        task_policy: ca.Function,
+        *,
+        horizon: int,
+        dtype: torch.dtype = torch.float32,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        if horizon <= 0:
+            raise ValueError(f"horizon must be positive, got {horizon}")
+        self.system = system
+        self.horizon = int(horizon)
+        self.dtype = dtype
+        self.device = torch.device(device)
+        self.margin_function = margin
+        self.task_policy_function = task_policy
+        h = system.hypotheses
+        self._joint_step = lower(system.joint_step())
+        self._ego_step = lower(system.ego_step())
+        self._opponent_step = lower(system.opponent_step())
+        self._margin = lower(margin)
+        self._task = lower(task_policy)
+        self._candidates = lower(h.inferred_bound())
+        self._contains = lower(h.inferred_bound_contains())
+        self._project = lower(h.project_to_true_type())
+        self._true_box = lower(h.true_type_box())
+        self._type_box = lower(h.type_box)
+        self._belief_update = lower(h.belief_update())
+        self.default_thresholds = tuple(h.thresholds)
+
+    # ---- sizes ----------------------------------------------------------------------------------
+    @property
+    def state_dim(self) -> int:
+        return self.system.state_dim
+
+    @property
+    def physical_dim(self) -> int:
+        return self.system.physical_dim
+
+    @property
+    def ego_control_dim(self) -> int:
+        return self.system.ego.control_dim
+
+    @property
+    def opponent_control_dim(self) -> int:
+        return self.system.opponent.control_dim
+
+    @property
+    def n_types(self) -> int:
+        return self.system.hypotheses.n_types
+
+    @property
+    def dt_s(self) -> float:
+        return self.system.dt_s
+
+    def _tensor(self, values) -> torch.Tensor:
+        return torch.as_tensor(np.asarray(values, dtype=np.float64), dtype=self.dtype, device=self.device)
+
+    @property
+    def ego_control_low(self) -> torch.Tensor:
+        return self._tensor(self.system.ego.control_low)
+
+    @property
+    def ego_control_high(self) -> torch.Tensor:
+        return self._tensor(self.system.ego.control_high)
+
+    @property
+    def opponent_control_low(self) -> torch.Tensor:
+        return self._tensor(self.system.opponent.control_low)
+
+    @property
+    def opponent_control_high(self) -> torch.Tensor:
+        return self._tensor(self.system.opponent.control_high)
+
+    # ---- checks ---------------------------------------------------------------------------------
+    def check_states(self, states: torch.Tensor, name: str = "states", *, beliefs: bool = True) -> torch.Tensor:
+        """Shape (…, state_dim), finite, and (optionally) beliefs on the simplex; else ValueError."""
+        check_batch(name, states, self.state_dim)
+        if beliefs:
+            offset = self.physical_dim
+            slices = [slice(s.start + offset, s.stop + offset) for s in self.system.hypotheses.family_slices()]
+            check_beliefs(name, states, slices)
+        return states
+
+    def _thresholds(self, thresholds) -> torch.Tensor:
+        t = self.default_thresholds if thresholds is None else tuple(float(v) for v in thresholds)
+        if len(t) != len(self.default_thresholds) or any(not (0.0 <= v < 1.0) for v in t):
+            raise ValueError(
+                f"thresholds must be {len(self.default_thresholds)} values in [0, 1), got {thresholds}"
+            )
+        return self._tensor(t)
+
+    # ---- dynamics -------------------------------------------------------------------------------
+    def step(self, states: torch.Tensor, ego_actions: torch.Tensor, opponent_actions: torch.Tensor,
+             *, check: bool = True) -> torch.Tensor:
+        """z' = F(z, u_e, u_o) (paper eq. 3), batched."""
+        if check:
+            self.check_states(states)
+            check_batch("ego_actions", ego_actions, self.ego_control_dim)
+            check_batch("opponent_actions", opponent_actions, self.opponent_control_dim)
+        return _outputs(self._joint_step(states, ego_actions, opponent_actions))[0]
+
+    def successors(self, states: torch.Tensor, ego_actions: torch.Tensor, opponent_actions: torch.Tensor
+                   ) -> torch.Tensor:
+        """F(z, u_e, u_o^k) for K opponent actions per state: (B, n), (B, m_e), (B, K, m_o) -> (B, K, n).
+
+        The ego part depends only on u_e and the opponent/belief part only on u_o, so they are
+        stepped separately and broadcast.
+        """
+        B, K = opponent_actions.shape[:2]
+        ego_next = _outputs(self._ego_step(states, ego_actions))[0]
+        opp_next = _outputs(self._opponent_step(states[:, None, :], opponent_actions))[0]
+        return torch.cat([ego_next[:, None, :].expand(B, K, ego_next.shape[-1]), opp_next], dim=-1)
+
+    def successors_grid(self, states: torch.Tensor, ego_actions: torch.Tensor, opponent_actions: torch.Tensor
+                        ) -> torch.Tensor:
+        """F for every (u_e^i, u_o^k) pair: (B, n), (B, I, m_e), (B, K, m_o) -> (B, I, K, n)."""
+        B, I = ego_actions.shape[:2]
+        K = opponent_actions.shape[1]
+        ego_next = _outputs(self._ego_step(states[:, None, :], ego_actions))[0]  # (B, I, ne)
+        opp_next = _outputs(self._opponent_step(states[:, None, :], opponent_actions))[0]  # (B, K, n - ne)
+        return torch.cat(
+            [ego_next[:, :, None, :].expand(B, I, K, ego_next.shape[-1]),
+             opp_next[:, None, :, :].expand(B, I, K, opp_next.shape[-1])],
+            dim=-1,
+        )
+
+    def margin(self, states: torch.Tensor, *, check: bool = True) -> torch.Tensor:
+        """g(z), (…, n) -> (…); g ≥ 0 is safe."""
+        if check:
+            check_batch("states", states, self.state_dim)
+        return _outputs(self._margin(states))[0][..., 0]
+
+    def margin_parts(self, states: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Every output of the margin Function, by name (e.g. g_road, g_col, g_yaw)."""
+        check_batch("states", states, self.state_dim)
+        outs = _outputs(self._margin(states))
+        return {n: o[..., 0] for n, o in zip(self.margin_function.name_out(), outs)}
+
+    def task_policy(self, states: torch.Tensor, *, check: bool = True) -> torch.Tensor:
+        """π_task(z), (B, n) -> (B, m_e)."""
+        if check:
+            check_batch("states", states, self.state_dim)
+        return _outputs(self._task(states))[0]
+
+    # ---- the inferred bound ---------------------------------------------------------------------
+    def inferred_bound(self, thresholds=None, *, class_threshold: float | None = None,
+                       goal_threshold: float | None = None) -> "InferredBound":
+        """Û(z) with plausibility thresholds ε_θ (paper eq. 5); defaults from the scenario."""
+        t = list(self.default_thresholds if thresholds is None else thresholds)
+        if class_threshold is not None:
+            t[0] = class_threshold
+        if goal_threshold is not None:
+            if len(t) < 2:
+                raise ValueError("goal_threshold needs a second hypothesis family")
+            t[1] = goal_threshold
+        return InferredBound(self, tuple(t))
+
+    def full_bound(self) -> "FullBound":
+        """The opponent's whole control box D, at all times (the physical-space baseline's bound)."""
+        return FullBound(self)
+
+    def opponent_candidates(self, states: torch.Tensor, thresholds=None, *, compact: bool = True
+                            ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Vertices and centres of the plausible type boxes: (B, K, m_o) and a (B, K) bool mask."""
+        nb, np_ = self.system.hypotheses.belief_dim, self.physical_dim
+        cands, mask = _outputs(self._candidates(states[..., np_:np_ + nb], states[..., :np_],
+                                                self._thresholds(thresholds)))
+        K, m = mask.shape[-1], self.opponent_control_dim
+        cands = cands.reshape(*cands.shape[:-1], m, K).transpose(-1, -2)  # column-major K × m
+        mask = mask > 0.5
+        if compact:
+            return compact_candidates(cands, mask)
+        return cands, mask
+
+    def in_inferred_bound(self, states: torch.Tensor, opponent_actions: torch.Tensor, thresholds=None
+                          ) -> torch.Tensor:
+        """(B,) bool: the Inference Hypothesis u_o ∈ Û(z) at each state."""
+        nb, np_ = self.system.hypotheses.belief_dim, self.physical_dim
+        (inside,) = _outputs(self._contains(states[..., np_:np_ + nb], states[..., :np_], opponent_actions,
+                                            self._thresholds(thresholds)))
+        return inside[..., 0] > 0.5
+
+    def type_boxes(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, n_types, m_o) low and high corners of every U_θ(x)."""
+        low, high = _outputs(self._type_box(states[..., :self.physical_dim]))
+        m, n = self.opponent_control_dim, self.n_types
+        return (low.reshape(*low.shape[:-1], m, n).transpose(-1, -2),
+                high.reshape(*high.shape[:-1], m, n).transpose(-1, -2))
+
+    def true_type_onehot(self, true_types: torch.Tensor) -> torch.Tensor:
+        return torch.nn.functional.one_hot(true_types.long(), self.n_types).to(self.dtype)
+
+    def true_type_box(self, states: torch.Tensor, true_types: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """A*(x) = U_θ*(x): (B, m_o) low and high."""
+        return _outputs(self._true_box(states[..., :self.physical_dim], self.true_type_onehot(true_types)))
+
+    def project_to_true_type(self, states: torch.Tensor, true_types: torch.Tensor, opponent_actions: torch.Tensor
+                             ) -> torch.Tensor:
+        """clip(u_o, A*(x)): every opponent's output is confined to its true type's box."""
+        return _outputs(self._project(states[..., :self.physical_dim], self.true_type_onehot(true_types),
+                                      opponent_actions))[0]
+
+    # ---- what subclasses declare ----------------------------------------------------------------
+    @abc.abstractmethod
+    def sample_initial_states(self, n: int, rng: np.random.Generator) -> InitialStates:
+        """n i.i.d. draws from P_0 (including its rejection on g), with true types θ* ~ b_0."""
+
+    @abc.abstractmethod
+    def task_completed(self, states: torch.Tensor) -> torch.Tensor:
+        """(B,) bool: the task is complete at this state."""
+
+
+class InferredBound(OpponentBound):
+    """Û(z) = ∪ of U_θ(x) over types θ with b(θ_f) ≥ ε_f in every family (paper eq. 5)."""
+
+    def __init__(self, scenario: InteractionScenario, thresholds: tuple[float, ...]) -> None:
+        scenario._thresholds(thresholds)  # validates
+        self.scenario = scenario
+        self.thresholds = tuple(float(t) for t in thresholds)
+
+    def candidates(self, states):
+        return self.scenario.opponent_candidates(states, self.thresholds)
+
+    def contains(self, states, actions):
+        return self.scenario.in_inferred_bound(states, actions, self.thresholds)
+
+    def describe(self) -> str:
+        return f"inferred bound, thresholds={self.thresholds}"
+
+
+class FullBound(OpponentBound):
+    """The whole opponent control box D at every state."""
+
+    def __init__(self, scenario: InteractionScenario) -> None:
+        self.scenario = scenario
+        low = np.asarray(scenario.system.opponent.control_low)
+        high = np.asarray(scenario.system.opponent.control_high)
+        import itertools
+
+        pts = [np.where(c, high, low) for c in itertools.product((False, True), repeat=low.size)]
+        pts.append(0.5 * (low + high))
+        self._points = scenario._tensor(np.stack(pts))
+
+    def candidates(self, states):
+        B = states.shape[0]
+        pts = self._points.to(states.dtype)
+        return pts.expand(B, *pts.shape), torch.ones(B, pts.shape[0], dtype=torch.bool, device=states.device)
+
+    def contains(self, states, actions):
+        low = self.scenario.opponent_control_low.to(actions.dtype)
+        high = self.scenario.opponent_control_high.to(actions.dtype)
+        return ((actions >= low) & (actions <= high)).all(dim=-1)
+
+    def describe(self) -> str:
+        return "full opponent box D"

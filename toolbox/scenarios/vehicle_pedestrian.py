@@ -1,0 +1,180 @@
+"""The running example as a scenario object: 18-D vehicle–pedestrian interaction (spec §1–§7)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from toolbox.scenarios.base import InitialStates, InteractionScenario
+from toolbox.scenarios.vehicle_pedestrian_model import (
+    VehiclePedestrianParameters,
+    build_margin,
+    build_system,
+    build_task_policy,
+    build_value_features,
+)
+from toolbox.symbolic.lowering import lower
+
+__all__ = ["VehiclePedestrian", "STATE_LAYOUT", "PriorBox"]
+
+STATE_LAYOUT: dict[str, slice] = {
+    "ego": slice(0, 5),          # x, y, v, ψ, δ
+    "ego_position": slice(0, 2),
+    "human": slice(5, 7),        # x_H, y_H
+    "physical": slice(0, 7),
+    "belief": slice(7, 18),
+    "belief_class": slice(7, 9),  # b(ped), b(seg)
+    "belief_goal": slice(9, 18),  # b(g_1..g_9)
+}
+
+_DRAW_BLOCK = 4096  # P_0 is drawn in blocks of this size, so a smaller n gives a prefix of a larger one
+
+
+@dataclass(frozen=True)
+class PriorBox:
+    """Uniform ranges of P_0 before rejection on g (spec §6); logits ~ U[0, logit_max]."""
+
+    x_m: tuple[float, float] = (0.0, 100.0)
+    y_m: tuple[float, float] = (0.0, 10.0)
+    v_mps: tuple[float, float] = (13.0, 18.0)
+    psi_rad: tuple[float, float] = (-0.5, 0.5)
+    delta_rad: tuple[float, float] = (-0.35, 0.35)
+    x_h_m: tuple[float, float] = (75.0, 95.0)
+    y_h_m: tuple[float, float] = (0.0, 22.5)
+    logit_max: float = 5.0
+
+
+class VehiclePedestrian(InteractionScenario):
+    """The 18-D vehicle–pedestrian scenario of the paper's running example.
+
+    ``sc.value``, ``sc.fallback``, ``sc.adversary``, ``sc.inference_score``, ``sc.physical_value`` and
+    ``sc.physical_fallback`` load the shipped networks by name (see :mod:`toolbox.networks`).
+    """
+
+    name = "vehicle_pedestrian"
+    layout = STATE_LAYOUT
+
+    def __init__(self, parameters: VehiclePedestrianParameters | None = None, *, prior: PriorBox | None = None,
+                 dtype: torch.dtype = torch.float32, device: str | torch.device = "cpu") -> None:
+        self.parameters = parameters or VehiclePedestrianParameters()
+        self.prior = prior or PriorBox()
+        p = self.parameters
+        super().__init__(build_system(p), build_margin(p), build_task_policy(p), horizon=p.horizon_steps,
+                         dtype=dtype, device=device)
+        self._artifacts: dict = {}
+
+    # ---- P_0 and θ* -----------------------------------------------------------------------------
+    def draw_prior(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """n raw draws of (z_0, θ*) from the box of spec §6, before rejection on g (float64 numpy)."""
+        pr = self.prior
+        cols = [rng.uniform(*r, size=n) for r in (pr.x_m, pr.y_m, pr.v_mps, pr.psi_rad, pr.delta_rad,
+                                                  pr.x_h_m, pr.y_h_m)]
+        n_class, n_goal = self.system.hypotheses.family_sizes
+        class_logits = rng.uniform(0.0, pr.logit_max, size=(n, n_class))
+        goal_logits = rng.uniform(0.0, pr.logit_max, size=(n, n_goal))
+        b_class = _softmax(class_logits)
+        b_goal = _softmax(goal_logits)
+        # θ* ~ b_0, class and goal independently (the ego's prior is calibrated)
+        c_star = _categorical(b_class, rng)
+        k_star = _categorical(b_goal, rng)
+        z = np.column_stack(cols + [b_class, b_goal])
+        return z, c_star * n_goal + k_star
+
+    def sample_initial_states(self, n: int, rng: np.random.Generator) -> InitialStates:
+        """n i.i.d. draws from P_0: the box of spec §6, rejected while g(z_0) < 0; θ* ~ b_0."""
+        if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n <= 0:
+            raise ValueError(f"n must be a positive integer, got {n!r}")
+        states, types, drawn, have = [], [], 0, 0
+        while have < n:
+            z, theta = self.draw_prior(_DRAW_BLOCK, rng)
+            drawn += _DRAW_BLOCK
+            zt = torch.as_tensor(z, dtype=self.dtype, device=self.device)
+            keep = (self.margin(zt, check=False) >= 0).cpu().numpy()
+            states.append(zt[torch.as_tensor(keep, device=self.device)])
+            types.append(theta[keep])
+            have += int(keep.sum())
+        z_all = torch.cat(states)[:n]
+        t_all = torch.as_tensor(np.concatenate(types)[:n], dtype=torch.long, device=self.device)
+        return InitialStates(states=z_all, true_types=t_all, n_drawn=drawn)
+
+    def task_completed(self, states: torch.Tensor) -> torch.Tensor:
+        """x ≥ 110 m (the paper's 'timeout if t > 10 s' means: reached within the horizon)."""
+        return states[..., 0] >= self.parameters.goal_x_m
+
+    def describe_type(self, true_type: int) -> str:
+        n_goal = self.system.hypotheses.family_sizes[1]
+        return f"{self.parameters.class_names[true_type // n_goal]}, goal g{true_type % n_goal + 1}"
+
+    # ---- network inputs -------------------------------------------------------------------------
+    FEATURES = ("belief_features", "physical_features")
+
+    def feature_function(self, name: str):
+        """The lowered feature Function ``name`` ("belief_features" or "physical_features"): (…, 18) -> (…, d)."""
+        if name not in self.FEATURES:
+            raise ValueError(f"unknown feature set {name!r}; expected one of {self.FEATURES}")
+        key = "features:" + name
+        if key not in self._artifacts:
+            twin = lower(build_value_features(self.parameters, physical_only=(name == "physical_features")))
+            self._artifacts[key] = _SingleOutput(twin)
+        return self._artifacts[key]
+
+    # ---- shipped artifacts ----------------------------------------------------------------------
+    def _artifact(self, name: str):
+        if name not in self._artifacts:
+            from toolbox.networks.artifacts import load_artifact
+
+            self._artifacts[name] = load_artifact(self.name, name, dtype=self.dtype, device=self.device)
+        return self._artifacts[name]
+
+    @property
+    def value(self):
+        """The shipped BeliefSF value network V(z)."""
+        return self._artifact("value")
+
+    @property
+    def fallback(self):
+        """The shipped BeliefSF fallback policy π^shield(z)."""
+        return self._artifact("fallback")
+
+    @property
+    def physical_value(self):
+        """The shipped physical-space baseline value V(z[0:7])."""
+        return self._artifact("physical_value")
+
+    @property
+    def physical_fallback(self):
+        """The shipped physical-space baseline fallback policy."""
+        return self._artifact("physical_fallback")
+
+    @property
+    def adversary(self):
+        """The shipped adversarial opponent policy π_o(z, θ*)."""
+        return self._artifact("adversary")
+
+    @property
+    def inference_score(self):
+        """The shipped inference-score classifier h_L(z) (≥ 0: inference predicted to hold)."""
+        return self._artifact("inference_score")
+
+
+class _SingleOutput:
+    """Calls a lowered Function and returns its only output."""
+
+    def __init__(self, twin):
+        self.twin = twin
+
+    def __call__(self, states: torch.Tensor) -> torch.Tensor:
+        out = self.twin(states)
+        return out[0] if isinstance(out, (tuple, list)) else out
+
+
+def _softmax(logits: np.ndarray) -> np.ndarray:
+    e = np.exp(logits - logits.max(axis=1, keepdims=True))
+    return e / e.sum(axis=1, keepdims=True)
+
+
+def _categorical(probabilities: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    u = rng.uniform(size=(probabilities.shape[0], 1))
+    return np.minimum((probabilities.cumsum(axis=1) < u).sum(axis=1), probabilities.shape[1] - 1)

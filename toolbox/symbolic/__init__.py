@@ -1,0 +1,1 @@
+"""CasADi building blocks and the one CasADi → torch lowering."""

@@ -1,0 +1,479 @@
+"""The one CasADi → torch lowering: an SX ``Function`` becomes a batched, differentiable torch callable.
+
+:func:`lower` walks the SX algorithm once (``instruction_id`` / ``instruction_input`` /
+``instruction_output`` / ``instruction_constant``) and generates straight-line Python source in which
+every CasADi work register is a torch tensor holding one scalar for the whole batch. CasADi has already
+done common-subexpression elimination and register allocation, so the program is one torch call per
+SX operation, with no interpreter loop at call time.
+
+Layout conventions:
+
+* An input of CasADi shape ``(r, c)`` takes a tensor ``(..., r * c)``: the matrix flattened
+  column-major, as CasADi stores it, after any leading batch dimensions. A matrix input
+  (``r > 1`` and ``c > 1``) also takes ``(..., r, c)``. An unbatched ``(r * c,)`` tensor is fine, and a
+  scalar input also takes a 0-d tensor or a Python number. Entries of a sparse input that are
+  structural zeros are ignored.
+* Leading batch dimensions of different inputs broadcast, e.g. ``(B, 1, n)`` with ``(1, K, m)``.
+* An output of CasADi shape ``(r, c)`` is returned as ``(..., r * c)`` column-major (so a scalar
+  output is ``(..., 1)``), or as ``(..., r, c)`` with ``matrix_outputs=True``. Sparse outputs are
+  densified: structural zeros become 0.
+* All inputs share one floating dtype and one device, which the outputs inherit.
+
+Semantics follow CasADi's C implementation: comparisons and logic ops return 0.0 / 1.0, ``fmod`` is C
+``fmod``, ``remainder`` is C ``remainder``, and the subgradients of ``fmin`` / ``fmax`` split evenly at
+ties as CasADi's derivatives do. Two known differences, both at values that are already NaN:
+``fmin`` / ``fmax`` propagate NaN (C ignores a NaN argument), and ``if_else`` is ``torch.where``,
+so a NaN or infinity in the branch not taken still poisons the gradient (the value is right).
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import itertools
+import linecache
+import math
+import threading
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import casadi as ca
+import torch
+
+__all__ = ["TorchFunction", "lower", "lower_cached", "supported_operations"]
+
+
+@dataclasses.dataclass(frozen=True)
+class _OperationTemplate:
+    """How one CasADi operation is written in the generated source."""
+
+    expression: str  # Python expression; {0}, {1} are the operands
+    arity: int  # number of operands
+    tensor_operands: tuple[int, ...] = ()  # operands that must be tensors, never float literals
+
+
+def _unary(torch_function: str) -> _OperationTemplate:
+    return _OperationTemplate(f"torch.{torch_function}({{0}})", 1, (0,))
+
+
+def _binary(torch_function: str) -> _OperationTemplate:
+    return _OperationTemplate(f"torch.{torch_function}({{0}}, {{1}})", 2, (0, 1))
+
+
+# Keyed by CasADi OP_* name; OP_INPUT, OP_OUTPUT, OP_CONST and OP_ASSIGN are handled by the translator.
+_OPERATION_TEMPLATES: dict[str, _OperationTemplate] = {
+    "OP_ADD": _OperationTemplate("{0} + {1}", 2),
+    "OP_SUB": _OperationTemplate("{0} - {1}", 2),
+    "OP_MUL": _OperationTemplate("{0} * {1}", 2),
+    "OP_DIV": _OperationTemplate("{0} / {1}", 2),
+    "OP_NEG": _OperationTemplate("-{0}", 1),
+    "OP_TWICE": _OperationTemplate("{0} + {0}", 1),
+    "OP_SQ": _OperationTemplate("{0} * {0}", 1),
+    "OP_INV": _OperationTemplate("1.0 / {0}", 1),
+    "OP_POW": _OperationTemplate("{0} ** {1}", 2),
+    "OP_CONSTPOW": _OperationTemplate("{0} ** {1}", 2),
+    "OP_SQRT": _unary("sqrt"),
+    "OP_EXP": _unary("exp"),
+    "OP_LOG": _unary("log"),
+    "OP_EXPM1": _unary("expm1"),
+    "OP_LOG1P": _unary("log1p"),
+    "OP_SIN": _unary("sin"),
+    "OP_COS": _unary("cos"),
+    "OP_TAN": _unary("tan"),
+    "OP_ASIN": _unary("asin"),
+    "OP_ACOS": _unary("acos"),
+    "OP_ATAN": _unary("atan"),
+    "OP_SINH": _unary("sinh"),
+    "OP_COSH": _unary("cosh"),
+    "OP_TANH": _unary("tanh"),
+    "OP_ASINH": _unary("asinh"),
+    "OP_ACOSH": _unary("acosh"),
+    "OP_ATANH": _unary("atanh"),
+    "OP_ERF": _unary("erf"),
+    "OP_ERFINV": _unary("erfinv"),
+    "OP_FLOOR": _unary("floor"),
+    "OP_CEIL": _unary("ceil"),
+    "OP_FABS": _unary("abs"),
+    "OP_SIGN": _unary("sign"),
+    "OP_ATAN2": _binary("atan2"),  # operands (y, x), as casadi.atan2(y, x)
+    "OP_HYPOT": _binary("hypot"),
+    "OP_FMIN": _binary("minimum"),  # not torch.fmin: its gradient does not split at ties like CasADi's
+    "OP_FMAX": _binary("maximum"),
+    "OP_FMOD": _OperationTemplate("torch.fmod({0}, {1})", 2, (0,)),
+    "OP_COPYSIGN": _OperationTemplate("torch.copysign({0}, {1})", 2, (0,)),
+    "OP_REMAINDER": _OperationTemplate("_remainder({0}, {1})", 2, (0, 1)),
+    "OP_LT": _OperationTemplate("({0} < {1}).to(_dtype)", 2),
+    "OP_LE": _OperationTemplate("({0} <= {1}).to(_dtype)", 2),
+    "OP_EQ": _OperationTemplate("({0} == {1}).to(_dtype)", 2),
+    "OP_NE": _OperationTemplate("({0} != {1}).to(_dtype)", 2),
+    "OP_NOT": _OperationTemplate("({0} == 0).to(_dtype)", 1, (0,)),
+    "OP_AND": _OperationTemplate("torch.logical_and({0}, {1}).to(_dtype)", 2, (0, 1)),
+    "OP_OR": _OperationTemplate("torch.logical_or({0}, {1}).to(_dtype)", 2, (0, 1)),
+    "OP_IF_ELSE_ZERO": _OperationTemplate("torch.where({0} != 0, {1}, 0.0)", 2, (0, 1)),
+}
+
+_OPERATION_NAMES: dict[int, str] = {
+    getattr(ca, name): name for name in dir(ca) if name.startswith("OP_") and isinstance(getattr(ca, name), int)
+}
+
+
+def supported_operations() -> frozenset[str]:
+    """The CasADi ``OP_*`` names that :func:`lower` translates, among those the installed CasADi defines.
+
+    Returns:
+        Operation names such as ``"OP_SIN"``, including the structural ``OP_INPUT``, ``OP_OUTPUT``,
+        ``OP_CONST`` and ``OP_ASSIGN``.
+    """
+    structural = {"OP_INPUT", "OP_OUTPUT", "OP_CONST", "OP_ASSIGN"}
+    return frozenset(name for name in _OPERATION_NAMES.values() if name in _OPERATION_TEMPLATES or name in structural)
+
+
+def _remainder(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """C ``remainder``: x - n y with n = x / y rounded half to even, computed exactly from ``fmod``."""
+    r = torch.fmod(x, y)  # x - q y, q = trunc(x / y), exact
+    abs_y = torch.abs(y)
+    abs_r = torch.abs(r)
+    q_is_odd = torch.abs(torch.fmod(x, y + y)) >= abs_y
+    shift = (abs_r > 0.5 * abs_y) | ((abs_r == 0.5 * abs_y) & q_is_odd)
+    return torch.where(shift, r - torch.copysign(abs_y, r), r)  # exact by Sterbenz's lemma
+
+
+@dataclasses.dataclass(frozen=True)
+class _Program:
+    """Generated source of one lowered Function and the constants it loads as 0-d tensors."""
+
+    source: str
+    constants: tuple[float, ...]
+
+
+class _SourceWriter:
+    """Translates an SX Function's instruction list into the source of ``_program``."""
+
+    def __init__(self, function: ca.Function) -> None:
+        self._function = function
+        self._lines: list[str] = []
+        self._constants: list[float] = []
+        self._constant_index: dict[str, int] = {}
+        self._literals: dict[int, float] = {}  # work register → the constant it holds (no tensor emitted)
+
+    def _constant_tensor(self, value: float) -> str:
+        key = repr(value)  # distinguishes -0.0 from 0.0
+        if key not in self._constant_index:
+            self._constant_index[key] = len(self._constants)
+            self._constants.append(value)
+        return f"_k{self._constant_index[key]}"
+
+    def _literal(self, value: float) -> str:
+        if not math.isfinite(value):
+            return self._constant_tensor(value)
+        text = repr(value)
+        return f"({text})" if text.startswith("-") else text
+
+    def _operands(self, registers: list[int], template: _OperationTemplate) -> list[str]:
+        operands = []
+        for position, register in enumerate(registers):
+            if register not in self._literals:
+                operands.append(f"w{register}")
+            elif position in template.tensor_operands:
+                operands.append(self._constant_tensor(self._literals[register]))
+            else:
+                operands.append(self._literal(self._literals[register]))
+        if not any(operand.startswith(("w", "_k")) for operand in operands):
+            operands[0] = self._constant_tensor(self._literals[registers[0]])  # result must be a tensor
+        return operands
+
+    def write(self) -> _Program:
+        """Returns the generated program; raises NotImplementedError on an unsupported operation."""
+        f = self._function
+        dense_in = [f.sparsity_in(i).find() for i in range(f.n_in())]
+        dense_out = [f.sparsity_out(i).find() for i in range(f.n_out())]
+        elements: list[dict[int, str]] = [{} for _ in range(f.n_out())]  # dense position → tensor name
+        body = self._lines
+        for k in range(f.n_instructions()):
+            name = _OPERATION_NAMES.get(f.instruction_id(k), f"<operation code {f.instruction_id(k)}>")
+            if name == "OP_INPUT":
+                input_index, nonzero = f.instruction_input(k)
+                (register,) = f.instruction_output(k)
+                body.append(f"w{register} = x{input_index}_{dense_in[input_index][nonzero]}")
+                self._literals.pop(register, None)
+            elif name == "OP_OUTPUT":
+                (register,) = f.instruction_input(k)[:1]
+                output_index, nonzero = f.instruction_output(k)
+                position = dense_out[output_index][nonzero]
+                if register in self._literals:
+                    elements[output_index][position] = self._constant_tensor(self._literals[register])
+                else:
+                    elements[output_index][position] = f"y{output_index}_{position}"
+                    body.append(f"y{output_index}_{position} = w{register}")  # the register may be reused
+            elif name == "OP_CONST":
+                (register,) = f.instruction_output(k)
+                self._literals[register] = float(f.instruction_constant(k))
+            elif name == "OP_ASSIGN":
+                (source,) = f.instruction_input(k)[:1]
+                (register,) = f.instruction_output(k)
+                if source in self._literals:
+                    self._literals[register] = self._literals[source]
+                else:
+                    body.append(f"w{register} = w{source}")
+                    self._literals.pop(register, None)
+            elif name in _OPERATION_TEMPLATES:
+                template = _OPERATION_TEMPLATES[name]
+                operands = self._operands(f.instruction_input(k)[: template.arity], template)
+                (register,) = f.instruction_output(k)
+                body.append(f"w{register} = {template.expression.format(*operands)}")
+                self._literals.pop(register, None)
+            else:
+                raise NotImplementedError(
+                    f"unsupported CasADi operation {name} in function '{f.name()}' (instruction {k}); "
+                    "see toolbox.symbolic.lowering.supported_operations()"
+                    + ("; calls must be inlined, e.g. build the called Function without never_inline"
+                       if name == "OP_CALL" else "")
+                )
+        returns = [self._output_expression(i, elements[i]) for i in range(f.n_out())]
+        return self._assemble(returns)
+
+    def _output_expression(self, output_index: int, elements: dict[int, str]) -> str:
+        size = self._function.numel_out(output_index)
+        if size == 0:
+            return f"{self._constant_tensor(0.0)}.new_zeros((*_batch_shape, 0))"
+        entries = [elements.get(position) or self._constant_tensor(0.0) for position in range(size)]
+        return "torch.stack((" + "".join(f"{entry}.expand(_batch_shape), " for entry in entries) + "), -1)"
+
+    def _assemble(self, returns: list[str]) -> _Program:
+        f = self._function
+        inputs = [f"x{i}" for i in range(f.n_in())]
+        header = [f"def _program(_k, _dtype, _batch_shape, {', '.join(inputs)}):"]
+        header.append(f'    """Generated from CasADi Function {f.name()!r} ({f.n_instructions()} instructions)."""')
+        if self._constants:
+            header.append(f"    {''.join(f'_k{j}, ' for j in range(len(self._constants)))}= _k")
+        for i in range(f.n_in()):
+            names = "".join(f"x{i}_{position}, " for position in range(f.numel_in(i)))
+            if names:
+                header.append(f"    {names}= x{i}.movedim(-1, 0).contiguous().unbind(0)")
+        lines = header + [f"    {line}" for line in self._lines]
+        lines.append(f"    return ({''.join(f'{r}, ' for r in returns)})")
+        return _Program("\n".join(lines) + "\n", tuple(self._constants))
+
+
+_PROGRAM_COUNTER = itertools.count()
+
+
+class TorchFunction:
+    """A CasADi SX Function lowered to a batched, differentiable torch callable.
+
+    Built by :func:`lower` or :func:`lower_cached`; see the module docstring for shapes and semantics.
+
+    Example:
+        >>> x = ca.SX.sym("x", 2)
+        >>> twin = lower(ca.Function("f", [x], [ca.sin(x) * x[0]], ["x"], ["y"]))
+        >>> twin(torch.zeros(5, 2, dtype=torch.float64)).shape
+        torch.Size([5, 2])
+    """
+
+    __slots__ = ("_function", "_matrix_outputs", "_program", "_source", "_constant_values", "_constants")
+
+    def __init__(self, function: ca.Function, *, matrix_outputs: bool = False) -> None:
+        """Lowers ``function``; prefer :func:`lower`, which has the same arguments."""
+        self._function = _as_sx_function(function)
+        self._matrix_outputs = bool(matrix_outputs)
+        program = _SourceWriter(self._function).write()
+        filename = f"<lowered CasADi Function {self._function.name()!r} #{next(_PROGRAM_COUNTER)}>"
+        linecache.cache[filename] = (len(program.source), None, program.source.splitlines(True), filename)
+        namespace: dict[str, Any] = {"torch": torch, "_remainder": _remainder}
+        exec(compile(program.source, filename, "exec"), namespace)
+        self._program: Callable[..., tuple[torch.Tensor, ...]] = namespace["_program"]
+        self._source = program.source
+        self._constant_values = program.constants
+        self._constants: dict[tuple[torch.dtype, torch.device], tuple[torch.Tensor, ...]] = {}
+
+    @property
+    def function(self) -> ca.Function:
+        """The SX Function that was lowered (the expanded one, if an MX Function was given)."""
+        return self._function
+
+    @property
+    def source(self) -> str:
+        """The generated Python source, one torch operation per SX instruction."""
+        return self._source
+
+    @property
+    def name(self) -> str:
+        """The CasADi Function's name."""
+        return self._function.name()
+
+    @property
+    def n_in(self) -> int:
+        """Number of inputs."""
+        return self._function.n_in()
+
+    @property
+    def n_out(self) -> int:
+        """Number of outputs."""
+        return self._function.n_out()
+
+    @property
+    def name_in(self) -> tuple[str, ...]:
+        """Input names, in positional order."""
+        return tuple(self._function.name_in())
+
+    @property
+    def name_out(self) -> tuple[str, ...]:
+        """Output names, in order."""
+        return tuple(self._function.name_out())
+
+    @property
+    def matrix_outputs(self) -> bool:
+        """Whether outputs are returned as ``(..., rows, cols)`` instead of ``(..., rows * cols)``."""
+        return self._matrix_outputs
+
+    def __repr__(self) -> str:
+        return (f"TorchFunction({self.name!r}, inputs={list(self.name_in)}, outputs={list(self.name_out)}, "
+                f"instructions={self._function.n_instructions()})")
+
+    def __call__(
+        self, *args: Any, as_dict: bool = False, **kwargs: Any
+    ) -> torch.Tensor | tuple[torch.Tensor, ...] | dict[str, torch.Tensor]:
+        """Evaluates the Function on a batch.
+
+        Args:
+            *args: Inputs in CasADi order: tensors ``(..., rows * cols)`` (column-major) or, for matrix
+                inputs, ``(..., rows, cols)``. Non-tensors are converted with the dtype and device of
+                the first tensor input (float64 on the CPU if there is none).
+            as_dict: Return ``{output name: tensor}`` instead of a tensor or tuple.
+            **kwargs: Inputs by CasADi input name, instead of or after the positional ones.
+
+        Returns:
+            The single output tensor, a tuple of output tensors if there are several, or a dict with
+            ``as_dict=True``. Each has the broadcast batch shape of the inputs followed by
+            ``rows * cols`` (or ``rows, cols`` with ``matrix_outputs``).
+
+        Raises:
+            TypeError: An input is missing, duplicated or unknown.
+            ValueError: An input has the wrong trailing size, a non-floating dtype, a dtype or device
+                unlike the other inputs, or a batch shape that does not broadcast.
+        """
+        inputs = self._bind(args, kwargs)
+        dtype, device = (inputs[0].dtype, inputs[0].device) if inputs else (torch.float64, torch.device("cpu"))
+        try:
+            batch_shape = torch.broadcast_shapes(*(x.shape[:-1] for x in inputs))
+        except RuntimeError as error:
+            shapes = ", ".join(f"{n}: {tuple(x.shape[:-1])}" for n, x in zip(self.name_in, inputs))
+            raise ValueError(f"batch shapes of the inputs of '{self.name}' do not broadcast ({shapes})") from error
+        outputs = self._program(self._constants_for(dtype, device), dtype, batch_shape, *inputs)
+        if self._matrix_outputs:
+            outputs = tuple(
+                y.reshape(*batch_shape, self._function.size2_out(i), self._function.size1_out(i)).transpose(-1, -2)
+                for i, y in enumerate(outputs)
+            )
+        if as_dict:
+            return dict(zip(self.name_out, outputs))
+        return outputs[0] if len(outputs) == 1 else outputs
+
+    def _constants_for(self, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, ...]:
+        key = (dtype, device)
+        if key not in self._constants:
+            self._constants[key] = tuple(torch.tensor(v, dtype=dtype, device=device) for v in self._constant_values)
+        return self._constants[key]
+
+    def _bind(self, args: tuple[Any, ...], kwargs: Mapping[str, Any]) -> list[torch.Tensor]:
+        names = self.name_in
+        if len(args) > len(names):
+            raise TypeError(f"'{self.name}' takes {len(names)} inputs {list(names)}, got {len(args)} positional")
+        values = dict(zip(names, args))
+        for key, value in kwargs.items():
+            if key not in names:
+                raise TypeError(f"'{self.name}' has no input named {key!r}; inputs are {list(names)}")
+            if key in values:
+                raise TypeError(f"input {key!r} of '{self.name}' given twice")
+            values[key] = value
+        missing = [n for n in names if n not in values]
+        if missing:
+            raise TypeError(f"'{self.name}' is missing inputs {missing}")
+        reference = next((values[n] for n in names if isinstance(values[n], torch.Tensor)), None)
+        dtype = reference.dtype if reference is not None else torch.float64
+        device = reference.device if reference is not None else torch.device("cpu")
+        return [self._flat_input(i, names[i], values[names[i]], dtype, device) for i in range(len(names))]
+
+    def _flat_input(
+        self, index: int, name: str, value: Any, dtype: torch.dtype, device: torch.device
+    ) -> torch.Tensor:
+        x = value if isinstance(value, torch.Tensor) else torch.as_tensor(value, dtype=dtype, device=device)
+        if not x.is_floating_point():
+            raise ValueError(f"input '{name}' of '{self.name}' must be a floating tensor, got {x.dtype}")
+        if x.dtype != dtype or x.device != device:
+            raise ValueError(f"input '{name}' of '{self.name}' is {x.dtype} on {x.device}, "
+                             f"but the first input is {dtype} on {device}; convert the inputs to one dtype")
+        rows, cols = self._function.size1_in(index), self._function.size2_in(index)
+        if x.ndim == 0 and rows * cols == 1:
+            return x.reshape(1)
+        if x.ndim >= 1 and x.shape[-1] == rows * cols:
+            return x
+        if rows > 1 and cols > 1 and x.ndim >= 2 and tuple(x.shape[-2:]) == (rows, cols):
+            return x.transpose(-1, -2).reshape(*x.shape[:-2], rows * cols)  # column-major, as CasADi
+        raise ValueError(f"input '{name}' of '{self.name}' expects last dimension {rows * cols} "
+                         f"(CasADi shape ({rows}, {cols}), flattened column-major), got shape {tuple(x.shape)}")
+
+
+def _as_sx_function(function: ca.Function) -> ca.Function:
+    if not isinstance(function, ca.Function):
+        raise TypeError(f"lower expects a casadi.Function, got {type(function).__name__}")
+    if function.is_a("SXFunction"):
+        return function
+    try:
+        expanded = function.expand()
+    except RuntimeError as error:
+        raise TypeError(f"CasADi Function '{function.name()}' is not an SX Function and cannot be expanded "
+                        f"to one: {error}") from error
+    if not expanded.is_a("SXFunction"):
+        raise TypeError(f"CasADi Function '{function.name()}' did not expand to an SX Function")
+    return expanded
+
+
+def lower(function: ca.Function, *, matrix_outputs: bool = False) -> TorchFunction:
+    """Lowers a CasADi Function to a batched torch callable.
+
+    Args:
+        function: An SX Function, or an MX Function that ``expand()`` turns into one.
+        matrix_outputs: Return each output as ``(..., rows, cols)`` instead of ``(..., rows * cols)``
+            flattened column-major.
+
+    Returns:
+        The lowered function.
+
+    Raises:
+        TypeError: ``function`` is not a CasADi Function or cannot be expanded to an SX Function.
+        NotImplementedError: The algorithm uses an operation without a torch translation; the message
+            names it (e.g. ``OP_CALL``).
+    """
+    return TorchFunction(function, matrix_outputs=matrix_outputs)
+
+
+_CACHE: collections.OrderedDict[tuple[int, bool], tuple[ca.Function, TorchFunction]] = collections.OrderedDict()
+_CACHE_SIZE = 256
+_CACHE_LOCK = threading.Lock()
+
+
+def lower_cached(function: ca.Function, *, matrix_outputs: bool = False) -> TorchFunction:
+    """Like :func:`lower`, but returns the earlier result for the same CasADi Function object.
+
+    The cache is keyed by CasADi's object identity (two Python handles to one Function share an entry),
+    keeps the 256 most recently used lowerings, and holds a reference to each Function it keys.
+
+    Args:
+        function: As for :func:`lower`.
+        matrix_outputs: As for :func:`lower`.
+
+    Returns:
+        The lowered function, shared between callers.
+    """
+    key = (function.__hash__(), bool(matrix_outputs))
+    with _CACHE_LOCK:
+        if key in _CACHE:
+            _CACHE.move_to_end(key)
+            return _CACHE[key][1]
+    lowered = lower(function, matrix_outputs=matrix_outputs)
+    with _CACHE_LOCK:
+        _CACHE[key] = (function, lowered)
+        while len(_CACHE) > _CACHE_SIZE:
+            _CACHE.popitem(last=False)
+    return lowered
