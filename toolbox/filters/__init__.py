@@ -1,1 +1,30 @@
-"""Safety filters: the filter protocol, switch, QP (exact / OSQP / cvxpy) and deployment."""
+"""Safety filters: the protocol, the switch filter, the QP projection filter, and verified deployment."""
+
+from toolbox.filters.protocol import FilterOutput, FilterStatus, Policy, SafetyFilter
+from toolbox.filters.switch import SwitchFilter, worst_successor_value
+
+__all__ = ["FilterOutput", "FilterStatus", "Policy", "SafetyFilter", "SwitchFilter", "worst_successor_value",
+           "make_filter", "Switch"]
+
+Switch = SwitchFilter
+
+
+def make_filter(scenario, name: str, *, level: float = 0.0, physical: bool = False) -> SafetyFilter:
+    """The shipped BeliefSF (or, with ``physical=True``, the physical baseline) as a ``name`` filter.
+
+    Args:
+        scenario: a scenario with shipped networks (``value``, ``fallback``, ``physical_value``, …).
+        name: "switch" or "qp".
+        level: δ.
+        physical: use the physical-space baseline networks and the full opponent box D.
+    """
+    value = scenario.physical_value if physical else scenario.value
+    fallback = scenario.physical_fallback if physical else scenario.fallback
+    bound = scenario.full_bound() if physical else scenario.inferred_bound()
+    if name == "switch":
+        return SwitchFilter(scenario, value, fallback, level=level, bound=bound)
+    if name == "qp":
+        from toolbox.filters.qp import QPFilter
+
+        return QPFilter(scenario, value, fallback, level=level, bound=bound)
+    raise ValueError(f"filter name must be 'switch' or 'qp', got {name!r}")

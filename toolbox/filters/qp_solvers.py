@@ -72,8 +72,8 @@ class QPSolution:
         status: (B,) int64 codes of :class:`QPStatus`.
         multiplier: (B,) λ ≥ 0 of the halfspace a·u ≥ c for the objective ½‖u − u_ref‖²;
             NaN where infeasible, NaN input or solver error.
-        residual: (B,) max constraint violation of ``u``,
-            max(0, c − a·u, lo − u, hi − u ... ) over the halfspace and box rows.
+        residual: (B,) max constraint violation of ``u``, max(0, c − a·u, max_i(lo_i − u_i),
+            max_i(u_i − hi_i)), computed for every instance (NaN for NaN inputs / solver errors).
         backend: "exact" | "osqp" | "cvxpy".
     """
 
@@ -105,7 +105,8 @@ class QPSolverSettings:
             Clarabel gap and feasibility tolerances). Unused by "exact".
         max_iter: iteration cap of the iterative backends (ADMM or interior-point iterations).
         polish: OSQP solution polishing.
-        residual_tol: largest accepted violation, relative to 1 + max(|c|, Σ|a_i u_i|, ‖u‖∞),
+        residual_tol: largest accepted violation, relative to
+            1 + max(|c|, Σ|a_i u_i|, Σ|a_i u_ref_i|, ‖u‖∞),
             before an optimal status is downgraded to INACCURATE; None means 64 machine epsilons
             of the dtype for "exact" and 1e-7 for the iterative backends.
     """
@@ -176,8 +177,8 @@ def _validated(u_ref, a, c, lo, hi) -> _Inputs:
 
 def _nonfinite_rows(x: _Inputs) -> torch.Tensor:
     """(B,) True where an input is NaN, or u_ref, a, c is infinite."""
-    bad = ~torch.isfinite(x.u_ref).all(1) | ~torch.isfinite(x.a).all(1) | ~torch.isfinite(x.c)
-    return bad | torch.isnan(x.lo).any(1) | torch.isnan(x.hi).any(1)
+    probe = (x.u_ref * 0.0 + x.a * 0.0).sum(1) + x.c * 0.0  # NaN iff NaN or ±inf among them
+    return torch.isnan(probe) | (torch.isnan(x.lo) | torch.isnan(x.hi)).any(1)
 
 
 def _residual(u, x: _Inputs) -> torch.Tensor:
@@ -188,11 +189,11 @@ def _residual(u, x: _Inputs) -> torch.Tensor:
 
 
 def _downgrade_inaccurate(status, u, residual, x: _Inputs, tol: float) -> torch.Tensor:
-    """OPTIMAL → INACCURATE where residual > tol · (1 + max(|c|, Σ|a_i u_i|, ‖u‖∞))."""
-    scale = torch.maximum(x.c.abs(), (x.a * u).abs().sum(1))
-    scale = 1.0 + torch.maximum(scale, u.abs().amax(1))
+    """OPTIMAL → INACCURATE where residual > tol · (1 + max(|c|, Σ|a_i u_i|, Σ|a_i u_ref_i|, ‖u‖∞))."""
+    scale = torch.maximum((x.a * u).abs().sum(1), (x.a * x.u_ref).abs().sum(1))
+    scale = 1.0 + torch.maximum(torch.maximum(scale, x.c.abs()), u.abs().amax(1))
     too_large = (status == QPStatus.OPTIMAL) & (residual > tol * scale)
-    return torch.where(too_large, torch.full_like(status, QPStatus.INACCURATE), status)
+    return status.masked_fill(too_large, int(QPStatus.INACCURATE))
 
 
 def _box_maximiser(u_ref, a, lo, hi) -> torch.Tensor:
@@ -208,68 +209,71 @@ def _default_exact_tol(dtype: torch.dtype) -> float:
 
 
 def _path_point(t, r, a, r_clip, entry, leave, leave_bound):
-    """u(λ) = clip(u_ref + λ a, lo, hi) at λ = t (B, K); exactly at the bound once past a breakpoint."""
-    t = t.unsqueeze(-1)
-    moving = r.unsqueeze(1) + t * a.unsqueeze(1)
-    before = torch.where(t <= entry.unsqueeze(1), r_clip.unsqueeze(1), moving)
-    return torch.where(t >= leave.unsqueeze(1), leave_bound.unsqueeze(1), before)
+    """u(λ) = clip(u_ref + λ a, lo, hi) at λ = t (B, K, 1), other arguments (B, 1, m).
+
+    Evaluated through the breakpoints, so u is exactly at its bound past them (also at t = ∞).
+    """
+    before = torch.where(t <= entry, r_clip, r + t * a)
+    return torch.where(t >= leave, leave_bound, before)
 
 
 def _solve_exact_core(x: _Inputs, residual_tol: float):
     """Exact batched solve; returns (u, multiplier, status, residual). See solve_projection_exact."""
     bad = _nonfinite_rows(x)
-    rows = bad.unsqueeze(1)
-    r = torch.where(rows, 0.0, x.u_ref)  # sanitised copies keep NaN out of the sort
-    a = torch.where(rows, 0.0, x.a)
-    c = torch.where(bad, 0.0, x.c)
-    lo = torch.where(rows, 0.0, x.lo)
-    hi = torch.where(rows, 0.0, x.hi)
+    r, a, c, lo, hi = x
+    any_bad = bool(bad.any())
+    if any_bad:  # sanitised copies keep NaN out of the sort
+        rows = bad.unsqueeze(1)
+        r, a, lo, hi = (t.masked_fill(rows, 0.0) for t in (r, a, lo, hi))
+        c = c.masked_fill(bad, 0.0)
     B, m = r.shape
-    inf = torch.tensor(math.inf, dtype=r.dtype, device=r.device)
 
-    pos, neg = a > 0, a < 0
-    zero = ~(pos | neg)
-    safe_a = torch.where(zero, 1.0, a)
+    zero = a == 0
+    safe_a = a.masked_fill(zero, 1.0)
     r_clip = torch.clamp(r, lo, hi)
     # along u_ref + λ a, coordinate i is inside the box for entry_i ≤ λ ≤ leave_i
-    entry = torch.where(pos, (lo - r) / safe_a, torch.where(neg, (hi - r) / safe_a, inf))
-    leave = torch.where(pos, (hi - r) / safe_a, torch.where(neg, (lo - r) / safe_a, inf))
-    leave_bound = _box_maximiser(r, a, lo, hi)
-
-    # φ(λ) = a·u(λ) − c is nondecreasing and piecewise linear between the sorted breakpoints
-    zeros = torch.zeros(B, 1, dtype=r.dtype, device=r.device)
-    t = torch.cat([zeros, entry.clamp(min=0.0), leave.clamp(min=0.0), zeros + inf], dim=1)
-    t, _ = torch.sort(t, dim=1)
-    finite = torch.isfinite(t)
-    phi_max = torch.where(zero, 0.0, a * leave_bound).sum(1) - c  # φ(∞) = max_box a·u − c
-    u_t = _path_point(torch.where(finite, t, 0.0), r, a, r_clip, entry, leave, leave_bound)
-    phi = (a.unsqueeze(1) * u_t).sum(-1) - c.unsqueeze(1)
-    phi = torch.where(finite, phi, phi_max.unsqueeze(1))
+    t_lo_side, t_hi_side = (lo - r) / safe_a, (hi - r) / safe_a
+    entry = torch.minimum(t_lo_side, t_hi_side).masked_fill(zero, math.inf)
+    leave = torch.maximum(t_lo_side, t_hi_side).masked_fill(zero, math.inf)
+    leave_bound = _box_maximiser(r, a, lo, hi)  # r_clip where a = 0, so a·leave_bound is finite there
+    phi_max = (a * leave_bound).sum(1) - c  # φ(∞) = max_box a·u − c
     feasible = phi_max >= 0
 
-    k = (phi >= 0).to(torch.uint8).argmax(dim=1)  # first breakpoint with φ ≥ 0; φ(t_{k−1}) < 0
-    t_lo = t.gather(1, (k - 1).clamp(min=0).unsqueeze(1)).squeeze(1)
-    t_hi = t.gather(1, k.unsqueeze(1)).squeeze(1)
-    free = (entry <= t_lo.unsqueeze(1)) & (leave >= t_hi.unsqueeze(1)) & ~zero  # free on (t_lo, t_hi)
-    u_lo = _path_point(t_lo.unsqueeze(1), r, a, r_clip, entry, leave, leave_bound).squeeze(1)
+    # φ(λ) = a·u(λ) − c is nondecreasing and piecewise linear between the sorted breakpoints
+    t = torch.cat([r.new_zeros(B, 1), entry.clamp(min=0.0), leave.clamp(min=0.0), r.new_full((B, 1), math.inf)], 1)
+    t = torch.sort(t, dim=1).values
+    path = tuple(v.unsqueeze(1) for v in (r, a, r_clip, entry, leave, leave_bound))
+    phi = (path[1] * _path_point(t.unsqueeze(2), *path)).sum(2) - c.unsqueeze(1)
+
+    k = (phi >= 0).to(torch.uint8).argmax(dim=1, keepdim=True)  # first t_k with φ ≥ 0; φ(t_{k−1}) < 0
+    t_lo = t.gather(1, (k - 1).clamp(min=0))
+    t_hi = t.gather(1, k)
+    on_segment = k.squeeze(1) > 0  # k = 0: φ(0) ≥ 0, the halfspace is inactive at clip(u_ref)
+    free = (entry <= t_lo) & (leave >= t_hi) & ~zero  # coordinates free on (t_lo, t_hi)
+    u_lo = _path_point(t_lo.unsqueeze(1), *path).squeeze(1)
     numerator = c - torch.where(free, a * r, a * u_lo).sum(1)  # c − a_C·u_C − a_F·u_ref_F
-    norm_sq = torch.where(free, a * a, 0.0).sum(1)  # ‖a_F‖²
-    has_free = norm_sq > 0
-    lam = torch.where(has_free, numerator / torch.where(has_free, norm_sq, 1.0), t_lo)
+    norm_sq = (a * a * free).sum(1)  # ‖a_F‖²
+    has_free = on_segment & (norm_sq > 0)
+    norm_sq = torch.where(has_free, norm_sq, 1.0)
+    t_lo, t_hi = t_lo.squeeze(1), t_hi.squeeze(1)
+    lam = torch.where(has_free, numerator / norm_sq, t_lo)
     lam = torch.minimum(torch.maximum(lam, t_lo), t_hi)  # the root lies on [t_lo, t_hi]
-    lam = torch.where(k > 0, lam, 0.0)  # φ(0) ≥ 0: the halfspace is inactive at clip(u_ref)
+    lam = lam * on_segment
 
-    u = _path_point(lam.unsqueeze(1), r, a, r_clip, entry, leave, leave_bound).squeeze(1)
-    u = torch.clamp(u, lo, hi)
-    u = torch.where(feasible.unsqueeze(1), u, leave_bound)
-    nan = torch.full_like(lam, math.nan)
-    lam = torch.where(feasible & ~bad, lam, nan)
-    u = torch.where(rows, nan.unsqueeze(1), u)
+    u = _path_point(lam.view(B, 1, 1), *path).squeeze(1)
+    # one Newton step on φ along a_F undoes the cancellation in u_F = u_ref_F + λ a_F when |u_ref| ≫ |u|
+    step = torch.where(has_free, (c - (a * u).sum(1)) / norm_sq, 0.0)
+    u = torch.where(free & has_free.unsqueeze(1), u + step.unsqueeze(1) * a, u)
+    lam = lam + step
+    u = torch.where(feasible.unsqueeze(1), torch.clamp(u, lo, hi), leave_bound)
+    lam = lam.masked_fill(~feasible, math.nan)
 
-    status = torch.where(feasible, int(QPStatus.OPTIMAL), int(QPStatus.INFEASIBLE)).to(torch.int64)
-    status = torch.where(bad, int(QPStatus.NAN_INPUT), status)
-    residual = _residual(u, x)
-    residual = torch.where(bad, nan, residual)
+    status = torch.where(feasible, int(QPStatus.OPTIMAL), int(QPStatus.INFEASIBLE))
+    if any_bad:
+        u = u.masked_fill(rows, math.nan)
+        lam = lam.masked_fill(bad, math.nan)
+        status = status.masked_fill(bad, int(QPStatus.NAN_INPUT))
+    residual = _residual(u, x)  # NaN rows give NaN
     status = _downgrade_inaccurate(status, u, residual, x, residual_tol)
     return u, lam, status, residual
 
@@ -444,7 +448,7 @@ def solve_projection_osqp(
 ) -> QPSolution:
     """Solves each instance with OSQP 1.x, reusing one setup (updates of q, l, u and A's values).
 
-    The problem is min ½uᵀIu − u_refᵀu s.t. [c; lo] ≤ [aᵀ; I] u ≤ [∞; hi]; λ = −y₀.
+    The problem is min ½uᵀIu − u_refᵀu s.t. [c/‖a‖; lo] ≤ [aᵀ/‖a‖; I] u ≤ [∞; hi]; λ = −y₀/‖a‖.
     Settings are pinned for reproducibility: the given eps_abs / eps_rel / max_iter / polish,
     verbose off, no warm start between instances, and a fixed adaptive-rho interval (OSQP's
     default interval depends on wall-clock setup time). Statuses: solved → OPTIMAL, solved
@@ -485,8 +489,9 @@ def solve_projection_osqp(
     solver = None
     with _c_stdout_silenced():
         for b in np.flatnonzero(solvable):
-            a_values[0::2] = a_np[b]
-            lower = np.concatenate([c_np[b : b + 1], lo_np[b]])
+            norm = float(np.linalg.norm(a_np[b])) or 1.0  # unit-norm halfspace row: better OSQP scaling
+            a_values[0::2] = a_np[b] / norm
+            lower = np.concatenate([c_np[b : b + 1] / norm, lo_np[b]])
             upper = np.concatenate([[np.inf], hi_np[b]])
             try:
                 if solver is None:
@@ -503,7 +508,7 @@ def solve_projection_osqp(
             code = result.info.status_val
             if code in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE):
                 u[b] = result.x
-                lam[b] = -result.y[0]
+                lam[b] = -result.y[0] / norm
                 solved = code == osqp.SolverStatus.OSQP_SOLVED
                 status[b] = QPStatus.OPTIMAL if solved else QPStatus.INACCURATE
             elif code == osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE:

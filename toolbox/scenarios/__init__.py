@@ -46,3 +46,12 @@ def _vehicle_pedestrian(**options) -> InteractionScenario:
 
 
 register("vehicle_pedestrian", _vehicle_pedestrian)
+
+
+def _corridor(**options) -> InteractionScenario:
+    from toolbox.scenarios.corridor import CorridorScenario
+
+    return CorridorScenario(**options)
+
+
+register("corridor", _corridor)

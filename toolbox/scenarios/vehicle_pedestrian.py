@@ -99,6 +99,35 @@ class VehiclePedestrian(InteractionScenario):
         t_all = torch.as_tensor(np.concatenate(types)[:n], dtype=torch.long, device=self.device)
         return InitialStates(states=z_all, true_types=t_all, n_drawn=drawn)
 
+    def draw_training_states(self, n: int, rng: np.random.Generator) -> torch.Tensor:
+        """n states from a box wider than P_0 (failures included), for value learning only.
+
+        Beliefs mix the P_0 law with sharper ones (logits up to 12), so that pruned hypotheses are seen.
+        """
+        cols = [rng.uniform(lo, hi, size=n) for lo, hi in ((-10.0, 115.0), (-1.0, 23.0), (0.0, 20.0),
+                                                          (-1.2, 1.2), (-0.35, 0.35), (55.0, 110.0),
+                                                          (-3.0, 25.0))]
+        n_class, n_goal = self.system.hypotheses.family_sizes
+        scale = rng.choice([5.0, 8.0, 12.0], size=(n, 1))
+        b_class = _softmax(rng.uniform(0.0, 1.0, size=(n, n_class)) * scale)
+        b_goal = _softmax(rng.uniform(0.0, 1.0, size=(n, n_goal)) * scale)
+        z = np.column_stack(cols + [b_class, b_goal])
+        return torch.as_tensor(z, dtype=self.dtype, device=self.device)
+
+    def ego_action_candidates(self, states: torch.Tensor) -> torch.Tensor:
+        """(B, 12, 2) ego actions for the max in the Isaacs equation: a 3×3 grid over the control box,
+        the task action, brake-and-straighten and coast-and-straighten."""
+        B = states.shape[0]
+        low, high = self.ego_control_low.to(states.dtype), self.ego_control_high.to(states.dtype)
+        mid = torch.stack([torch.tensor(-1.0, dtype=states.dtype), torch.tensor(0.0, dtype=states.dtype)])
+        grid = torch.stack(torch.meshgrid(torch.stack([low[0], mid[0], high[0]]),
+                                          torch.stack([low[1], mid[1], high[1]]), indexing="ij"), -1).reshape(9, 2)
+        straighten = torch.clamp(-8.0 * states[:, 4], low[1], high[1])
+        brake = torch.stack([torch.full_like(straighten, float(low[0])), straighten], -1)
+        coast = torch.stack([torch.zeros_like(straighten), straighten], -1)
+        task = self.task_policy(states, check=False)
+        return torch.cat([grid.to(states.device).expand(B, 9, 2), task[:, None], brake[:, None], coast[:, None]], 1)
+
     def task_completed(self, states: torch.Tensor) -> torch.Tensor:
         """x ≥ 110 m (the paper's 'timeout if t > 10 s' means: reached within the horizon)."""
         return states[..., 0] >= self.parameters.goal_x_m
@@ -117,6 +146,10 @@ class VehiclePedestrian(InteractionScenario):
         key = "features:" + name
         if key not in self._artifacts:
             twin = lower(build_value_features(self.parameters, physical_only=(name == "physical_features")))
+            if self.compiled:
+                from toolbox.scenarios.base import compile_twin
+
+                compile_twin(twin)
             self._artifacts[key] = _SingleOutput(twin)
         return self._artifacts[key]
 

@@ -17,7 +17,8 @@ from toolbox.dynamics.joint import InteractionSystem
 from toolbox.dynamics.particle import velocity_particle
 from toolbox.symbolic.blocks import clip
 
-__all__ = ["VehiclePedestrianParameters", "build_system", "build_margin", "build_task_policy"]
+__all__ = ["VehiclePedestrianParameters", "build_system", "build_margin", "build_task_policy", "build_value_features",
+           "left_road_edge", "GOALS_M"]
 
 GOALS_M = ((65.0, 0.0), (75.0, 0.0), (85.0, 0.0), (95.0, 0.0), (105.0, 0.0),
            (60.0, 11.5), (75.0, 17.0), (90.0, 22.5), (105.0, 22.5))

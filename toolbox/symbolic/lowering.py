@@ -48,30 +48,34 @@ class _OperationTemplate:
     """How one CasADi operation is written in the generated source."""
 
     expression: str  # Python expression; {0}, {1} are the operands
-    arity: int  # number of operands
-    tensor_operands: tuple[int, ...] = ()  # operands that must be tensors, never float literals
+    operands: str  # one kind per operand: f float (literal ok), F float tensor, b bool tensor, t either tensor
+    returns_bool: bool = False  # the expression is a bool tensor; converted to 0.0 / 1.0 where a float is needed
 
 
 def _unary(torch_function: str) -> _OperationTemplate:
-    return _OperationTemplate(f"torch.{torch_function}({{0}})", 1, (0,))
+    return _OperationTemplate(f"torch.{torch_function}({{0}})", "F")
 
 
 def _binary(torch_function: str) -> _OperationTemplate:
-    return _OperationTemplate(f"torch.{torch_function}({{0}}, {{1}})", 2, (0, 1))
+    return _OperationTemplate(f"torch.{torch_function}({{0}}, {{1}})", "FF")
+
+
+def _comparison(operator: str) -> _OperationTemplate:
+    return _OperationTemplate(f"{{0}} {operator} {{1}}", "ff", returns_bool=True)
 
 
 # Keyed by CasADi OP_* name; OP_INPUT, OP_OUTPUT, OP_CONST and OP_ASSIGN are handled by the translator.
 _OPERATION_TEMPLATES: dict[str, _OperationTemplate] = {
-    "OP_ADD": _OperationTemplate("{0} + {1}", 2),
-    "OP_SUB": _OperationTemplate("{0} - {1}", 2),
-    "OP_MUL": _OperationTemplate("{0} * {1}", 2),
-    "OP_DIV": _OperationTemplate("{0} / {1}", 2),
-    "OP_NEG": _OperationTemplate("-{0}", 1),
-    "OP_TWICE": _OperationTemplate("{0} + {0}", 1),
-    "OP_SQ": _OperationTemplate("{0} * {0}", 1),
-    "OP_INV": _OperationTemplate("1.0 / {0}", 1),
-    "OP_POW": _OperationTemplate("{0} ** {1}", 2),
-    "OP_CONSTPOW": _OperationTemplate("{0} ** {1}", 2),
+    "OP_ADD": _OperationTemplate("{0} + {1}", "ff"),
+    "OP_SUB": _OperationTemplate("{0} - {1}", "ff"),
+    "OP_MUL": _OperationTemplate("{0} * {1}", "ff"),
+    "OP_DIV": _OperationTemplate("{0} / {1}", "ff"),
+    "OP_NEG": _OperationTemplate("-{0}", "F"),
+    "OP_TWICE": _OperationTemplate("{0} + {0}", "F"),
+    "OP_SQ": _OperationTemplate("{0} * {0}", "F"),
+    "OP_INV": _OperationTemplate("1.0 / {0}", "F"),
+    "OP_POW": _OperationTemplate("{0} ** {1}", "ff"),
+    "OP_CONSTPOW": _OperationTemplate("{0} ** {1}", "ff"),
     "OP_SQRT": _unary("sqrt"),
     "OP_EXP": _unary("exp"),
     "OP_LOG": _unary("log"),
@@ -90,7 +94,7 @@ _OPERATION_TEMPLATES: dict[str, _OperationTemplate] = {
     "OP_ACOSH": _unary("acosh"),
     "OP_ATANH": _unary("atanh"),
     "OP_ERF": _unary("erf"),
-    "OP_ERFINV": _unary("erfinv"),
+    "OP_ERFINV": _OperationTemplate("_erfinv({0})", "F"),  # CasADi's approximation, not torch.erfinv
     "OP_FLOOR": _unary("floor"),
     "OP_CEIL": _unary("ceil"),
     "OP_FABS": _unary("abs"),
@@ -99,17 +103,17 @@ _OPERATION_TEMPLATES: dict[str, _OperationTemplate] = {
     "OP_HYPOT": _binary("hypot"),
     "OP_FMIN": _binary("minimum"),  # not torch.fmin: its gradient does not split at ties like CasADi's
     "OP_FMAX": _binary("maximum"),
-    "OP_FMOD": _OperationTemplate("torch.fmod({0}, {1})", 2, (0,)),
-    "OP_COPYSIGN": _OperationTemplate("torch.copysign({0}, {1})", 2, (0,)),
-    "OP_REMAINDER": _OperationTemplate("_remainder({0}, {1})", 2, (0, 1)),
-    "OP_LT": _OperationTemplate("({0} < {1}).to(_dtype)", 2),
-    "OP_LE": _OperationTemplate("({0} <= {1}).to(_dtype)", 2),
-    "OP_EQ": _OperationTemplate("({0} == {1}).to(_dtype)", 2),
-    "OP_NE": _OperationTemplate("({0} != {1}).to(_dtype)", 2),
-    "OP_NOT": _OperationTemplate("({0} == 0).to(_dtype)", 1, (0,)),
-    "OP_AND": _OperationTemplate("torch.logical_and({0}, {1}).to(_dtype)", 2, (0, 1)),
-    "OP_OR": _OperationTemplate("torch.logical_or({0}, {1}).to(_dtype)", 2, (0, 1)),
-    "OP_IF_ELSE_ZERO": _OperationTemplate("torch.where({0} != 0, {1}, 0.0)", 2, (0, 1)),
+    "OP_FMOD": _OperationTemplate("torch.fmod({0}, {1})", "Ff"),
+    "OP_COPYSIGN": _OperationTemplate("torch.copysign({0}, {1})", "Ff"),
+    "OP_REMAINDER": _OperationTemplate("_remainder({0}, {1})", "FF"),
+    "OP_LT": _comparison("<"),
+    "OP_LE": _comparison("<="),
+    "OP_EQ": _comparison("=="),
+    "OP_NE": _comparison("!="),
+    "OP_NOT": _OperationTemplate("torch.logical_not({0})", "t", returns_bool=True),
+    "OP_AND": _OperationTemplate("torch.logical_and({0}, {1})", "tt", returns_bool=True),
+    "OP_OR": _OperationTemplate("torch.logical_or({0}, {1})", "tt", returns_bool=True),
+    "OP_IF_ELSE_ZERO": _OperationTemplate("torch.where({0}, {1}, 0.0)", "bF"),
 }
 
 _OPERATION_NAMES: dict[int, str] = {
@@ -138,6 +142,41 @@ def _remainder(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return torch.where(shift, r - torch.copysign(abs_y, r), r)  # exact by Sterbenz's lemma
 
 
+class _CasadiErfinv(torch.autograd.Function):
+    """CasADi's own ``erfinv`` (``calculus.hpp``), which is within ~3e-8 of the exact inverse; replicated
+    so that twins agree. Its derivative is CasADi's: d erfinv(x) / dx = √π / 2 · exp(erfinv(x)²)."""
+
+    @staticmethod
+    def forward(x: torch.Tensor) -> torch.Tensor:
+        z = x * x
+        central = x * (((-0.140543331 * z + 0.914624893) * z - 1.645349621) * z + 0.886226899) / (
+            (((-0.329097515 * z + 0.012229801) * z + 1.442710462) * z - 2.118377725) * z + 1.0)
+        upper, lower = torch.sqrt(-torch.log((1.0 - x) / 2.0)), torch.sqrt(-torch.log((1.0 + x) / 2.0))
+        upper = (((1.641345311 * upper + 3.429567803) * upper - 1.624906493) * upper - 1.970840454) / (
+            (1.637067800 * upper + 3.543889200) * upper + 1.0)
+        lower = -(((1.641345311 * lower + 3.429567803) * lower - 1.624906493) * lower - 1.970840454) / (
+            (1.637067800 * lower + 3.543889200) * lower + 1.0)
+        y = torch.where(x < 0.7, central, upper)
+        for _ in range(2):  # Newton polish, as CasADi: only for x >= -0.7
+            y = y - (torch.erf(y) - x) / (2.0 / math.sqrt(math.pi) * torch.exp(-y * y))
+        y = torch.where(x < -0.7, lower, y)
+        y = torch.where(x >= 1, torch.where(x == 1, math.inf, math.nan), y)
+        return torch.where(x <= -1, torch.where(x == -1, -math.inf, math.nan), y)
+
+    @staticmethod
+    def setup_context(ctx: Any, inputs: tuple[torch.Tensor], output: torch.Tensor) -> None:
+        ctx.save_for_backward(output)
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> torch.Tensor:
+        (y,) = ctx.saved_tensors
+        return grad * (math.sqrt(math.pi) / 2.0 * torch.exp(y * y))
+
+
+def _erfinv(x: torch.Tensor) -> torch.Tensor:
+    return _CasadiErfinv.apply(x)
+
+
 @dataclasses.dataclass(frozen=True)
 class _Program:
     """Generated source of one lowered Function and the constants it loads as 0-d tensors."""
@@ -147,14 +186,21 @@ class _Program:
 
 
 class _SourceWriter:
-    """Translates an SX Function's instruction list into the source of ``_program``."""
+    """Translates an SX Function's instruction list into the source of ``_program``.
+
+    Work register ``r`` of the SX algorithm is the Python local ``w{r}``, so CasADi's register reuse
+    carries over. A register holding a constant emits no code: the constant is inlined as a float
+    literal or loaded as a 0-d tensor ``_k{j}``. A register holding a comparison stays a bool tensor
+    until a float is needed.
+    """
 
     def __init__(self, function: ca.Function) -> None:
         self._function = function
         self._lines: list[str] = []
         self._constants: list[float] = []
         self._constant_index: dict[str, int] = {}
-        self._literals: dict[int, float] = {}  # work register → the constant it holds (no tensor emitted)
+        self._literals: dict[int, float] = {}  # register → the constant it holds
+        self._booleans: set[int] = set()  # registers holding a bool tensor
 
     def _constant_tensor(self, value: float) -> str:
         key = repr(value)  # distinguishes -0.0 from 0.0
@@ -163,94 +209,93 @@ class _SourceWriter:
             self._constants.append(value)
         return f"_k{self._constant_index[key]}"
 
-    def _literal(self, value: float) -> str:
-        if not math.isfinite(value):
-            return self._constant_tensor(value)
-        text = repr(value)
-        return f"({text})" if text.startswith("-") else text
+    def _operand(self, register: int, kind: str) -> tuple[str, bool]:
+        """The source text of one operand of the given kind, and whether it is a tensor."""
+        if register in self._literals:
+            value = self._literals[register]
+            if kind == "f" and math.isfinite(value):
+                text = repr(value)
+                return (f"({text})" if text.startswith("-") else text), False
+            tensor = self._constant_tensor(value)
+            return (f"({tensor} != 0)" if kind == "b" else tensor), True
+        name = f"w{register}"
+        if register in self._booleans:
+            return (name if kind in "bt" else f"{name}.to(_dtype)"), True
+        return (f"({name} != 0)" if kind == "b" else name), True
 
-    def _operands(self, registers: list[int], template: _OperationTemplate) -> list[str]:
-        operands = []
-        for position, register in enumerate(registers):
-            if register not in self._literals:
-                operands.append(f"w{register}")
-            elif position in template.tensor_operands:
-                operands.append(self._constant_tensor(self._literals[register]))
-            else:
-                operands.append(self._literal(self._literals[register]))
-        if not any(operand.startswith(("w", "_k")) for operand in operands):
-            operands[0] = self._constant_tensor(self._literals[registers[0]])  # result must be a tensor
-        return operands
+    def _set(self, register: int, expression: str, *, is_bool: bool = False) -> None:
+        self._lines.append(f"w{register} = {expression}")
+        self._literals.pop(register, None)
+        if is_bool:
+            self._booleans.add(register)
+        else:
+            self._booleans.discard(register)
 
     def write(self) -> _Program:
         """Returns the generated program; raises NotImplementedError on an unsupported operation."""
         f = self._function
         dense_in = [f.sparsity_in(i).find() for i in range(f.n_in())]
         dense_out = [f.sparsity_out(i).find() for i in range(f.n_out())]
-        elements: list[dict[int, str]] = [{} for _ in range(f.n_out())]  # dense position → tensor name
-        body = self._lines
+        elements: list[dict[int, str]] = [{} for _ in range(f.n_out())]  # dense position → tensor source
         for k in range(f.n_instructions()):
-            name = _OPERATION_NAMES.get(f.instruction_id(k), f"<operation code {f.instruction_id(k)}>")
+            code = f.instruction_id(k)
+            name = _OPERATION_NAMES.get(code, f"<operation code {code}>")
             if name == "OP_INPUT":
                 input_index, nonzero = f.instruction_input(k)
-                (register,) = f.instruction_output(k)
-                body.append(f"w{register} = x{input_index}_{dense_in[input_index][nonzero]}")
-                self._literals.pop(register, None)
+                self._set(f.instruction_output(k)[0], f"x{input_index}_{dense_in[input_index][nonzero]}")
             elif name == "OP_OUTPUT":
-                (register,) = f.instruction_input(k)[:1]
                 output_index, nonzero = f.instruction_output(k)
                 position = dense_out[output_index][nonzero]
-                if register in self._literals:
-                    elements[output_index][position] = self._constant_tensor(self._literals[register])
-                else:
-                    elements[output_index][position] = f"y{output_index}_{position}"
-                    body.append(f"y{output_index}_{position} = w{register}")  # the register may be reused
+                value, is_tensor = self._operand(f.instruction_input(k)[0], "F")
+                if value.startswith("w"):  # the register may be reused before the outputs are stacked
+                    self._lines.append(f"y{output_index}_{position} = {value}")
+                    value = f"y{output_index}_{position}"
+                elements[output_index][position] = value
             elif name == "OP_CONST":
-                (register,) = f.instruction_output(k)
+                register = f.instruction_output(k)[0]
                 self._literals[register] = float(f.instruction_constant(k))
+                self._booleans.discard(register)
             elif name == "OP_ASSIGN":
-                (source,) = f.instruction_input(k)[:1]
-                (register,) = f.instruction_output(k)
+                source, register = f.instruction_input(k)[0], f.instruction_output(k)[0]
                 if source in self._literals:
                     self._literals[register] = self._literals[source]
+                    self._booleans.discard(register)
                 else:
-                    body.append(f"w{register} = w{source}")
-                    self._literals.pop(register, None)
+                    self._set(register, f"w{source}", is_bool=source in self._booleans)
             elif name in _OPERATION_TEMPLATES:
                 template = _OPERATION_TEMPLATES[name]
-                operands = self._operands(f.instruction_input(k)[: template.arity], template)
-                (register,) = f.instruction_output(k)
-                body.append(f"w{register} = {template.expression.format(*operands)}")
-                self._literals.pop(register, None)
+                registers = f.instruction_input(k)[: len(template.operands)]
+                operands = [self._operand(r, kind) for r, kind in zip(registers, template.operands)]
+                if not any(is_tensor for _, is_tensor in operands):  # keep every result a tensor
+                    operands[0] = (self._constant_tensor(self._literals[registers[0]]), True)
+                expression = template.expression.format(*(text for text, _ in operands))
+                self._set(f.instruction_output(k)[0], expression, is_bool=template.returns_bool)
             else:
+                hint = "; inline the call (build the called Function without never_inline)" if name == "OP_CALL" else ""
                 raise NotImplementedError(
                     f"unsupported CasADi operation {name} in function '{f.name()}' (instruction {k}); "
-                    "see toolbox.symbolic.lowering.supported_operations()"
-                    + ("; calls must be inlined, e.g. build the called Function without never_inline"
-                       if name == "OP_CALL" else "")
+                    f"see toolbox.symbolic.lowering.supported_operations(){hint}"
                 )
-        returns = [self._output_expression(i, elements[i]) for i in range(f.n_out())]
-        return self._assemble(returns)
+        return self._assemble([self._output_expression(i, elements[i]) for i in range(f.n_out())])
 
     def _output_expression(self, output_index: int, elements: dict[int, str]) -> str:
+        """Stacks one output's dense entries, column-major, along a new leading dimension."""
         size = self._function.numel_out(output_index)
         if size == 0:
-            return f"{self._constant_tensor(0.0)}.new_zeros((*_batch_shape, 0))"
-        entries = [elements.get(position) or self._constant_tensor(0.0) for position in range(size)]
-        return "torch.stack((" + "".join(f"{entry}.expand(_batch_shape), " for entry in entries) + "), -1)"
+            return f"{self._constant_tensor(0.0)}.new_zeros((0, *_batch_shape))"
+        entries = (elements.get(position) or self._constant_tensor(0.0) for position in range(size))
+        return "torch.stack((" + "".join(f"{entry}.expand(_batch_shape), " for entry in entries) + "))"
 
     def _assemble(self, returns: list[str]) -> _Program:
         f = self._function
-        inputs = [f"x{i}" for i in range(f.n_in())]
-        header = [f"def _program(_k, _dtype, _batch_shape, {', '.join(inputs)}):"]
-        header.append(f'    """Generated from CasADi Function {f.name()!r} ({f.n_instructions()} instructions)."""')
+        lines = [f"def _program(_k, _dtype, _batch_shape, {''.join(f'x{i}, ' for i in range(f.n_in()))}):"]
+        lines.append(f'    """Generated from CasADi Function {f.name()!r} ({f.n_instructions()} instructions)."""')
         if self._constants:
-            header.append(f"    {''.join(f'_k{j}, ' for j in range(len(self._constants)))}= _k")
+            lines.append(f"    {''.join(f'_k{j}, ' for j in range(len(self._constants)))}= _k")
         for i in range(f.n_in()):
-            names = "".join(f"x{i}_{position}, " for position in range(f.numel_in(i)))
-            if names:
-                header.append(f"    {names}= x{i}.movedim(-1, 0).contiguous().unbind(0)")
-        lines = header + [f"    {line}" for line in self._lines]
+            if f.numel_in(i):
+                lines.append(f"    {''.join(f'x{i}_{p}, ' for p in range(f.numel_in(i)))}= x{i}.unbind(-1)")
+        lines.extend(f"    {line}" for line in self._lines)
         lines.append(f"    return ({''.join(f'{r}, ' for r in returns)})")
         return _Program("\n".join(lines) + "\n", tuple(self._constants))
 
@@ -270,16 +315,18 @@ class TorchFunction:
         torch.Size([5, 2])
     """
 
-    __slots__ = ("_function", "_matrix_outputs", "_program", "_source", "_constant_values", "_constants")
+    __slots__ = ("_function", "_shapes_out", "_matrix_outputs", "_program", "_source", "_constant_values",
+                 "_constants")
 
     def __init__(self, function: ca.Function, *, matrix_outputs: bool = False) -> None:
         """Lowers ``function``; prefer :func:`lower`, which has the same arguments."""
-        self._function = _as_sx_function(function)
+        self._function = _merge_common_subexpressions(_as_sx_function(function))
+        self._shapes_out = tuple(self._function.size_out(i) for i in range(self._function.n_out()))
         self._matrix_outputs = bool(matrix_outputs)
         program = _SourceWriter(self._function).write()
         filename = f"<lowered CasADi Function {self._function.name()!r} #{next(_PROGRAM_COUNTER)}>"
         linecache.cache[filename] = (len(program.source), None, program.source.splitlines(True), filename)
-        namespace: dict[str, Any] = {"torch": torch, "_remainder": _remainder}
+        namespace: dict[str, Any] = {"torch": torch, "_remainder": _remainder, "_erfinv": _erfinv}
         exec(compile(program.source, filename, "exec"), namespace)
         self._program: Callable[..., tuple[torch.Tensor, ...]] = namespace["_program"]
         self._source = program.source
@@ -359,12 +406,12 @@ class TorchFunction:
         except RuntimeError as error:
             shapes = ", ".join(f"{n}: {tuple(x.shape[:-1])}" for n, x in zip(self.name_in, inputs))
             raise ValueError(f"batch shapes of the inputs of '{self.name}' do not broadcast ({shapes})") from error
-        outputs = self._program(self._constants_for(dtype, device), dtype, batch_shape, *inputs)
-        if self._matrix_outputs:
-            outputs = tuple(
-                y.reshape(*batch_shape, self._function.size2_out(i), self._function.size1_out(i)).transpose(-1, -2)
-                for i, y in enumerate(outputs)
-            )
+        stacked = self._program(self._constants_for(dtype, device), dtype, batch_shape, *inputs)
+        if self._matrix_outputs:  # (cols * rows, ...) → (..., rows, cols)
+            outputs = tuple(y.unflatten(0, self._shapes_out[i][::-1]).movedim((0, 1), (-1, -2))
+                            for i, y in enumerate(stacked))
+        else:
+            outputs = tuple(y.movedim(0, -1) for y in stacked)
         if as_dict:
             return dict(zip(self.name_out, outputs))
         return outputs[0] if len(outputs) == 1 else outputs
@@ -427,6 +474,16 @@ def _as_sx_function(function: ca.Function) -> ca.Function:
     if not expanded.is_a("SXFunction"):
         raise TypeError(f"CasADi Function '{function.name()}' did not expand to an SX Function")
     return expanded
+
+
+def _merge_common_subexpressions(function: ca.Function) -> ca.Function:
+    """Rebuilds an SX Function with CasADi's ``cse`` option; identical expressions give identical values."""
+    symbols = function.sx_in()
+    try:
+        return ca.Function(function.name(), symbols, function.call(symbols), function.name_in(),
+                           function.name_out(), {"cse": True})
+    except RuntimeError:  # a CasADi without the option
+        return function
 
 
 def lower(function: ca.Function, *, matrix_outputs: bool = False) -> TorchFunction:

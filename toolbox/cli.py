@@ -1,0 +1,90 @@
+"""The ``toolbox`` command line: argument parsing only; the work lives in the library."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+__all__ = ["main"]
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
+    return value
+
+
+def _unit_interval(text: str) -> float:
+    value = float(text)
+    if not (0.0 < value < 1.0):
+        raise argparse.ArgumentTypeError(f"must be in (0, 1), got {text}")
+    return value
+
+
+def _cmd_certify(args: argparse.Namespace) -> int:
+    from toolbox.conformal.bounds import violation_bound
+
+    eps = violation_bound(args.n, args.k, args.beta)
+    print(f"N = {args.n}, k = {args.k}, β = {args.beta:g}")
+    print(f"ε   = {eps:.6g}")
+    print(f"1−ε = {100 * (1 - eps):.4f} %")
+    return 0
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from toolbox.simulate import simulate
+
+    summary = simulate(n=args.n, seed=args.seed, filter_name=args.filter, level=args.level,
+                       opponent_name=args.opponent, progress=not args.no_progress)
+    print(summary.report())
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(summary.to_dict(), f, indent=2, sort_keys=True)
+        print(f"wrote {args.json}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="toolbox", description="Build, script and certify belief-space "
+                                     "safety filters.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("certify", help="ε and 1−ε from N, k and β (exact binomial tail inversion)")
+    p.add_argument("--n", type=_positive_int, required=True, help="N, number of rollouts")
+    p.add_argument("--k", type=int, required=True, help="k, number of unsafe rollouts")
+    p.add_argument("--beta", type=_unit_interval, required=True, help="β, confidence parameter")
+    p.set_defaults(run=_cmd_certify)
+
+    p = sub.add_parser("simulate", help="N batched closed-loop trials of the 18-D scenario")
+    p.add_argument("--n", type=_positive_int, default=1000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--filter", choices=("none", "switch", "qp"), default="none")
+    p.add_argument("--level", type=float, default=0.0, help="δ of the filter")
+    p.add_argument("--opponent", choices=("nominal", "adversary"), default="nominal")
+    p.add_argument("--json", metavar="FILE")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(run=_cmd_simulate)
+
+    for register in _EXTRA_COMMANDS:
+        register(sub)
+    return parser
+
+
+_EXTRA_COMMANDS: list = []
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.run(args) or 0)
+    except ValueError as error:
+        print(f"toolbox {args.command}: error: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

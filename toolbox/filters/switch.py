@@ -1,0 +1,81 @@
+"""The switch filter of the paper's Sec. 3: keep π_task while the worst successor value stays ≥ δ."""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+
+from toolbox.filters.protocol import FilterOutput, FilterStatus, SafetyFilter, check_level
+from toolbox.scenarios.base import InteractionScenario, OpponentBound
+from toolbox.scenarios.validation import check_batch
+
+__all__ = ["SwitchFilter", "worst_successor_value"]
+
+
+def worst_successor_value(
+    scenario: InteractionScenario,
+    value: Callable[[torch.Tensor], torch.Tensor],
+    bound: OpponentBound,
+    states: torch.Tensor,
+    ego_actions: torch.Tensor,
+) -> torch.Tensor:
+    """min over u_o in the bound's candidates of V(F(z, u_e, u_o)), (B,) — NaN if any V is NaN.
+
+    Only valid (state, candidate) pairs are evaluated: they are gathered into one flat batch.
+    """
+    candidates, mask = bound.candidates(states)
+    B, K = mask.shape
+    rows, cols = mask.nonzero(as_tuple=True)
+    successors = scenario.successors(states[rows], ego_actions[rows], candidates[rows, cols][:, None, :])[:, 0]
+    v = value(successors)
+    table = torch.full((B, K), float("inf"), dtype=v.dtype, device=v.device)
+    table[rows, cols] = v
+    worst = table.amin(dim=1)
+    has_nan = torch.zeros(B, dtype=torch.bool, device=v.device)
+    has_nan[rows[torch.isnan(v)]] = True
+    return torch.where(has_nan, torch.full_like(worst, float("nan")), worst)
+
+
+class SwitchFilter(SafetyFilter):
+    """u = π_task(z) if min_{u_o ∈ bound(z)} V(F(z, π_task(z), u_o)) ≥ δ, else π^shield(z).
+
+    Args:
+        scenario: the system whose dynamics F the check uses.
+        value: V, a callable (B, n) -> (B,).
+        fallback: π^shield, a callable (B, n) -> (B, m_e).
+        level: δ.
+        bound: the opponent set to check; the scenario's inferred bound Û(z) by default.
+    """
+
+    def __init__(self, scenario: InteractionScenario, value, fallback, *, level: float = 0.0,
+                 bound: OpponentBound | None = None) -> None:
+        self.scenario = scenario
+        self.value = value
+        self.fallback = fallback
+        self.level = check_level(level)
+        self.bound = bound if bound is not None else scenario.inferred_bound()
+
+    def with_level(self, level: float) -> "SwitchFilter":
+        return SwitchFilter(self.scenario, self.value, self.fallback, level=level, bound=self.bound)
+
+    def describe(self) -> str:
+        name = getattr(self.value, "describe", lambda: type(self.value).__name__)()
+        return f"switch filter, δ={self.level:g}, V: {name}, bound: {self.bound.describe()}"
+
+    def filter(self, states: torch.Tensor, task_actions: torch.Tensor) -> FilterOutput:
+        check_batch("states", states, self.scenario.state_dim)
+        check_batch("task_actions", task_actions, self.scenario.ego_control_dim)
+        if task_actions.shape[0] != states.shape[0]:
+            raise ValueError(f"task_actions must have {states.shape[0]} rows, got {task_actions.shape[0]}")
+        worst = worst_successor_value(self.scenario, self.value, self.bound, states, task_actions)
+        nan = torch.isnan(worst)
+        keep = (worst >= self.level) & ~nan  # a NaN value counts as an intervention
+        actions = task_actions.clone()
+        override = (~keep).nonzero(as_tuple=True)[0]
+        if override.numel():
+            actions[override] = self.fallback(states[override]).to(actions.dtype)
+        status = torch.full_like(keep, FilterStatus.TASK, dtype=torch.int8)
+        status[~keep] = FilterStatus.FALLBACK
+        status[nan] = FilterStatus.NAN_VALUE
+        return FilterOutput(actions=actions, intervened=~keep, value=worst, status=status)

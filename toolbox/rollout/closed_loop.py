@@ -1,0 +1,151 @@
+"""Batched closed-loop rollouts: the filtered ego against an opponent, with safety and inference bookkeeping."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+
+from toolbox.filters.protocol import FilterStatus, SafetyFilter
+from toolbox.scenarios.base import InitialStates, InteractionScenario, OpponentBound
+
+__all__ = ["RolloutResult", "rollout"]
+
+
+@dataclass(frozen=True)
+class RolloutResult:
+    """Per-trial outcomes of N closed-loop rollouts over T steps.
+
+    Attributes:
+        safety_score: (N,) J = min_{t ∈ [0, T]} g(z_t); unsafe iff J < 0 (paper eq. 6).
+        completed: (N,) bool, the task was completed at some t ≤ T.
+        inference_failed: (N,) bool, u_o,t ∉ Û(z_t) at some t (the Inference Hypothesis broke).
+        interventions: (N,) number of steps on which the filter modified the task action.
+        solver_failures: (N,) number of steps on which the filter's solver failed (counted, never hidden).
+        nan_values: (N,) number of steps on which V was NaN (treated as interventions).
+        states: (N, T+1, n) trajectories if recorded, else None.
+        beliefs_recorded: whether ``states`` holds trajectories.
+    """
+
+    safety_score: torch.Tensor
+    completed: torch.Tensor
+    inference_failed: torch.Tensor
+    interventions: torch.Tensor
+    solver_failures: torch.Tensor
+    nan_values: torch.Tensor
+    states: torch.Tensor | None = None
+
+    def __len__(self) -> int:
+        return int(self.safety_score.shape[0])
+
+    @property
+    def unsafe(self) -> torch.Tensor:
+        return self.safety_score < 0
+
+    @property
+    def n_failures(self) -> int:
+        return int(self.unsafe.sum())
+
+    @property
+    def safe_rate(self) -> float:
+        return 1.0 - self.n_failures / max(len(self), 1)
+
+    @property
+    def completion_rate(self) -> float:
+        return float(self.completed.float().mean())
+
+    @property
+    def inference_failure_rate(self) -> float:
+        return float(self.inference_failed.float().mean())
+
+    @staticmethod
+    def concatenate(parts: list["RolloutResult"]) -> "RolloutResult":
+        states = None if any(p.states is None for p in parts) else torch.cat([p.states for p in parts])
+        return RolloutResult(
+            safety_score=torch.cat([p.safety_score for p in parts]),
+            completed=torch.cat([p.completed for p in parts]),
+            inference_failed=torch.cat([p.inference_failed for p in parts]),
+            interventions=torch.cat([p.interventions for p in parts]),
+            solver_failures=torch.cat([p.solver_failures for p in parts]),
+            nan_values=torch.cat([p.nan_values for p in parts]),
+            states=states,
+        )
+
+
+@torch.no_grad()
+def rollout(
+    scenario: InteractionScenario,
+    safety_filter: SafetyFilter | None,
+    opponent: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    initial: InitialStates,
+    *,
+    horizon: int | None = None,
+    task_policy: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    inference_bound: OpponentBound | None = None,
+    record: bool = False,
+    progress: Callable[[int], None] | None = None,
+) -> RolloutResult:
+    """Roll out z_{t+1} = F(z_t, φ(z_t, π_task(z_t)), proj_{A*}(π_o(z_t, θ*))) for t < T.
+
+    Args:
+        scenario: the system.
+        safety_filter: φ; ``None`` applies the task policy unfiltered.
+        opponent: π_o(z, θ*) -> u_o; its output is projected into A*(x) = U_θ*(x) before it is applied.
+        initial: initial states z_0 and true types θ*.
+        horizon: T (defaults to the scenario's).
+        task_policy: π_task (defaults to the scenario's).
+        inference_bound: the bound whose Inference Hypothesis is tracked (defaults to the filter's bound
+            when it has one, else the scenario's inferred bound Û).
+        record: keep the (N, T+1, n) trajectories.
+        progress: called with 1 after every step (e.g. a tqdm ``update``).
+    """
+    T = scenario.horizon if horizon is None else int(horizon)
+    if T <= 0:
+        raise ValueError(f"horizon must be positive, got {T}")
+    z = scenario.check_states(initial.states, "initial.states")
+    theta = initial.true_types
+    if theta.shape != (z.shape[0],):
+        raise ValueError(f"initial.true_types must have shape ({z.shape[0]},), got {tuple(theta.shape)}")
+    policy = task_policy or (lambda s: scenario.task_policy(s, check=False))
+    bound = inference_bound
+    if bound is None:
+        bound = scenario.inferred_bound()
+        filter_bound = getattr(safety_filter, "bound", None)
+        if filter_bound is not None and hasattr(filter_bound, "thresholds"):
+            bound = filter_bound
+    N = z.shape[0]
+    J = scenario.margin(z, check=False)
+    completed = scenario.task_completed(z)
+    inference_failed = torch.zeros(N, dtype=torch.bool, device=z.device)
+    interventions = torch.zeros(N, dtype=torch.int32, device=z.device)
+    solver_failures = torch.zeros(N, dtype=torch.int32, device=z.device)
+    nan_values = torch.zeros(N, dtype=torch.int32, device=z.device)
+    trajectory = [z] if record else None
+    for _ in range(T):
+        u_task = policy(z)
+        if safety_filter is not None:
+            out = safety_filter.filter(z, u_task)
+            u_e = out.actions
+            interventions += out.intervened.to(torch.int32)
+            st = out.status
+            solver_failures += ((st == FilterStatus.QP_INFEASIBLE) | (st == FilterStatus.QP_REJECTED)).to(torch.int32)
+            nan_values += (st == FilterStatus.NAN_VALUE).to(torch.int32)
+        else:
+            u_e = u_task
+        u_o = scenario.project_to_true_type(z, theta, opponent(z, theta).to(z.dtype))
+        inference_failed |= ~bound.contains(z, u_o)
+        z = scenario.step(z, u_e, u_o, check=False)
+        if not bool(torch.isfinite(z).all()):
+            raise FloatingPointError("the closed loop produced a non-finite state; check the policies")
+        J = torch.minimum(J, scenario.margin(z, check=False))
+        completed |= scenario.task_completed(z)
+        if record:
+            trajectory.append(z)
+        if progress is not None:
+            progress(1)
+    return RolloutResult(
+        safety_score=J, completed=completed, inference_failed=inference_failed, interventions=interventions,
+        solver_failures=solver_failures, nan_values=nan_values,
+        states=torch.stack(trajectory, dim=1) if record else None,
+    )

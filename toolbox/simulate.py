@@ -1,0 +1,85 @@
+"""``toolbox simulate``: N batched closed-loop trials of the running example, with a summary."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+
+from toolbox.rollout import NominalOpponent, rollout
+
+__all__ = ["SimulationSummary", "simulate"]
+
+
+@dataclass(frozen=True)
+class SimulationSummary:
+    """Rates over N closed-loop trials (safe rate and completion counted independently)."""
+
+    n: int
+    seed: int
+    filter: str
+    opponent: str
+    safe_rate: float
+    completion_rate: float
+    inference_failure_rate: float
+    safe_rate_given_inference_held: float
+    intervention_rate: float
+    solver_failures: int
+    wall_time_s: float
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def report(self) -> str:
+        return "\n".join([
+            f"scenario vehicle_pedestrian, N = {self.n}, seed = {self.seed}, T = 100 steps",
+            f"ego:      task policy with {self.filter}",
+            f"opponent: {self.opponent}",
+            f"safe rate              {100 * self.safe_rate:7.2f} %",
+            f"  when inference held  {100 * self.safe_rate_given_inference_held:7.2f} %",
+            f"task completion        {100 * self.completion_rate:7.2f} %",
+            f"inference failure rate {100 * self.inference_failure_rate:7.2f} %",
+            f"intervention rate      {100 * self.intervention_rate:7.2f} % of steps",
+            f"solver failures        {self.solver_failures}",
+            f"wall time              {self.wall_time_s:7.1f} s",
+        ])
+
+
+def simulate(*, n: int, seed: int, filter_name: str = "none", level: float = 0.0,
+             opponent_name: str = "nominal", progress: bool = True) -> SimulationSummary:
+    """Closed-loop trials from P_0 of the task policy (optionally filtered) against an opponent."""
+    from tqdm.auto import tqdm
+
+    from toolbox import scenarios
+
+    sc = scenarios.get("vehicle_pedestrian")
+    rng = np.random.default_rng(seed)
+    init = sc.sample_initial_states(n, rng)
+    if filter_name == "none":
+        flt, ftext = None, "no filter"
+    else:
+        from toolbox.filters import make_filter
+
+        flt = make_filter(sc, filter_name, level=level)
+        ftext = flt.describe()
+    if opponent_name == "nominal":
+        opp = NominalOpponent(sc)
+        otext = opp.describe() + " (scripted; projected into A*)"
+    else:
+        opp = sc.adversary
+        otext = "shipped adversarial policy π_o(z, θ*), projected into A*"
+    start = time.perf_counter()
+    with tqdm(total=sc.horizon, desc="simulate", unit="step", disable=not progress) as bar:
+        result = rollout(sc, flt, opp, init, progress=bar.update)
+    elapsed = time.perf_counter() - start
+    held = ~result.inference_failed
+    safe_held = float((~result.unsafe[held]).float().mean()) if bool(held.any()) else float("nan")
+    return SimulationSummary(
+        n=n, seed=seed, filter=ftext, opponent=otext, safe_rate=result.safe_rate,
+        completion_rate=result.completion_rate, inference_failure_rate=result.inference_failure_rate,
+        safe_rate_given_inference_held=safe_held,
+        intervention_rate=float(result.interventions.float().mean()) / sc.horizon,
+        solver_failures=int(result.solver_failures.sum()), wall_time_s=elapsed,
+    )

@@ -1,0 +1,358 @@
+"""Model-based minimax fitted value iteration for the discounted Isaacs equation (paper eq. 4).
+
+    V(z) ← (1 − γ) g_s(z) + γ min{ g_s(z), max_{u_e ∈ E(z)} min_{u_o ∈ Û(z)} V_target(F(z, u_e, u_o)) }
+
+over finite candidates: E(z) from the scenario (a grid, the task action, braking), Û(z) the
+vertices and centres of the plausible type boxes (or of D for the physical baseline). States come
+from P_0, a wider training box, and closed-loop rollouts of the current filter against a mix of
+opponents. γ is annealed toward 1; the target network is copied every ``target_sync_steps``.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from toolbox.networks.modules import NetworkSpec, ValueNetwork
+from toolbox.scenarios.base import InteractionScenario, OpponentBound
+from toolbox.synthesis.minimax import minimax_grid, shaped_margin
+
+__all__ = ["ValueIterationSettings", "ValueIterationResult", "train_value"]
+
+
+@dataclass(frozen=True)
+class ValueIterationSettings:
+    """Settings of :func:`train_value`; every field has a unit or a count.
+
+    Attributes:
+        features: the scenario feature set V reads ("belief_features" or "physical_features").
+        bound: "inferred" (BeliefSF: Û(z)) or "full" (physical baseline: all of D).
+        width: hidden width of V.
+        depth: hidden layers of V.
+        time_budget_s: wall-clock budget of the whole run (checkpoints let it resume).
+        max_iterations: hard cap on iterations.
+        fresh_states: P_0 states per iteration.
+        broad_states: wide-box states per iteration.
+        replay_states: replay-buffer states per iteration.
+        rollouts: closed-loop trajectories collected per iteration (their states join the buffer).
+        rollout_horizon: steps per collected trajectory.
+        fit_steps: Adam steps per iteration.
+        batch_size: minibatch size.
+        learning_rate: Adam step size.
+        gamma_start, gamma_mid, gamma_end: γ rises linearly start→mid over ``anneal_fraction`` of the
+            budget, then to end.
+        anneal_fraction: fraction of the budget for the first ramp.
+        target_sync_steps: Adam steps between hard copies of the target network.
+        warmup_steps: Adam steps fitting V = g_s before value iteration starts.
+        replay_capacity: states kept in the replay buffer.
+        chunk_rows: rows per network call.
+        seed: seeds every generator.
+        checkpoint_every_s: seconds between checkpoints.
+        evaluate_every: iterations between held-out evaluations (for checkpoint selection).
+        evaluation_trials: held-out trials per evaluation.
+    """
+
+    features: str = "belief_features"
+    bound: str = "inferred"
+    width: int = 128
+    depth: int = 3
+    time_budget_s: float = 1800.0
+    max_iterations: int = 100_000
+    fresh_states: int = 1024
+    broad_states: int = 1024
+    replay_states: int = 2048
+    rollouts: int = 32
+    rollout_horizon: int = 100
+    fit_steps: int = 24
+    batch_size: int = 1024
+    learning_rate: float = 1e-3
+    gamma_start: float = 0.8
+    gamma_mid: float = 0.99
+    gamma_end: float = 0.995
+    anneal_fraction: float = 0.6
+    target_sync_steps: int = 200
+    warmup_steps: int = 400
+    replay_capacity: int = 300_000
+    chunk_rows: int = 32768
+    seed: int = 0
+    checkpoint_every_s: float = 120.0
+    evaluate_every: int = 25
+    evaluation_trials: int = 512
+
+    def __post_init__(self) -> None:
+        if self.bound not in ("inferred", "full"):
+            raise ValueError(f"bound must be 'inferred' or 'full', got {self.bound!r}")
+        if not (0 < self.gamma_start <= self.gamma_mid <= self.gamma_end < 1):
+            raise ValueError("need 0 < gamma_start <= gamma_mid <= gamma_end < 1")
+        if self.time_budget_s <= 0:
+            raise ValueError(f"time_budget_s must be positive, got {self.time_budget_s}")
+
+    def gamma(self, fraction: float) -> float:
+        """γ after ``fraction`` of the budget."""
+        if fraction < self.anneal_fraction:
+            return self.gamma_start + (self.gamma_mid - self.gamma_start) * fraction / self.anneal_fraction
+        rest = (fraction - self.anneal_fraction) / max(1e-9, 1 - self.anneal_fraction)
+        return self.gamma_mid + (self.gamma_end - self.gamma_mid) * min(rest, 1.0)
+
+
+@dataclass
+class ValueIterationResult:
+    """The trained value, its best held-out score, and the history of the run."""
+
+    value: ValueNetwork
+    best_score: float
+    iterations: int
+    targets: int
+    history: list = field(default_factory=list)
+
+
+def _bound(scenario: InteractionScenario, settings: ValueIterationSettings) -> OpponentBound:
+    return scenario.inferred_bound() if settings.bound == "inferred" else scenario.full_bound()
+
+
+def _ego_candidates(scenario, states):
+    if hasattr(scenario, "ego_action_candidates"):
+        return scenario.ego_action_candidates(states)
+    low, high = scenario.ego_control_low, scenario.ego_control_high
+    grid = torch.stack(torch.meshgrid(*[torch.linspace(float(a), float(b), 3) for a, b in zip(low, high)],
+                                      indexing="ij"), -1).reshape(-1, low.numel()).to(states)
+    return torch.cat([grid.expand(states.shape[0], *grid.shape), scenario.task_policy(states)[:, None]], 1)
+
+
+def bellman_targets(scenario, value_target, bound, states, gamma: float, chunk_rows: int):
+    """y = (1 − γ) g_s + γ min{g_s, max min V_target(F)}, and the grid (for the fallback action)."""
+    grid = minimax_grid(scenario, value_target, bound, states, _ego_candidates(scenario, states),
+                        chunk_rows=chunk_rows)
+    g_s = shaped_margin(scenario.margin(states, check=False))
+    y = (1.0 - gamma) * g_s + gamma * torch.minimum(g_s, grid.maxmin)
+    return y, grid
+
+
+@torch.no_grad()
+def _collect_rollouts(scenario, value_target, bound, settings, rng: np.random.Generator, gamma: float,
+                      torch_gen: torch.Generator):
+    """Closed-loop states of the current switch filter (δ = 0, greedy minimax fallback) and variants.
+
+    Ego modes per trajectory: filter 50 %, fallback only 25 %, task with random grid actions 25 %.
+    Opponents: greedy on Û (then projected into A*), greedy on A*, nominal, random vertex.
+    Returns the visited states and their Bellman targets (the grid is computed anyway).
+    """
+    n = settings.rollouts
+    init = scenario.sample_initial_states(n, rng)
+    z, theta = init.states, init.true_types
+    ego_mode = torch.as_tensor(rng.choice(3, size=n, p=[0.5, 0.25, 0.25]), device=z.device)
+    opp_mode = torch.as_tensor(rng.choice(4, size=n, p=[0.35, 0.35, 0.15, 0.15]), device=z.device)
+    visited, targets = [], []
+    alive = torch.ones(n, dtype=torch.bool, device=z.device)
+    for t in range(settings.rollout_horizon):
+        y, grid = bellman_targets(scenario, value_target, bound, z, gamma, settings.chunk_rows)
+        visited.append(z[alive])
+        targets.append(y[alive])
+        worst = grid.worst_case  # (B, I)
+        I = worst.shape[1]
+        task_index = 9 if I >= 12 else I - 1  # the task action's column in the candidate list
+        best = worst.argmax(dim=1)
+        keep_task = worst[:, task_index] >= 0
+        filt = torch.where(keep_task, torch.full_like(best, task_index), best)
+        rand = torch.randint(0, I, (n,), generator=torch_gen, device=z.device)
+        ego_index = torch.where(ego_mode == 0, filt, torch.where(ego_mode == 1, best, rand))
+        rows = torch.arange(n, device=z.device)
+        u_e = grid.ego_candidates[rows, ego_index]
+        # opponents
+        greedy_u = grid.opponent_candidates[rows, grid.table[rows, ego_index].argmin(dim=1)]
+        low, high = scenario.true_type_box(z, theta)
+        corners = torch.stack([torch.stack([low[:, 0], low[:, 1]], -1), torch.stack([low[:, 0], high[:, 1]], -1),
+                               torch.stack([high[:, 0], low[:, 1]], -1), torch.stack([high[:, 0], high[:, 1]], -1),
+                               0.5 * (low + high)], 1)
+        succ = scenario.successors(z, u_e, corners)
+        v_star = value_target(succ.reshape(-1, z.shape[1])).reshape(n, -1)
+        greedy_star = corners[rows, v_star.argmin(dim=1)]
+        pick = torch.rand(low.shape, generator=torch_gen, dtype=low.dtype, device=low.device) < 0.5
+        random_vertex = torch.where(pick, high, low)
+        u_o = torch.where((opp_mode == 0)[:, None], greedy_u,
+                          torch.where((opp_mode == 1)[:, None], greedy_star,
+                                      torch.where((opp_mode == 2)[:, None], corners[:, 4], random_vertex)))
+        u_o = scenario.project_to_true_type(z, theta, u_o)
+        z = scenario.step(z, u_e, u_o, check=False)
+        alive &= scenario.margin(z, check=False) >= -1.0  # stop collecting deep inside the failure set
+        alive &= ~scenario.task_completed(z)
+        if not bool(alive.any()):
+            break
+    return torch.cat(visited), torch.cat(targets)
+
+
+@torch.no_grad()
+def evaluate_switch(scenario, value, bound, initial, *, chunk_rows: int = 32768) -> dict:
+    """Held-out score: the δ = 0 switch filter with the greedy minimax fallback of V, against the
+    one-step greedy opponent in A*(x), from the held-out starts with V(z_0) ≥ 0."""
+    z, theta = initial.states, initial.true_types
+    inside = value(z) >= 0
+    z, theta = z[inside], theta[inside]
+    n = z.shape[0]
+    J = scenario.margin(z, check=False)
+    done = scenario.task_completed(z)
+    inference_failed = torch.zeros(n, dtype=torch.bool)
+    rows = torch.arange(n)
+    for _ in range(scenario.horizon):
+        grid = minimax_grid(scenario, value, bound, z, _ego_candidates(scenario, z), chunk_rows=chunk_rows)
+        worst = grid.worst_case
+        task_index = 9 if worst.shape[1] >= 12 else worst.shape[1] - 1
+        idx = torch.where(worst[:, task_index] >= 0, torch.full_like(rows, task_index), worst.argmax(1))
+        u_e = grid.ego_candidates[rows, idx]
+        low, high = scenario.true_type_box(z, theta)
+        corners = torch.stack([torch.stack([low[:, 0], low[:, 1]], -1), torch.stack([low[:, 0], high[:, 1]], -1),
+                               torch.stack([high[:, 0], low[:, 1]], -1), torch.stack([high[:, 0], high[:, 1]], -1),
+                               0.5 * (low + high)], 1)
+        v = value(scenario.successors(z, u_e, corners).reshape(-1, z.shape[1])).reshape(n, -1)
+        u_o = corners[rows, v.argmin(1)]
+        inference_failed |= ~scenario.in_inferred_bound(z, u_o)
+        z = scenario.step(z, u_e, u_o, check=False)
+        J = torch.minimum(J, scenario.margin(z, check=False))
+        done |= scenario.task_completed(z)
+    safe = J >= 0
+    return {
+        "coverage_of_p0": float(inside.float().mean()),
+        "safe_rate": float(safe.float().mean()),
+        "completion_rate": float(done.float().mean()),
+        "inference_failure_rate": float(inference_failed.float().mean()),
+        "safe_rate_inference_held": float(safe[~inference_failed].float().mean()) if bool((~inference_failed).any())
+        else float("nan"),
+        "score": float(safe.float().mean()) + 0.1 * float(done.float().mean()),
+    }
+
+
+def _save_checkpoint(path: Path, state: dict) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    tmp.replace(path)
+
+
+def train_value(
+    scenario: InteractionScenario,
+    settings: ValueIterationSettings,
+    *,
+    checkpoint: str | Path | None = None,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+) -> ValueIterationResult:
+    """Learn V by minimax fitted value iteration; resumes from ``checkpoint`` if it exists.
+
+    Returns the network with the best held-out score seen (evaluated every ``evaluate_every``
+    iterations on held-out P_0 starts drawn from a seed disjoint from every calibration seed).
+    """
+    from tqdm.auto import tqdm
+
+    torch.manual_seed(settings.seed)
+    features = scenario.feature_function(settings.features)
+    in_dim = int(features(torch.zeros(1, scenario.state_dim, dtype=scenario.dtype)).shape[-1])
+    spec = NetworkSpec(kind="value", features=settings.features, input_dim=in_dim, output_dim=1,
+                       width=settings.width, depth=settings.depth, activation="relu")
+    value = ValueNetwork(spec, features)
+    target = copy.deepcopy(value).requires_grad_(False)
+    opt = torch.optim.Adam(value.parameters(), lr=settings.learning_rate)
+    bound = _bound(scenario, settings)
+    ss = np.random.SeedSequence([settings.seed, 0x5EED])
+    data_rng, eval_seed_seq = [np.random.default_rng(s) for s in ss.spawn(2)]
+    torch_gen = torch.Generator().manual_seed(settings.seed)
+    held_out = scenario.sample_initial_states(settings.evaluation_trials, np.random.default_rng(eval_seed_seq))
+    replay = torch.empty(0, scenario.state_dim, dtype=scenario.dtype)
+    state = {"iteration": 0, "elapsed_s": 0.0, "adam_steps": 0, "targets": 0, "best_score": -math.inf,
+             "history": []}
+    best_weights = None
+    ckpt = Path(checkpoint) if checkpoint else None
+    if ckpt is not None and ckpt.exists():
+        saved = torch.load(ckpt, weights_only=True)
+        value.load_state_dict(saved["value"])
+        target.load_state_dict(saved["target"])
+        opt.load_state_dict(saved["optimizer"])
+        replay = saved["replay"]
+        best_weights = saved.get("best_value")
+        state = json.loads(saved["state_json"])
+        data_rng = np.random.default_rng(np.random.SeedSequence([settings.seed, state["iteration"], 1]))
+        torch_gen.manual_seed(settings.seed + state["iteration"])
+        log(f"resumed from {ckpt} at iteration {state['iteration']} ({state['elapsed_s']:.0f} s)")
+
+    def fit(states, y, steps):
+        for _ in range(steps):
+            idx = torch.randint(0, states.shape[0], (min(settings.batch_size, states.shape[0]),), generator=torch_gen)
+            loss = torch.nn.functional.mse_loss(value(states[idx]), y[idx])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            state["adam_steps"] += 1
+            if state["adam_steps"] % settings.target_sync_steps == 0:
+                target.load_state_dict(value.state_dict())
+        return float(loss.detach())
+
+    start = time.perf_counter() - state["elapsed_s"]
+    last_ckpt = time.perf_counter()
+    if state["iteration"] == 0 and state["adam_steps"] == 0:
+        z = torch.cat([scenario.sample_initial_states(4096, data_rng).states,
+                       scenario.draw_training_states(4096, data_rng)])
+        g_s = shaped_margin(scenario.margin(z, check=False))
+        fit(z, g_s, settings.warmup_steps)
+        target.load_state_dict(value.state_dict())
+    bar = tqdm(total=int(settings.time_budget_s), desc=f"value iteration ({settings.features})", unit="s",
+               disable=not progress, initial=int(state["elapsed_s"]))
+    while state["iteration"] < settings.max_iterations:
+        elapsed = time.perf_counter() - start
+        if elapsed >= settings.time_budget_s:
+            break
+        gamma = settings.gamma(elapsed / settings.time_budget_s)
+        with torch.no_grad():
+            roll_z, roll_y = _collect_rollouts(scenario, target, bound, settings, data_rng, gamma, torch_gen)
+            fresh = torch.cat([scenario.sample_initial_states(settings.fresh_states, data_rng).states,
+                               scenario.draw_training_states(settings.broad_states, data_rng)])
+            if replay.shape[0]:
+                pick = torch.as_tensor(data_rng.integers(0, replay.shape[0], settings.replay_states))
+                fresh = torch.cat([fresh, replay[pick]])
+            fresh_y, _ = bellman_targets(scenario, target, bound, fresh, gamma, settings.chunk_rows)
+        states = torch.cat([roll_z, fresh])
+        y = torch.cat([roll_y, fresh_y])
+        replay = torch.cat([replay, roll_z])[-settings.replay_capacity:]
+        loss = fit(states, y, settings.fit_steps)
+        state["iteration"] += 1
+        state["targets"] += int(states.shape[0])
+        now = time.perf_counter()
+        state["elapsed_s"] = now - start
+        bar.n = min(int(state["elapsed_s"]), int(settings.time_budget_s))
+        bar.set_postfix(it=state["iteration"], loss=f"{loss:.4f}", gamma=f"{gamma:.3f}", refresh=False)
+        bar.refresh()
+        if state["iteration"] % settings.evaluate_every == 0:
+            metrics = evaluate_switch(scenario, value, bound, held_out, chunk_rows=settings.chunk_rows)
+            metrics.update(iteration=state["iteration"], elapsed_s=round(state["elapsed_s"], 1), gamma=gamma,
+                           loss=loss)
+            state["history"].append(metrics)
+            log(json.dumps(metrics))
+            if metrics["score"] > state["best_score"]:
+                state["best_score"] = metrics["score"]
+                best_weights = {k: v.clone() for k, v in value.state_dict().items()}
+        if ckpt is not None and now - last_ckpt > settings.checkpoint_every_s:
+            _save_checkpoint(ckpt, {"value": value.state_dict(), "target": target.state_dict(),
+                                    "optimizer": opt.state_dict(), "replay": replay, "best_value": best_weights,
+                                    "state_json": json.dumps(state)})
+            last_ckpt = now
+    bar.close()
+    metrics = evaluate_switch(scenario, value, bound, held_out, chunk_rows=settings.chunk_rows)
+    metrics.update(iteration=state["iteration"], elapsed_s=round(state["elapsed_s"], 1), final=True)
+    state["history"].append(metrics)
+    log(json.dumps(metrics))
+    if metrics["score"] > state["best_score"] or best_weights is None:
+        state["best_score"] = metrics["score"]
+        best_weights = {k: v.clone() for k, v in value.state_dict().items()}
+    if ckpt is not None:
+        _save_checkpoint(ckpt, {"value": value.state_dict(), "target": target.state_dict(),
+                                "optimizer": opt.state_dict(), "replay": replay, "best_value": best_weights,
+                                "state_json": json.dumps(state)})
+    value.load_state_dict(best_weights)
+    value.eval().requires_grad_(False)
+    return ValueIterationResult(value=value, best_score=state["best_score"], iterations=state["iteration"],
+                                targets=state["targets"], history=state["history"])
