@@ -189,7 +189,8 @@ def test_bicycle_jacobian_of_one_sample_matches_casadi():
     expected = casadi_jacobians(f, states, controls)[0]
     twin = lower(f)
     for b in range(states.shape[0]):  # the first eight rows sit on a clipping limit
-        jacobian = torch.autograd.functional.jacobian(twin, (torch.from_numpy(states[b]), torch.from_numpy(controls[b])))
+        sample = (torch.from_numpy(states[b]), torch.from_numpy(controls[b]))
+        jacobian = torch.autograd.functional.jacobian(twin, sample)
         for i in range(2):
             np.testing.assert_allclose(jacobian[i].numpy(), expected[i][b], rtol=JACOBIAN_TOL, atol=JACOBIAN_TOL)
 

@@ -47,9 +47,28 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_train(args: argparse.Namespace) -> int:
+    from toolbox.networks.artifacts import ARTIFACT_ROOT
+    from toolbox.synthesis.pipeline import STAGES, train_all
+
+    out = ARTIFACT_ROOT / "vehicle_pedestrian" if args.ship else args.out
+    stages = tuple(args.stages.split(",")) if args.stages else STAGES
+    metrics = train_all(preset=args.preset, seed=args.seed, work_dir=args.work_dir, out_dir=out, stages=stages,
+                        progress=not args.no_progress)
+    for stage, m in metrics.items():
+        brief = {k: v for k, v in m.items() if k not in ("history",)}
+        print(f"{stage}: {json.dumps(brief, default=str)[:400]}")
+    if out is not None:
+        print(f"artifacts written to {out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="toolbox", description="Build, script and certify belief-space "
                                      "safety filters.")
+    parser.add_argument("--threads", type=_positive_int, default=1,
+                        help="torch intra-op threads (default 1: torch's elementwise threading stalls when "
+                             "other processes share the cores; run one process per core instead)")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("certify", help="ε and 1−ε from N, k and β (exact binomial tail inversion)")
@@ -68,6 +87,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=_cmd_simulate)
 
+    p = sub.add_parser("train", help="retrain every network of the 18-D scenario from a seed (resumable)")
+    p.add_argument("--preset", choices=("full", "smoke"), default="full",
+                   help="full: the shipped networks (about 70 min); smoke: every stage in minutes")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--work-dir", default="runs/train", help="checkpoints and finished stages (resume point)")
+    p.add_argument("--out", default=None, help="copy the finished artifacts here")
+    p.add_argument("--ship", action="store_true", help="copy the finished artifacts into the package")
+    p.add_argument("--stages", default=None, help="comma-separated subset of stages")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(run=_cmd_train)
+
     for register in _EXTRA_COMMANDS:
         register(sub)
     return parser
@@ -79,6 +109,9 @@ _EXTRA_COMMANDS: list = []
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(args.threads)
     try:
         return int(args.run(args) or 0)
     except ValueError as error:

@@ -1,12 +1,29 @@
 """Safety filters: the protocol, the switch filter, the QP projection filter, and verified deployment."""
 
 from toolbox.filters.protocol import FilterOutput, FilterStatus, Policy, SafetyFilter
+from toolbox.filters.qp import QPFilter
+from toolbox.filters.qp_solvers import (
+    ProjectionQP,
+    QPSolution,
+    QPSolverSettings,
+    QPStatus,
+    project,
+    solve_projection,
+    solve_projection_cvxpy,
+    solve_projection_exact,
+    solve_projection_osqp,
+)
 from toolbox.filters.switch import SwitchFilter, worst_successor_value
+from toolbox.filters.verified import Decision, Rejected, VerifiedFilter, VerifiedOutput
 
 __all__ = ["FilterOutput", "FilterStatus", "Policy", "SafetyFilter", "SwitchFilter", "worst_successor_value",
-           "make_filter", "Switch"]
+           "make_filter", "Switch", "QPFilter", "QP", "VerifiedFilter", "Verified", "VerifiedOutput", "Decision",
+           "Rejected", "ProjectionQP", "QPSolution", "QPSolverSettings", "QPStatus", "project", "solve_projection",
+           "solve_projection_cvxpy", "solve_projection_exact", "solve_projection_osqp"]
 
 Switch = SwitchFilter
+QP = QPFilter
+Verified = VerifiedFilter
 
 
 def make_filter(scenario, name: str, *, level: float = 0.0, physical: bool = False) -> SafetyFilter:

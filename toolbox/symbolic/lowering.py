@@ -1,10 +1,10 @@
 """The one CasADi → torch lowering: an SX ``Function`` becomes a batched, differentiable torch callable.
 
-:func:`lower` walks the SX algorithm once (``instruction_id`` / ``instruction_input`` /
-``instruction_output`` / ``instruction_constant``) and generates straight-line Python source in which
-every CasADi work register is a torch tensor holding one scalar for the whole batch. CasADi has already
-done common-subexpression elimination and register allocation, so the program is one torch call per
-SX operation, with no interpreter loop at call time.
+:func:`lower` rebuilds the Function with CasADi's common-subexpression elimination, walks its SX
+algorithm once (``instruction_id`` / ``instruction_input`` / ``instruction_output`` /
+``instruction_constant``) and generates straight-line Python source (kept as ``TorchFunction.source``)
+in which each CasADi work register is a torch tensor holding one scalar entry for the whole batch. The
+program is one elementwise torch call per SX operation, with no interpreter loop at call time.
 
 Layout conventions:
 
@@ -16,14 +16,20 @@ Layout conventions:
 * Leading batch dimensions of different inputs broadcast, e.g. ``(B, 1, n)`` with ``(1, K, m)``.
 * An output of CasADi shape ``(r, c)`` is returned as ``(..., r * c)`` column-major (so a scalar
   output is ``(..., 1)``), or as ``(..., r, c)`` with ``matrix_outputs=True``. Sparse outputs are
-  densified: structural zeros become 0.
+  densified: structural zeros become 0. Outputs are stored entry-major (stride 1 along the batch), so
+  they may be non-contiguous; feeding one back as an input is the fast path, and ``.contiguous()``
+  gives a row-major copy.
 * All inputs share one floating dtype and one device, which the outputs inherit.
 
 Semantics follow CasADi's C implementation: comparisons and logic ops return 0.0 / 1.0, ``fmod`` is C
-``fmod``, ``remainder`` is C ``remainder``, and the subgradients of ``fmin`` / ``fmax`` split evenly at
-ties as CasADi's derivatives do. Two known differences, both at values that are already NaN:
-``fmin`` / ``fmax`` propagate NaN (C ignores a NaN argument), and ``if_else`` is ``torch.where``,
-so a NaN or infinity in the branch not taken still poisons the gradient (the value is right).
+``fmod``, ``remainder`` is C ``remainder``, ``erfinv`` is CasADi's own approximation, and the
+subgradients of ``fmin`` / ``fmax`` split evenly at ties as CasADi's derivatives do. Known differences,
+all at values that are already NaN: ``fmin`` / ``fmax`` propagate NaN (C ignores a NaN argument), and
+``if_else`` is ``torch.where``, so a NaN or infinity in the branch not taken still poisons the
+gradient (the value is right).
+
+Each call runs one elementwise torch kernel per SX instruction, so throughput grows with the batch.
+On a few shared cores, ``torch.set_num_threads(1)`` avoids stalls in torch's intra-op thread pool.
 """
 
 from __future__ import annotations
@@ -76,29 +82,11 @@ _OPERATION_TEMPLATES: dict[str, _OperationTemplate] = {
     "OP_INV": _OperationTemplate("1.0 / {0}", "F"),
     "OP_POW": _OperationTemplate("{0} ** {1}", "ff"),
     "OP_CONSTPOW": _OperationTemplate("{0} ** {1}", "ff"),
-    "OP_SQRT": _unary("sqrt"),
-    "OP_EXP": _unary("exp"),
-    "OP_LOG": _unary("log"),
-    "OP_EXPM1": _unary("expm1"),
-    "OP_LOG1P": _unary("log1p"),
-    "OP_SIN": _unary("sin"),
-    "OP_COS": _unary("cos"),
-    "OP_TAN": _unary("tan"),
-    "OP_ASIN": _unary("asin"),
-    "OP_ACOS": _unary("acos"),
-    "OP_ATAN": _unary("atan"),
-    "OP_SINH": _unary("sinh"),
-    "OP_COSH": _unary("cosh"),
-    "OP_TANH": _unary("tanh"),
-    "OP_ASINH": _unary("asinh"),
-    "OP_ACOSH": _unary("acosh"),
-    "OP_ATANH": _unary("atanh"),
-    "OP_ERF": _unary("erf"),
     "OP_ERFINV": _OperationTemplate("_erfinv({0})", "F"),  # CasADi's approximation, not torch.erfinv
-    "OP_FLOOR": _unary("floor"),
-    "OP_CEIL": _unary("ceil"),
+    **{f"OP_{name.upper()}": _unary(name) for name in (  # CasADi and torch share these names
+        "sqrt", "exp", "log", "expm1", "log1p", "sin", "cos", "tan", "asin", "acos", "atan", "sinh", "cosh",
+        "tanh", "asinh", "acosh", "atanh", "erf", "floor", "ceil", "sign")},
     "OP_FABS": _unary("abs"),
-    "OP_SIGN": _unary("sign"),
     "OP_ATAN2": _binary("atan2"),  # operands (y, x), as casadi.atan2(y, x)
     "OP_HYPOT": _binary("hypot"),
     "OP_FMIN": _binary("minimum"),  # not torch.fmin: its gradient does not split at ties like CasADi's
@@ -146,6 +134,8 @@ class _CasadiErfinv(torch.autograd.Function):
     """CasADi's own ``erfinv`` (``calculus.hpp``), which is within ~3e-8 of the exact inverse; replicated
     so that twins agree. Its derivative is CasADi's: d erfinv(x) / dx = √π / 2 · exp(erfinv(x)²)."""
 
+    generate_vmap_rule = True
+
     @staticmethod
     def forward(x: torch.Tensor) -> torch.Tensor:
         z = x * x
@@ -171,10 +161,6 @@ class _CasadiErfinv(torch.autograd.Function):
     def backward(ctx: Any, grad: torch.Tensor) -> torch.Tensor:
         (y,) = ctx.saved_tensors
         return grad * (math.sqrt(math.pi) / 2.0 * torch.exp(y * y))
-
-
-def _erfinv(x: torch.Tensor) -> torch.Tensor:
-    return _CasadiErfinv.apply(x)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -315,18 +301,20 @@ class TorchFunction:
         torch.Size([5, 2])
     """
 
-    __slots__ = ("_function", "_shapes_out", "_matrix_outputs", "_program", "_source", "_constant_values",
-                 "_constants")
+    __slots__ = ("_function", "_names_in", "_names_out", "_shapes_in", "_shapes_out", "_matrix_outputs",
+                 "_program", "_source", "_constant_values", "_constants")
 
     def __init__(self, function: ca.Function, *, matrix_outputs: bool = False) -> None:
         """Lowers ``function``; prefer :func:`lower`, which has the same arguments."""
-        self._function = _merge_common_subexpressions(_as_sx_function(function))
-        self._shapes_out = tuple(self._function.size_out(i) for i in range(self._function.n_out()))
+        f = self._function = _merge_common_subexpressions(_as_sx_function(function))
+        self._names_in, self._names_out = tuple(f.name_in()), tuple(f.name_out())
+        self._shapes_in = tuple(f.size_in(i) for i in range(f.n_in()))
+        self._shapes_out = tuple(f.size_out(i) for i in range(f.n_out()))
         self._matrix_outputs = bool(matrix_outputs)
         program = _SourceWriter(self._function).write()
         filename = f"<lowered CasADi Function {self._function.name()!r} #{next(_PROGRAM_COUNTER)}>"
         linecache.cache[filename] = (len(program.source), None, program.source.splitlines(True), filename)
-        namespace: dict[str, Any] = {"torch": torch, "_remainder": _remainder, "_erfinv": _erfinv}
+        namespace: dict[str, Any] = {"torch": torch, "_remainder": _remainder, "_erfinv": _CasadiErfinv.apply}
         exec(compile(program.source, filename, "exec"), namespace)
         self._program: Callable[..., tuple[torch.Tensor, ...]] = namespace["_program"]
         self._source = program.source
@@ -335,7 +323,7 @@ class TorchFunction:
 
     @property
     def function(self) -> ca.Function:
-        """The SX Function that was lowered (the expanded one, if an MX Function was given)."""
+        """The SX Function that was lowered: expanded if an MX Function was given, subexpressions merged."""
         return self._function
 
     @property
@@ -361,12 +349,12 @@ class TorchFunction:
     @property
     def name_in(self) -> tuple[str, ...]:
         """Input names, in positional order."""
-        return tuple(self._function.name_in())
+        return self._names_in
 
     @property
     def name_out(self) -> tuple[str, ...]:
         """Output names, in order."""
-        return tuple(self._function.name_out())
+        return self._names_out
 
     @property
     def matrix_outputs(self) -> bool:
@@ -449,8 +437,8 @@ class TorchFunction:
             raise ValueError(f"input '{name}' of '{self.name}' must be a floating tensor, got {x.dtype}")
         if x.dtype != dtype or x.device != device:
             raise ValueError(f"input '{name}' of '{self.name}' is {x.dtype} on {x.device}, "
-                             f"but the first input is {dtype} on {device}; convert the inputs to one dtype")
-        rows, cols = self._function.size1_in(index), self._function.size2_in(index)
+                             f"but the first tensor input is {dtype} on {device}; give all inputs one dtype and device")
+        rows, cols = self._shapes_in[index]
         if x.ndim == 0 and rows * cols == 1:
             return x.reshape(1)
         if x.ndim >= 1 and x.shape[-1] == rows * cols:
@@ -461,9 +449,13 @@ class TorchFunction:
                          f"(CasADi shape ({rows}, {cols}), flattened column-major), got shape {tuple(x.shape)}")
 
 
-def _as_sx_function(function: ca.Function) -> ca.Function:
+def _check_is_function(function: Any) -> None:
     if not isinstance(function, ca.Function):
         raise TypeError(f"lower expects a casadi.Function, got {type(function).__name__}")
+
+
+def _as_sx_function(function: ca.Function) -> ca.Function:
+    _check_is_function(function)
     if function.is_a("SXFunction"):
         return function
     try:
@@ -523,6 +515,7 @@ def lower_cached(function: ca.Function, *, matrix_outputs: bool = False) -> Torc
     Returns:
         The lowered function, shared between callers.
     """
+    _check_is_function(function)
     key = (function.__hash__(), bool(matrix_outputs))
     with _CACHE_LOCK:
         if key in _CACHE:

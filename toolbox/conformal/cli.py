@@ -1,0 +1,102 @@
+"""``toolbox verify``: certify a shipped filter from the command line (argument parsing only).
+
+Wired into the ``toolbox`` command by ``add_verify_command(subparsers)``.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+__all__ = ["add_verify_command", "run_verify"]
+
+
+def add_verify_command(subparsers: "argparse._SubParsersAction") -> argparse.ArgumentParser:
+    """Add the ``verify`` sub-command to the ``toolbox`` parser.
+
+    ``toolbox verify --method {directcp,jist} --delta D --n N --beta B --seed S [--filter switch|qp]
+    [--json FILE]`` certifies the scenario's shipped filter at δ = D against its shipped adversary
+    and prints the certificate.
+
+    Args:
+        subparsers: the object returned by ``parser.add_subparsers()``.
+
+    Returns:
+        The ``verify`` parser; its ``run`` default is `run_verify`.
+    """
+    p = subparsers.add_parser("verify", help="certify a filter with DirectCP or JIST (conformal prediction)",
+                              description="Sample N initial states in Ω_δ (DirectCP) or Ω_δ|h (JIST), roll the "
+                                          "filtered closed loop out against the adversary, and certify "
+                                          "P(unsafe) ≤ ε with probability ≥ 1 − β.")
+    p.add_argument("--method", choices=("directcp", "jist"), required=True, help="verification method")
+    p.add_argument("--delta", type=_finite_float, required=True, help="δ, the safe-set level of filter and region")
+    p.add_argument("--n", type=_positive_int, required=True, help="N, number of rollouts (fixed in advance)")
+    p.add_argument("--beta", type=_unit_interval, required=True, help="β, confidence parameter in (0, 1)")
+    p.add_argument("--seed", type=_nonnegative_int, required=True, help="seed of the initial-state sampler")
+    p.add_argument("--filter", choices=("switch", "qp"), default="switch", help="safety filter (default: switch)")
+    p.add_argument("--scenario", default="vehicle_pedestrian", help="registered scenario (default: %(default)s)")
+    p.add_argument("--horizon", type=_positive_int, default=None, help="T in steps (default: the scenario's)")
+    p.add_argument("--shard-size", type=_positive_int, default=2000, help="rollouts per shard (default: 2000)")
+    p.add_argument("--workers", type=_nonnegative_int, default=0,
+                   help="worker processes for the shards (default 0: in this process)")
+    p.add_argument("--json", metavar="FILE", help="also write the certificate as JSON to FILE")
+    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    p.set_defaults(run=run_verify)
+    return p
+
+
+def run_verify(args: argparse.Namespace) -> int:
+    """Run ``toolbox verify`` for parsed arguments; returns the exit code (0 on success)."""
+    from toolbox import scenarios
+    from toolbox.conformal.verify import verify
+    from toolbox.filters import make_filter
+
+    scenario = scenarios.get(args.scenario)
+    safety_filter = make_filter(scenario, args.filter, level=args.delta)
+    options = dict(method=args.method, n=args.n, confidence=args.beta, seed=args.seed, level=args.delta,
+                   horizon=args.horizon, shard_size=args.shard_size, progress=not args.no_progress)
+    if args.workers:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(args.workers) as executor:
+            certificate = verify(scenario, safety_filter, executor=executor, **options)
+    else:
+        certificate = verify(scenario, safety_filter, **options)
+    print(certificate)
+    print(f"filter:   {certificate.filter}")
+    print(f"opponent: {certificate.opponent}")
+    print(f"P(unsafe) ≤ ε = {certificate.violation:.6g} (1−ε = {100 * certificate.coverage:.4f} %) with probability "
+          f"≥ 1 − β = {1 - certificate.confidence:g}; empirical safe rate {100 * certificate.empirical_safe_rate:.2f} %")
+    if args.json:
+        certificate.to_json(args.json)
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
+    return value
+
+
+def _nonnegative_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text}")
+    return value
+
+
+def _unit_interval(text: str) -> float:
+    value = float(text)
+    if not 0.0 < value < 1.0:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1), got {text}")
+    return value
+
+
+def _finite_float(text: str) -> float:
+    import math
+
+    value = float(text)
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text}")
+    return value

@@ -1,0 +1,447 @@
+"""The optimisation-type safety filter: project the task action onto a linearised value constraint.
+
+At a state z with task action u_task, the worst opponent action at ū = u_task is
+
+    u_o* = argmin over the bound's candidates u_o^k of V(F(z, ū, u_o^k)),
+
+and the filter solves the projection QP (``toolbox.filters.qp_solvers``)
+
+    u* = argmin ‖u − u_task‖²   s.t.   V(F(z, ū, u_o*)) + ∇_u V(F(z, ū, u_o*))·(u − ū) ≥ δ + margin,
+                                      u in the ego control box,
+
+with ∇_u V∘F from torch autograd through the lowered twin of F. u* is accepted only if the true
+constraint min_k V(F(z, u*, u_o^k)) ≥ δ holds; otherwise, or if the QP is infeasible, π^shield acts.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from toolbox.filters.protocol import FilterOutput, FilterStatus, SafetyFilter, check_level
+from toolbox.filters.qp_solvers import QPSolution, QPSolverSettings, QPStatus, project, solve_projection
+from toolbox.scenarios.base import InteractionScenario, OpponentBound
+from toolbox.scenarios.validation import check_batch
+
+__all__ = ["QPFilter", "ProjectionProblem", "solve_projection_small", "SMALL_BATCH_ROWS"]
+
+SMALL_BATCH_ROWS = 8
+"""At most this many QPs go to the plain-Python closed form instead of the batched torch solver (online use)."""
+
+_FALLBACK_STATUSES = (FilterStatus.NAN_VALUE, FilterStatus.QP_INFEASIBLE, FilterStatus.QP_REJECTED)
+
+
+@dataclass(frozen=True, eq=False)
+class ProjectionProblem:
+    """The first projection QP of a batch: only the rows whose task action fails the check.
+
+    Attributes:
+        rows: (P,) indices, into the batch, of the rows that need projection.
+        u_ref: (P, m_e) task actions.
+        a: (P, m_e) ∇_u V(F(z, ū, u_o*)) at ū = clip(u_task) to the control box (moved inward by a
+            tiny step on coordinates at a bound, where F's clip has a two-sided subgradient).
+        c: (P,) δ + margin − V(F(z, ū, u_o*)) + a·ū, so that the constraint reads a·u ≥ c.
+        lo: (m_e,) lower corner of the ego control box.
+        hi: (m_e,) upper corner of the ego control box.
+        worst_opponent: (P, m_o) u_o*, the candidate minimising V(F(z, ū, u_o)).
+    """
+
+    rows: torch.Tensor
+    u_ref: torch.Tensor
+    a: torch.Tensor
+    c: torch.Tensor
+    lo: torch.Tensor
+    hi: torch.Tensor
+    worst_opponent: torch.Tensor
+
+
+# ----------------------------------------------------------------------------- small-batch fast path
+
+
+def _project_one(r: list[float], a: list[float], c: float, lo: list[float], hi: list[float], tol: float):
+    """One projection QP in plain Python floats: (u, λ, status, residual). Same KKT walk as the exact solver.
+
+    u(λ) = clip(r + λ a, lo, hi); λ ≥ 0 is the smallest root of φ(λ) = a·u(λ) − c, found on the
+    segment between sorted breakpoints where φ turns nonnegative; one Newton step then removes the
+    cancellation in r + λ a.
+    """
+    m = len(r)
+    values = r + a + lo + hi + [c]
+    if any(math.isnan(v) for v in values) or any(math.isinf(v) for v in r + a + [c]):
+        nan = [math.nan] * m
+        return nan, math.nan, int(QPStatus.NAN_INPUT), math.nan
+    r_clip = [min(max(r[i], lo[i]), hi[i]) for i in range(m)]
+    # the box point maximising a·u that is closest to r (the limit of u(λ) as λ → ∞)
+    leave_bound = [hi[i] if a[i] > 0 else lo[i] if a[i] < 0 else r_clip[i] for i in range(m)]
+    entry, leave = [math.inf] * m, [math.inf] * m
+    for i in range(m):
+        if a[i] != 0.0:
+            t_lo, t_hi = (lo[i] - r[i]) / a[i], (hi[i] - r[i]) / a[i]
+            entry[i], leave[i] = min(t_lo, t_hi), max(t_lo, t_hi)
+
+    def point(t: float) -> list[float]:
+        return [leave_bound[i] if t >= leave[i] else r_clip[i] if t <= entry[i] else r[i] + t * a[i]
+                for i in range(m)]
+
+    def phi(t: float) -> float:
+        return sum(a[i] * u_i for i, u_i in enumerate(point(t))) - c
+
+    feasible = sum(a[i] * leave_bound[i] for i in range(m)) - c >= 0
+    if not feasible:
+        u, lam, status = leave_bound, math.nan, int(QPStatus.INFEASIBLE)
+    elif phi(0.0) >= 0:
+        u, lam, status = r_clip, 0.0, int(QPStatus.OPTIMAL)
+    else:
+        breaks = sorted({0.0, math.inf, *(max(t, 0.0) for t in entry + leave)})
+        k = next(k for k, t in enumerate(breaks) if phi(t) >= 0)  # k ≥ 1 since φ(0) < 0 ≤ φ(∞)
+        t_lo, t_hi = breaks[k - 1], breaks[k]
+        free = [a[i] != 0.0 and entry[i] <= t_lo and leave[i] >= t_hi for i in range(m)]
+        u_lo = point(t_lo)
+        norm_sq = sum(a[i] * a[i] for i in range(m) if free[i])  # ‖a_F‖²
+        if norm_sq > 0:
+            numerator = c - sum(a[i] * (r[i] if free[i] else u_lo[i]) for i in range(m))
+            lam = min(max(numerator / norm_sq, t_lo), t_hi)
+        else:
+            lam = t_lo
+        u = point(lam)
+        if norm_sq > 0:  # Newton step on φ along a_F
+            step = (c - sum(a[i] * u[i] for i in range(m))) / norm_sq
+            u = [u[i] + step * a[i] if free[i] else u[i] for i in range(m)]
+            lam += step
+        u = [min(max(u[i], lo[i]), hi[i]) for i in range(m)]
+        status = int(QPStatus.OPTIMAL)
+    residual = max(0.0, c - sum(a[i] * u[i] for i in range(m)),
+                   max(max(lo[i] - u[i], u[i] - hi[i]) for i in range(m)))
+    if status == QPStatus.OPTIMAL:  # the exact solver's relative residual test
+        scale = max(sum(abs(a[i] * u[i]) for i in range(m)), sum(abs(a[i] * r[i]) for i in range(m)), abs(c),
+                    max(abs(u_i) for u_i in u))
+        if residual > tol * (1.0 + scale):
+            status = int(QPStatus.INACCURATE)
+    return list(u), lam, status, residual
+
+
+def solve_projection_small(u_ref, a, c, lo, hi, *, residual_tol: float | None = None) -> QPSolution:
+    """The exact projection QP solved instance by instance in plain Python: fast for a handful of rows.
+
+    Same problem, conventions and statuses as :func:`toolbox.filters.qp_solvers.solve_projection_exact`
+    (which costs a few hundred microseconds of torch per-op overhead even at B = 1); this costs tens
+    of microseconds per instance, so it is the filter's path for online calls. Not differentiable.
+
+    Args:
+        u_ref: (B, m) reference controls; their dtype and device are used for the result.
+        a: (B, m) halfspace normals.
+        c: (B,) halfspace offsets.
+        lo: (m,) lower bounds (may be −inf).
+        hi: (m,) upper bounds (may be +inf).
+        residual_tol: relative residual above which OPTIMAL becomes INACCURATE;
+            None means 64 machine epsilons of u_ref's dtype.
+
+    Returns:
+        The :class:`~toolbox.filters.qp_solvers.QPSolution` (backend "exact").
+
+    Raises:
+        ValueError: if a shape is wrong or lo > hi somewhere.
+    """
+    if not isinstance(u_ref, torch.Tensor) or u_ref.ndim != 2 or not u_ref.is_floating_point():
+        raise ValueError(f"u_ref must be a floating-point tensor of shape (B, m), got {getattr(u_ref, 'shape', u_ref)}")
+    B, m = u_ref.shape
+    if tuple(a.shape) != (B, m):
+        raise ValueError(f"a must have shape {(B, m)}, got {tuple(a.shape)}")
+    if tuple(c.shape) != (B,):
+        raise ValueError(f"c must have shape {(B,)}, got {tuple(c.shape)}")
+    lo_list = [float(v) for v in torch.as_tensor(lo).reshape(-1).tolist()]
+    hi_list = [float(v) for v in torch.as_tensor(hi).reshape(-1).tolist()]
+    if len(lo_list) != m or len(hi_list) != m:
+        raise ValueError(f"lo and hi must have shape ({m},)")
+    if any(l > h for l, h in zip(lo_list, hi_list)):
+        raise ValueError("lo must be <= hi in every coordinate (got lo > hi)")
+    tol = 64.0 * torch.finfo(u_ref.dtype).eps if residual_tol is None else float(residual_tol)
+    r_rows, a_rows, c_rows = u_ref.detach().tolist(), a.detach().tolist(), c.detach().tolist()
+    results = [_project_one(r_rows[b], a_rows[b], c_rows[b], lo_list, hi_list, tol) for b in range(B)]
+    like = dict(dtype=u_ref.dtype, device=u_ref.device)
+    u = torch.tensor([res[0] for res in results], **like).reshape(B, m)
+    return QPSolution(
+        u=u,
+        status=torch.tensor([res[2] for res in results], dtype=torch.int64, device=u_ref.device),
+        multiplier=torch.tensor([res[1] for res in results], **like),
+        residual=torch.tensor([res[3] for res in results], **like),
+        backend="exact",
+    )
+
+
+# ----------------------------------------------------------------------------- the filter
+
+
+class QPFilter(SafetyFilter):
+    """φ(z, u_task) = the projection of u_task onto the linearised constraint V(F(z, u, u_o*)) ≥ δ.
+
+    Per state the outcome (``FilterOutput.status``) is one of:
+
+    * ``TASK``: min_k V(F(z, u_task, u_o^k)) ≥ δ, the task action is kept (not an intervention);
+    * ``PROJECTED``: u* of the QP (re-linearised at most ``relinearisations`` times) satisfies the true
+      constraint min_k V(F(z, u*, u_o^k)) ≥ δ and is applied;
+    * ``QP_INFEASIBLE``: no action in the control box satisfies the linearised constraint; π^shield acts;
+    * ``QP_REJECTED``: u* fails the true constraint after the last linearisation, or the solver failed
+      to return an action; π^shield acts;
+    * ``NAN_VALUE``: V (or its gradient) is NaN; π^shield acts.
+
+    Everything but ``TASK`` counts as an intervention; ``QP_INFEASIBLE`` and ``QP_REJECTED`` are
+    solver failures (``FilterOutput.n_solver_failures``). Only rows that need projection reach the
+    solver. ``FilterOutput.value`` is min_k V(F(z, u, u_o^k)) at the last action checked: the task
+    action, or the last u*.
+
+    Re-linearisation: a row whose u* fails the true constraint is linearised again at ū = u*, with
+    the worst candidate u_o* recomputed there, and u_task projected again; rows that pass stop.
+
+    Args:
+        scenario: the system whose dynamics F the filter uses (``successors`` must be differentiable).
+        value: V, a callable (B, n) -> (B,) differentiable by torch autograd.
+        fallback: π^shield, a callable (B, n) -> (B, m_e).
+        level: δ.
+        bound: the opponent set; the scenario's inferred bound Û(z) by default.
+        solver: backend and tolerances of the projection QP. With the "exact" backend, calls with at
+            most :data:`SMALL_BATCH_ROWS` rows to project use :func:`solve_projection_small`.
+        relinearisations: extra linearise-and-project rounds for rows whose u* fails the true check.
+        margin: tightening of the linearised constraint (a·u ≥ c + margin), so that u* on the
+            boundary of a constraint linear in u passes the true check despite rounding; None means
+            64 machine epsilons of the states' dtype times (1 + |δ|).
+
+    Raises:
+        ValueError: on a non-finite level, a negative or non-integer ``relinearisations``, a solver
+            that is not a ``QPSolverSettings``, or a negative / non-finite margin.
+    """
+
+    def __init__(self, scenario: InteractionScenario, value, fallback, *, level: float = 0.0,
+                 bound: OpponentBound | None = None, solver: QPSolverSettings = QPSolverSettings(backend="exact"),
+                 relinearisations: int = 0, margin: float | None = None) -> None:
+        if not isinstance(solver, QPSolverSettings):
+            raise ValueError(f"solver must be a QPSolverSettings, got {type(solver).__name__}")
+        if isinstance(relinearisations, bool) or not isinstance(relinearisations, int) or relinearisations < 0:
+            raise ValueError(f"relinearisations must be a non-negative integer, got {relinearisations!r}")
+        if margin is not None and (isinstance(margin, bool) or not isinstance(margin, (int, float))
+                                   or not math.isfinite(margin) or margin < 0):
+            raise ValueError(f"margin must be None or a finite number >= 0, got {margin!r}")
+        self.scenario = scenario
+        self.value = value
+        self.fallback = fallback
+        self.level = check_level(level)
+        self.bound = bound if bound is not None else scenario.inferred_bound()
+        self.solver = solver
+        self.relinearisations = relinearisations
+        self.margin = None if margin is None else float(margin)
+        self._lo = scenario.ego_control_low
+        self._hi = scenario.ego_control_high
+
+    # ---- the protocol ---------------------------------------------------------------------------
+    def with_level(self, level: float) -> "QPFilter":
+        return QPFilter(self.scenario, self.value, self.fallback, level=level, bound=self.bound, solver=self.solver,
+                        relinearisations=self.relinearisations, margin=self.margin)
+
+    def describe(self) -> str:
+        name = getattr(self.value, "describe", lambda: type(self.value).__name__)()
+        relin = f", relinearisations={self.relinearisations}" if self.relinearisations else ""
+        return (f"QP filter ({self.solver.backend}), δ={self.level:g}{relin}, V: {name}, "
+                f"bound: {self.bound.describe()}")
+
+    def filter(self, states: torch.Tensor, task_actions: torch.Tensor, *, differentiable: bool = False
+               ) -> FilterOutput:
+        """Filter a batch of task actions.
+
+        Args:
+            states: (B, n) information states.
+            task_actions: (B, m_e) task actions.
+            differentiable: keep the autograd graph (see :meth:`differentiable`); needs the "exact" backend.
+
+        Returns:
+            The :class:`~toolbox.filters.protocol.FilterOutput`; ``value`` is always detached.
+
+        Raises:
+            ValueError: on a NaN / infinite state or task action, wrong shapes, or ``differentiable``
+                with an iterative backend.
+        """
+        self._check_inputs(states, task_actions)
+        if differentiable and self.solver.backend != "exact":
+            raise ValueError(f"differentiable filtering needs the 'exact' solver backend, got {self.solver.backend!r}")
+        if differentiable:
+            return self._filter(states, task_actions, differentiable=True)
+        with torch.no_grad():
+            return self._filter(states, task_actions, differentiable=False)
+
+    def differentiable(self, states: torch.Tensor, task_actions: torch.Tensor) -> torch.Tensor:
+        """(B, m_e) filtered actions that keep the autograd graph to u_task, z and the parameters of V.
+
+        Gradients flow through the projection (:func:`~toolbox.filters.qp_solvers.project`, the
+        closed-form active-set Jacobian) and through the linearisation a = ∇_u V(F(z, ū, u_o*)) and
+        c = δ + margin − V + a·ū, built with ``create_graph=True`` (so second derivatives of V∘F enter).
+        Kept task actions pass through with the identity Jacobian.
+
+        Not differentiable: the discrete choices — which rows are kept, projected or overridden, the
+        worst candidate u_o*, and the QP's active set; gradients are those of the branch taken (at an
+        active-set switch, the one-sided Jacobian of the active set the forward pass found). Rows
+        overridden by π^shield carry π^shield's gradient w.r.t. z (and its parameters), none w.r.t. u_task.
+
+        Args:
+            states: (B, n) information states.
+            task_actions: (B, m_e) task actions.
+
+        Raises:
+            ValueError: as :meth:`filter`.
+        """
+        return self.filter(states, task_actions, differentiable=True).actions
+
+    def projection_problem(self, states: torch.Tensor, task_actions: torch.Tensor) -> ProjectionProblem:
+        """The first QP the filter would solve on this batch (detached), e.g. to benchmark solvers on it.
+
+        Raises:
+            ValueError: as :meth:`filter`.
+        """
+        self._check_inputs(states, task_actions)
+        with torch.no_grad():
+            candidates, mask = self.bound.candidates(states)
+            worst, argmin, nan = self._worst(states, task_actions, candidates, mask)
+            rows = ((worst < self.level) & ~nan).nonzero(as_tuple=True)[0]
+            u_o = candidates[rows, argmin[rows]]
+            a, c = self._linearise(states[rows], task_actions[rows], u_o, differentiable=False)
+        lo, hi = self._box(states.dtype)
+        return ProjectionProblem(rows=rows, u_ref=task_actions[rows], a=a, c=c, lo=lo, hi=hi, worst_opponent=u_o)
+
+    # ---- internals ------------------------------------------------------------------------------
+    def _check_inputs(self, states, task_actions) -> None:
+        check_batch("states", states, self.scenario.state_dim)
+        check_batch("task_actions", task_actions, self.scenario.ego_control_dim)
+        if states.ndim != 2:
+            raise ValueError(f"states must have shape (batch, {self.scenario.state_dim}), got {tuple(states.shape)}")
+        if task_actions.ndim != 2 or task_actions.shape[0] != states.shape[0]:
+            raise ValueError(f"task_actions must have shape ({states.shape[0]}, {self.scenario.ego_control_dim}), "
+                             f"got {tuple(task_actions.shape)}")
+
+    def _box(self, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        return self._lo.to(dtype), self._hi.to(dtype)
+
+    def _margin(self, dtype: torch.dtype) -> float:
+        if self.margin is not None:
+            return self.margin
+        return 64.0 * torch.finfo(dtype).eps * (1.0 + abs(self.level))
+
+    def _worst(self, states, actions, candidates, mask):
+        """min_k V(F(z, u, u_o^k)) (B,), its argmin k (B,), and NaN rows (B,); valid candidates only."""
+        B, K = mask.shape
+        rows, cols = mask.nonzero(as_tuple=True)
+        successors = self.scenario.successors(states[rows], actions[rows], candidates[rows, cols][:, None, :])[:, 0]
+        v = self.value(successors)
+        table = torch.full((B, K), math.inf, dtype=v.dtype, device=v.device)
+        table[rows, cols] = v
+        nan = torch.zeros(B, dtype=torch.bool, device=v.device)
+        nan[rows[torch.isnan(v)]] = True
+        worst, argmin = torch.nan_to_num(table, nan=-math.inf).min(dim=1)
+        return torch.where(nan, math.nan, worst), argmin, nan
+
+    def _linearisation_point(self, u_bar: torch.Tensor) -> torch.Tensor:
+        """clip(ū) to the control box, moved inward by a tiny step on coordinates at a bound.
+
+        F clips the control, so V(F(z, ū)) = V(F(z, clip(ū))); at a bound the clip's subgradient is
+        the average of its one-sided slopes, and only the slope from inside the box matters to the QP.
+        """
+        lo, hi = self._box(u_bar.dtype)
+        u = torch.clamp(u_bar, lo, hi)
+        width = torch.where(torch.isfinite(hi - lo), hi - lo, 0.0)
+        step = max(1e-6, 32.0 * torch.finfo(u_bar.dtype).eps) * width
+        inward = torch.where(u >= hi, -step, 0.0) + torch.where(u <= lo, step, 0.0)
+        return u + inward.detach()
+
+    def _linearise(self, states, u_bar, u_o, *, differentiable: bool):
+        """a = ∇_u V(F(z, ū, u_o*)) (P, m_e) and c = δ + margin − V + a·ū (P,); per-row gradients of the sum.
+
+        ū is taken inside the box (:meth:`_linearisation_point`).
+        """
+        with torch.enable_grad():
+            u_bar = self._linearisation_point(u_bar)
+            if not differentiable:
+                states, u_bar = states.detach(), u_bar.detach().requires_grad_(True)
+            elif not u_bar.requires_grad:
+                u_bar = u_bar.detach().requires_grad_(True)
+            successors = self.scenario.successors(states, u_bar, u_o[:, None, :])[:, 0]
+            v = self.value(successors)
+            if not v.requires_grad:
+                raise ValueError("value must be differentiable by torch autograd (its output has no graph)")
+            (a,) = torch.autograd.grad(v.sum(), u_bar, create_graph=differentiable, allow_unused=True)
+        if a is None:  # V does not depend on the ego action
+            a = torch.zeros_like(u_bar)
+        c = self.level + self._margin(states.dtype) - v + (a * u_bar).sum(1)
+        if not differentiable:
+            a, c = a.detach(), c.detach()
+        return a, c
+
+    def _solve(self, u_ref, a, c, *, differentiable: bool) -> QPSolution:
+        lo, hi = self._box(u_ref.dtype)
+        if differentiable:
+            return project(u_ref, a, c, lo, hi, residual_tol=self.solver.residual_tol)
+        if self.solver.backend == "exact" and u_ref.shape[0] <= SMALL_BATCH_ROWS:
+            return solve_projection_small(u_ref, a, c, lo, hi, residual_tol=self.solver.residual_tol)
+        solution = solve_projection(u_ref, a, c, lo, hi, self.solver)
+        if self.solver.backend != "exact":  # iterative solutions may overshoot the box by their tolerance
+            solution = QPSolution(u=torch.minimum(torch.maximum(solution.u, lo), hi), status=solution.status,
+                                  multiplier=solution.multiplier, residual=solution.residual,
+                                  backend=solution.backend)
+        return solution
+
+    def _filter(self, states, task_actions, *, differentiable: bool) -> FilterOutput:
+        B = states.shape[0]
+        device = states.device
+        with torch.no_grad():
+            candidates, mask = self.bound.candidates(states.detach())
+            worst, argmin, nan = self._worst(states.detach(), task_actions.detach(), candidates, mask)
+        status = torch.full((B,), int(FilterStatus.TASK), dtype=torch.int8, device=device)
+        status[nan] = FilterStatus.NAN_VALUE
+        value = worst.clone()
+        project_rows = ((worst < self.level) & ~nan).nonzero(as_tuple=True)[0]
+
+        projected_rows, projected_actions = [], []
+        pending = project_rows  # global indices still being linearised
+        u_bar = task_actions[pending]
+        u_o = candidates[pending, argmin[pending]]
+        for round_ in range(1 + self.relinearisations):
+            if pending.numel() == 0:
+                break
+            a, c = self._linearise(states[pending], u_bar, u_o, differentiable=differentiable)
+            solution = self._solve(task_actions[pending], a, c, differentiable=differentiable)
+            qp_status = solution.status
+            status[pending[qp_status == QPStatus.NAN_INPUT]] = FilterStatus.NAN_VALUE
+            status[pending[qp_status == QPStatus.INFEASIBLE]] = FilterStatus.QP_INFEASIBLE
+            status[pending[qp_status == QPStatus.SOLVER_ERROR]] = FilterStatus.QP_REJECTED
+            solved = (qp_status == QPStatus.OPTIMAL) | (qp_status == QPStatus.INACCURATE)
+            rows, u_star = pending[solved], solution.u[solved]
+            with torch.no_grad():  # the true constraint at u*
+                worst_star, argmin_star, nan_star = self._worst(states[rows].detach(), u_star.detach(),
+                                                                candidates[rows], mask[rows])
+            value[rows] = worst_star
+            accepted = (worst_star >= self.level) & ~nan_star
+            status[rows[accepted]] = FilterStatus.PROJECTED
+            status[rows[nan_star]] = FilterStatus.NAN_VALUE
+            projected_rows.append(rows[accepted])
+            projected_actions.append(u_star[accepted])
+            retry = ~accepted & ~nan_star
+            status[rows[retry]] = FilterStatus.QP_REJECTED  # unless a later round accepts it
+            pending, u_bar = rows[retry], u_star[retry]
+            u_o = candidates[pending, argmin_star[retry]]
+
+        override = torch.zeros(B, dtype=torch.bool, device=device)
+        for s in _FALLBACK_STATUSES:
+            override |= status == s
+        override_rows = override.nonzero(as_tuple=True)[0]
+        actions = task_actions if differentiable else task_actions.detach().clone()
+        pieces = [(r, u) for r, u in zip(projected_rows, projected_actions) if r.numel()]
+        if override_rows.numel():
+            pieces.append((override_rows, self.fallback(states[override_rows]).to(task_actions.dtype)))
+        for rows, u in pieces:
+            if differentiable:
+                actions = actions.index_put((rows,), u)
+            else:
+                actions[rows] = u.detach()
+        return FilterOutput(actions=actions, intervened=status != FilterStatus.TASK, value=value.detach(),
+                            status=status)
+
+
+QP = QPFilter

@@ -1,0 +1,118 @@
+"""The inference-score classifier h_L (paper Sec. 4.2): predicts from z_0 whether inference will hold.
+
+Labels come from closed-loop rollouts: 1 iff u_o,t ∈ Û(z_t) for every t ∈ [0, T]. The data is drawn
+from its own seed stream, disjoint from any calibration set.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import torch
+
+from toolbox.networks.modules import NetworkSpec, ScoreNetwork
+from toolbox.rollout.closed_loop import rollout
+from toolbox.scenarios.base import InitialStates, InteractionScenario
+
+__all__ = ["InferenceScoreSettings", "label_inference", "train_inference_score", "classification_report"]
+
+
+@dataclass(frozen=True)
+class InferenceScoreSettings:
+    """Settings of :func:`train_inference_score`.
+
+    Attributes:
+        n_train: labelled initial states for training.
+        n_test: held-out labelled initial states for the reported rates.
+        width, depth: the classifier's MLP.
+        epochs: passes over the training set.
+        batch_size: minibatch size.
+        learning_rate: Adam step size.
+        shard_size: rollouts per batch when labelling.
+        seed: seeds the data streams (distinct from calibration seeds by construction).
+    """
+
+    n_train: int = 30000
+    n_test: int = 10000
+    width: int = 128
+    depth: int = 3
+    epochs: int = 30
+    batch_size: int = 1024
+    learning_rate: float = 1e-3
+    shard_size: int = 5000
+    seed: int = 0
+
+
+def label_inference(scenario: InteractionScenario, safety_filter, opponent, initial: InitialStates,
+                    *, shard_size: int = 5000, progress: bool = True) -> torch.Tensor:
+    """(N,) bool: inference held along the whole closed-loop rollout from each z_0."""
+    from tqdm.auto import tqdm
+
+    labels = []
+    with tqdm(total=len(initial), desc="labelling h_L data", unit="traj", disable=not progress) as bar:
+        for start in range(0, len(initial), shard_size):
+            part = initial.subset(slice(start, start + shard_size))
+            result = rollout(scenario, safety_filter, opponent, part)
+            labels.append(~result.inference_failed)
+            bar.update(len(part))
+    return torch.cat(labels)
+
+
+def classification_report(scores: torch.Tensor, held: torch.Tensor) -> dict:
+    """Rejection rate P(h_L < 0), misclassification rate, and the failure rate kept inside {h_L ≥ 0}."""
+    accept = scores >= 0
+    return {
+        "rejection_rate": float((~accept).float().mean()),
+        "misclassification_rate": float((accept != held).float().mean()),
+        "inference_failure_rate": float((~held).float().mean()),
+        "inference_failure_rate_in_trusted_region": float((~held[accept]).float().mean()) if bool(accept.any())
+        else float("nan"),
+        "n": int(held.numel()),
+    }
+
+
+def train_inference_score(scenario: InteractionScenario, safety_filter, opponent,
+                          settings: InferenceScoreSettings = InferenceScoreSettings(), *, progress: bool = True,
+                          log: Callable[[str], None] = print) -> tuple[ScoreNetwork, dict]:
+    """Label rollouts, fit h_L with a logistic loss, and report rates on the held-out test set."""
+    from tqdm.auto import tqdm
+
+    torch.manual_seed(settings.seed)
+    train_seq, test_seq = np.random.SeedSequence([settings.seed, 0x1F]).spawn(2)
+    start = time.perf_counter()
+    train = scenario.sample_initial_states(settings.n_train, np.random.default_rng(train_seq))
+    test = scenario.sample_initial_states(settings.n_test, np.random.default_rng(test_seq))
+    y_train = label_inference(scenario, safety_filter, opponent, train, shard_size=settings.shard_size,
+                              progress=progress)
+    y_test = label_inference(scenario, safety_filter, opponent, test, shard_size=settings.shard_size,
+                             progress=progress)
+    feat = scenario.feature_function("belief_features")
+    in_dim = int(feat(torch.zeros(1, scenario.state_dim, dtype=scenario.dtype)).shape[-1])
+    spec = NetworkSpec(kind="score", features="belief_features", input_dim=in_dim, output_dim=1,
+                       width=settings.width, depth=settings.depth)
+    net = ScoreNetwork(spec, feat)
+    with torch.no_grad():
+        x_train = feat(train.states)
+    opt = torch.optim.Adam(net.body.parameters(), lr=settings.learning_rate)
+    gen = torch.Generator().manual_seed(settings.seed)
+    target = y_train.to(x_train.dtype)
+    steps = max(1, settings.n_train // settings.batch_size)
+    for _ in tqdm(range(settings.epochs), desc="fitting h_L", disable=not progress):
+        perm = torch.randperm(settings.n_train, generator=gen)
+        for s in range(steps):
+            idx = perm[s * settings.batch_size:(s + 1) * settings.batch_size]
+            logits = net.body(x_train[idx])[:, 0]
+            loss = torch.nn.functional.binary_cross_entropy_with_logits(logits, target[idx])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+    net.eval().requires_grad_(False)
+    with torch.no_grad():
+        report = {"test": classification_report(net(test.states), y_test),
+                  "train": classification_report(net(train.states), y_train),
+                  "wall_time_s": round(time.perf_counter() - start, 1)}
+    log(f"h_L: {report['test']}")
+    return net, report

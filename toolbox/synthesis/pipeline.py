@@ -1,0 +1,176 @@
+"""``toolbox train``: every shipped network of a scenario, from one seed, resumable stage by stage.
+
+Stages, in order: the BeliefSF value and the physical-baseline value (minimax fitted value iteration),
+their fallback actors, the adversarial opponent (against the BeliefSF switch filter), and the
+inference score h_L. Each stage writes a weights-only safetensors file plus metadata (command, seed,
+commit, settings, metrics) into the work directory; a rerun skips finished stages and resumes the
+value iteration from its checkpoint. ``--out`` receives the finished artifacts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from toolbox.networks.artifacts import git_commit, load_network, save_network
+from toolbox.synthesis.inference_score import InferenceScoreSettings, train_inference_score
+from toolbox.synthesis.policies import AdversarySettings, FallbackSettings, train_adversary, train_fallback
+from toolbox.synthesis.value_iteration import ValueIterationSettings, train_value
+
+__all__ = ["TrainingPreset", "PRESETS", "train_all", "STAGES"]
+
+STAGES = ("value", "physical_value", "fallback", "physical_fallback", "adversary", "inference_score")
+
+
+@dataclass(frozen=True)
+class TrainingPreset:
+    """Settings of every stage. ``full`` fits in about an hour on 2 CPU cores; ``smoke`` in minutes."""
+
+    name: str
+    value: ValueIterationSettings
+    physical_value: ValueIterationSettings
+    fallback: FallbackSettings
+    physical_fallback: FallbackSettings
+    adversary: AdversarySettings
+    inference_score: InferenceScoreSettings
+    threads: int = 1
+    description: str = field(default="")
+
+    def with_seed(self, seed: int) -> "TrainingPreset":
+        r = dataclasses.replace
+        return r(self, value=r(self.value, seed=seed), physical_value=r(self.physical_value, seed=seed),
+                 fallback=r(self.fallback, seed=seed), physical_fallback=r(self.physical_fallback, seed=seed),
+                 adversary=r(self.adversary, seed=seed), inference_score=r(self.inference_score, seed=seed))
+
+
+PRESETS: dict[str, TrainingPreset] = {
+    "full": TrainingPreset(
+        name="full",
+        value=ValueIterationSettings(features="belief_features", bound="inferred", width=128, depth=3,
+                                     time_budget_s=1500, fit_steps=40, batch_size=2048, evaluate_every=30,
+                                     evaluation_trials=384),
+        physical_value=ValueIterationSettings(features="physical_features", bound="full", width=128, depth=2,
+                                              time_budget_s=900, fit_steps=40, batch_size=2048, evaluate_every=30,
+                                              evaluation_trials=384),
+        fallback=FallbackSettings(steps=2500, imitation_steps=500, time_budget_s=420),
+        physical_fallback=FallbackSettings(steps=2000, imitation_steps=500, time_budget_s=300),
+        adversary=AdversarySettings(steps=300, batch_size=192, horizon=40, time_budget_s=600),
+        inference_score=InferenceScoreSettings(n_train=30000, n_test=10000, epochs=30),
+        description="the shipped networks: about 70 minutes on 2 CPU cores (value stages run one per core)",
+    ),
+    "smoke": TrainingPreset(
+        name="smoke",
+        value=ValueIterationSettings(features="belief_features", bound="inferred", width=32, depth=2,
+                                     time_budget_s=20, fresh_states=128, broad_states=128, replay_states=128,
+                                     rollouts=4, rollout_horizon=10, fit_steps=5, batch_size=256, warmup_steps=20,
+                                     evaluate_every=2, evaluation_trials=16),
+        physical_value=ValueIterationSettings(features="physical_features", bound="full", width=32, depth=2,
+                                              time_budget_s=10, fresh_states=128, broad_states=128,
+                                              replay_states=128, rollouts=4, rollout_horizon=10, fit_steps=5,
+                                              batch_size=256, warmup_steps=20, evaluate_every=2,
+                                              evaluation_trials=16),
+        fallback=FallbackSettings(width=32, depth=2, steps=30, imitation_steps=10, batch_size=64, time_budget_s=30),
+        physical_fallback=FallbackSettings(width=32, depth=2, steps=20, imitation_steps=10, batch_size=64,
+                                           time_budget_s=30),
+        adversary=AdversarySettings(width=32, depth=2, steps=3, batch_size=16, horizon=5, time_budget_s=30),
+        inference_score=InferenceScoreSettings(n_train=128, n_test=64, width=32, depth=2, epochs=2, batch_size=64,
+                                               shard_size=128),
+        description="a CI smoke run: every stage, tiny budgets (minutes)",
+    ),
+}
+
+
+def _metadata(stage: str, preset: TrainingPreset, settings, seed: int, command: str, metrics: dict) -> dict:
+    return {
+        "artifact": stage,
+        "scenario": "vehicle_pedestrian",
+        "command": command,
+        "seed": seed,
+        "commit": git_commit(),
+        "preset": preset.name,
+        "settings": dataclasses.asdict(settings),
+        "metrics": metrics,
+        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "torch": torch.__version__,
+    }
+
+
+def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "runs/train",
+              out_dir: str | Path | None = None, stages: tuple[str, ...] = STAGES, progress: bool = True,
+              command: str | None = None) -> dict:
+    """Run the training stages; return their metrics. Finished stages in ``work_dir`` are reused."""
+    from toolbox import scenarios
+
+    if preset not in PRESETS:
+        raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
+    unknown = set(stages) - set(STAGES)
+    if unknown:
+        raise ValueError(f"unknown stages {sorted(unknown)}; stages are {STAGES}")
+    cfg = PRESETS[preset].with_seed(seed)
+    torch.set_num_threads(cfg.threads)
+    command = command or " ".join(["toolbox"] + sys.argv[1:])
+    work = Path(work_dir)
+    work.mkdir(parents=True, exist_ok=True)
+    sc = scenarios.get("vehicle_pedestrian")
+    metrics: dict = {}
+
+    def done(stage: str) -> Path | None:
+        p = work / f"{stage}.safetensors"
+        return p if p.exists() else None
+
+    def load(stage: str):
+        meta = json.loads((work / f"{stage}.json").read_text())
+        return load_network(work / f"{stage}.safetensors", sc.feature_function(meta["spec"]["features"]))
+
+    def record(stage, net, settings, m):
+        save_network(net, work / f"{stage}.safetensors", _metadata(stage, cfg, settings, seed, command, m))
+        metrics[stage] = m
+
+    for stage, settings in (("value", cfg.value), ("physical_value", cfg.physical_value)):
+        if stage in stages and not done(stage):
+            t = time.perf_counter()
+            r = train_value(sc, settings, checkpoint=work / f"{stage}.ckpt", progress=progress)
+            record(stage, r.value, settings, {"best_heldout": r.history[-1] if r.history else {},
+                                              "best_score": r.best_score, "iterations": r.iterations,
+                                              "bellman_targets": r.targets,
+                                              "history": r.history, "wall_time_s": round(time.perf_counter() - t)})
+    for stage, vstage, settings, bound, feats in (
+            ("fallback", "value", cfg.fallback, sc.inferred_bound(), "belief_features"),
+            ("physical_fallback", "physical_value", cfg.physical_fallback, sc.full_bound(), "physical_features")):
+        if stage in stages and not done(stage):
+            t = time.perf_counter()
+            actor, info = train_fallback(sc, load(vstage), bound, feats, settings, progress=progress)
+            info["wall_time_s"] = round(time.perf_counter() - t)
+            record(stage, actor, settings, info)
+    if "adversary" in stages and not done("adversary"):
+        from toolbox.filters.switch import SwitchFilter
+
+        t = time.perf_counter()
+        flt = SwitchFilter(sc, load("value"), load("fallback"), level=0.0)
+        adversary, info = train_adversary(sc, flt, cfg.adversary, progress=progress)
+        info["wall_time_s"] = round(time.perf_counter() - t)
+        record("adversary", adversary, cfg.adversary, info)
+    if "inference_score" in stages and not done("inference_score"):
+        from toolbox.filters.switch import SwitchFilter
+
+        t = time.perf_counter()
+        flt = SwitchFilter(sc, load("value"), load("fallback"), level=0.0)
+        net, info = train_inference_score(sc, flt, load("adversary"), cfg.inference_score, progress=progress)
+        info["wall_time_s"] = round(time.perf_counter() - t)
+        record("inference_score", net, cfg.inference_score, info)
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        for stage in stages:
+            for suffix in (".safetensors", ".json"):
+                if (work / f"{stage}{suffix}").exists():
+                    shutil.copy2(work / f"{stage}{suffix}", out / f"{stage}{suffix}")
+    return metrics

@@ -1,0 +1,220 @@
+"""The fallback policy π^shield and the adversarial opponent, learned through the differentiable model.
+
+* π^shield: an actor that maximises min_{u_o ∈ bound(z)} V(F(z, π(z), u_o)), warm-started by imitating
+  the greedy minimax action of the candidate grid. One network pass per state, so verification at
+  N = 20000 stays cheap.
+* The adversary π_o(z, θ*): trained against the *filtered* ego by back-propagating a soft minimum of the
+  shaped margin along short closed-loop rollouts (the output is projected into A*(x) = U_θ*(x)). It
+  learns what a greedy opponent cannot: to steer the ego's belief (e.g. act like a pedestrian until
+  the Segway hypothesis is pruned) before striking.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import torch
+
+from toolbox.networks.modules import NetworkSpec, OpponentPolicyNetwork, PolicyNetwork
+from toolbox.scenarios.base import InteractionScenario, OpponentBound
+from toolbox.synthesis.minimax import minimax_grid, shaped_margin
+
+__all__ = ["FallbackSettings", "AdversarySettings", "train_fallback", "train_adversary"]
+
+
+@dataclass(frozen=True)
+class FallbackSettings:
+    """Settings of :func:`train_fallback`.
+
+    Attributes:
+        width, depth: the actor's MLP.
+        steps: Adam steps (the imitation warm start takes the first ``imitation_steps``).
+        imitation_steps: steps regressing onto the greedy grid action.
+        batch_size: states per step.
+        learning_rate: Adam step size.
+        time_budget_s: wall-clock cap.
+        seed: seeds every generator.
+    """
+
+    width: int = 128
+    depth: int = 3
+    steps: int = 3000
+    imitation_steps: int = 600
+    batch_size: int = 512
+    learning_rate: float = 1e-3
+    time_budget_s: float = 600.0
+    seed: int = 0
+
+
+def _state_pool(scenario, value, n: int, rng: np.random.Generator) -> torch.Tensor:
+    """States near and inside the learned safe set, where the fallback acts."""
+    z = torch.cat([scenario.sample_initial_states(n, rng).states, scenario.draw_training_states(n, rng)])
+    with torch.no_grad():
+        v = value(z)
+    return z[(v > -0.5) & (v < 0.9)] if bool(((v > -0.5) & (v < 0.9)).sum() > 256) else z
+
+
+def train_fallback(scenario: InteractionScenario, value, bound: OpponentBound, features: str,
+                   settings: FallbackSettings = FallbackSettings(), *, progress: bool = True,
+                   log: Callable[[str], None] = print) -> tuple[PolicyNetwork, dict]:
+    """Learn π^shield(z) ≈ argmax_{u_e} min_{u_o ∈ bound(z)} V(F(z, u_e, u_o))."""
+    from tqdm.auto import tqdm
+
+    from toolbox.synthesis.value_iteration import _ego_candidates
+
+    torch.manual_seed(settings.seed)
+    rng = np.random.default_rng(np.random.SeedSequence([settings.seed, 0xFA11]))
+    feat = scenario.feature_function(features)
+    in_dim = int(feat(torch.zeros(1, scenario.state_dim, dtype=scenario.dtype)).shape[-1])
+    spec = NetworkSpec(kind="policy", features=features, input_dim=in_dim, output_dim=scenario.ego_control_dim,
+                       width=settings.width, depth=settings.depth,
+                       action_low=tuple(float(v) for v in scenario.ego_control_low),
+                       action_high=tuple(float(v) for v in scenario.ego_control_high))
+    actor = PolicyNetwork(spec, feat)
+    opt = torch.optim.Adam(actor.parameters(), lr=settings.learning_rate)
+    pool = _state_pool(scenario, value, 8192, rng)
+    value = value.requires_grad_(False)
+    start = time.perf_counter()
+    bar = tqdm(total=settings.steps, desc=f"fallback ({features})", disable=not progress)
+    history = []
+    for step in range(settings.steps):
+        if time.perf_counter() - start > settings.time_budget_s:
+            break
+        if step % 200 == 0:
+            pool = _state_pool(scenario, value, 4096, rng)
+        idx = torch.as_tensor(rng.integers(0, pool.shape[0], settings.batch_size))
+        z = pool[idx]
+        if step < settings.imitation_steps:
+            with torch.no_grad():
+                grid = minimax_grid(scenario, value, bound, z, _ego_candidates(scenario, z))
+                target = grid.best_ego_action
+            span = (scenario.ego_control_high - scenario.ego_control_low).to(z.dtype)
+            loss = (((actor(z) - target) / span) ** 2).mean()
+        else:
+            with torch.no_grad():
+                cands, mask = bound.candidates(z)
+            u = actor(z)
+            succ = scenario.successors(z, u, cands)  # (B, K, n), differentiable in u
+            v = value(succ.reshape(-1, z.shape[1])).reshape(z.shape[0], -1)
+            v = torch.where(mask, v, torch.full_like(v, 1e3))
+            loss = -v.amin(dim=1).clamp(max=0.9).mean()  # beyond 0.9 there is nothing to gain
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        bar.update(1)
+        if step % 100 == 0:
+            bar.set_postfix(loss=f"{float(loss.detach()):.4f}", refresh=False)
+            history.append({"step": step, "loss": float(loss.detach())})
+    bar.close()
+    actor.eval().requires_grad_(False)
+    # quality: how often the actor's worst-case successor value is at least the grid's
+    with torch.no_grad():
+        z = _state_pool(scenario, value, 2048, rng)[:2048]
+        grid = minimax_grid(scenario, value, bound, z, _ego_candidates(scenario, z))
+        cands, mask = bound.candidates(z)
+        v = value(scenario.successors(z, actor(z), cands).reshape(-1, z.shape[1])).reshape(z.shape[0], -1)
+        v_actor = torch.where(mask, v, torch.full_like(v, float("inf"))).amin(1)
+        metrics = {"actor_minus_grid_mean": float((v_actor - grid.maxmin).mean()),
+                   "actor_at_least_grid_rate": float((v_actor >= grid.maxmin - 1e-3).float().mean()),
+                   "steps": step + 1}
+    log(f"fallback ({features}): {metrics}")
+    return actor, {"metrics": metrics, "history": history}
+
+
+@dataclass(frozen=True)
+class AdversarySettings:
+    """Settings of :func:`train_adversary`.
+
+    Attributes:
+        width, depth: the opponent's MLP.
+        steps: Adam steps.
+        batch_size: trajectories per step.
+        horizon: steps back-propagated through.
+        softmin_temperature: τ of the soft minimum −τ log Σ exp(−g_s/τ) over the trajectory.
+        learning_rate: Adam step size.
+        time_budget_s: wall-clock cap.
+        seed: seeds every generator.
+    """
+
+    width: int = 128
+    depth: int = 2
+    steps: int = 400
+    batch_size: int = 256
+    horizon: int = 40
+    softmin_temperature: float = 0.1
+    learning_rate: float = 1e-3
+    time_budget_s: float = 600.0
+    seed: int = 0
+
+
+def train_adversary(scenario: InteractionScenario, safety_filter, settings: AdversarySettings = AdversarySettings(),
+                    *, progress: bool = True, log: Callable[[str], None] = print
+                    ) -> tuple[OpponentPolicyNetwork, dict]:
+    """Learn π_o(z, θ*) that drives the filtered ego into failure (BPTT through F, soft-min of g_s).
+
+    The filter's switch decisions are taken without gradient; the applied ego action (task or
+    fallback) and everything downstream are differentiable, so the opponent sees how its motion
+    moves the belief, the ego's reaction and the margin.
+    """
+    from tqdm.auto import tqdm
+
+    torch.manual_seed(settings.seed)
+    rng = np.random.default_rng(np.random.SeedSequence([settings.seed, 0xADE5]))
+    feat = scenario.feature_function("belief_features")
+    in_dim = int(feat(torch.zeros(1, scenario.state_dim, dtype=scenario.dtype)).shape[-1]) + scenario.n_types
+    spec = NetworkSpec(kind="opponent_policy", features="belief_features", input_dim=in_dim,
+                       output_dim=scenario.opponent_control_dim, width=settings.width, depth=settings.depth,
+                       action_low=tuple(float(v) for v in scenario.opponent_control_low),
+                       action_high=tuple(float(v) for v in scenario.opponent_control_high),
+                       n_types=scenario.n_types)
+    adversary = OpponentPolicyNetwork(spec, feat)
+    opt = torch.optim.Adam(adversary.parameters(), lr=settings.learning_rate)
+    fallback = safety_filter.fallback
+    start = time.perf_counter()
+    bar = tqdm(total=settings.steps, desc="adversary", disable=not progress)
+    history = []
+    tau = settings.softmin_temperature
+    for step in range(settings.steps):
+        if time.perf_counter() - start > settings.time_budget_s:
+            break
+        init = scenario.sample_initial_states(settings.batch_size, rng)
+        z, theta = init.states, init.true_types
+        # start at a random time of an unperturbed filtered rollout, so late phases are trained too
+        warm = int(rng.integers(0, max(1, scenario.horizon - settings.horizon)))
+        with torch.no_grad():
+            for _ in range(warm):
+                u_e = safety_filter.filter(z, scenario.task_policy(z, check=False)).actions
+                u_o = scenario.project_to_true_type(z, theta, adversary(z, theta))
+                z = scenario.step(z, u_e, u_o, check=False)
+        margins = [shaped_margin(scenario.margin(z, check=False))]
+        outside = torch.zeros((), dtype=z.dtype)
+        for _ in range(settings.horizon):
+            u_task = scenario.task_policy(z, check=False)
+            with torch.no_grad():
+                keep = ~safety_filter.filter(z.detach(), u_task.detach()).intervened
+            u_e = torch.where(keep[:, None], u_task, fallback(z))
+            raw = adversary(z, theta)
+            u_o = scenario.project_to_true_type(z, theta, raw)
+            outside = outside + ((raw - u_o) ** 2).sum(-1).mean()  # keeps a gradient where the clip is active
+            z = scenario.step(z, u_e, u_o, check=False)
+            margins.append(shaped_margin(scenario.margin(z, check=False)))
+        g = torch.stack(margins, 1)
+        soft_min = -tau * torch.logsumexp(-g / tau, dim=1)
+        loss = soft_min.mean() + 0.01 * outside / settings.horizon
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(adversary.parameters(), 1.0)
+        opt.step()
+        failure = float((g.amin(1) < -1.0).float().mean())
+        bar.update(1)
+        bar.set_postfix(loss=f"{float(loss.detach()):.3f}", failures=f"{failure:.3f}", refresh=False)
+        if step % 20 == 0:
+            history.append({"step": step, "loss": float(loss.detach()), "failure_rate_window": failure})
+    bar.close()
+    adversary.eval().requires_grad_(False)
+    log(f"adversary: last {history[-1] if history else None}")
+    return adversary, {"history": history, "steps": step + 1}
