@@ -63,6 +63,23 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_study(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from toolbox.study import FULL, QUICK, run_study
+
+    settings = replace(QUICK if args.quick else FULL, filter=args.filter, workers=args.workers)
+    if args.n is not None:
+        settings = replace(settings, n=args.n)
+    if args.seed is not None:
+        settings = replace(settings, seed=args.seed)
+    result = run_study(settings, args.out, progress=not args.no_progress)
+    print(result.table())
+    print(f"figures: {', '.join(result.figures)}")
+    print(f"results: {args.out}/study.json  (wall time {result.wall_time_s:.0f} s)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="toolbox", description="Build, script and certify belief-space "
                                      "safety filters.")
@@ -97,6 +114,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stages", default=None, help="comma-separated subset of stages")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=_cmd_train)
+
+    p = sub.add_parser("study", help="the paper's case study: DirectCP vs JIST over a δ grid, table and figures")
+    p.add_argument("--quick", action="store_true", help="N = 2000 and a short δ grid (minutes)")
+    p.add_argument("--filter", choices=("switch", "qp"), default="switch")
+    p.add_argument("--out", required=True, help="directory for study.json and the figures")
+    p.add_argument("--n", type=_positive_int, default=None, help="override N")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--workers", type=_positive_int, default=2, help="rollout processes (one torch thread each)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(run=_cmd_study)
+
+    from toolbox.conformal.cli import add_verify_command
+
+    add_verify_command(sub)
 
     for register in _EXTRA_COMMANDS:
         register(sub)

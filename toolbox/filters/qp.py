@@ -9,7 +9,9 @@ and the filter solves the projection QP (``toolbox.filters.qp_solvers``)
     u* = argmin ‖u − u_task‖²   s.t.   V(F(z, ū, u_o*)) + ∇_u V(F(z, ū, u_o*))·(u − ū) ≥ δ + margin,
                                       u in the ego control box,
 
-with ∇_u V∘F from torch autograd through the lowered twin of F. u* is accepted only if the true
+with ∇_u V∘F from torch autograd through the lowered twin of F, taken at ū = u_task clipped to the
+box (F clips the control; on a bound, ū is moved inward by a tiny step so that the slope is the one
+from inside the box, not the average of the clip's one-sided slopes). u* is accepted only if the true
 constraint min_k V(F(z, u*, u_o^k)) ≥ δ holds; otherwise, or if the QP is infeasible, π^shield acts.
 """
 

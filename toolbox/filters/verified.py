@@ -9,8 +9,10 @@ certified at z_0, e.g. the physical-space baseline (the layered architecture of 
 In receding mode the membership test is repeated at every z_t, for control horizons longer than the
 verified T.
 
->>> guard = VerifiedFilter(certificate, region, qp_filter, fallback_filter=physical_filter)
->>> u = guard(z_t, u_task).actions          # z_t (n,) online, or a batch (B, n)
+Online use::
+
+    guard = VerifiedFilter(certificate, region, qp_filter, fallback_filter=physical_filter)
+    u = guard(z_t, u_task).actions          # z_t (n,) online, or a batch (B, n)
 """
 
 from __future__ import annotations

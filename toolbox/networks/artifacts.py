@@ -69,13 +69,20 @@ def artifact_metadata(scenario: str, name: str) -> dict:
 
 def load_artifact(scenario: str, name: str, *, dtype: torch.dtype = torch.float32,
                   device: str | torch.device = "cpu") -> torch.nn.Module:
-    """Load shipped artifact ``name`` of ``scenario``, wired to that scenario's feature Functions."""
+    """Load shipped artifact ``name`` of ``scenario``, wired to that scenario's feature Functions.
+
+    ``TOOLBOX_ARTIFACT_DIR`` (a directory of ``<name>.safetensors`` + ``<name>.json``) overrides the
+    shipped ones, e.g. to use networks from ``toolbox train --out DIR``.
+    """
     from toolbox import scenarios
 
+    import os
+
     sc = scenarios.get(scenario)
-    path = ARTIFACT_ROOT / scenario / f"{name}.safetensors"
+    root = Path(os.environ["TOOLBOX_ARTIFACT_DIR"]) if os.environ.get("TOOLBOX_ARTIFACT_DIR") else ARTIFACT_ROOT / scenario
+    path = root / f"{name}.safetensors"
     meta = json.loads((path.with_suffix(".json")).read_text()) if path.with_suffix(".json").exists() else None
     if meta is None:
-        raise FileNotFoundError(f"no shipped artifact {name!r} for scenario {scenario!r} under {ARTIFACT_ROOT}")
+        raise FileNotFoundError(f"no artifact {name!r} for scenario {scenario!r} under {root}")
     features = sc.feature_function(meta["spec"]["features"])
     return load_network(path, features, dtype=dtype, device=device)

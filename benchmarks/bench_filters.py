@@ -1,0 +1,168 @@
+"""Latency and throughput of the safety filters on the 18-D vehicle–pedestrian scenario.
+
+Run: ``python benchmarks/bench_filters.py`` (with the package installed, ``pip install -e .``).
+
+* Online: the median time of one call on one state (B = 1), for a state whose task action is kept
+  and for one that needs the QP (the switch filter overrides it instead).
+* Verification: states per second of one call on N = 20000 states (cvxpy on a subsample, scaled).
+* Per QP: the exact batched solver, OSQP and cvxpy on the filter's own QP instances at those states,
+  and the single-instance paths (plain-Python closed form, batched exact solver at B = 1).
+
+The shipped networks are used if they exist; otherwise freshly initialised V and π^shield
+(width 128, depth 3, on "belief_features") stand in, which the output says. δ defaults to the
+median worst-case value at the task action, so that about half of the states go to the QP.
+"""
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+import torch
+
+import toolbox.scenarios as scenarios
+from toolbox.filters import FilterStatus, QPFilter, QPSolverSettings, SwitchFilter
+from toolbox.filters.qp import solve_projection_small
+from toolbox.filters.qp_solvers import solve_projection_cvxpy, solve_projection_exact, solve_projection_osqp
+from toolbox.networks import NetworkSpec, PolicyNetwork, ValueNetwork
+
+
+def median_seconds(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def networks(sc, seed: int):
+    """(V, π^shield, description): the shipped networks, or fresh ones if none are shipped."""
+    try:
+        return sc.value, sc.fallback, "shipped networks"
+    except FileNotFoundError:
+        pass
+    torch.manual_seed(seed)
+    features = sc.feature_function("belief_features")
+    d = int(features(torch.zeros(1, sc.state_dim, dtype=sc.dtype)).shape[-1])
+    low, high = tuple(sc.ego_control_low.tolist()), tuple(sc.ego_control_high.tolist())
+    value = ValueNetwork(NetworkSpec("value", "belief_features", d, 1, width=128, depth=3), features)
+    fallback = PolicyNetwork(NetworkSpec("policy", "belief_features", d, sc.ego_control_dim, width=128, depth=3,
+                                         action_low=low, action_high=high), features)
+    for module in (value, fallback):
+        module.to(sc.dtype).eval().requires_grad_(False)
+    return value, fallback, "NO shipped networks: freshly initialised V and π^shield (width 128, depth 3)"
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--states", type=int, default=20_000, help="N for throughput")
+    parser.add_argument("--cvxpy-states", type=int, default=1_000, help="states for the cvxpy filter throughput")
+    parser.add_argument("--online-calls", type=int, default=200, help="B = 1 calls timed per filter")
+    parser.add_argument("--osqp-qps", type=int, default=2_000, help="QP instances timed for OSQP")
+    parser.add_argument("--cvxpy-qps", type=int, default=200, help="QP instances timed for cvxpy")
+    parser.add_argument("--level", type=float, default=None, help="δ (default: median worst-case value)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+
+    sc = scenarios.get("vehicle_pedestrian")
+    value, fallback, source = networks(sc, args.seed)
+    states = sc.sample_initial_states(args.states, np.random.default_rng(args.seed)).states
+    task = sc.task_policy(states)
+    with torch.no_grad():
+        worst = SwitchFilter(sc, value, fallback, level=0.0)(states, task).value
+    level = float(worst.median()) if args.level is None else args.level
+    print(f"vehicle_pedestrian, {source}; {sc.dtype}, torch {torch.__version__}, {torch.get_num_threads()} thread(s)")
+    print(f"δ = {level:.4g}" + (" (median worst-case value at the task action)" if args.level is None else ""))
+
+    filters = {
+        "switch": SwitchFilter(sc, value, fallback, level=level),
+        "QP exact": QPFilter(sc, value, fallback, level=level),
+        "QP OSQP": QPFilter(sc, value, fallback, level=level, solver=QPSolverSettings(backend="osqp")),
+        "QP cvxpy": QPFilter(sc, value, fallback, level=level, solver=QPSolverSettings(backend="cvxpy")),
+    }
+
+    # ---- throughput (verification) ---------------------------------------------------------------
+    print(f"\nthroughput, one call on N states")
+    outputs = {}
+    for name, f in filters.items():
+        n = min(args.cvxpy_states, args.states) if name == "QP cvxpy" else args.states
+        f(states[:64], task[:64])  # warm-up (imports, first-call setup)
+        start = time.perf_counter()
+        outputs[name] = f(states[:n], task[:n])
+        seconds = time.perf_counter() - start
+        counts = {s.name: int((outputs[name].status == s).sum()) for s in FilterStatus}
+        counts = {k: v for k, v in counts.items() if v}
+        print(f"  {name:<9} N={n:<6} {seconds:8.2f} s  {n / seconds:9.0f} states/s   {counts}")
+    exact_out, osqp_out = outputs["QP exact"], outputs["QP OSQP"]
+    agree = torch.equal(exact_out.status, osqp_out.status)
+    diff = (exact_out.actions - osqp_out.actions).abs().max().item()
+    print(f"  exact vs OSQP filter: statuses agree={agree}, max |Δu| = {diff:.1e}")
+
+    # ---- per QP, on the filter's own instances ---------------------------------------------------
+    problem = filters["QP exact"].projection_problem(states, task)
+    inputs = (problem.u_ref, problem.a, problem.c, problem.lo, problem.hi)
+    P = problem.rows.numel()
+    sub = lambda n: tuple(t[:n] for t in inputs[:3]) + inputs[3:]  # noqa: E731
+    solve_projection_exact(*inputs)
+    exact_s = median_seconds(lambda: solve_projection_exact(*inputs), repeats=7) / P
+    n_osqp, n_cvxpy = min(args.osqp_qps, P), min(args.cvxpy_qps, P)
+    solve_projection_osqp(*sub(8))
+    osqp_s = median_seconds(lambda: solve_projection_osqp(*sub(n_osqp)), repeats=3) / n_osqp
+    solve_projection_cvxpy(*sub(4))
+    cvxpy_s = median_seconds(lambda: solve_projection_cvxpy(*sub(n_cvxpy)), repeats=1) / n_cvxpy
+    one = sub(1)
+    small_s = median_seconds(lambda: solve_projection_small(*one), repeats=2000)
+    exact_one_s = median_seconds(lambda: solve_projection_exact(*one), repeats=500)
+    print(f"\nper QP, on the {P} QPs of the N={args.states} batch (m_e = {sc.ego_control_dim}, {sc.dtype})")
+    print(f"  exact batched (B={P}):        {exact_s * 1e6:9.3f} us")
+    print(f"  OSQP loop ({n_osqp} QPs):          {osqp_s * 1e6:9.1f} us   = {osqp_s / exact_s:6.0f} x exact batched")
+    print(f"  cvxpy/Clarabel ({n_cvxpy} QPs):     {cvxpy_s * 1e6:9.1f} us   = {cvxpy_s / exact_s:6.0f} x exact batched"
+          f", {cvxpy_s / osqp_s:.1f} x OSQP")
+    print(f"  exact batched solver, B=1:     {exact_one_s * 1e6:9.1f} us")
+    print(f"  plain-Python closed form, B=1: {small_s * 1e6:9.1f} us   (the QP filter's online path)")
+
+    # ---- online latency (one state) --------------------------------------------------------------
+    status = exact_out.status
+    kept = int((status == FilterStatus.TASK).nonzero()[0])
+    projected_rows = (status == FilterStatus.PROJECTED).nonzero()
+    projected = int(projected_rows[0]) if projected_rows.numel() else int((status != FilterStatus.TASK).nonzero()[0])
+    print(f"\nonline latency, one state (median of {args.online_calls} calls)")
+    print(f"  {'':<9} {'task kept':>12} {'needs QP':>12}")
+    latency = {}
+    for name, f in filters.items():
+        row = []
+        for i in (kept, projected):
+            z1, u1 = states[i:i + 1], task[i:i + 1]
+            for _ in range(5):
+                f(z1, u1)
+            calls = args.online_calls if name != "QP cvxpy" else max(args.online_calls // 4, 10)
+            row.append(median_seconds(lambda: f(z1, u1), repeats=calls))
+        latency[name] = row
+        print(f"  {name:<9} {row[0] * 1e3:9.2f} ms {row[1] * 1e3:9.2f} ms")
+    bound = sc.inferred_bound()
+    z1, u1 = states[projected:projected + 1], task[projected:projected + 1]
+    with torch.no_grad():
+        candidates, mask = bound.candidates(z1)
+        successors = sc.successors(z1, u1, candidates)[0][mask[0]]
+        parts = {
+            "bound candidates Û(z)": median_seconds(lambda: bound.candidates(z1), repeats=100),
+            f"successors F(z, u, u_o^k), K={successors.shape[0]}": median_seconds(
+                lambda: sc.successors(z1, u1, candidates), repeats=100),
+            "V on the K successors": median_seconds(lambda: value(successors), repeats=100),
+        }
+    print("  where one QP-filter call goes (it evaluates the K successors and V three times:")
+    print("  check at u_task, linearise at ū, check at u*):")
+    for name, seconds in parts.items():
+        print(f"    {name:<36} {seconds * 1e3:7.2f} ms")
+    print(f"    projection QP (closed form)          {small_s * 1e3:7.3f} ms")
+    target = latency["QP exact"][1]
+    verdict = "meets" if target < 1e-3 else "misses"
+    print(f"\nonline QP-filter call {target * 1e3:.2f} ms: {verdict} the 1 ms target; "
+          f"exact batched QP is {osqp_s / exact_s:.0f}x faster per QP than OSQP (target >= 20x)")
+
+
+if __name__ == "__main__":
+    main()

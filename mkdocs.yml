@@ -1,0 +1,111 @@
+site_name: toolbox
+site_description: Build, script and certify belief-space safety filters for robots that interact with people.
+docs_dir: docs
+strict: true
+exclude_docs: |
+  _griffe/
+
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - navigation.indexes
+    - content.code.copy
+    - toc.follow
+
+markdown_extensions:
+  - admonition
+  - attr_list
+  - def_list
+  - footnotes
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.details
+  - pymdownx.arithmatex:
+      generic: true
+  - pymdownx.highlight:
+      anchor_linenums: true
+  - pymdownx.inlinehilite
+  - pymdownx.superfences
+
+# MathJax is loaded by the reader's browser; building the site needs no network.
+extra_javascript:
+  - javascripts/mathjax.js
+  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+
+plugins:
+  - search
+  - mkdocstrings:
+      default_handler: python
+      handlers:
+        python:
+          paths: [.]
+          options:
+            # toolbox/belief and toolbox/dynamics have no __init__.py; griffe skips such folders.
+            # This docs-only extension attaches them (a no-op once they have one).
+            extensions:
+              - docs/_griffe/namespace_subpackages.py:NamespaceSubpackages
+            show_source: false
+            docstring_style: google
+            members_order: source
+            show_root_heading: true
+            docstring_options:
+              # Duck-typed parameters (V, π^shield, regions, certificates) are deliberately unannotated;
+              # their docstrings describe them in prose. Unknown parameter names still fail the build.
+              warn_missing_types: false
+
+nav:
+  - Home: index.md
+  - Concepts:
+      - The information state: concepts/information-state.md
+      - Safety filters: concepts/filters.md
+      - Verification (DirectCP and JIST): concepts/verification.md
+      - Synthesis of V, π^shield, the adversary and h_L: concepts/synthesis.md
+  - How-to guides:
+      - Script filter variants: howto/script-filter-variants.md
+      - Verify your own system: howto/verify-your-own-system.md
+      - Keep certificates from regressing in CI: howto/certificate-regression.md
+      - Scale out verification: howto/scale-out.md
+      - Retrain the networks: howto/retrain.md
+  - Results: results.md
+  - Deviations from the paper and spec: deviations.md
+  - API reference:
+      - Symbolic models:
+          - toolbox.symbolic.lowering: api/symbolic-lowering.md
+          - toolbox.symbolic.blocks: api/symbolic-blocks.md
+      - Dynamics:
+          - toolbox.dynamics.system: api/dynamics-system.md
+          - toolbox.dynamics.joint: api/dynamics-joint.md
+          - toolbox.dynamics.bicycle: api/dynamics-bicycle.md
+          - toolbox.dynamics.particle: api/dynamics-particle.md
+      - Belief:
+          - toolbox.belief.hypotheses: api/belief-hypotheses.md
+      - Scenarios:
+          - toolbox.scenarios.base: api/scenarios-base.md
+          - toolbox.scenarios.vehicle_pedestrian: api/scenarios-vehicle_pedestrian.md
+          - toolbox.scenarios.corridor: api/scenarios-corridor.md
+      - Networks:
+          - toolbox.networks.modules: api/networks-modules.md
+          - toolbox.networks.artifacts: api/networks-artifacts.md
+      - Filters:
+          - toolbox.filters.protocol: api/filters-protocol.md
+          - toolbox.filters.switch: api/filters-switch.md
+          - toolbox.filters.qp: api/filters-qp.md
+          - toolbox.filters.qp_solvers: api/filters-qp_solvers.md
+          - toolbox.filters.verified: api/filters-verified.md
+      - Rollouts:
+          - toolbox.rollout.closed_loop: api/rollout-closed_loop.md
+          - toolbox.rollout.opponents: api/rollout-opponents.md
+      - Conformal verification:
+          - toolbox.conformal.bounds: api/conformal-bounds.md
+          - toolbox.conformal.certificate: api/conformal-certificate.md
+          - toolbox.conformal.regions: api/conformal-regions.md
+          - toolbox.conformal.verify: api/conformal-verify.md
+          - toolbox.conformal.studies: api/conformal-studies.md
+      - Synthesis:
+          - toolbox.synthesis.value_iteration: api/synthesis-value_iteration.md
+          - toolbox.synthesis.minimax: api/synthesis-minimax.md
+          - toolbox.synthesis.policies: api/synthesis-policies.md
+          - toolbox.synthesis.inference_score: api/synthesis-inference_score.md
+          - toolbox.synthesis.pipeline: api/synthesis-pipeline.md
