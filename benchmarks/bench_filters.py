@@ -85,7 +85,7 @@ def main():
     }
 
     # ---- throughput (verification) ---------------------------------------------------------------
-    print(f"\nthroughput, one call on N states")
+    print("\nthroughput, one call on N states")
     outputs = {}
     for name, f in filters.items():
         n = min(args.cvxpy_states, args.states) if name == "QP cvxpy" else args.states

@@ -7,8 +7,10 @@ g at z', and the Inference Hypothesis u_o ∈ Û(z) at the default thresholds. I
 torch twin (``toolbox.symbolic.lowering.lower``) on (N, ·) tensors, (b) by ``step_all.map(N)`` on numpy
 arrays, (c) by calling ``step_all`` once per sample on a subsample, scaled up to N.
 
-Run: ``python benchmarks/bench_step.py`` (with the package installed, ``pip install -e .``).
-Times are medians over repeats; the ratios are of medians measured in this one run.
+Run: ``python benchmarks/bench_step.py`` (with the package installed, ``pip install -e .``);
+``--compile`` also times the twin fused by ``torch.compile`` (as ``TOOLBOX_COMPILE=1``; ~40 s to compile).
+Times are medians over repeats; the ratios are of medians measured in this one run. The eager twin is
+memory-bound (one (N,) tensor per SX instruction), so it suffers more than map from other jobs on the cores.
 """
 
 import argparse
@@ -19,6 +21,7 @@ import casadi as ca
 import numpy as np
 import torch
 
+from toolbox.scenarios.base import compile_twin
 from toolbox.scenarios.vehicle_pedestrian import VehiclePedestrian
 from toolbox.symbolic.lowering import lower
 
@@ -37,21 +40,29 @@ def build_step_all(scenario: VehiclePedestrian) -> ca.Function:
                        ["z_next", "g", "inside"])
 
 
-def median_seconds(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
+COMPILED = "(a') torch twin compiled, float64"
+
+
+def interleaved_medians(functions, repeats: int) -> list[float]:
+    """Median wall time of each function, timed round-robin so that all see the same load on shared cores."""
+    for fn in functions:  # warm-up
         fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    times = [[] for _ in functions]
+    for _ in range(repeats):
+        for fn, record in zip(functions, times):
+            start = time.perf_counter()
+            fn()
+            record.append(time.perf_counter() - start)
+    return [statistics.median(record) for record in times]
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=20_000, help="N states per step")
     parser.add_argument("--loop", type=int, default=500, help="samples evaluated by the per-sample loop")
-    parser.add_argument("--repeats", type=int, default=7, help="timed repeats of the twin and of map")
+    parser.add_argument("--repeats", type=int, default=7, help="timed repeats of each method, round-robin")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--compile", action="store_true", help="also time the torch.compile'd twin (float64)")
     args = parser.parse_args()
     torch.set_num_threads(1)
 
@@ -80,25 +91,36 @@ def main():
         row = step_all(z[i], u_e[i], u_o[i])
         np.testing.assert_allclose(np.asarray(row[0]).ravel(), expected[0][i], rtol=1e-12, atol=1e-14)
 
-    twin(*tensors64), twin(*tensors32), mapped(*columns)  # warm-up
-    twin64_s = median_seconds(lambda: twin(*tensors64), args.repeats)
-    twin32_s = median_seconds(lambda: twin(*tensors32), args.repeats)
-    map_s = median_seconds(lambda: mapped(*columns), args.repeats)
-
     def loop():
         for i in range(n_loop):
             step_all(z[i], u_e[i], u_o[i])
 
-    loop_s = median_seconds(loop, 3) * N / n_loop
+    methods = {  # label → (callable, states it evaluates)
+        "(a) torch twin, float64": (lambda: twin(*tensors64), N),
+        "(a) torch twin, float32": (lambda: twin(*tensors32), N),
+        "(b) casadi Function.map(N), float64": (lambda: mapped(*columns), N),
+        f"(c) per-sample casadi loop, {n_loop} scaled to N": (loop, n_loop),
+    }
+    if args.compile:
+        compiled = lower(step_all)
+        compile_twin(compiled)
+        start = time.perf_counter()
+        for got, want in zip(compiled(*tensors64), expected):
+            np.testing.assert_allclose(got.numpy(), want, rtol=1e-12, atol=1e-14)
+        print(f"torch.compile of the twin took {time.perf_counter() - start:.0f} s")
+        methods[COMPILED] = (lambda: compiled(*tensors64), N)
+    seconds = {label: t * N / n for (label, (_, n)), t in
+               zip(methods.items(), interleaved_medians([fn for fn, _ in methods.values()], args.repeats))}
+    twin64_s, twin32_s, map_s, loop_s = list(seconds.values())[:4]
 
     print(f"{'method':<44}{'per step (ms)':>14}{'per state (µs)':>16}")
-    for label, seconds in [("(a) torch twin, float64", twin64_s), ("(a) torch twin, float32", twin32_s),
-                           ("(b) casadi Function.map(N), float64", map_s),
-                           (f"(c) per-sample casadi loop ({n_loop} scaled to N)", loop_s)]:
-        print(f"{label:<44}{1e3 * seconds:>14.1f}{1e6 * seconds / N:>16.2f}")
+    for label, t in seconds.items():
+        print(f"{label:<44}{1e3 * t:>14.1f}{1e6 * t / N:>16.2f}")
     print(f"map / twin64 = {map_s / twin64_s:.1f}x   loop / twin64 = {loop_s / twin64_s:.0f}x   "
           f"twin64 / twin32 = {twin64_s / twin32_s:.2f}x   loop / map = {loop_s / map_s:.1f}x")
-    print(f"target twin >= 10x faster than map: {'met' if map_s / twin64_s >= 10 else 'NOT met'}")
+    if args.compile:
+        print(f"map / compiled twin64 = {map_s / seconds[COMPILED]:.1f}x")
+    print(f"target twin >= 10x faster than map: {'met' if map_s / twin64_s >= 10 else 'NOT met'} (eager float64)")
 
 
 if __name__ == "__main__":

@@ -128,6 +128,7 @@ def test_projection_satisfies_linearised_constraint_and_box():
     f = QPFilter(Planar(), keep_away, away_from_opponent)
     out = f(z, u)
     problem = f.projection_problem(z, u)
+    assert torch.equal(problem.rows, (out.status != FilterStatus.TASK).nonzero()[:, 0])
     projected = out.status[problem.rows] == FilterStatus.PROJECTED
     assert projected.sum() >= 10
     u_star = out.actions[problem.rows][projected]
@@ -137,6 +138,20 @@ def test_projection_satisfies_linearised_constraint_and_box():
     assert (out.value[out.status == FilterStatus.PROJECTED] >= 0.0).all()  # the true check passed
     kept = out.status == FilterStatus.TASK
     assert torch.equal(out.actions[kept], u[kept]) and not out.intervened[kept].any()
+
+
+def test_only_rows_that_need_projection_reach_the_solver(corridor, monkeypatch):
+    import toolbox.filters.qp as qp_module
+
+    sizes = []
+    solve = qp_module.solve_projection
+    monkeypatch.setattr(qp_module, "solve_projection", lambda u_ref, *rest: sizes.append(len(u_ref)) or
+                        solve(u_ref, *rest))
+    z = corridor_states(np.random.default_rng(8), 40, gap=(-1.0, 1.0))
+    u = torch.ones(40, 1, dtype=F64)
+    out = QPFilter(corridor, corridor.value, corridor.fallback, level=0.1,
+                   solver=QPSolverSettings(backend="osqp"))(z, u)
+    assert sizes == [int((out.status != FilterStatus.TASK).sum())] and 0 < sizes[0] < 40
 
 
 def test_task_action_kept_exactly_when_it_passes_the_check(corridor):

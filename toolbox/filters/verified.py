@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import torch
 
-from toolbox.filters.protocol import FilterOutput, FilterStatus, SafetyFilter
+from toolbox.filters.protocol import FilterOutput, SafetyFilter
 
 __all__ = ["VerifiedFilter", "Verified", "VerifiedOutput", "Decision", "Rejected", "ACTIONS", "REJECTED_STATUS"]
 
