@@ -31,7 +31,10 @@ D_LOW, D_HIGH = np.array([-0.75, -8.0]), np.array([0.75, 2.0])
 
 
 def type_box_centres(human_xy: np.ndarray) -> np.ndarray:
-    """μ_ck = centre of U_ck(x) = [n_ck − ε, n_ck + ε] ∩ U_c, n_ck = clip(K ⊙ (p_H − g_k), U_c): (2,) -> (2, 9, 2)."""
+    """μ_ck = centre of U_ck(x) = [n_ck − ε, n_ck + ε] ∩ U_c, n_ck = clip(K ⊙ (p_H − g_k), U_c).
+
+    (2,) human position -> (2, 9, 2) centres by class and goal.
+    """
     centres = np.empty((2, 9, 2))
     for c in range(2):
         for k in range(9):

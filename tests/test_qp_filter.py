@@ -352,3 +352,18 @@ def test_kept_rows_pass_gradients_through(corridor):
     (grad,) = torch.autograd.grad(actions.sum(), u)
     # kept: identity; projected onto a fixed 1-D boundary: u* does not depend on u_task
     torch.testing.assert_close(grad, torch.tensor([[1.0], [0.0]], dtype=F64))
+
+
+def test_make_filter_builds_the_qp_filter():
+    from toolbox.filters import make_filter
+
+    class PlanarWithNetworks(Planar):
+        value = physical_value = staticmethod(keep_away)
+        fallback = physical_fallback = staticmethod(away_from_opponent)
+
+        def full_bound(self):
+            return _VertexBound()
+
+    f = make_filter(PlanarWithNetworks(), "qp", level=0.2)
+    assert isinstance(f, QPFilter) and f.level == 0.2 and f.value is keep_away
+    assert f.solver.backend == "exact" and f.relinearisations == 0

@@ -210,7 +210,8 @@ def test_factored_step_equals_joint_step(sc, batch_kind):
     batch = BATCHES[batch_kind](rng, 200)
     z, u_e = torch.from_numpy(batch["z"]), torch.from_numpy(batch["u_e"])
     B, K, I = z.shape[0], 7, 3
-    u_o = torch.cat([torch.from_numpy(batch["u_o"])[:, None], sc.opponent_candidates(z, compact=False)[0][:, :K - 1]], 1)
+    candidates = sc.opponent_candidates(z, compact=False)[0][:, :K - 1]  # vertices and centres, valid or not
+    u_o = torch.cat([torch.from_numpy(batch["u_o"])[:, None], candidates], 1)
     u_e_grid = torch.cat([u_e[:, None], torch.from_numpy(rng.uniform(-10, 10, (B, I - 1, 2)))], 1)
     expected = sc.step(z[:, None].expand(B, K, 18).reshape(-1, 18), u_e[:, None].expand(B, K, 2).reshape(-1, 2),
                        u_o.reshape(-1, 2)).reshape(B, K, 18)

@@ -100,12 +100,11 @@ def test_ray_executor_gives_the_same_certificate(corridor, switch, reference):
     ray = pytest.importorskip("ray", reason="Ray is an optional extra (pip install 'toolbox[ray]')")
     from toolbox.conformal import RayExecutor
 
-    if ray.is_initialized():
-        ray.shutdown()
+    already_running = ray.is_initialized()  # then RayExecutor uses that cluster and leaves it running
     with RayExecutor(num_cpus=2, include_dashboard=False, log_to_driver=False) as executor:
         run = verify(corridor, switch, method="jist", shard_size=1000, executor=executor, return_rollouts=True,
                      **QUICK)
-    assert not ray.is_initialized()
+    assert ray.is_initialized() == already_running
     assert_same_run(reference, run)
 
 

@@ -1,67 +1,66 @@
 """Conformal verification: certificate bounds, the typed certificate, regions, `verify`, and studies over δ.
 
-`bounds` and `certificate` are a leaf (numpy/scipy only) and are imported first, so a lower layer
-that needs only the `Certificate` type can import `toolbox.conformal.certificate` while this
-package is still initialising. `regions`, `verify` and `studies` sit on top of the scenarios,
-filters and rollouts. `verify` is imported eagerly on purpose: the function shares its name with
-its module, and importing it here makes ``toolbox.conformal.verify`` the function for good.
+`bounds`, `certificate` and `verify` are imported here; they need only numpy and scipy at import
+time (`verify` imports the rollouts when it runs), so ``import toolbox.conformal``, and with it the
+pytest plugin, stays light and never imports the layers below. Importing the function `verify`
+here also keeps ``toolbox.conformal.verify`` the function rather than its module of the same name.
+The names of `regions` and `studies`, which import scenarios, filters and rollouts, are exported
+too but imported on first use.
 
 The pytest plugin lives in `toolbox.conformal.pytest_plugin` and is not imported here,
 so that pytest is not a runtime dependency.
 """
 
+from importlib import import_module
+from typing import Any
+
 from toolbox.conformal.bounds import confidence_for, samples_needed, violation_bound
 from toolbox.conformal.certificate import METHODS, Certificate, certify
-from toolbox.conformal.regions import (
-    PROPOSAL_BLOCK_SIZE,
-    Region,
-    RegionMembership,
-    RegionSample,
-    RegionSamplingError,
-    SafeSetRegion,
-    TrustedInferenceRegion,
-    proposal_generator,
-    region_for,
-    sample_region,
-)
 from toolbox.conformal.verify import RayExecutor, RayFuture, verify
-from toolbox.conformal.studies import (
-    EVALUATION_STREAM,
-    EqualCoverageComparison,
-    LevelSweep,
-    RejectionRates,
-    baseline_level,
-    compare_at_equal_coverage,
-    rejection_rates,
-    sweep_levels,
-)
+
+_LAZY_EXPORTS = {
+    "PROPOSAL_BLOCK_SIZE": "regions",
+    "Region": "regions",
+    "RegionMembership": "regions",
+    "RegionSample": "regions",
+    "RegionSamplingError": "regions",
+    "SafeSetRegion": "regions",
+    "TrustedInferenceRegion": "regions",
+    "proposal_generator": "regions",
+    "region_for": "regions",
+    "sample_region": "regions",
+    "EVALUATION_STREAM": "studies",
+    "EqualCoverageComparison": "studies",
+    "LevelSweep": "studies",
+    "RejectionRates": "studies",
+    "baseline_level": "studies",
+    "compare_at_equal_coverage": "studies",
+    "rejection_rates": "studies",
+    "sweep_levels": "studies",
+}
 
 __all__ = [
-    "EVALUATION_STREAM",
     "METHODS",
-    "PROPOSAL_BLOCK_SIZE",
     "Certificate",
-    "EqualCoverageComparison",
-    "LevelSweep",
     "RayExecutor",
     "RayFuture",
-    "Region",
-    "RegionMembership",
-    "RegionSample",
-    "RegionSamplingError",
-    "RejectionRates",
-    "SafeSetRegion",
-    "TrustedInferenceRegion",
-    "baseline_level",
     "certify",
-    "compare_at_equal_coverage",
     "confidence_for",
-    "proposal_generator",
-    "region_for",
-    "rejection_rates",
-    "sample_region",
     "samples_needed",
-    "sweep_levels",
     "verify",
     "violation_bound",
+    *_LAZY_EXPORTS,
 ]
+
+
+def __getattr__(name: str) -> Any:
+    module_name = _LAZY_EXPORTS.get(name)
+    if module_name is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(import_module(f"{__name__}.{module_name}"), name)
+    globals()[name] = value  # later lookups skip __getattr__
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

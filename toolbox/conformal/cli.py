@@ -46,21 +46,28 @@ def add_verify_command(subparsers: "argparse._SubParsersAction") -> argparse.Arg
 
 def run_verify(args: argparse.Namespace) -> int:
     """Run ``toolbox verify`` for parsed arguments; returns the exit code (0 on success)."""
+    import sys
+
     from toolbox import scenarios
+    from toolbox.conformal.regions import RegionSamplingError
     from toolbox.conformal.verify import verify
     from toolbox.filters import make_filter
 
-    scenario = scenarios.get(args.scenario)
-    safety_filter = make_filter(scenario, args.filter, level=args.delta)
     options = dict(method=args.method, n=args.n, confidence=args.beta, seed=args.seed, level=args.delta,
                    horizon=args.horizon, shard_size=args.shard_size, progress=not args.no_progress)
-    if args.workers:
-        from concurrent.futures import ProcessPoolExecutor
+    try:
+        scenario = scenarios.get(args.scenario)
+        safety_filter = make_filter(scenario, args.filter, level=args.delta)
+        if args.workers:
+            from concurrent.futures import ProcessPoolExecutor
 
-        with ProcessPoolExecutor(args.workers) as executor:
-            certificate = verify(scenario, safety_filter, executor=executor, **options)
-    else:
-        certificate = verify(scenario, safety_filter, **options)
+            with ProcessPoolExecutor(args.workers) as executor:
+                certificate = verify(scenario, safety_filter, executor=executor, **options)
+        else:
+            certificate = verify(scenario, safety_filter, **options)
+    except (FileNotFoundError, RegionSamplingError) as error:  # missing networks, a region too rare to sample
+        print(f"toolbox verify: error: {error}", file=sys.stderr)
+        return 1
     print(certificate)
     print(f"filter:   {certificate.filter}")
     print(f"opponent: {certificate.opponent}")

@@ -27,14 +27,21 @@ from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Callable, Optional, Union
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import torch
 
 from toolbox.conformal.bounds import _check_open_unit
 from toolbox.conformal.certificate import METHODS, Certificate, certify
-from toolbox.conformal.regions import region_for, sample_region
-from toolbox.rollout.closed_loop import RolloutResult, rollout
-from toolbox.scenarios.base import InitialStates, InteractionScenario
+
+if TYPE_CHECKING:
+    import torch
+
+    from toolbox.rollout.closed_loop import RolloutResult
+    from toolbox.scenarios.base import InitialStates, InteractionScenario
+
+# torch, the regions and the rollouts are imported inside the functions that use them: this module is
+# imported by `toolbox.conformal` (and so by its pytest plugin), which must not need the layers below.
 
 __all__ = ["RayExecutor", "RayFuture", "verify"]
 
@@ -99,6 +106,8 @@ def verify(
         FloatingPointError: a rollout produced a NaN safety score (never silently counted).
         RegionSamplingError: the region is too rare under P_0 to reach N within ``max_draws``.
     """
+    from toolbox.conformal.regions import region_for, sample_region
+
     start = time.perf_counter()
     method_name = _check_method(method)
     N = _check_positive_int(n, "n")
@@ -141,6 +150,8 @@ def verify(
 # ---- sharded rollouts -------------------------------------------------------------------------------
 def _rollout_in_shards(scenario, safety_filter, opponent, initial: InitialStates, horizon: int, shard_size: int,
                        executor, progress: bool) -> RolloutResult:
+    from toolbox.rollout.closed_loop import RolloutResult
+
     bounds = [(i, min(i + shard_size, len(initial))) for i in range(0, len(initial), shard_size)]
     shards = [_shard_arrays(initial, a, b) for a, b in bounds]
     like = initial.states
@@ -181,6 +192,11 @@ _RESULT_FIELDS = ("safety_score", "completed", "inference_failed", "intervention
 def _rollout_shard(scenario, safety_filter, opponent, states: np.ndarray, true_types: np.ndarray, horizon: int,
                    progress: Optional[Callable[[int], None]] = None) -> dict[str, np.ndarray]:
     """Roll out one shard; the per-trial results as numpy arrays (picklable, exact)."""
+    import torch
+
+    from toolbox.rollout.closed_loop import rollout
+    from toolbox.scenarios.base import InitialStates
+
     initial = InitialStates(
         states=torch.tensor(states, dtype=scenario.dtype, device=scenario.device),  # copies: Ray's arrays are read-only
         true_types=torch.tensor(true_types, dtype=torch.long, device=scenario.device),
@@ -191,10 +207,16 @@ def _rollout_shard(scenario, safety_filter, opponent, states: np.ndarray, true_t
 
 
 def _result_from_arrays(arrays: dict[str, np.ndarray], like: torch.Tensor) -> RolloutResult:
+    import torch
+
+    from toolbox.rollout.closed_loop import RolloutResult
+
     return RolloutResult(**{name: torch.tensor(arrays[name], device=like.device) for name in _RESULT_FIELDS})
 
 
 def _check_safety_scores(rollouts: RolloutResult) -> None:
+    import torch
+
     nan = torch.isnan(rollouts.safety_score)
     if bool(nan.any()):
         trials = nan.nonzero()[:, 0]

@@ -55,7 +55,7 @@ PRESETS: dict[str, TrainingPreset] = {
     "full": TrainingPreset(
         name="full",
         value=ValueIterationSettings(features="belief_features", bound="inferred", width=128, depth=3,
-                                     time_budget_s=1500, fit_steps=40, batch_size=2048, evaluate_every=30,
+                                     time_budget_s=2400, fit_steps=40, batch_size=2048, evaluate_every=30,
                                      evaluation_trials=384),
         physical_value=ValueIterationSettings(features="physical_features", bound="full", width=128, depth=2,
                                               time_budget_s=900, fit_steps=40, batch_size=2048, evaluate_every=30,
@@ -64,7 +64,7 @@ PRESETS: dict[str, TrainingPreset] = {
         physical_fallback=FallbackSettings(steps=2000, imitation_steps=500, time_budget_s=300),
         adversary=AdversarySettings(steps=300, batch_size=192, horizon=40, time_budget_s=600),
         inference_score=InferenceScoreSettings(n_train=30000, n_test=10000, epochs=30),
-        description="the shipped networks: about 70 minutes on 2 CPU cores (value stages run one per core)",
+        description="the shipped networks: about 75 minutes on 2 CPU cores",
     ),
     "smoke": TrainingPreset(
         name="smoke",
