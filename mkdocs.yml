@@ -5,6 +5,10 @@ strict: true
 exclude_docs: |
   _griffe/
 
+validation:
+  anchors: warn
+  unrecognized_links: warn
+
 theme:
   name: material
   features:

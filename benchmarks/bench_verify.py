@@ -125,7 +125,8 @@ def main() -> None:
     print(f"network floor                    {floor_s:10.2f} s   (V on {rows_value:,} (state, candidate) rows in "
           f"{len(counted_value.rows)} calls: {floor_value_s:.2f} s; π^shield on {rows_fallback:,} rows: "
           f"{floor_fallback_s:.2f} s)")
-    print(f"naive loop (batch 1), scaled     {naive_s:10.2f} s   ({args.naive} trajectories, × {args.n / args.naive:g})")
+    print(f"naive loop (batch 1), scaled     {naive_s:10.2f} s   "
+          f"({args.naive} trajectories, × {args.n / args.naive:g})")
     print(f"wall / floor   = {wall_s / floor_s:6.2f}   (target ≤ 2)")
     print(f"naive / batched = {naive_s / wall_s:6.1f}   (target ≥ 50)")
 

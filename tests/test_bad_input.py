@@ -1,6 +1,6 @@
 """Bad inputs raise ValueError with a message naming the argument, at every public entry point.
 
-Entry points that do not (yet) are marked ``xfail(strict=True)`` with the reason; the fix is for the library.
+Every entry point raises a clear ValueError naming the argument.
 """
 
 from __future__ import annotations
@@ -65,9 +65,6 @@ BAD_CONTROLS = {
     "-inf": (lambda u: _with(u, 1, -math.inf), "inf"),
 }
 
-NO_BELIEF_CHECK = pytest.mark.xfail(
-    strict=True, reason="margin and task_policy check shape and finiteness (check_batch) but not the beliefs; "
-                        "fix: call self.check_states(states) there instead of check_batch")
 
 
 # ---- step, margin, task_policy, check_states ------------------------------------------------------
@@ -110,8 +107,8 @@ def test_state_functions_reject_bad_states(sc, initial, method, case):
 
 @pytest.mark.parametrize("method", [
     "check_states",
-    pytest.param("margin", marks=NO_BELIEF_CHECK),
-    pytest.param("task_policy", marks=NO_BELIEF_CHECK),
+    "margin",
+    "task_policy",
 ])
 @pytest.mark.parametrize("case", BAD_BELIEFS)
 def test_state_functions_reject_beliefs_off_the_simplex(sc, initial, method, case):
@@ -143,16 +140,12 @@ def test_rollout_rejects_true_types_of_the_wrong_shape(sc, initial):
         rollout(sc, None, NominalOpponent(sc), bad, horizon=2)
 
 
-@pytest.mark.xfail(strict=True, reason="an out-of-range θ* index reaches one_hot and raises RuntimeError; fix: "
-                                       "rollout checks 0 <= initial.true_types < scenario.n_types")
 def test_rollout_rejects_true_types_out_of_range(sc, initial):
     bad = InitialStates(initial.states, initial.true_types + sc.n_types, initial.n_drawn)
     with pytest.raises(ValueError, match=r"initial\.true_types"):
         rollout(sc, None, NominalOpponent(sc), bad, horizon=2)
 
 
-@pytest.mark.xfail(strict=True, reason="float32 states on a float64 scenario fail deep inside, naming "
-                                       "'theta_onehot' of 'true_type_box'; fix: check_states checks dtype and device")
 def test_rollout_rejects_states_of_another_dtype(sc, initial):
     bad = InitialStates(initial.states.float(), initial.true_types, initial.n_drawn)
     with pytest.raises(ValueError, match=r"initial\.states.*float"):
@@ -171,8 +164,6 @@ def test_sample_initial_states_rejects_a_bad_count(sc, n):
         sc.sample_initial_states(n=n, rng=np.random.default_rng(0))
 
 
-@pytest.mark.xfail(strict=True, reason="a seed or None for rng raises AttributeError ('int' object has no attribute "
-                                       "'uniform'); fix: rng = np.random.default_rng(rng), or raise naming rng")
 @pytest.mark.parametrize("rng", [None, 0])
 def test_sample_initial_states_takes_a_seed_or_names_rng(sc, rng):
     try:
@@ -210,22 +201,16 @@ def test_candidates_and_membership_reject_bad_thresholds(sc, initial):
 
 
 # ---- entry points without input checks (found while writing these tests) --------------------------
-@pytest.mark.xfail(strict=True, reason="in_inferred_bound does not check its inputs: a NaN action is silently "
-                                       "'outside'; fix: check_states + check_batch('opponent_actions', ...)")
 def test_in_inferred_bound_rejects_a_nan_action(sc, initial):
     with pytest.raises(ValueError, match="opponent_actions"):
         sc.in_inferred_bound(initial.states, _with(_zeros(B, 2), 0, math.nan))
 
 
-@pytest.mark.xfail(strict=True, reason="successors does not check its inputs: NaN states propagate silently; "
-                                       "fix: validate as step does (check=True keyword)")
 def test_successors_rejects_nan_states(sc, initial):
     with pytest.raises(ValueError, match="states"):
         sc.successors(_with(initial.states, 0, math.nan), _zeros(B, 2), _zeros(B, 3, 2))
 
 
-@pytest.mark.xfail(strict=True, reason="successors with (B, m_o) instead of (B, K, m_o) opponent actions raises a "
-                                       "torch RuntimeError from cat; fix: check the ndim of opponent_actions")
 def test_successors_rejects_opponent_actions_without_a_candidate_axis(sc, initial):
     with pytest.raises(ValueError, match="opponent_actions"):
         sc.successors(initial.states, _zeros(B, 2), _zeros(B, 2))

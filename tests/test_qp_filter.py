@@ -51,7 +51,7 @@ class Planar:
     def inferred_bound(self):
         return _VertexBound()
 
-    def successors(self, states, ego_actions, opponent_actions):
+    def successors(self, states, ego_actions, opponent_actions, *, check=True):
         K = opponent_actions.shape[1]
         ego = states[:, None, :2] + DT * ego_actions[:, None, :]
         opponent = states[:, None, 2:] + DT * opponent_actions

@@ -24,14 +24,6 @@ from toolbox.scenarios.corridor import CorridorParameters
 BETA = 1e-3
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 @pytest.fixture(scope="module")
 def corridor():
     return scenarios.get("corridor", parameters=CorridorParameters(horizon_steps=12))

@@ -11,7 +11,6 @@ import math
 
 import numpy as np
 import pytest
-import torch
 from scipy.stats import binom
 
 from toolbox import scenarios
@@ -23,14 +22,6 @@ R = 300  # certificates per method (seeds 0 … R−1)
 N = 200  # rollouts per certificate
 BETA = 0.1
 LEVEL = 0.2
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
 
 
 @pytest.fixture(scope="module")

@@ -31,15 +31,6 @@ LEVEL = 0.2
 QUICK = dict(n=3000, confidence=0.01, seed=3, progress=False)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    """Two shared cores: intra-op threads only contend with the other test worker (and slow tiny ops)."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 @pytest.fixture(scope="module")
 def corridor():
     return scenarios.get("corridor", parameters=CorridorParameters(horizon_steps=12))

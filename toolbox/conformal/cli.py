@@ -71,8 +71,9 @@ def run_verify(args: argparse.Namespace) -> int:
     print(certificate)
     print(f"filter:   {certificate.filter}")
     print(f"opponent: {certificate.opponent}")
-    print(f"P(unsafe) ≤ ε = {certificate.violation:.6g} (1−ε = {100 * certificate.coverage:.4f} %) with probability "
-          f"≥ 1 − β = {1 - certificate.confidence:g}; empirical safe rate {100 * certificate.empirical_safe_rate:.2f} %")
+    print(f"P(unsafe) ≤ ε = {certificate.violation:.6g} (1−ε = {100 * certificate.coverage:.4f} %) with "
+          f"probability ≥ 1 − β = {1 - certificate.confidence:g}; "
+          f"empirical safe rate {100 * certificate.empirical_safe_rate:.2f} %")
     if args.json:
         certificate.to_json(args.json)
         print(f"wrote {args.json}")

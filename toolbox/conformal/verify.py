@@ -25,9 +25,7 @@ import threading
 import time
 from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any, Callable, Optional, Union
-
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, Callable, Optional, Union
 
 import numpy as np
 
@@ -37,6 +35,7 @@ from toolbox.conformal.certificate import METHODS, Certificate, certify
 if TYPE_CHECKING:
     import torch
 
+    from toolbox.filters.protocol import SafetyFilter
     from toolbox.rollout.closed_loop import RolloutResult
     from toolbox.scenarios.base import InitialStates, InteractionScenario
 
@@ -50,7 +49,7 @@ _DEFAULT_SHARD_SIZE = 2000
 
 def verify(
     scenario: InteractionScenario,
-    safety_filter: Any,
+    safety_filter: SafetyFilter,
     *,
     method: str,
     n: int,
@@ -315,7 +314,11 @@ class RayExecutor:
         ray = _import_ray()
         self._started_ray = False
         if not ray.is_initialized():
-            ray.init(num_cpus=num_cpus, address=address, **init_options)
+            if num_cpus is not None:
+                init_options["num_cpus"] = num_cpus
+            if address is not None:
+                init_options["address"] = address
+            ray.init(**init_options)
             self._started_ray = True
         self._task = ray.remote(num_cpus=num_cpus_per_task)(_call)
 

@@ -331,7 +331,8 @@ class QPFilter(SafetyFilter):
         """min_k V(F(z, u, u_o^k)) (B,), its argmin k (B,), and NaN rows (B,); valid candidates only."""
         B, K = mask.shape
         rows, cols = mask.nonzero(as_tuple=True)
-        successors = self.scenario.successors(states[rows], actions[rows], candidates[rows, cols][:, None, :])[:, 0]
+        successors = self.scenario.successors(states[rows], actions[rows], candidates[rows, cols][:, None, :],
+                                                 check=False)[:, 0]
         v = self.value(successors)
         table = torch.full((B, K), math.inf, dtype=v.dtype, device=v.device)
         table[rows, cols] = v
@@ -364,7 +365,7 @@ class QPFilter(SafetyFilter):
                 states, u_bar = states.detach(), u_bar.detach().requires_grad_(True)
             elif not u_bar.requires_grad:
                 u_bar = u_bar.detach().requires_grad_(True)
-            successors = self.scenario.successors(states, u_bar, u_o[:, None, :])[:, 0]
+            successors = self.scenario.successors(states, u_bar, u_o[:, None, :], check=False)[:, 0]
             v = self.value(successors)
             if not v.requires_grad:
                 raise ValueError("value must be differentiable by torch autograd (its output has no graph)")

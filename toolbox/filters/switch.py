@@ -27,7 +27,8 @@ def worst_successor_value(
     candidates, mask = bound.candidates(states)
     B, K = mask.shape
     rows, cols = mask.nonzero(as_tuple=True)
-    successors = scenario.successors(states[rows], ego_actions[rows], candidates[rows, cols][:, None, :])[:, 0]
+    successors = scenario.successors(states[rows], ego_actions[rows], candidates[rows, cols][:, None, :],
+                                    check=False)[:, 0]
     v = value(successors)
     table = torch.full((B, K), float("inf"), dtype=v.dtype, device=v.device)
     table[rows, cols] = v

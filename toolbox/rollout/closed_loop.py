@@ -104,9 +104,7 @@ def rollout(
     if T <= 0:
         raise ValueError(f"horizon must be positive, got {T}")
     z = scenario.check_states(initial.states, "initial.states")
-    theta = initial.true_types
-    if theta.shape != (z.shape[0],):
-        raise ValueError(f"initial.true_types must have shape ({z.shape[0]},), got {tuple(theta.shape)}")
+    theta = scenario.check_true_types(initial.true_types, z.shape[0], "initial.true_types")
     policy = task_policy or (lambda s: scenario.task_policy(s, check=False))
     bound = inference_bound
     if bound is None:

@@ -47,7 +47,7 @@ class GreedyOpponent:
                    0.5 * (low + high)]
         cands = torch.stack(corners, dim=1)
         u_e = self.ego_policy(states)
-        v = self.value(self.scenario.successors(states, u_e, cands))
+        v = self.value(self.scenario.successors(states, u_e, cands, check=False))
         best = v.argmin(dim=1)
         return cands[torch.arange(states.shape[0]), best]
 

@@ -196,8 +196,12 @@ class InteractionScenario(abc.ABC):
 
     # ---- checks ---------------------------------------------------------------------------------
     def check_states(self, states: torch.Tensor, name: str = "states", *, beliefs: bool = True) -> torch.Tensor:
-        """Shape (…, state_dim), finite, and (optionally) beliefs on the simplex; else ValueError."""
+        """Shape (…, state_dim), finite, the scenario's dtype and device, and (optionally) beliefs on the
+        simplex; else ValueError naming ``name``."""
         check_batch(name, states, self.state_dim)
+        if states.dtype != self.dtype or states.device != self.device:
+            raise ValueError(f"{name} must be {self.dtype} on {self.device} like the scenario, got "
+                             f"{states.dtype} on {states.device}")
         if beliefs:
             offset = self.physical_dim
             slices = [slice(s.start + offset, s.stop + offset) for s in self.system.hypotheses.family_slices()]
@@ -222,13 +226,20 @@ class InteractionScenario(abc.ABC):
             check_batch("opponent_actions", opponent_actions, self.opponent_control_dim)
         return _outputs(self._joint_step(states, ego_actions, opponent_actions))[0]
 
-    def successors(self, states: torch.Tensor, ego_actions: torch.Tensor, opponent_actions: torch.Tensor
-                   ) -> torch.Tensor:
+    def successors(self, states: torch.Tensor, ego_actions: torch.Tensor, opponent_actions: torch.Tensor,
+                   *, check: bool = True) -> torch.Tensor:
         """F(z, u_e, u_o^k) for K opponent actions per state: (B, n), (B, m_e), (B, K, m_o) -> (B, K, n).
 
         The ego part depends only on u_e and the opponent/belief part only on u_o, so they are
         stepped separately and broadcast.
         """
+        if check:
+            self.check_states(states, beliefs=False)
+            check_batch("ego_actions", ego_actions, self.ego_control_dim)
+            check_batch("opponent_actions", opponent_actions, self.opponent_control_dim)
+            if opponent_actions.ndim != 3 or ego_actions.ndim != 2:
+                raise ValueError(f"ego_actions must be (B, m_e) and opponent_actions (B, K, m_o), got "
+                                 f"{tuple(ego_actions.shape)} and {tuple(opponent_actions.shape)}")
         B, K = opponent_actions.shape[:2]
         ego_next = _outputs(self._ego_step(states, ego_actions))[0]
         opp_next = _outputs(self._opponent_step(states[:, None, :], opponent_actions))[0]
@@ -250,7 +261,7 @@ class InteractionScenario(abc.ABC):
     def margin(self, states: torch.Tensor, *, check: bool = True) -> torch.Tensor:
         """g(z), (…, n) -> (…); g ≥ 0 is safe."""
         if check:
-            check_batch("states", states, self.state_dim)
+            self.check_states(states)
         return _outputs(self._margin(states))[0][..., 0]
 
     def margin_parts(self, states: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -262,7 +273,7 @@ class InteractionScenario(abc.ABC):
     def task_policy(self, states: torch.Tensor, *, check: bool = True) -> torch.Tensor:
         """π_task(z), (B, n) -> (B, m_e)."""
         if check:
-            check_batch("states", states, self.state_dim)
+            self.check_states(states)
         return _outputs(self._task(states))[0]
 
     # ---- the inferred bound ---------------------------------------------------------------------
@@ -295,9 +306,12 @@ class InteractionScenario(abc.ABC):
             return compact_candidates(cands, mask)
         return cands, mask
 
-    def in_inferred_bound(self, states: torch.Tensor, opponent_actions: torch.Tensor, thresholds=None
-                          ) -> torch.Tensor:
+    def in_inferred_bound(self, states: torch.Tensor, opponent_actions: torch.Tensor, thresholds=None,
+                          *, check: bool = True) -> torch.Tensor:
         """(B,) bool: the Inference Hypothesis u_o ∈ Û(z) at each state."""
+        if check:
+            self.check_states(states, beliefs=False)
+            check_batch("opponent_actions", opponent_actions, self.opponent_control_dim)
         nb, np_ = self.system.hypotheses.belief_dim, self.physical_dim
         (inside,) = _outputs(self._contains(states[..., np_:np_ + nb], states[..., :np_], opponent_actions,
                                             self._thresholds(thresholds)))
@@ -309,6 +323,14 @@ class InteractionScenario(abc.ABC):
         m, n = self.opponent_control_dim, self.n_types
         return (low.reshape(*low.shape[:-1], m, n).transpose(-1, -2),
                 high.reshape(*high.shape[:-1], m, n).transpose(-1, -2))
+
+    def check_true_types(self, true_types: torch.Tensor, n: int, name: str = "true_types") -> torch.Tensor:
+        """Shape (n,), integer joint-type indices in [0, n_types); else ValueError naming ``name``."""
+        if not isinstance(true_types, torch.Tensor) or true_types.shape != (n,):
+            raise ValueError(f"{name} must be a tensor of shape ({n},)")
+        if true_types.is_floating_point() or bool(((true_types < 0) | (true_types >= self.n_types)).any()):
+            raise ValueError(f"{name} must be integer type indices in [0, {self.n_types})")
+        return true_types
 
     def true_type_onehot(self, true_types: torch.Tensor) -> torch.Tensor:
         return torch.nn.functional.one_hot(true_types.long(), self.n_types).to(self.dtype)
@@ -345,7 +367,7 @@ class InferredBound(OpponentBound):
         return self.scenario.opponent_candidates(states, self.thresholds)
 
     def contains(self, states, actions):
-        return self.scenario.in_inferred_bound(states, actions, self.thresholds)
+        return self.scenario.in_inferred_bound(states, actions, self.thresholds, check=False)
 
     def describe(self) -> str:
         return f"inferred bound, thresholds={self.thresholds}"

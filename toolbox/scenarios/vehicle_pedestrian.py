@@ -82,8 +82,14 @@ class VehiclePedestrian(InteractionScenario):
         z = np.column_stack(cols + [b_class, b_goal])
         return z, c_star * n_goal + k_star
 
-    def sample_initial_states(self, n: int, rng: np.random.Generator) -> InitialStates:
-        """n i.i.d. draws from P_0: the box of spec §6, rejected while g(z_0) < 0; θ* ~ b_0."""
+    def sample_initial_states(self, n: int, rng: np.random.Generator | int) -> InitialStates:
+        """n i.i.d. draws from P_0: the box of spec §6, rejected while g(z_0) < 0; θ* ~ b_0.
+
+        ``rng`` is a ``numpy.random.Generator`` or an integer seed.
+        """
+        if rng is None or isinstance(rng, bool) or not isinstance(rng, (np.random.Generator, int, np.integer)):
+            raise ValueError(f"rng must be a numpy.random.Generator or an integer seed, got {rng!r}")
+        rng = np.random.default_rng(rng)
         if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n <= 0:
             raise ValueError(f"n must be a positive integer, got {n!r}")
         states, types, drawn, have = [], [], 0, 0

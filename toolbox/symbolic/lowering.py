@@ -361,6 +361,10 @@ class TorchFunction:
         """Whether outputs are returned as ``(..., rows, cols)`` instead of ``(..., rows * cols)``."""
         return self._matrix_outputs
 
+    def __reduce__(self):
+        """Pickle as the CasADi Function (which pickles) and lower it again on load."""
+        return (_relower, (self._function, self._matrix_outputs))
+
     def __repr__(self) -> str:
         return (f"TorchFunction({self.name!r}, inputs={list(self.name_in)}, outputs={list(self.name_out)}, "
                 f"instructions={self._function.n_instructions()})")
@@ -476,6 +480,10 @@ def _merge_common_subexpressions(function: ca.Function) -> ca.Function:
                            function.name_out(), {"cse": True})
     except RuntimeError:  # a CasADi without the option
         return function
+
+
+def _relower(function: ca.Function, matrix_outputs: bool) -> "TorchFunction":
+    return TorchFunction(function, matrix_outputs=matrix_outputs)
 
 
 def lower(function: ca.Function, *, matrix_outputs: bool = False) -> TorchFunction:

@@ -98,7 +98,7 @@ def train_fallback(scenario: InteractionScenario, value, bound: OpponentBound, f
             with torch.no_grad():
                 cands, mask = bound.candidates(z)
             u = actor(z)
-            succ = scenario.successors(z, u, cands)  # (B, K, n), differentiable in u
+            succ = scenario.successors(z, u, cands, check=False)  # (B, K, n), differentiable in u
             v = value(succ.reshape(-1, z.shape[1])).reshape(z.shape[0], -1)
             v = torch.where(mask, v, torch.full_like(v, 1e3))
             loss = -v.amin(dim=1).clamp(max=0.9).mean()  # beyond 0.9 there is nothing to gain
@@ -116,7 +116,7 @@ def train_fallback(scenario: InteractionScenario, value, bound: OpponentBound, f
         z = _state_pool(scenario, value, 2048, rng)[:2048]
         grid = minimax_grid(scenario, value, bound, z, _ego_candidates(scenario, z))
         cands, mask = bound.candidates(z)
-        v = value(scenario.successors(z, actor(z), cands).reshape(-1, z.shape[1])).reshape(z.shape[0], -1)
+        v = value(scenario.successors(z, actor(z), cands, check=False).reshape(-1, z.shape[1])).reshape(z.shape[0], -1)
         v_actor = torch.where(mask, v, torch.full_like(v, float("inf"))).amin(1)
         metrics = {"actor_minus_grid_mean": float((v_actor - grid.maxmin).mean()),
                    "actor_at_least_grid_rate": float((v_actor >= grid.maxmin - 1e-3).float().mean()),

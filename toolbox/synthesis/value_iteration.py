@@ -172,7 +172,7 @@ def _collect_rollouts(scenario, value_target, bound, settings, rng: np.random.Ge
         corners = torch.stack([torch.stack([low[:, 0], low[:, 1]], -1), torch.stack([low[:, 0], high[:, 1]], -1),
                                torch.stack([high[:, 0], low[:, 1]], -1), torch.stack([high[:, 0], high[:, 1]], -1),
                                0.5 * (low + high)], 1)
-        succ = scenario.successors(z, u_e, corners)
+        succ = scenario.successors(z, u_e, corners, check=False)
         v_star = value_target(succ.reshape(-1, z.shape[1])).reshape(n, -1)
         greedy_star = corners[rows, v_star.argmin(dim=1)]
         pick = torch.rand(low.shape, generator=torch_gen, dtype=low.dtype, device=low.device) < 0.5
@@ -211,9 +211,9 @@ def evaluate_switch(scenario, value, bound, initial, *, chunk_rows: int = 32768)
         corners = torch.stack([torch.stack([low[:, 0], low[:, 1]], -1), torch.stack([low[:, 0], high[:, 1]], -1),
                                torch.stack([high[:, 0], low[:, 1]], -1), torch.stack([high[:, 0], high[:, 1]], -1),
                                0.5 * (low + high)], 1)
-        v = value(scenario.successors(z, u_e, corners).reshape(-1, z.shape[1])).reshape(n, -1)
+        v = value(scenario.successors(z, u_e, corners, check=False).reshape(-1, z.shape[1])).reshape(n, -1)
         u_o = corners[rows, v.argmin(1)]
-        inference_failed |= ~scenario.in_inferred_bound(z, u_o)
+        inference_failed |= ~scenario.in_inferred_bound(z, u_o, check=False)
         z = scenario.step(z, u_e, u_o, check=False)
         J = torch.minimum(J, scenario.margin(z, check=False))
         done |= scenario.task_completed(z)
