@@ -80,6 +80,17 @@ def _cmd_study(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from toolbox.study.quality import evaluate_quality
+
+    report = evaluate_quality(n=args.n, seed=args.seed, workers=args.workers, out=args.json,
+                              progress=not args.no_progress)
+    print(report.report())
+    if args.json:
+        print(f"wrote {args.json}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="toolbox", description="Build, script and certify belief-space "
                                      "safety filters.")
@@ -124,6 +135,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=_positive_int, default=2, help="rollout processes (one torch thread each)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=_cmd_study)
+
+    p = sub.add_parser("evaluate", help="quality of the shipped filters: safe rate, completion, volume")
+    p.add_argument("--n", type=_positive_int, default=20000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=_positive_int, default=2)
+    p.add_argument("--json", metavar="FILE")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(run=_cmd_evaluate)
 
     from toolbox.conformal.cli import add_verify_command
 

@@ -5,9 +5,17 @@ Wired into the ``toolbox`` command by ``add_verify_command(subparsers)``.
 
 from __future__ import annotations
 
+import multiprocessing
+
 import argparse
 
 __all__ = ["add_verify_command", "run_verify"]
+
+
+def _one_thread() -> None:
+    import torch
+
+    torch.set_num_threads(1)
 
 
 def add_verify_command(subparsers: "argparse._SubParsersAction") -> argparse.ArgumentParser:
@@ -61,7 +69,7 @@ def run_verify(args: argparse.Namespace) -> int:
         if args.workers:
             from concurrent.futures import ProcessPoolExecutor
 
-            with ProcessPoolExecutor(args.workers) as executor:
+            with ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn"), initializer=_one_thread) as executor:
                 certificate = verify(scenario, safety_filter, executor=executor, **options)
         else:
             certificate = verify(scenario, safety_filter, **options)

@@ -85,6 +85,7 @@ def rollout(
     inference_bound: OpponentBound | None = None,
     record: bool = False,
     progress: Callable[[int], None] | None = None,
+    confine_to_inferred_bound: bool = False,
 ) -> RolloutResult:
     """Roll out z_{t+1} = F(z_t, φ(z_t, π_task(z_t)), proj_{A*}(π_o(z_t, θ*))) for t < T.
 
@@ -98,6 +99,8 @@ def rollout(
         inference_bound: the bound whose Inference Hypothesis is tracked (defaults to the filter's bound
             when it has one, else the scenario's inferred bound Û).
         record: keep the (N, T+1, n) trajectories.
+        confine_to_inferred_bound: project the opponent's output onto Û(z) instead of A*(x) — the
+            Inference Hypothesis enforced (a diagnostic; the human is then not physically its type).
         progress: called with 1 after every step (e.g. a tqdm ``update``).
     """
     T = scenario.horizon if horizon is None else int(horizon)
@@ -131,7 +134,12 @@ def rollout(
             nan_values += (st == FilterStatus.NAN_VALUE).to(torch.int32)
         else:
             u_e = u_task
-        u_o = scenario.project_to_true_type(z, theta, opponent(z, theta).to(z.dtype))
+        raw = opponent(z, theta).to(z.dtype)
+        if confine_to_inferred_bound:
+            thresholds = getattr(bound, "thresholds", None)
+            u_o = scenario.project_to_inferred_bound(z, raw, thresholds)
+        else:
+            u_o = scenario.project_to_true_type(z, theta, raw)
         inference_failed |= ~bound.contains(z, u_o)
         z = scenario.step(z, u_e, u_o, check=False)
         if not bool(torch.isfinite(z).all()):

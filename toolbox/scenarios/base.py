@@ -36,6 +36,15 @@ def compile_twin(twin) -> None:
     twin._program = torch.compile(twin._program, dynamic=True)
 
 
+def lower_plausible(scenario: "InteractionScenario"):
+    """The lowered plausibility mask (b, thresholds) -> (n_types,), cached on the scenario."""
+    twin = getattr(scenario, "_plausible_twin", None)
+    if twin is None:
+        twin = lower(scenario.system.hypotheses.plausible())
+        scenario._plausible_twin = twin
+    return twin
+
+
 def _outputs(result: Any) -> tuple[torch.Tensor, ...]:
     return tuple(result) if isinstance(result, (tuple, list)) else (result,)
 
@@ -344,6 +353,20 @@ class InteractionScenario(abc.ABC):
         """clip(u_o, A*(x)): every opponent's output is confined to its true type's box."""
         return _outputs(self._project(states[..., :self.physical_dim], self.true_type_onehot(true_types),
                                       opponent_actions))[0]
+
+    def project_to_inferred_bound(self, states: torch.Tensor, opponent_actions: torch.Tensor, thresholds=None
+                                  ) -> torch.Tensor:
+        """The nearest point of Û(z) = ∪ plausible U_θ(x) to u_o (Euclidean): the Inference Hypothesis,
+        enforced. Used to measure the filter when inference holds."""
+        low, high = self.type_boxes(states)  # (B, n_types, m)
+        nb, np_ = self.system.hypotheses.belief_dim, self.physical_dim
+        (mask,) = _outputs(lower_plausible(self)(states[..., np_:np_ + nb], self._thresholds(thresholds)))
+        u = opponent_actions[:, None, :]
+        nearest = torch.minimum(torch.maximum(u, low), high)
+        dist = ((nearest - u) ** 2).sum(-1)
+        dist = torch.where(mask > 0.5, dist, torch.full_like(dist, float("inf")))
+        best = dist.argmin(dim=1)
+        return nearest[torch.arange(states.shape[0], device=states.device), best]
 
     # ---- what subclasses declare ----------------------------------------------------------------
     @abc.abstractmethod

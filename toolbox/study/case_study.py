@@ -11,6 +11,8 @@ batch composition.
 
 from __future__ import annotations
 
+import multiprocessing
+
 import json
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -135,7 +137,8 @@ def run_study(settings: StudySettings, out_dir: str | Path, *, progress: bool = 
     out.mkdir(parents=True, exist_ok=True)
     sc = scenarios.get("vehicle_pedestrian")
     V, h_L, adversary = sc.value, sc.inference_score, sc.adversary
-    executor = ProcessPoolExecutor(settings.workers, initializer=_worker_init) if settings.workers > 1 else None
+    executor = ProcessPoolExecutor(settings.workers, mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=_worker_init) if settings.workers > 1 else None
     certificates: dict[tuple[str, float], Certificate] = {}
     try:
         for level in settings.levels:

@@ -1,0 +1,148 @@
+"""``toolbox evaluate``: the quality of the shipped filters, measured with the toolbox's own rollouts.
+
+From N starts in each filter's Ω_0 = {V ≥ 0} (P_0 restricted, seeded), the δ = 0 switch filter runs
+against the shipped adversary for T = 100 steps. Reported: safe rate and completion; the same with
+the opponent confined to Û(z) (the Inference Hypothesis enforced); safe rate conditional on inference
+holding; failures with and without failed inference; and the volume P_0(V ≥ 0) of BeliefSF vs the
+physical-space baseline.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+
+import json
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from toolbox.conformal.regions import SafeSetRegion, sample_region
+from toolbox.rollout.closed_loop import RolloutResult, rollout
+from toolbox.scenarios.base import InitialStates
+
+__all__ = ["QualityReport", "evaluate_quality"]
+
+_QUALITY_SEED_OFFSET = 0x0A11  # a seed stream apart from calibration (which uses the raw seed)
+
+
+@dataclass(frozen=True)
+class QualityReport:
+    """Measured rates; every number comes from rollouts in this run."""
+
+    n: int
+    seed: int
+    belief_safe_rate: float
+    belief_completion_rate: float
+    belief_inference_failure_rate: float
+    belief_safe_rate_inference_held: float
+    belief_safe_rate_inference_failed: float
+    belief_failures_inference_held: int
+    belief_failures_inference_failed: int
+    belief_confined_safe_rate: float
+    belief_confined_completion_rate: float
+    physical_safe_rate: float
+    physical_completion_rate: float
+    belief_volume: float
+    physical_volume: float
+    task_only_safe_rate: float
+    task_only_completion_rate: float
+    wall_time_s: float
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def report(self) -> str:
+        p = lambda x: f"{100 * x:6.2f} %"  # noqa: E731
+        return "\n".join([
+            f"Quality of the shipped filters (δ = 0 switch filters vs the shipped adversary, N = {self.n} starts "
+            f"in each Ω_0, T = 100, seed {self.seed})",
+            f"BeliefSF  safe rate {p(self.belief_safe_rate)}   completion {p(self.belief_completion_rate)}",
+            f"          inference failed on {p(self.belief_inference_failure_rate)} of trajectories",
+            f"          safe | inference held {p(self.belief_safe_rate_inference_held)}   "
+            f"safe | inference failed {p(self.belief_safe_rate_inference_failed)}",
+            f"          failures: {self.belief_failures_inference_failed} with failed inference, "
+            f"{self.belief_failures_inference_held} with correct inference",
+            f"          opponent confined to Û(z): safe {p(self.belief_confined_safe_rate)}   "
+            f"completion {p(self.belief_confined_completion_rate)}",
+            f"Physical  safe rate {p(self.physical_safe_rate)}   completion {p(self.physical_completion_rate)}",
+            f"Volume    P_0(V ≥ 0): BeliefSF {p(self.belief_volume)}   physical baseline {p(self.physical_volume)}",
+            f"Task policy alone (no filter), same BeliefSF starts: safe {p(self.task_only_safe_rate)}   "
+            f"completion {p(self.task_only_completion_rate)}",
+            f"wall time {self.wall_time_s:.0f} s",
+        ])
+
+
+def _one_thread() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def _shard(args):
+    scenario, flt, opponent, states, types, confine = args
+    torch.set_num_threads(1)
+    init = InitialStates(torch.as_tensor(states), torch.as_tensor(types), len(states))
+    r = rollout(scenario, flt, opponent, init, confine_to_inferred_bound=confine)
+    return r
+
+
+def _run(scenario, flt, opponent, initial: InitialStates, *, confine: bool, executor, shard_size: int):
+    jobs = [(scenario, flt, opponent, initial.states[i:i + shard_size].numpy().copy(),
+             initial.true_types[i:i + shard_size].numpy().copy(), confine)
+            for i in range(0, len(initial), shard_size)]
+    parts = list(executor.map(_shard, jobs)) if executor is not None else [_shard(j) for j in jobs]
+    return RolloutResult.concatenate(parts)
+
+
+def evaluate_quality(*, n: int = 20000, seed: int = 0, workers: int = 2, shard_size: int = 2500,
+                     out: str | Path | None = None, progress: bool = True, log=print) -> QualityReport:
+    """Measure the shipped BeliefSF and physical baseline (see the module docstring)."""
+    from toolbox import scenarios
+    from toolbox.filters import make_filter
+
+    start = time.perf_counter()
+    sc = scenarios.get("vehicle_pedestrian")
+    quality_seed = seed + _QUALITY_SEED_OFFSET
+    belief = make_filter(sc, "switch", level=0.0)
+    physical = make_filter(sc, "switch", level=0.0, physical=True)
+    adversary = sc.adversary
+    init_b = sample_region(sc, SafeSetRegion(sc.value, 0.0), n, quality_seed, progress=progress).initial
+    init_p = sample_region(sc, SafeSetRegion(sc.physical_value, 0.0), n, quality_seed, progress=progress).initial
+    executor = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_one_thread) if workers > 1 else None
+    try:
+        rb = _run(sc, belief, adversary, init_b, confine=False, executor=executor, shard_size=shard_size)
+        log(f"BeliefSF: safe {rb.safe_rate:.4f}, completion {rb.completion_rate:.4f}")
+        rc = _run(sc, belief, adversary, init_b, confine=True, executor=executor, shard_size=shard_size)
+        log(f"BeliefSF, confined to Û: safe {rc.safe_rate:.4f}")
+        rp = _run(sc, physical, adversary, init_p, confine=False, executor=executor, shard_size=shard_size)
+        log(f"physical: safe {rp.safe_rate:.4f}, completion {rp.completion_rate:.4f}")
+        rt = _run(sc, None, adversary, init_b, confine=False, executor=executor, shard_size=shard_size)
+    finally:
+        if executor is not None:
+            executor.shutdown()
+    fresh = sc.sample_initial_states(n, np.random.default_rng(np.random.SeedSequence([seed, _QUALITY_SEED_OFFSET, 1])))
+    with torch.no_grad():
+        vol_b = float((sc.value(fresh.states) >= 0).float().mean())
+        vol_p = float((sc.physical_value(fresh.states) >= 0).float().mean())
+    held = ~rb.inference_failed
+    unsafe = rb.unsafe
+    report = QualityReport(
+        n=n, seed=seed, belief_safe_rate=rb.safe_rate, belief_completion_rate=rb.completion_rate,
+        belief_inference_failure_rate=rb.inference_failure_rate,
+        belief_safe_rate_inference_held=float((~unsafe[held]).float().mean()),
+        belief_safe_rate_inference_failed=float((~unsafe[~held]).float().mean()) if bool((~held).any()) else float("nan"),
+        belief_failures_inference_held=int((unsafe & held).sum()),
+        belief_failures_inference_failed=int((unsafe & ~held).sum()),
+        belief_confined_safe_rate=rc.safe_rate, belief_confined_completion_rate=rc.completion_rate,
+        physical_safe_rate=rp.safe_rate, physical_completion_rate=rp.completion_rate,
+        belief_volume=vol_b, physical_volume=vol_p,
+        task_only_safe_rate=rt.safe_rate, task_only_completion_rate=rt.completion_rate,
+        wall_time_s=time.perf_counter() - start)
+    if out is not None:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_text(json.dumps(report.to_dict(), indent=2) + "\n")
+    return report
