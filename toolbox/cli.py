@@ -117,7 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train", help="retrain every network of the 18-D scenario from a seed (resumable)")
     p.add_argument("--preset", choices=("full", "smoke"), default="full",
-                   help="full: the shipped networks (about 70 min); smoke: every stage in minutes")
+                   help="full: the shipped networks (about 75 min on 2 cores); smoke: every stage in minutes")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--work-dir", default="runs/train", help="checkpoints and finished stages (resume point)")
     p.add_argument("--out", default=None, help="copy the finished artifacts here")

@@ -456,7 +456,11 @@ def solve_projection_osqp(
     module docstring), anything else → SOLVER_ERROR (u NaN); ``n_failures`` counts them.
 
     Args:
-        u_ref, a, c, lo, hi: as in :func:`solve_projection_exact`.
+        u_ref: (B, m) reference actions, as in `solve_projection_exact`.
+        a: (B, m) halfspace normals.
+        c: (B,) halfspace offsets (a·u ≥ c).
+        lo: (m,) or (B, m) lower corners of the box.
+        hi: (m,) or (B, m) upper corners of the box.
         eps_abs: OSQP absolute tolerance.
         eps_rel: OSQP relative tolerance.
         max_iter: OSQP ADMM iteration cap.
@@ -538,7 +542,11 @@ def solve_projection_cvxpy(
     maximiser, see the module docstring), anything else or a solver exception → SOLVER_ERROR.
 
     Args:
-        u_ref, a, c, lo, hi: as in :func:`solve_projection_exact`.
+        u_ref: (B, m) reference actions, as in `solve_projection_exact`.
+        a: (B, m) halfspace normals.
+        c: (B,) halfspace offsets (a·u ≥ c).
+        lo: (m,) or (B, m) lower corners of the box.
+        hi: (m,) or (B, m) upper corners of the box.
         tolerance: Clarabel tol_gap_abs, tol_gap_rel, tol_feas, tol_infeas_abs, tol_infeas_rel.
         max_iter: Clarabel iteration cap.
         residual_tol: relative residual above which OPTIMAL becomes INACCURATE.
@@ -605,7 +613,11 @@ def solve_projection(u_ref, a, c, lo, hi, settings: QPSolverSettings | None = No
     """Solves the batched projection QP with the backend chosen in ``settings``.
 
     Args:
-        u_ref, a, c, lo, hi: as in :func:`solve_projection_exact`.
+        u_ref: (B, m) reference actions, as in `solve_projection_exact`.
+        a: (B, m) halfspace normals.
+        c: (B,) halfspace offsets (a·u ≥ c).
+        lo: (m,) or (B, m) lower corners of the box.
+        hi: (m,) or (B, m) upper corners of the box.
         settings: backend and tolerances; None means ``QPSolverSettings()`` (exact).
 
     Returns:
