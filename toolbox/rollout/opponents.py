@@ -6,7 +6,7 @@ from typing import Callable, Protocol
 
 import torch
 
-from toolbox.scenarios.base import InteractionScenario
+from toolbox.scenarios.base import InteractionScenario, box_vertices_and_centre
 
 __all__ = ["OpponentPolicy", "NominalOpponent", "GreedyOpponent", "RandomVertexOpponent"]
 
@@ -42,10 +42,7 @@ class GreedyOpponent:
 
     def __call__(self, states: torch.Tensor, true_types: torch.Tensor) -> torch.Tensor:
         low, high = self.scenario.true_type_box(states, true_types)
-        corners = [torch.stack([low[:, 0], low[:, 1]], -1), torch.stack([low[:, 0], high[:, 1]], -1),
-                   torch.stack([high[:, 0], low[:, 1]], -1), torch.stack([high[:, 0], high[:, 1]], -1),
-                   0.5 * (low + high)]
-        cands = torch.stack(corners, dim=1)
+        cands = box_vertices_and_centre(low, high)
         u_e = self.ego_policy(states)
         v = self.value(self.scenario.successors(states, u_e, cands, check=False))
         best = v.argmin(dim=1)

@@ -85,6 +85,16 @@ class OpponentBound(abc.ABC):
         return type(self).__name__
 
 
+def box_vertices_and_centre(low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
+    """(B, 2^m + 1, m): the vertices of each box [low, high] (in itertools.product order) and its centre."""
+    import itertools
+
+    m = low.shape[-1]
+    corners = [torch.where(torch.tensor(c, dtype=torch.bool, device=low.device), high, low)
+               for c in itertools.product((False, True), repeat=m)]
+    return torch.stack(corners + [0.5 * (low + high)], dim=-2)
+
+
 def compact_candidates(candidates: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Drop invalid and duplicate candidates; keep the first K_max columns (K_max = most valid in a row).
 

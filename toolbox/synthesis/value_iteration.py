@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from toolbox.networks.modules import NetworkSpec, ValueNetwork
-from toolbox.scenarios.base import InteractionScenario, OpponentBound
+from toolbox.scenarios.base import InteractionScenario, OpponentBound, box_vertices_and_centre
 from toolbox.synthesis.minimax import minimax_grid, shaped_margin
 
 __all__ = ["ValueIterationSettings", "ValueIterationResult", "train_value"]
@@ -169,9 +169,7 @@ def _collect_rollouts(scenario, value_target, bound, settings, rng: np.random.Ge
         # opponents
         greedy_u = grid.opponent_candidates[rows, grid.table[rows, ego_index].argmin(dim=1)]
         low, high = scenario.true_type_box(z, theta)
-        corners = torch.stack([torch.stack([low[:, 0], low[:, 1]], -1), torch.stack([low[:, 0], high[:, 1]], -1),
-                               torch.stack([high[:, 0], low[:, 1]], -1), torch.stack([high[:, 0], high[:, 1]], -1),
-                               0.5 * (low + high)], 1)
+        corners = box_vertices_and_centre(low, high)
         succ = scenario.successors(z, u_e, corners, check=False)
         v_star = value_target(succ.reshape(-1, z.shape[1])).reshape(n, -1)
         greedy_star = corners[rows, v_star.argmin(dim=1)]
@@ -179,7 +177,7 @@ def _collect_rollouts(scenario, value_target, bound, settings, rng: np.random.Ge
         random_vertex = torch.where(pick, high, low)
         u_o = torch.where((opp_mode == 0)[:, None], greedy_u,
                           torch.where((opp_mode == 1)[:, None], greedy_star,
-                                      torch.where((opp_mode == 2)[:, None], corners[:, 4], random_vertex)))
+                                      torch.where((opp_mode == 2)[:, None], corners[:, -1], random_vertex)))
         u_o = scenario.project_to_true_type(z, theta, u_o)
         z = scenario.step(z, u_e, u_o, check=False)
         alive &= scenario.margin(z, check=False) >= -1.0  # stop collecting deep inside the failure set
@@ -208,9 +206,7 @@ def evaluate_switch(scenario, value, bound, initial, *, chunk_rows: int = 32768)
         idx = torch.where(worst[:, task_index] >= 0, torch.full_like(rows, task_index), worst.argmax(1))
         u_e = grid.ego_candidates[rows, idx]
         low, high = scenario.true_type_box(z, theta)
-        corners = torch.stack([torch.stack([low[:, 0], low[:, 1]], -1), torch.stack([low[:, 0], high[:, 1]], -1),
-                               torch.stack([high[:, 0], low[:, 1]], -1), torch.stack([high[:, 0], high[:, 1]], -1),
-                               0.5 * (low + high)], 1)
+        corners = box_vertices_and_centre(low, high)
         v = value(scenario.successors(z, u_e, corners, check=False).reshape(-1, z.shape[1])).reshape(n, -1)
         u_o = corners[rows, v.argmin(1)]
         inference_failed |= ~scenario.in_inferred_bound(z, u_o, check=False)
