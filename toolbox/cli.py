@@ -38,7 +38,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from toolbox.simulate import simulate
 
     summary = simulate(n=args.n, seed=args.seed, filter_name=args.filter, level=args.level,
-                       opponent_name=args.opponent, progress=not args.no_progress)
+                       opponent_name=args.opponent, physical=args.physical, progress=not args.no_progress)
     print(summary.report())
     if args.json:
         with open(args.json, "w") as f:
@@ -110,7 +110,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--filter", choices=("none", "switch", "qp"), default="none")
     p.add_argument("--level", type=float, default=0.0, help="δ of the filter")
-    p.add_argument("--opponent", choices=("nominal", "adversary"), default="nominal")
+    p.add_argument("--opponent", choices=("nominal", "adversary"), default="nominal",
+                   help="nominal: a scripted goal-reaching human (the default); adversary: the shipped one")
+    p.add_argument("--physical", action="store_true", help="use the physical-space baseline filter")
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=_cmd_simulate)

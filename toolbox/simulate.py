@@ -48,7 +48,7 @@ class SimulationSummary:
 
 
 def simulate(*, n: int, seed: int, filter_name: str = "none", level: float = 0.0,
-             opponent_name: str = "nominal", progress: bool = True) -> SimulationSummary:
+             opponent_name: str = "nominal", physical: bool = False, progress: bool = True) -> SimulationSummary:
     """Closed-loop trials from P_0 of the task policy (optionally filtered) against an opponent."""
     from tqdm.auto import tqdm
 
@@ -62,7 +62,7 @@ def simulate(*, n: int, seed: int, filter_name: str = "none", level: float = 0.0
     else:
         from toolbox.filters import make_filter
 
-        flt = make_filter(sc, filter_name, level=level)
+        flt = make_filter(sc, filter_name, level=level, physical=physical)
         ftext = flt.describe()
     if opponent_name == "nominal":
         opp = NominalOpponent(sc)

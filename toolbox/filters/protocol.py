@@ -39,6 +39,11 @@ class FilterOutput:
     value: torch.Tensor
     status: torch.Tensor
 
+    def row(self, index: int) -> "FilterOutput":
+        """The output of one row: actions (m_e,), the other fields 0-d."""
+        return FilterOutput(actions=self.actions[index], intervened=self.intervened[index], value=self.value[index],
+                            status=self.status[index])
+
     @property
     def n_solver_failures(self) -> int:
         return int(((self.status == FilterStatus.QP_INFEASIBLE) | (self.status == FilterStatus.QP_REJECTED)).sum())

@@ -6,6 +6,7 @@ from typing import Callable
 
 import torch
 
+from toolbox.filters.online import LazyOnlineEvaluator
 from toolbox.filters.protocol import FilterOutput, FilterStatus, SafetyFilter, check_level
 from toolbox.scenarios.base import InteractionScenario, OpponentBound
 from toolbox.scenarios.validation import check_batch
@@ -47,6 +48,9 @@ class SwitchFilter(SafetyFilter):
         fallback: π^shield, a callable (B, n) -> (B, m_e).
         level: δ.
         bound: the opponent set to check; the scenario's inferred bound Û(z) by default.
+
+    One state ((1, n) or (n,)) goes through the CasADi fast path of :mod:`toolbox.filters.online`
+    when V is a ValueNetwork; a state (n,) gives an output of one row, squeezed.
     """
 
     def __init__(self, scenario: InteractionScenario, value, fallback, *, level: float = 0.0,
@@ -56,6 +60,7 @@ class SwitchFilter(SafetyFilter):
         self.fallback = fallback
         self.level = check_level(level)
         self.bound = bound if bound is not None else scenario.inferred_bound()
+        self._online = LazyOnlineEvaluator()
 
     def with_level(self, level: float) -> "SwitchFilter":
         return SwitchFilter(self.scenario, self.value, self.fallback, level=level, bound=self.bound)
@@ -67,15 +72,22 @@ class SwitchFilter(SafetyFilter):
     def filter(self, states: torch.Tensor, task_actions: torch.Tensor) -> FilterOutput:
         check_batch("states", states, self.scenario.state_dim)
         check_batch("task_actions", task_actions, self.scenario.ego_control_dim)
+        if states.ndim == 1 and task_actions.ndim == 1:  # one state
+            return self.filter(states[None], task_actions[None]).row(0)
         if task_actions.shape[0] != states.shape[0]:
             raise ValueError(f"task_actions must have {states.shape[0]} rows, got {task_actions.shape[0]}")
-        worst = worst_successor_value(self.scenario, self.value, self.bound, states, task_actions)
+        online = self._online.get(self.scenario, self.value, self.bound, self.fallback, states, task_actions)
+        if online is not None:
+            worst = online.worst(states, task_actions)[0]
+        else:
+            worst = worst_successor_value(self.scenario, self.value, self.bound, states, task_actions)
         nan = torch.isnan(worst)
         keep = (worst >= self.level) & ~nan  # a NaN value counts as an intervention
         actions = task_actions.clone()
         override = (~keep).nonzero(as_tuple=True)[0]
         if override.numel():
-            actions[override] = self.fallback(states[override]).to(actions.dtype)
+            fallback = self.fallback if online is None else online.fallback
+            actions[override] = fallback(states[override]).to(actions.dtype)
         status = torch.full_like(keep, FilterStatus.TASK, dtype=torch.int8)
         status[~keep] = FilterStatus.FALLBACK
         status[nan] = FilterStatus.NAN_VALUE
