@@ -97,6 +97,7 @@ nav:
           - toolbox.filters.switch: api/filters-switch.md
           - toolbox.filters.qp: api/filters-qp.md
           - toolbox.filters.qp_solvers: api/filters-qp_solvers.md
+          - toolbox.filters.online: api/filters-online.md
           - toolbox.filters.verified: api/filters-verified.md
       - Rollouts:
           - toolbox.rollout.closed_loop: api/rollout-closed_loop.md

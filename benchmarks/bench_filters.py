@@ -3,7 +3,9 @@
 Run: ``python benchmarks/bench_filters.py`` (with the package installed, ``pip install -e .``).
 
 * Online: the median time of one call on one state (B = 1), for a state whose task action is kept
-  and for one that needs the QP (the switch filter overrides it instead).
+  and for one that needs the QP (the switch filter overrides it instead): on the single-state fast
+  path (``toolbox.filters.online``: CasADi's own evaluation, the MLP of V in torch), which the filters
+  take by themselves at B = 1, and on the batched torch path (``online=False``) it replaces.
 * Verification: states per second of one call on N = 20000 states (cvxpy on a subsample, scaled).
 * Per QP: the exact batched solver, OSQP and cvxpy on the filter's own QP instances at those states,
   and the single-instance paths (plain-Python closed form, batched exact solver at B = 1).
@@ -22,6 +24,7 @@ import torch
 
 import toolbox.scenarios as scenarios
 from toolbox.filters import FilterStatus, QPFilter, QPSolverSettings, SwitchFilter
+from toolbox.filters.online import OnlineEvaluator
 from toolbox.filters.qp import solve_projection_small
 from toolbox.filters.qp_solvers import solve_projection_cvxpy, solve_projection_exact, solve_projection_osqp
 from toolbox.networks import NetworkSpec, PolicyNetwork, ValueNetwork
@@ -54,17 +57,30 @@ def networks(sc, seed: int):
     return value, fallback, "NO shipped networks: freshly initialised V and π^shield (width 128, depth 3)"
 
 
+def make_filters(sc, value, fallback, level: float, *, online: bool) -> dict:
+    """The benchmarked filters; ``online=False`` keeps them on the batched path at B = 1 too."""
+    return {
+        "switch": SwitchFilter(sc, value, fallback, level=level, online=online),
+        "QP exact": QPFilter(sc, value, fallback, level=level, online=online),
+        "QP OSQP": QPFilter(sc, value, fallback, level=level, solver=QPSolverSettings(backend="osqp"), online=online),
+        "QP cvxpy": QPFilter(sc, value, fallback, level=level, solver=QPSolverSettings(backend="cvxpy"),
+                             online=online),
+    }
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--states", type=int, default=20_000, help="N for throughput")
     parser.add_argument("--cvxpy-states", type=int, default=1_000, help="states for the cvxpy filter throughput")
-    parser.add_argument("--online-calls", type=int, default=200, help="B = 1 calls timed per filter")
+    parser.add_argument("--online-calls", type=int, default=500, help="B = 1 calls timed per filter (>= 200)")
     parser.add_argument("--osqp-qps", type=int, default=2_000, help="QP instances timed for OSQP")
     parser.add_argument("--cvxpy-qps", type=int, default=200, help="QP instances timed for cvxpy")
     parser.add_argument("--level", type=float, default=None, help="δ (default: median worst-case value)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
+    if args.online_calls < 200:
+        parser.error("--online-calls must be >= 200")
     torch.set_num_threads(args.threads)
 
     sc = scenarios.get("vehicle_pedestrian")
@@ -77,12 +93,7 @@ def main():
     print(f"vehicle_pedestrian, {source}; {sc.dtype}, torch {torch.__version__}, {torch.get_num_threads()} thread(s)")
     print(f"δ = {level:.4g}" + (" (median worst-case value at the task action)" if args.level is None else ""))
 
-    filters = {
-        "switch": SwitchFilter(sc, value, fallback, level=level),
-        "QP exact": QPFilter(sc, value, fallback, level=level),
-        "QP OSQP": QPFilter(sc, value, fallback, level=level, solver=QPSolverSettings(backend="osqp")),
-        "QP cvxpy": QPFilter(sc, value, fallback, level=level, solver=QPSolverSettings(backend="cvxpy")),
-    }
+    filters = make_filters(sc, value, fallback, level, online=True)
 
     # ---- throughput (verification) ---------------------------------------------------------------
     print("\nthroughput, one call on N states")
@@ -129,21 +140,42 @@ def main():
     kept = int((status == FilterStatus.TASK).nonzero()[0])
     projected_rows = (status == FilterStatus.PROJECTED).nonzero()
     projected = int(projected_rows[0]) if projected_rows.numel() else int((status != FilterStatus.TASK).nonzero()[0])
-    print(f"\nonline latency, one state (median of {args.online_calls} calls)")
-    print(f"  {'':<9} {'task kept':>12} {'needs QP':>12}")
+    print(f"\nonline latency, one state (median of {args.online_calls} calls; cvxpy: of {args.online_calls // 4})")
+    print(f"  {'':<9} {'fast path':^25} {'batched path (online=False)':^27}")
+    print(f"  {'':<9} {'task kept':>12} {'needs QP':>12} {'task kept':>13} {'needs QP':>12}")
     latency = {}
+    batched_filters = make_filters(sc, value, fallback, level, online=False)
     for name, f in filters.items():
         row = []
-        for i in (kept, projected):
-            z1, u1 = states[i:i + 1], task[i:i + 1]
-            for _ in range(5):
-                f(z1, u1)
-            calls = args.online_calls if name != "QP cvxpy" else max(args.online_calls // 4, 10)
-            row.append(median_seconds(lambda: f(z1, u1), repeats=calls))
+        for flt in (f, batched_filters[name]):
+            for i in (kept, projected):
+                z1, u1 = states[i:i + 1], task[i:i + 1]
+                for _ in range(5):
+                    flt(z1, u1)
+                calls = args.online_calls if name != "QP cvxpy" else args.online_calls // 4
+                row.append(median_seconds(lambda: flt(z1, u1), repeats=calls))
         latency[name] = row
-        print(f"  {name:<9} {row[0] * 1e3:9.2f} ms {row[1] * 1e3:9.2f} ms")
-    bound = sc.inferred_bound()
+        print(f"  {name:<9} {row[0] * 1e3:9.3f} ms {row[1] * 1e3:9.3f} ms {row[2] * 1e3:10.3f} ms "
+              f"{row[3] * 1e3:9.3f} ms")
+
     z1, u1 = states[projected:projected + 1], task[projected:projected + 1]
+    online = OnlineEvaluator(sc, value, filters["QP exact"].bound, fallback=fallback)
+    successor_set = online.at(z1[0])
+    worst, k = successor_set.worst_case(u1[0])
+    print("  where one fast-path QP-filter call goes (successors once per state; V's check at u_task and u*,")
+    print(f"  its gradient at ū; K = {online.n_candidates} candidates, {int(successor_set.mask.sum())} valid, "
+          f"{successor_set.valid.size} distinct here):")
+    parts = {
+        "F, φ: opponent part, once per state": median_seconds(lambda: online.at(z1[0]), repeats=500),
+        "F, φ: ego part + MLP, per check": median_seconds(lambda: successor_set.worst_case(u1[0]), repeats=500),
+        "∇_u V∘F (CasADi J, autograd MLP)": median_seconds(
+            lambda: successor_set.value_and_gradient(u1[0], k), repeats=500),
+        "projection QP (closed form)": small_s,
+        "π^shield (when it acts)": median_seconds(lambda: online.fallback(z1), repeats=500),
+    }
+    for name, seconds in parts.items():
+        print(f"    {name:<38} {seconds * 1e3:7.3f} ms")
+    bound = sc.inferred_bound()
     with torch.no_grad():
         candidates, mask = bound.candidates(z1)
         successors = sc.successors(z1, u1, candidates)[0][mask[0]]
@@ -153,14 +185,13 @@ def main():
                 lambda: sc.successors(z1, u1, candidates), repeats=100),
             "V on the K successors": median_seconds(lambda: value(successors), repeats=100),
         }
-    print("  where one QP-filter call goes (it evaluates the K successors and V three times:")
-    print("  check at u_task, linearise at ū, check at u*):")
+    print("  the batched path's parts at B = 1 (torch twins; it evaluates them at u_task, ū and u*):")
     for name, seconds in parts.items():
-        print(f"    {name:<36} {seconds * 1e3:7.2f} ms")
-    print(f"    projection QP (closed form)          {small_s * 1e3:7.3f} ms")
+        print(f"    {name:<38} {seconds * 1e3:7.3f} ms")
     target = latency["QP exact"][1]
     verdict = "meets" if target < 1e-3 else "misses"
-    print(f"\nonline QP-filter call {target * 1e3:.2f} ms: {verdict} the 1 ms target; "
+    print(f"\nonline QP-filter call {target * 1e3:.3f} ms (batched path {latency['QP exact'][3] * 1e3:.2f} ms): "
+          f"{verdict} the 1 ms target; switch {max(latency['switch'][:2]) * 1e3:.3f} ms; "
           f"exact batched QP is {osqp_s / exact_s:.0f}x faster per QP than OSQP (target >= 20x)")
 
 

@@ -2,25 +2,30 @@
 
 At B = 1 the lowered twins (:mod:`toolbox.symbolic.lowering`) cost ~2 µs of torch overhead per SX
 instruction, and one filter call runs thousands of them. Here the same CasADi Functions are evaluated
-by CasADi's virtual machine on float64 numpy buffers, all K opponent candidates of the bound in one call:
+by CasADi's virtual machine on float64 numpy buffers:
 
-    Z(z, u) = [F(z, u, u_o^1), …, F(z, u, u_o^K)]                  (n × K), and the bound's mask (K)
-    Φ(z, u) = [φ(Z_1), …, φ(Z_K)]                                   (d × K), φ = V's feature Function
-    J(z, u, u_o) = ∂φ(F(z, u, u_o))/∂u                              (d × m_e), at u_o = u_o* only
+    Û(z) = {u_o^1, …, u_o^K} and its mask                   ``hypotheses.inferred_bound()`` (or D), eq. 5
+    y_k(z, u) = (F(z, u, u_o^k); φ(F(z, u, u_o^k)))         F = ``system.joint_step()`` (eq. 3), φ = V's features
+    J(z, u, u_o) = ∂φ(F(z, u, u_o))/∂u                       CasADi's Jacobian, at u_o = u_o* only
 
-Only the MLP part of V = MLP ∘ φ runs in torch, on the valid columns of Φ; the QP's slope is
-∇_u V(F(z, ū, u_o*)) = Jᵀ ∂MLP/∂φ, torch autograd chained with CasADi's Jacobian. The twins compute in
-the scenario's dtype and CasADi in float64, so the two paths agree to that dtype's rounding.
+y is one SX Function of (z, u, u_o), its rows split by their structural dependence on u: the opponent
+and belief part (the Bayes update and Û of the successor, ~80 % of it) is evaluated once per state, the
+ego part once per ego action checked. Both are folded over the distinct valid candidates by
+``Function.map`` (C++ loop; median k ≈ 20 of K = 90), which is ~3× faster than one SX graph over
+all K columns (54k instructions per state whatever the mask).
 
-The filters use this path by themselves for one CPU row (:class:`LazyOnlineEvaluator`), when V is a
-:class:`~toolbox.networks.ValueNetwork` over a CasADi feature Function and the bound is the scenario's
-:class:`~toolbox.scenarios.InferredBound` or :class:`~toolbox.scenarios.FullBound`; otherwise they
-keep the batched path.
+Only the MLP part of V = MLP ∘ φ runs in torch, on the k rows φ(y_k); the QP's slope is
+∇_u V(F(z, ū, u_o*)) = Jᵀ ∂MLP/∂φ, torch autograd chained with J. The twins compute in the
+scenario's dtype and CasADi in float64, so the two paths agree to that dtype's rounding.
+
+The filters take this path by themselves for one CPU row (:class:`LazyOnlineEvaluator`) when V is a
+:class:`~toolbox.networks.ValueNetwork` over a lowered CasADi feature Function and the bound is the
+scenario's :class:`~toolbox.scenarios.InferredBound` or :class:`~toolbox.scenarios.FullBound`;
+otherwise they keep the batched path.
 """
 
 from __future__ import annotations
 
-import itertools
 import threading
 import weakref
 from dataclasses import dataclass
@@ -29,45 +34,51 @@ import casadi as ca
 import numpy as np
 import torch
 
-from toolbox.networks.modules import PolicyNetwork, ValueNetwork
-from toolbox.scenarios.base import FullBound, InferredBound, InteractionScenario
+from toolbox.networks.modules import MLP, PolicyNetwork, ValueNetwork
+from toolbox.scenarios.base import FullBound, InferredBound, InteractionScenario, box_vertices_and_centre
 from toolbox.symbolic.lowering import TorchFunction
 
-__all__ = ["OnlineEvaluator", "OnlinePolicy", "LazyOnlineEvaluator", "SuccessorFunctions", "successor_functions",
-           "unsupported_reason"]
+__all__ = ["OnlineEvaluator", "SuccessorSet", "OnlinePolicy", "LazyOnlineEvaluator", "SuccessorFunctions",
+           "successor_functions", "unsupported_reason"]
 
 
-# ----------------------------------------------------------------------------- the symbolic part
+# ----------------------------------------------------------------------------- the CasADi Functions
 
 
 @dataclass(frozen=True, eq=False)
 class SuccessorFunctions:
-    """The CasADi Functions of the fast path, for one scenario, feature Function and kind of bound.
+    """The fast path's CasADi Functions for one scenario, feature Function and kind of bound.
+
+    For one candidate u_o, y(z, u_e, u_o) = (F(z, u_e, u_o); φ(F(z, u_e, u_o))) (n + d); its rows are split
+    into those that depend on u_e (``ego_rows``) and the rest (``opponent_rows``).
 
     Attributes:
-        successors: (z, u_e, thresholds) -> (z_next (n × K), features (d × K), mask (K)): F and φ at
-            every candidate u_o^k of the bound, the loop over k folded into one SX Function.
         candidates: (z, thresholds) -> (candidates (K × m_o), mask (K)): the bound's candidate set.
-        feature_jacobian: (z, u_e, u_o) -> (features (d), jacobian (d × m_e)): φ(F(z, u_e, u_o)), ∂/∂u_e.
+        opponent_part: (z, u_o) -> y[opponent_rows].
+        ego_part: (z, u_e, u_o) -> y[ego_rows].
+        feature_jacobian: (z, u_e, u_o) -> (φ(F(z, u_e, u_o)) (d), its Jacobian w.r.t. u_e (d × m_e)).
+        opponent_rows: rows of y that do not depend on u_e.
+        ego_rows: rows of y that do.
     """
 
-    successors: ca.Function
     candidates: ca.Function
+    opponent_part: ca.Function
+    ego_part: ca.Function
     feature_jacobian: ca.Function
+    opponent_rows: np.ndarray
+    ego_rows: np.ndarray
+
+    def mapped(self, k: int) -> tuple[ca.Function, ca.Function]:
+        """The opponent and ego parts over k candidates (m_o × k), z (and u_e) shared; (rows × k) out."""
+        return (self.opponent_part.map(f"{self.opponent_part.name()}_{k}", "serial", k, [0], []),
+                self.ego_part.map(f"{self.ego_part.name()}_{k}", "serial", k, [0, 1], []))
 
 
 def _feature_function(network) -> ca.Function | None:
     """The CasADi Function behind a network's features, if they are a lowered twin (possibly wrapped)."""
-    features = getattr(network, "_features", None)  # _FeatureNetwork keeps its feature callable here
+    features = getattr(network, "_features", None)  # where _FeatureNetwork keeps its feature callable
     twin = features if isinstance(features, TorchFunction) else getattr(features, "twin", None)
     return twin.function if isinstance(twin, TorchFunction) else None
-
-
-def _box_points(low, high) -> np.ndarray:
-    """The 2^m vertices (in FullBound's order) and the centre of a box, (2^m + 1, m)."""
-    low, high = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
-    points = [np.where(corner, high, low) for corner in itertools.product((False, True), repeat=low.size)]
-    return np.stack(points + [0.5 * (low + high)])
 
 
 def _build_successor_functions(scenario: InteractionScenario, features: ca.Function, full_box: bool
@@ -79,24 +90,30 @@ def _build_successor_functions(scenario: InteractionScenario, features: ca.Funct
     u_o = ca.SX.sym("u_o", system.opponent.control_dim)
     eps = ca.SX.sym("thresholds", len(h.thresholds))
     if full_box:  # D: its vertices and centre at every state
-        points = _box_points(system.opponent.control_low, system.opponent.control_high)
+        low, high = (torch.tensor(b, dtype=torch.float64) for b in (system.opponent.control_low,
+                                                                      system.opponent.control_high))
+        points = box_vertices_and_centre(low, high).numpy()  # FullBound's points, in its order
         candidates, mask = ca.SX(ca.DM(points)), ca.SX(ca.DM.ones(points.shape[0]))
     else:  # Û(z), paper eq. 5
         candidates, mask = h.inferred_bound().call([z[n_p:], z[:n_p], eps])
-    K = candidates.shape[0]
-    F = system.joint_step()
-    (z_next,) = F.map(K).call([z, u, candidates.T])  # column k: F(z, u, u_o^k), paper eq. 3
-    (phi,) = features.map(K).call([z_next])  # column k: φ(F(z, u, u_o^k))
-    (phi_one,) = features.call([F.call([z, u, u_o])[0]])
+    (z_next,) = system.joint_step().call([z, u, u_o])  # F(z, u_e, u_o), eq. 3
+    (phi,) = features.call([z_next])
+    y = ca.vertcat(z_next, phi)
+    ego_rows = np.unique(np.asarray(ca.jacobian_sparsity(y, u).row(), dtype=np.int64))
+    opponent_rows = np.setdiff1d(np.arange(y.shape[0]), ego_rows)
     options = {"cse": True}
     return SuccessorFunctions(
-        successors=ca.Function("online_successors", [z, u, eps], [z_next, phi, ca.densify(mask)],
-                               ["z", "u_e", "thresholds"], ["z_next", "features", "mask"], options),
         candidates=ca.Function("online_candidates", [z, eps], [ca.densify(candidates), ca.densify(mask)],
                                ["z", "thresholds"], ["candidates", "mask"], options),
+        opponent_part=ca.Function("online_opponent_part", [z, u_o], [y[opponent_rows.tolist()]],
+                                  ["z", "u_o"], ["rows"], options),
+        ego_part=ca.Function("online_ego_part", [z, u, u_o], [y[ego_rows.tolist()]],
+                             ["z", "u_e", "u_o"], ["rows"], options),
         feature_jacobian=ca.Function("online_feature_jacobian", [z, u, u_o],
-                                     [phi_one, ca.densify(ca.jacobian(phi_one, u))],
+                                     [phi, ca.densify(ca.jacobian(phi, u))],
                                      ["z", "u_e", "u_o"], ["features", "jacobian"], options),
+        opponent_rows=opponent_rows,
+        ego_rows=ego_rows,
     )
 
 
@@ -108,8 +125,7 @@ def successor_functions(scenario: InteractionScenario, features: ca.Function, *,
                         ) -> SuccessorFunctions:
     """The fast path's CasADi Functions, built once per (scenario, feature Function, kind of bound).
 
-    Building takes about a second (the SX graph of K successors and their features); thresholds are
-    an input, so every InferredBound of a scenario shares one build.
+    The thresholds are an input, so every InferredBound of a scenario shares one build.
     """
     key = (features.__hash__(), bool(full_box))  # CasADi object identity
     with _CACHE_LOCK:
@@ -124,7 +140,7 @@ def successor_functions(scenario: InteractionScenario, features: ca.Function, *,
 class _NumericFunction:
     """A CasADi Function evaluated in place on preallocated float64 buffers (``Function.buffer``).
 
-    Outputs are dense and flattened column-major; the returned arrays are overwritten by the next call.
+    Outputs are dense, flattened column-major, and copied out of the buffers.
     """
 
     def __init__(self, function: ca.Function) -> None:
@@ -145,8 +161,48 @@ class _NumericFunction:
             return [array.copy() for array in self._outputs]
 
 
-def _as_float64(row: torch.Tensor) -> np.ndarray:
-    return row.detach().to(torch.float64).numpy()
+def _as_float64(x) -> np.ndarray:
+    return np.asarray(x.detach().numpy() if isinstance(x, torch.Tensor) else x, dtype=np.float64)
+
+
+def _distinct_rows(rows: np.ndarray) -> np.ndarray:
+    """Indices (ascending) of the first occurrence of each distinct row of a (k, m) array."""
+    order = np.lexsort(rows.T[::-1])  # stable: equal rows keep their order
+    ordered = rows[order]
+    first = np.ones(order.size, dtype=bool)
+    first[1:] = (ordered[1:] != ordered[:-1]).any(axis=1)
+    return np.sort(order[first])
+
+
+_NUMPY_DTYPES = {torch.float32: np.float32, torch.float64: np.float64}
+_ACTIVATION_FUNCTIONS = {torch.nn.ReLU: torch.relu, torch.nn.Tanh: torch.tanh, torch.nn.SiLU: torch.nn.functional.silu}
+
+
+def _functional_layers(body: torch.nn.Module) -> list | None:
+    """MLP.forward as a list of (Linear | activation function), or None for another module.
+
+    Calling F.linear and the activation directly skips nn.Module's per-call overhead (tens of µs at B = 1).
+    """
+    if type(body) is not MLP:
+        return None
+    layers = []
+    for layer in body.layers:
+        if type(layer) is torch.nn.Linear:
+            layers.append(layer)
+        elif type(layer) in _ACTIVATION_FUNCTIONS:
+            layers.append(_ACTIVATION_FUNCTIONS[type(layer)])
+        else:
+            return None
+    return layers
+
+
+def _run_mlp(body: torch.nn.Module, layers: list | None, x: torch.Tensor) -> torch.Tensor:
+    """body(x), through ``layers`` (:func:`_functional_layers`) when they are given."""
+    if layers is None:
+        return body(x)
+    for layer in layers:
+        x = torch.nn.functional.linear(x, layer.weight, layer.bias) if isinstance(layer, torch.nn.Linear) else layer(x)
+    return x
 
 
 # ----------------------------------------------------------------------------- support
@@ -179,7 +235,7 @@ class OnlinePolicy:
     Gradients reach the policy's parameters, not the states.
 
     Raises:
-        ValueError: if ``policy`` is not a PolicyNetwork over a CasADi feature Function.
+        ValueError: if ``policy`` is not a PolicyNetwork over a lowered CasADi feature Function.
     """
 
     def __init__(self, policy) -> None:
@@ -189,27 +245,36 @@ class OnlinePolicy:
                              f"{type(policy).__name__}")
         self.policy = policy
         self._features = _NumericFunction(features)
+        self._layers = _functional_layers(policy.body)
+
+    @staticmethod
+    def supports(policy) -> bool:
+        return type(policy) is PolicyNetwork and _feature_function(policy) is not None
 
     def __call__(self, states: torch.Tensor) -> torch.Tensor:
-        """(B, n) -> (B, m_e), B small (one CasADi call per row)."""
+        """(B, n) -> (B, m_e); one CasADi call per row."""
         rows = [self._features(_as_float64(z))[0] for z in states]
         phi = torch.as_tensor(np.stack(rows) if rows else np.zeros((0, self.policy.spec.input_dim)),
                               dtype=self.policy.low.dtype)
-        return self.policy.squash(self.policy.body(phi)).to(states.dtype)  # as PolicyNetwork.forward
+        return self.policy.squash(_run_mlp(self.policy.body, self._layers, phi)).to(states.dtype)  # as forward()
 
 
 class OnlineEvaluator:
-    """min_k V(F(z, u, u_o^k)) and ∇_u V(F(z, u, u_o*)) one state at a time, via CasADi's evaluation.
+    """V(F(z, u, u_o^k)) over the bound's candidates and ∇_u V(F(z, u, u_o)), one state at a time.
 
     Args:
         scenario: the interaction scenario whose F the filters use.
         value: V, a :class:`~toolbox.networks.ValueNetwork` over a lowered CasADi feature Function.
         bound: the scenario's :class:`~toolbox.scenarios.InferredBound` or :class:`~toolbox.scenarios.FullBound`.
-        fallback: π^shield; served by :class:`OnlinePolicy` when it is a PolicyNetwork over CasADi
-            features, else called as is. None: :meth:`fallback` is unavailable.
+        fallback: π^shield, served by :class:`OnlinePolicy` when it is a PolicyNetwork over CasADi
+            features and called as is otherwise; None leaves :meth:`fallback` unavailable.
 
     Raises:
         ValueError: if (scenario, value, bound) is not supported (:func:`unsupported_reason`).
+
+    Example:
+        >>> evaluator = OnlineEvaluator(sc, value, sc.inferred_bound())   # doctest: +SKIP
+        >>> worst, k = evaluator.at(z).worst_case(u)                      # doctest: +SKIP
     """
 
     def __init__(self, scenario: InteractionScenario, value: ValueNetwork, bound, *, fallback=None) -> None:
@@ -218,82 +283,23 @@ class OnlineEvaluator:
             raise ValueError(f"no online evaluator: {reason}")
         self.scenario, self.value, self.bound = scenario, value, bound
         features = _feature_function(value)
-        functions = successor_functions(scenario, features, full_box=isinstance(bound, FullBound))
-        self.functions = functions
-        self._successors = _NumericFunction(functions.successors)
-        self._candidates = _NumericFunction(functions.candidates)
-        self._jacobian = _NumericFunction(functions.feature_jacobian)
+        self.functions = successor_functions(scenario, features, full_box=isinstance(bound, FullBound))
+        self._candidates = _NumericFunction(self.functions.candidates)
+        self._jacobian = _NumericFunction(self.functions.feature_jacobian)
+        self._mapped: dict[int, tuple[_NumericFunction, _NumericFunction]] = {}
+        self._mapped_lock = threading.Lock()
         thresholds = bound.thresholds if isinstance(bound, InferredBound) else scenario.default_thresholds
-        # the batched path compares beliefs with thresholds rounded to the scenario's dtype
+        # the batched path compares beliefs with thresholds in the scenario's dtype
         self._thresholds = torch.tensor(thresholds, dtype=scenario.dtype).to(torch.float64).numpy()
-        self._K = functions.candidates.size1_out(0)
-        self._d = features.numel_out(0)
-        self._n_state, self._m_e = scenario.state_dim, scenario.ego_control_dim
-        self._m_o = scenario.opponent_control_dim
+        self.n_candidates = self.functions.candidates.size1_out(0)
+        self._layers = _functional_layers(value.body)
         self._policy = None
         if fallback is not None:
-            self._policy = OnlinePolicy(fallback) if _online_policy_supported(fallback) else fallback
+            self._policy = OnlinePolicy(fallback) if OnlinePolicy.supports(fallback) else fallback
 
-    # ---- one state, numpy ---------------------------------------------------------------------
-    def successors(self, z: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(K, n) successors F(z, u, u_o^k), (K, d) their features and (K,) bool mask, float64."""
-        z_next, phi, mask = self._successors(z, u, self._thresholds)
-        return z_next.reshape(self._K, self._n_state), phi.reshape(self._K, self._d), mask > 0.5
-
-    def candidate_set(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(K, m_o) candidates u_o^k and (K,) bool mask of the valid ones, float64 (not compacted)."""
-        candidates, mask = self._candidates(z, self._thresholds)
-        return candidates.reshape(self._m_o, self._K).T, mask > 0.5  # column-major K × m_o
-
-    def worst_case(self, z: np.ndarray, u: np.ndarray) -> tuple[float, int]:
-        """min over valid k of V(F(z, u, u_o^k)) and its argmin k (NaN if some V is NaN; +inf if no k is valid)."""
-        _, phi, mask = self.successors(z, u)
-        valid = np.flatnonzero(mask)
-        if valid.size == 0:
-            return float("inf"), 0
-        weight = self.value.body.layers[0].weight
-        with torch.no_grad():
-            v = self.value.body(torch.from_numpy(phi[valid]).to(weight.dtype))[:, 0].numpy()
-        nan = np.isnan(v)
-        k = int(np.argmin(np.where(nan, -np.inf, v)))
-        return (float("nan") if nan.any() else float(v[k])), int(valid[k])
-
-    def value_and_gradient(self, z: np.ndarray, u: np.ndarray, u_o: np.ndarray) -> tuple[float, np.ndarray]:
-        """V(F(z, u, u_o)) and ∇_u V(F(z, u, u_o)) = (∂φ/∂u)ᵀ ∂MLP/∂φ (m_e,)."""
-        phi, jacobian = self._jacobian(z, u, u_o)
-        weight = self.value.body.layers[0].weight
-        with torch.enable_grad():
-            x = torch.from_numpy(phi[None]).to(weight.dtype).requires_grad_(True)
-            v = self.value.body(x)[0, 0]
-            (dv_dphi,) = torch.autograd.grad(v, x)
-        gradient = jacobian.reshape(self._m_e, self._d) @ dv_dphi[0].to(torch.float64).numpy()  # Jᵀ ∂V/∂φ
-        return float(v.detach()), gradient
-
-    # ---- the filters' primitives: torch rows in, torch rows out (a loop over the few rows) ---------
-    def candidates(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, K, m_o) candidates and (B, K) mask, as :meth:`OpponentBound.candidates` (not compacted)."""
-        pairs = [self.candidate_set(_as_float64(z)) for z in states]
-        candidates = np.stack([c for c, _ in pairs]) if pairs else np.zeros((0, self._K, self._m_o))
-        mask = np.stack([m for _, m in pairs]) if pairs else np.zeros((0, self._K), dtype=bool)
-        return torch.as_tensor(candidates, dtype=states.dtype), torch.as_tensor(mask)
-
-    def worst(self, states: torch.Tensor, actions: torch.Tensor
-              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(B,) min_k V(F(z, u, u_o^k)), (B,) argmin k into :meth:`candidates`, (B,) NaN flags."""
-        results = [self.worst_case(_as_float64(z), _as_float64(u)) for z, u in zip(states, actions)]
-        worst = torch.tensor([w for w, _ in results], dtype=self.value.body.layers[0].weight.dtype)
-        argmin = torch.tensor([k for _, k in results], dtype=torch.int64)
-        return worst.to(states.dtype), argmin, torch.isnan(worst)
-
-    def values_and_gradients(self, states: torch.Tensor, actions: torch.Tensor, opponent_actions: torch.Tensor
-                             ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B,) V(F(z, u, u_o)) and (B, m_e) ∇_u V(F(z, u, u_o)), detached, in the states' dtype."""
-        results = [self.value_and_gradient(_as_float64(z), _as_float64(u), _as_float64(o))
-                   for z, u, o in zip(states, actions, opponent_actions)]
-        v = torch.tensor([r[0] for r in results], dtype=states.dtype)
-        a = torch.as_tensor(np.stack([r[1] for r in results]) if results else np.zeros((0, self._m_e)),
-                            dtype=states.dtype)
-        return v, a
+    def at(self, state) -> "SuccessorSet":
+        """The successors of one state z (n,), with the part of F and φ that does not depend on u evaluated."""
+        return SuccessorSet(self, _as_float64(state))
 
     def fallback(self, states: torch.Tensor) -> torch.Tensor:
         """π^shield(z) (B, m_e)."""
@@ -301,14 +307,79 @@ class OnlineEvaluator:
             raise ValueError("this OnlineEvaluator was built without a fallback")
         return self._policy(states)
 
+    def _parts(self, k: int) -> tuple[_NumericFunction, _NumericFunction]:
+        """The opponent and ego parts mapped over k candidates (built on first use of each k)."""
+        if k not in self._mapped:
+            with self._mapped_lock:
+                self._mapped[k] = tuple(_NumericFunction(f) for f in self.functions.mapped(k))
+        return self._mapped[k]
 
-def _online_policy_supported(policy) -> bool:
-    return type(policy) is PolicyNetwork and _feature_function(policy) is not None
+    def _mlp(self, phi: np.ndarray, *, requires_grad: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """(input, output) of V's MLP on feature rows (P, d) -> (P,), cast to its dtype as ValueNetwork does."""
+        dtype = self.value.body.layers[0].weight.dtype
+        numpy_dtype = _NUMPY_DTYPES.get(dtype)
+        x = torch.from_numpy(phi).to(dtype) if numpy_dtype is None else torch.from_numpy(phi.astype(numpy_dtype))
+        x.requires_grad_(requires_grad)
+        return x, _run_mlp(self.value.body, self._layers, x)[:, 0]
+
+
+class SuccessorSet:
+    """The successors F(z, ·, u_o^k) over the valid candidates of one state z (made by :meth:`OnlineEvaluator.at`).
+
+    Attributes:
+        candidates: (K, m_o) the bound's candidates u_o^k at z, float64, not compacted.
+        mask: (K,) bool, the valid ones.
+        valid: (k,) indices of the distinct valid candidates (duplicates do not change the min over the
+            set); :meth:`successors` is over these, in this order.
+    """
+
+    def __init__(self, evaluator: OnlineEvaluator, z: np.ndarray) -> None:
+        self._evaluator, self._z = evaluator, z
+        candidates, mask = evaluator._candidates(z, evaluator._thresholds)
+        self.candidates = candidates.reshape(-1, evaluator.n_candidates).T  # column-major K × m_o
+        self.mask = mask > 0.5
+        valid = np.flatnonzero(self.mask)
+        self.valid = valid[_distinct_rows(self.candidates[valid])]
+        fs, k = evaluator.functions, self.valid.size
+        self._y = np.empty((k, fs.opponent_rows.size + fs.ego_rows.size))  # row j: (F; φ) at candidate valid[j]
+        if k:
+            self._opponent_part, self._ego_part = evaluator._parts(k)
+            self._valid_candidates = self.candidates[self.valid].ravel()  # (m_o × k) column-major
+            (rows,) = self._opponent_part(z, self._valid_candidates)
+            self._y[:, fs.opponent_rows] = rows.reshape(k, -1)
+
+    def successors(self, u) -> tuple[np.ndarray, np.ndarray]:
+        """(k, n) successors F(z, u, u_o^j) and (k, d) their features φ, float64, over the valid candidates."""
+        if self.valid.size:
+            (rows,) = self._ego_part(self._z, _as_float64(u), self._valid_candidates)
+            self._y[:, self._evaluator.functions.ego_rows] = rows.reshape(self.valid.size, -1)
+        n = self._z.size
+        return self._y[:, :n].copy(), self._y[:, n:].copy()
+
+    def worst_case(self, u) -> tuple[float, int]:
+        """min over valid k of V(F(z, u, u_o^k)), and its argmin k; NaN if some V is NaN, +inf if no k is valid."""
+        if self.valid.size == 0:
+            return float("inf"), 0
+        _, phi = self.successors(u)
+        with torch.no_grad():
+            v = self._evaluator._mlp(phi)[1].numpy()
+        nan = np.isnan(v)
+        j = int(np.argmin(np.where(nan, -np.inf, v)))
+        return (float("nan") if nan.any() else float(v[j])), int(self.valid[j])
+
+    def value_and_gradient(self, u, k: int) -> tuple[float, np.ndarray]:
+        """V(F(z, u, u_o^k)) and ∇_u V(F(z, u, u_o^k)) = Jᵀ ∂MLP/∂φ (m_e,)."""
+        phi, jacobian = self._evaluator._jacobian(self._z, _as_float64(u), self.candidates[k])
+        with torch.enable_grad():
+            x, v = self._evaluator._mlp(phi[None], requires_grad=True)
+            (dv_dphi,) = torch.autograd.grad(v[0], x)
+        m_e = jacobian.size // phi.size
+        return float(v[0].detach()), jacobian.reshape(m_e, phi.size) @ dv_dphi.numpy()[0].astype(np.float64)
 
 
 class LazyOnlineEvaluator:
-    """A filter's slot for its :class:`OnlineEvaluator`: built on first single-row use, rebuilt if V,
-    π^shield or the bound is replaced; pickles empty (the numeric buffers do not pickle)."""
+    """A filter's slot for its :class:`OnlineEvaluator`: built on first single-row use, rebuilt if the
+    scenario, V, π^shield or the bound is replaced; pickles empty (the numeric buffers do not pickle)."""
 
     def __init__(self) -> None:
         self._built_for: tuple = ()
@@ -317,10 +388,10 @@ class LazyOnlineEvaluator:
     def __reduce__(self):
         return (LazyOnlineEvaluator, ())
 
-    def get(self, scenario, value, bound, fallback, states: torch.Tensor, task_actions: torch.Tensor
-            ) -> OnlineEvaluator | None:
-        """The evaluator for one CPU row without autograd history, or None (a batch, or unsupported V)."""
-        if (states.ndim != 2 or states.shape[0] != 1 or states.device.type != "cpu"
+    def get(self, scenario, value, bound, fallback, states: torch.Tensor, task_actions: torch.Tensor, *,
+            enabled: bool = True) -> OnlineEvaluator | None:
+        """The evaluator for one CPU row without autograd history, or None (disabled, a batch, or unsupported V)."""
+        if (not enabled or states.ndim != 2 or states.shape[0] != 1 or states.device.type != "cpu"
                 or states.requires_grad or task_actions.requires_grad):
             return None
         objects = (scenario, value, bound, fallback)

@@ -13,6 +13,9 @@ with ∇_u V∘F from torch autograd through the lowered twin of F, taken at ū 
 box (F clips the control; on a bound, ū is moved inward by a tiny step so that the slope is the one
 from inside the box, not the average of the clip's one-sided slopes). u* is accepted only if the true
 constraint min_k V(F(z, u*, u_o^k)) ≥ δ holds; otherwise, or if the QP is infeasible, π^shield acts.
+
+One state per call takes the same steps on ``toolbox.filters.online`` (CasADi's evaluation of F and
+the features, ∇_u V∘F from CasADi's Jacobian and autograd through V's MLP) instead of the twins.
 """
 
 from __future__ import annotations
@@ -20,8 +23,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
+from toolbox.filters.online import LazyOnlineEvaluator, OnlineEvaluator
 from toolbox.filters.protocol import FilterOutput, FilterStatus, SafetyFilter, check_level
 from toolbox.filters.qp_solvers import QPSolution, QPSolverSettings, QPStatus, project, solve_projection
 from toolbox.scenarios.base import InteractionScenario, OpponentBound
@@ -33,6 +38,8 @@ SMALL_BATCH_ROWS = 8
 """At most this many QPs go to the plain-Python closed form instead of the batched torch solver (online use)."""
 
 _FALLBACK_STATUSES = (FilterStatus.NAN_VALUE, FilterStatus.QP_INFEASIBLE, FilterStatus.QP_REJECTED)
+_UNSOLVED_STATUS = {QPStatus.NAN_INPUT: FilterStatus.NAN_VALUE, QPStatus.INFEASIBLE: FilterStatus.QP_INFEASIBLE,
+                    QPStatus.SOLVER_ERROR: FilterStatus.QP_REJECTED}
 
 
 @dataclass(frozen=True, eq=False)
@@ -197,6 +204,8 @@ class QPFilter(SafetyFilter):
     Re-linearisation: a row whose u* fails the true constraint is linearised again at ū = u*, with
     the worst candidate u_o* recomputed there, and u_task projected again; rows that pass stop.
 
+    A single state (n,) gives an output of one row, squeezed.
+
     Args:
         scenario: the system whose dynamics F the filter uses (``successors`` must be differentiable).
         value: V, a callable (B, n) -> (B,) differentiable by torch autograd.
@@ -209,6 +218,8 @@ class QPFilter(SafetyFilter):
         margin: tightening of the linearised constraint (a·u ≥ c + margin), so that u* on the
             boundary of a constraint linear in u passes the true check despite rounding; None means
             64 machine epsilons of the states' dtype times (1 + |δ|).
+        online: filter one-state calls on the CasADi fast path (:mod:`toolbox.filters.online`) when V
+            is a ValueNetwork; False keeps the batched torch path for every call.
 
     Raises:
         ValueError: on a non-finite level, a negative or non-integer ``relinearisations``, a solver
@@ -217,7 +228,7 @@ class QPFilter(SafetyFilter):
 
     def __init__(self, scenario: InteractionScenario, value, fallback, *, level: float = 0.0,
                  bound: OpponentBound | None = None, solver: QPSolverSettings = QPSolverSettings(backend="exact"),
-                 relinearisations: int = 0, margin: float | None = None) -> None:
+                 relinearisations: int = 0, margin: float | None = None, online: bool = True) -> None:
         if not isinstance(solver, QPSolverSettings):
             raise ValueError(f"solver must be a QPSolverSettings, got {type(solver).__name__}")
         if isinstance(relinearisations, bool) or not isinstance(relinearisations, int) or relinearisations < 0:
@@ -235,11 +246,13 @@ class QPFilter(SafetyFilter):
         self.margin = None if margin is None else float(margin)
         self._lo = scenario.ego_control_low
         self._hi = scenario.ego_control_high
+        self.online = bool(online)
+        self._online_evaluator = LazyOnlineEvaluator()
 
     # ---- the protocol ---------------------------------------------------------------------------
     def with_level(self, level: float) -> "QPFilter":
         return QPFilter(self.scenario, self.value, self.fallback, level=level, bound=self.bound, solver=self.solver,
-                        relinearisations=self.relinearisations, margin=self.margin)
+                        relinearisations=self.relinearisations, margin=self.margin, online=self.online)
 
     def describe(self) -> str:
         name = getattr(self.value, "describe", lambda: type(self.value).__name__)()
@@ -251,24 +264,34 @@ class QPFilter(SafetyFilter):
                ) -> FilterOutput:
         """Filter a batch of task actions.
 
+        A one-row call that is not differentiable runs on the CasADi fast path
+        (:mod:`toolbox.filters.online`) when V is a ValueNetwork and ``online`` is set.
+
         Args:
-            states: (B, n) information states.
-            task_actions: (B, m_e) task actions.
+            states: (B, n) information states, or one state (n,).
+            task_actions: (B, m_e) task actions, or one action (m_e,) with one state.
             differentiable: keep the autograd graph (see :meth:`differentiable`); needs the "exact" backend.
 
         Returns:
-            The :class:`~toolbox.filters.protocol.FilterOutput`; ``value`` is always detached.
+            The :class:`~toolbox.filters.protocol.FilterOutput` (one row, squeezed, for a state (n,));
+            ``value`` is always detached.
 
         Raises:
             ValueError: on a NaN / infinite state or task action, wrong shapes, or ``differentiable``
                 with an iterative backend.
         """
+        if states.ndim == 1 and task_actions.ndim == 1:  # one state
+            return self.filter(states[None], task_actions[None], differentiable=differentiable).row(0)
         self._check_inputs(states, task_actions)
         if differentiable and self.solver.backend != "exact":
             raise ValueError(f"differentiable filtering needs the 'exact' solver backend, got {self.solver.backend!r}")
         if differentiable:
             return self._filter(states, task_actions, differentiable=True)
+        online = self._online_evaluator.get(self.scenario, self.value, self.bound, self.fallback, states,
+                                            task_actions, enabled=self.online)
         with torch.no_grad():
+            if online is not None:
+                return self._filter_one(online, states, task_actions)
             return self._filter(states, task_actions, differentiable=False)
 
     def differentiable(self, states: torch.Tensor, task_actions: torch.Tensor) -> torch.Tensor:
@@ -445,6 +468,66 @@ class QPFilter(SafetyFilter):
                 actions[rows] = u.detach()
         return FilterOutput(actions=actions, intervened=status != FilterStatus.TASK, value=value.detach(),
                             status=status)
+
+    def _filter_one(self, online: OnlineEvaluator, states, task_actions) -> FilterOutput:
+        """:meth:`_filter` for one row (1, n) on the online evaluator: same steps, same statuses.
+
+        The arithmetic around the evaluator is numpy in the states' dtype, as the batched path's is torch.
+        """
+        successors = online.at(states[0])
+        u_task = task_actions.detach().numpy()[0]
+        worst, k = successors.worst_case(u_task)
+        value, status, action = worst, FilterStatus.TASK, None
+        if math.isnan(worst):
+            status = FilterStatus.NAN_VALUE
+        elif worst < self.level:
+            lo, hi = (bound.numpy() for bound in self._box(task_actions.dtype))
+            shift = u_task.dtype.type(self.level + self._margin(states.dtype))
+            u_bar = u_task
+            for _ in range(1 + self.relinearisations):
+                u_lin = _linearisation_point_numpy(u_bar, lo, hi)
+                v, gradient = successors.value_and_gradient(u_lin, k)
+                a = gradient.astype(u_task.dtype)
+                c = (shift - u_task.dtype.type(v)) + (a * u_lin).sum()  # a·u ≥ c, as in _linearise
+                qp_status, u_star = self._solve_one(u_task, a, c, lo, hi)
+                if qp_status in _UNSOLVED_STATUS:
+                    status = _UNSOLVED_STATUS[qp_status]
+                    break
+                u_bar = u_star
+                value, k = successors.worst_case(u_star)  # the true constraint at u*
+                if math.isnan(value):
+                    status = FilterStatus.NAN_VALUE
+                    break
+                if value >= self.level:
+                    status, action = FilterStatus.PROJECTED, torch.from_numpy(u_star)[None]
+                    break
+                status = FilterStatus.QP_REJECTED  # unless a later round accepts it
+        if status in _FALLBACK_STATUSES:
+            action = online.fallback(states)
+        actions = task_actions.detach().clone() if action is None else action.detach().to(task_actions.dtype)
+        return FilterOutput(actions=actions, intervened=torch.tensor([status != FilterStatus.TASK]),
+                            value=torch.tensor([value], dtype=states.dtype),
+                            status=torch.tensor([int(status)], dtype=torch.int8))
+
+    def _solve_one(self, u_ref: np.ndarray, a: np.ndarray, c, lo: np.ndarray, hi: np.ndarray
+                   ) -> tuple[int, np.ndarray]:
+        """One projection QP as :meth:`_solve` solves a row: (QPStatus, u* (m_e,) in u_ref's dtype)."""
+        if self.solver.backend == "exact":  # solve_projection_small's core, without the tensor round trip
+            tol = (64.0 * np.finfo(u_ref.dtype).eps if self.solver.residual_tol is None
+                   else float(self.solver.residual_tol))
+            u, _, status, _ = _project_one(u_ref.tolist(), a.tolist(), float(c), lo.tolist(), hi.tolist(), tol)
+            return status, np.asarray(u, dtype=u_ref.dtype)
+        solution = self._solve(torch.from_numpy(u_ref[None]), torch.from_numpy(a[None]),
+                               torch.from_numpy(np.asarray([c], dtype=u_ref.dtype)), differentiable=False)
+        return int(solution.status[0]), solution.u[0].numpy()
+
+
+def _linearisation_point_numpy(u_bar: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """:meth:`QPFilter._linearisation_point` for one numpy row, in its dtype (the same float operations)."""
+    u = np.clip(u_bar, lo, hi)
+    width = np.where(np.isfinite(hi - lo), hi - lo, 0.0).astype(u.dtype)
+    step = max(1e-6, 32.0 * np.finfo(u.dtype).eps) * width
+    return u + (np.where(u >= hi, -step, 0.0) + np.where(u <= lo, step, 0.0)).astype(u.dtype)
 
 
 QP = QPFilter

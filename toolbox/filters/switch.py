@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import math
 from typing import Callable
 
 import torch
 
-from toolbox.filters.online import LazyOnlineEvaluator
+from toolbox.filters.online import LazyOnlineEvaluator, OnlineEvaluator
 from toolbox.filters.protocol import FilterOutput, FilterStatus, SafetyFilter, check_level
 from toolbox.scenarios.base import InteractionScenario, OpponentBound
 from toolbox.scenarios.validation import check_batch
@@ -48,22 +49,25 @@ class SwitchFilter(SafetyFilter):
         fallback: π^shield, a callable (B, n) -> (B, m_e).
         level: δ.
         bound: the opponent set to check; the scenario's inferred bound Û(z) by default.
+        online: filter one-state calls on the CasADi fast path (:mod:`toolbox.filters.online`) when V
+            is a ValueNetwork; False keeps the batched torch path for every call.
 
-    One state ((1, n) or (n,)) goes through the CasADi fast path of :mod:`toolbox.filters.online`
-    when V is a ValueNetwork; a state (n,) gives an output of one row, squeezed.
+    A single state (n,) gives an output of one row, squeezed.
     """
 
     def __init__(self, scenario: InteractionScenario, value, fallback, *, level: float = 0.0,
-                 bound: OpponentBound | None = None) -> None:
+                 bound: OpponentBound | None = None, online: bool = True) -> None:
         self.scenario = scenario
         self.value = value
         self.fallback = fallback
         self.level = check_level(level)
         self.bound = bound if bound is not None else scenario.inferred_bound()
-        self._online = LazyOnlineEvaluator()
+        self.online = bool(online)
+        self._online_evaluator = LazyOnlineEvaluator()
 
     def with_level(self, level: float) -> "SwitchFilter":
-        return SwitchFilter(self.scenario, self.value, self.fallback, level=level, bound=self.bound)
+        return SwitchFilter(self.scenario, self.value, self.fallback, level=level, bound=self.bound,
+                            online=self.online)
 
     def describe(self) -> str:
         name = getattr(self.value, "describe", lambda: type(self.value).__name__)()
@@ -76,19 +80,28 @@ class SwitchFilter(SafetyFilter):
             return self.filter(states[None], task_actions[None]).row(0)
         if task_actions.shape[0] != states.shape[0]:
             raise ValueError(f"task_actions must have {states.shape[0]} rows, got {task_actions.shape[0]}")
-        online = self._online.get(self.scenario, self.value, self.bound, self.fallback, states, task_actions)
+        online = self._online_evaluator.get(self.scenario, self.value, self.bound, self.fallback, states,
+                                            task_actions, enabled=self.online)
         if online is not None:
-            worst = online.worst(states, task_actions)[0]
-        else:
-            worst = worst_successor_value(self.scenario, self.value, self.bound, states, task_actions)
+            return self._filter_one(online, states, task_actions)
+        worst = worst_successor_value(self.scenario, self.value, self.bound, states, task_actions)
         nan = torch.isnan(worst)
         keep = (worst >= self.level) & ~nan  # a NaN value counts as an intervention
         actions = task_actions.clone()
         override = (~keep).nonzero(as_tuple=True)[0]
         if override.numel():
-            fallback = self.fallback if online is None else online.fallback
-            actions[override] = fallback(states[override]).to(actions.dtype)
+            actions[override] = self.fallback(states[override]).to(actions.dtype)
         status = torch.full_like(keep, FilterStatus.TASK, dtype=torch.int8)
         status[~keep] = FilterStatus.FALLBACK
         status[nan] = FilterStatus.NAN_VALUE
         return FilterOutput(actions=actions, intervened=~keep, value=worst, status=status)
+
+    def _filter_one(self, online: OnlineEvaluator, states: torch.Tensor, task_actions: torch.Tensor) -> FilterOutput:
+        """:meth:`filter` for one row (1, n), V's check from CasADi's evaluation: same decision, same status."""
+        worst, _ = online.at(states[0]).worst_case(task_actions[0])
+        keep = worst >= self.level  # False for NaN: a NaN value counts as an intervention
+        status = FilterStatus.TASK if keep else FilterStatus.NAN_VALUE if math.isnan(worst) else FilterStatus.FALLBACK
+        actions = task_actions.clone() if keep else online.fallback(states).to(task_actions.dtype)
+        return FilterOutput(actions=actions, intervened=torch.tensor([not keep]),
+                            value=torch.tensor([worst], dtype=states.dtype),
+                            status=torch.tensor([int(status)], dtype=torch.int8))
