@@ -110,8 +110,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--filter", choices=("none", "switch", "qp"), default="none")
     p.add_argument("--level", type=float, default=0.0, help="δ of the filter")
-    p.add_argument("--opponent", choices=("nominal", "adversary"), default="nominal",
-                   help="nominal: a scripted goal-reaching human (the default); adversary: the shipped one")
+    p.add_argument("--opponent", choices=("nominal", "adversary", "greedy"), default="nominal",
+                   help="nominal: a scripted goal-reaching human (the default); adversary: the shipped one; "
+                        "greedy: one-step argmin of the shipped V over the vertices of A*(x)")
     p.add_argument("--physical", action="store_true", help="use the physical-space baseline filter")
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--no-progress", action="store_true")

@@ -67,9 +67,19 @@ def simulate(*, n: int, seed: int, filter_name: str = "none", level: float = 0.0
     if opponent_name == "nominal":
         opp = NominalOpponent(sc)
         otext = opp.describe() + " (scripted; projected into A*)"
-    else:
+    elif opponent_name == "greedy":
+        from toolbox.rollout import GreedyOpponent
+
+        anticipated = flt if flt is not None else None
+        ego = (lambda s: anticipated.filter(s, sc.task_policy(s, check=False)).actions) if anticipated is not None \
+            else (lambda s: sc.task_policy(s, check=False))
+        opp = GreedyOpponent(sc, sc.value, ego)
+        otext = opp.describe() + ", anticipating the filtered ego action"
+    elif opponent_name == "adversary":
         opp = sc.adversary
         otext = "shipped adversarial policy π_o(z, θ*), projected into A*"
+    else:
+        raise ValueError(f"opponent_name must be nominal, adversary or greedy, got {opponent_name!r}")
     start = time.perf_counter()
     with tqdm(total=sc.horizon, desc="simulate", unit="step", disable=not progress) as bar:
         result = rollout(sc, flt, opp, init, progress=bar.update)
