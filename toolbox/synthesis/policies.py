@@ -136,8 +136,12 @@ class AdversarySettings:
         horizon: steps back-propagated through.
         softmin_temperature: τ of the soft minimum −τ log Σ exp(−g_s/τ) over the trajectory.
         learning_rate: Adam step size.
-        time_budget_s: wall-clock cap.
+        time_budget_s: wall-clock cap (for the back-propagation phase).
         seed: seeds every generator.
+        imitation_trajectories: closed-loop trajectories of the filtered ego against the greedy
+            minimiser of V (the opponent's side of the learned game) whose states and greedy actions
+            warm-start the network; 0 skips the warm start.
+        imitation_steps: Adam steps regressing onto those greedy actions.
     """
 
     width: int = 128
@@ -149,6 +153,26 @@ class AdversarySettings:
     learning_rate: float = 1e-3
     time_budget_s: float = 600.0
     seed: int = 0
+    imitation_trajectories: int = 0
+    imitation_steps: int = 1500
+
+
+@torch.no_grad()
+def _greedy_dataset(scenario, safety_filter, n: int, rng: np.random.Generator) -> tuple[torch.Tensor, ...]:
+    """States, true types and greedy opponent actions along filtered rollouts against the greedy opponent."""
+    from toolbox.rollout.opponents import GreedyOpponent
+
+    greedy = GreedyOpponent(scenario, safety_filter.value,
+                            lambda s: safety_filter.filter(s, scenario.task_policy(s, check=False)).actions)
+    init = scenario.sample_initial_states(n, rng)
+    z, theta = init.states, init.true_types
+    states, types, actions = [], [], []
+    for _ in range(scenario.horizon):
+        u_e = safety_filter.filter(z, scenario.task_policy(z, check=False)).actions
+        u_o = greedy(z, theta)
+        states.append(z), types.append(theta), actions.append(u_o)
+        z = scenario.step(z, u_e, scenario.project_to_true_type(z, theta, u_o), check=False)
+    return torch.cat(states), torch.cat(types), torch.cat(actions)
 
 
 def train_adversary(scenario: InteractionScenario, safety_filter, settings: AdversarySettings = AdversarySettings(),
@@ -174,9 +198,22 @@ def train_adversary(scenario: InteractionScenario, safety_filter, settings: Adve
     adversary = OpponentPolicyNetwork(spec, feat)
     opt = torch.optim.Adam(adversary.parameters(), lr=settings.learning_rate)
     fallback = safety_filter.fallback
+    history = []
+    if settings.imitation_trajectories > 0:
+        # warm start: the opponent's side of the learned game, argmin_{u_o ∈ vertices of A*} V(F(z, φ(z), u_o))
+        zs, ts, us = _greedy_dataset(scenario, safety_filter, settings.imitation_trajectories, rng)
+        span = (scenario.opponent_control_high - scenario.opponent_control_low).to(zs.dtype)
+        for step in tqdm(range(settings.imitation_steps), desc="adversary warm start", disable=not progress):
+            idx = torch.as_tensor(rng.integers(0, zs.shape[0], 1024))
+            loss = (((adversary(zs[idx], ts[idx]) - us[idx]) / span) ** 2).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            if step % 250 == 0:
+                history.append({"imitation_step": step, "loss": float(loss.detach())})
+        log(f"adversary warm start: {len(zs)} greedy samples, final imitation loss {float(loss.detach()):.4f}")
     start = time.perf_counter()
     bar = tqdm(total=settings.steps, desc="adversary", disable=not progress)
-    history = []
     tau = settings.softmin_temperature
     for step in range(settings.steps):
         if time.perf_counter() - start > settings.time_budget_s:
