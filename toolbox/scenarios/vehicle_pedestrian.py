@@ -120,6 +120,8 @@ class VehiclePedestrian(InteractionScenario):
         z = np.column_stack(cols + [b_class, b_goal])
         return torch.as_tensor(z, dtype=self.dtype, device=self.device)
 
+    task_candidate_index = 9  # where ego_action_candidates puts the task action
+
     def ego_action_candidates(self, states: torch.Tensor) -> torch.Tensor:
         """(B, 12, 2) ego actions for the max in the Isaacs equation: a 3×3 grid over the control box,
         the task action, brake-and-straighten and coast-and-straighten."""

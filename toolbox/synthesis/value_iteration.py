@@ -127,6 +127,14 @@ def _ego_candidates(scenario, states):
     return torch.cat([grid.expand(states.shape[0], *grid.shape), scenario.task_policy(states)[:, None]], 1)
 
 
+def _task_index(scenario, n_candidates: int) -> int:
+    """Column of the task action among the ego candidates: the scenario's ``task_candidate_index`` when it
+    declares ``ego_action_candidates``, else the last column (the default grid appends it)."""
+    if hasattr(scenario, "ego_action_candidates"):
+        return int(scenario.task_candidate_index)
+    return n_candidates - 1
+
+
 def bellman_targets(scenario, value_target, bound, states, gamma: float, chunk_rows: int):
     """y = (1 − γ) g_s + γ min{g_s, max min V_target(F)}, and the grid (for the fallback action)."""
     grid = minimax_grid(scenario, value_target, bound, states, _ego_candidates(scenario, states),
@@ -158,7 +166,7 @@ def _collect_rollouts(scenario, value_target, bound, settings, rng: np.random.Ge
         targets.append(y[alive])
         worst = grid.worst_case  # (B, I)
         I = worst.shape[1]
-        task_index = 9 if I >= 12 else I - 1  # the task action's column in the candidate list
+        task_index = _task_index(scenario, I)  # the task action's column in the candidate list
         best = worst.argmax(dim=1)
         keep_task = worst[:, task_index] >= 0
         filt = torch.where(keep_task, torch.full_like(best, task_index), best)
@@ -202,7 +210,7 @@ def evaluate_switch(scenario, value, bound, initial, *, chunk_rows: int = 32768)
     for _ in range(scenario.horizon):
         grid = minimax_grid(scenario, value, bound, z, _ego_candidates(scenario, z), chunk_rows=chunk_rows)
         worst = grid.worst_case
-        task_index = 9 if worst.shape[1] >= 12 else worst.shape[1] - 1
+        task_index = _task_index(scenario, worst.shape[1])
         idx = torch.where(worst[:, task_index] >= 0, torch.full_like(rows, task_index), worst.argmax(1))
         u_e = grid.ego_candidates[rows, idx]
         low, high = scenario.true_type_box(z, theta)
