@@ -62,8 +62,10 @@ PRESETS: dict[str, TrainingPreset] = {
                                               evaluation_trials=384),
         fallback=FallbackSettings(steps=2500, imitation_steps=500, time_budget_s=420),
         physical_fallback=FallbackSettings(steps=2000, imitation_steps=500, time_budget_s=300),
-        adversary=AdversarySettings(steps=300, batch_size=192, horizon=40, time_budget_s=300,
-                                    imitation_trajectories=1500, imitation_steps=2000),
+        # BPTT fine-tuning (steps > 0) made the opponent weaker than the greedy minimiser it starts
+        # from in our measurements, so the shipped adversary is the warm start alone
+        adversary=AdversarySettings(steps=0, batch_size=192, horizon=40, time_budget_s=300,
+                                    imitation_trajectories=1500, imitation_steps=3000),
         inference_score=InferenceScoreSettings(n_train=30000, n_test=10000, epochs=30),
         description="the shipped networks: about 75 minutes on 2 CPU cores",
     ),

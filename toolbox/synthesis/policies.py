@@ -215,6 +215,7 @@ def train_adversary(scenario: InteractionScenario, safety_filter, settings: Adve
     start = time.perf_counter()
     bar = tqdm(total=settings.steps, desc="adversary", disable=not progress)
     tau = settings.softmin_temperature
+    step = -1
     for step in range(settings.steps):
         if time.perf_counter() - start > settings.time_budget_s:
             break
@@ -253,5 +254,5 @@ def train_adversary(scenario: InteractionScenario, safety_filter, settings: Adve
             history.append({"step": step, "loss": float(loss.detach()), "failure_rate_window": failure})
     bar.close()
     adversary.eval().requires_grad_(False)
-    log(f"adversary: last {history[-1] if history else None}")
+    log(f"adversary: last {history[-1] if history else None}")  # steps = 0: the warm start alone
     return adversary, {"history": history, "steps": step + 1}
