@@ -33,6 +33,11 @@ class InferenceScoreSettings:
         learning_rate: Adam step size.
         shard_size: rollouts per batch when labelling.
         seed: seeds the data streams (distinct from calibration seeds by construction).
+        validation_fraction: share of the training states held out to choose the decision threshold.
+        rejection_per_failure: the threshold rejects the validation states with the highest predicted
+            failure probability, as many as this multiple of the validation inference-failure rate (the
+            paper's classifier rejected about twice its failure rate). A plain 0.5 threshold rejects
+            nothing when failures are rare and weakly predictable.
     """
 
     n_train: int = 30000
@@ -44,6 +49,8 @@ class InferenceScoreSettings:
     learning_rate: float = 1e-3
     shard_size: int = 5000
     seed: int = 0
+    validation_fraction: float = 0.2
+    rejection_per_failure: float = 1.5
 
 
 def label_inference(scenario: InteractionScenario, safety_filter, opponent, initial: InitialStates,
@@ -76,8 +83,9 @@ def classification_report(scores: torch.Tensor, held: torch.Tensor) -> dict:
 
 def train_inference_score(scenario: InteractionScenario, safety_filter, opponent,
                           settings: InferenceScoreSettings = InferenceScoreSettings(), *, progress: bool = True,
-                          log: Callable[[str], None] = print) -> tuple[ScoreNetwork, dict]:
-    """Label rollouts, fit h_L with a logistic loss, and report rates on the held-out test set."""
+                          log: Callable[[str], None] = print, label_cache=None) -> tuple[ScoreNetwork, dict]:
+    """Label rollouts, fit h_L with a logistic loss, choose its threshold on a validation split, and
+    report rates on the held-out test set. ``label_cache`` (a .safetensors path) keeps the labels."""
     from tqdm.auto import tqdm
 
     torch.manual_seed(settings.seed)
@@ -85,23 +93,38 @@ def train_inference_score(scenario: InteractionScenario, safety_filter, opponent
     start = time.perf_counter()
     train = scenario.sample_initial_states(settings.n_train, np.random.default_rng(train_seq))
     test = scenario.sample_initial_states(settings.n_test, np.random.default_rng(test_seq))
-    y_train = label_inference(scenario, safety_filter, opponent, train, shard_size=settings.shard_size,
-                              progress=progress)
-    y_test = label_inference(scenario, safety_filter, opponent, test, shard_size=settings.shard_size,
-                             progress=progress)
+    from pathlib import Path
+
+    from safetensors.torch import load_file, save_file
+
+    cache = Path(label_cache) if label_cache is not None else None
+    if cache is not None and cache.exists():
+        saved = load_file(str(cache))
+        y_train, y_test = saved["train"].bool(), saved["test"].bool()
+    else:
+        y_train = label_inference(scenario, safety_filter, opponent, train, shard_size=settings.shard_size,
+                                  progress=progress)
+        y_test = label_inference(scenario, safety_filter, opponent, test, shard_size=settings.shard_size,
+                                 progress=progress)
+        if cache is not None:
+            save_file({"train": y_train.to(torch.uint8), "test": y_test.to(torch.uint8)}, str(cache))
     feat = scenario.feature_function("belief_features")
     in_dim = int(feat(torch.zeros(1, scenario.state_dim, dtype=scenario.dtype)).shape[-1])
     spec = NetworkSpec(kind="score", features="belief_features", input_dim=in_dim, output_dim=1,
                        width=settings.width, depth=settings.depth)
     net = ScoreNetwork(spec, feat)
+    n_val = int(round(settings.validation_fraction * settings.n_train))
+    n_fit = settings.n_train - n_val
     with torch.no_grad():
-        x_train = feat(train.states)
+        x_all = feat(train.states)
+    x_train, x_val = x_all[:n_fit], x_all[n_fit:]
+    y_fit, y_val = y_train[:n_fit], y_train[n_fit:]
     opt = torch.optim.Adam(net.body.parameters(), lr=settings.learning_rate)
     gen = torch.Generator().manual_seed(settings.seed)
-    target = y_train.to(x_train.dtype)
-    steps = max(1, settings.n_train // settings.batch_size)
+    target = y_fit.to(x_train.dtype)
+    steps = max(1, n_fit // settings.batch_size)
     for _ in tqdm(range(settings.epochs), desc="fitting h_L", disable=not progress):
-        perm = torch.randperm(settings.n_train, generator=gen)
+        perm = torch.randperm(n_fit, generator=gen)
         for s in range(steps):
             idx = perm[s * settings.batch_size:(s + 1) * settings.batch_size]
             logits = net.body(x_train[idx])[:, 0]
@@ -111,8 +134,17 @@ def train_inference_score(scenario: InteractionScenario, safety_filter, opponent
             opt.step()
     net.eval().requires_grad_(False)
     with torch.no_grad():
+        # threshold: reject the validation states with the highest predicted failure probability, as many as
+        # rejection_per_failure × the validation failure rate; h_L = logit − τ, folded into the last bias
+        logits_val = net.body(x_val)[:, 0]
+        fail_rate = float((~y_val).float().mean()) if n_val else 0.0
+        reject = min(0.5, settings.rejection_per_failure * fail_rate)
+        tau = float(torch.quantile(logits_val, reject)) if n_val and reject > 0 else 0.0
+        net.body.layers[-1].bias -= tau
         report = {"test": classification_report(net(test.states), y_test),
-                  "train": classification_report(net(train.states), y_train),
+                  "validation": classification_report(net(train.states[n_fit:]), y_val),
+                  "fit": classification_report(net(train.states[:n_fit]), y_fit),
+                  "threshold_logit": tau, "target_rejection_rate": reject,
                   "wall_time_s": round(time.perf_counter() - start, 1)}
     log(f"h_L: {report['test']}")
     return net, report

@@ -167,7 +167,8 @@ def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "ru
 
         t = time.perf_counter()
         flt = SwitchFilter(sc, load("value"), load("fallback"), level=0.0)
-        net, info = train_inference_score(sc, flt, load("adversary"), cfg.inference_score, progress=progress)
+        net, info = train_inference_score(sc, flt, load("adversary"), cfg.inference_score, progress=progress,
+                                          label_cache=work / "inference_labels.safetensors")
         info["wall_time_s"] = round(time.perf_counter() - t)
         record("inference_score", net, cfg.inference_score, info)
     if out_dir is not None:
