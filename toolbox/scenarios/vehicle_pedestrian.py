@@ -145,15 +145,16 @@ class VehiclePedestrian(InteractionScenario):
         return f"{self.parameters.class_names[true_type // n_goal]}, goal g{true_type % n_goal + 1}"
 
     # ---- network inputs -------------------------------------------------------------------------
-    FEATURES = ("belief_features", "physical_features")
+    FEATURES = ("belief_features", "physical_features", "inference_features")
 
     def feature_function(self, name: str):
-        """The lowered feature Function ``name`` ("belief_features" or "physical_features"): (…, 18) -> (…, d)."""
+        """The lowered feature Function ``name`` (one of ``FEATURES``): (…, 18) -> (…, d)."""
         if name not in self.FEATURES:
             raise ValueError(f"unknown feature set {name!r}; expected one of {self.FEATURES}")
         key = "features:" + name
         if key not in self._artifacts:
-            twin = lower(build_value_features(self.parameters, physical_only=(name == "physical_features")))
+            twin = lower(build_value_features(self.parameters, physical_only=(name == "physical_features"),
+                                              inference=(name == "inference_features")))
             if self.compiled:
                 from toolbox.scenarios.base import compile_twin
 

@@ -119,7 +119,8 @@ def build_task_policy(p: VehiclePedestrianParameters) -> ca.Function:
     return ca.Function("task_policy", [z], [ca.vertcat(accel, omega)], ["z"], ["u_e"])
 
 
-def build_value_features(p: VehiclePedestrianParameters, *, physical_only: bool = False) -> ca.Function:
+def build_value_features(p: VehiclePedestrianParameters, *, physical_only: bool = False,
+                         inference: bool = False) -> ca.Function:
     """φ(z): scaled state plus hand-picked geometric features for the value/policy networks.
 
     Features: scaled z; the margin and its parts; the human in the car's frame and its distance;
@@ -156,5 +157,10 @@ def build_value_features(p: VehiclePedestrianParameters, *, physical_only: bool 
             hi = ca.mmax(ca.vertcat(*[ca.if_else(mask[i], high[i, j], -100.0) for i in range(h.n_types)]))
             box += [lo, hi]
         feats += [box[0] / 0.75, box[1] / 0.75, box[2] / 4.0, box[3] / 4.0]
-    name = "physical_features" if physical_only else "belief_features"
+        if inference:
+            # P(θ* plausible) under the calibrated prior b: the chance that inference can hold at t = 0
+            class_mass = sum(ca.if_else(b[i] >= p.class_threshold, b[i], 0.0) for i in range(2))
+            goal_mass = sum(ca.if_else(b[2 + i] >= p.goal_threshold, b[2 + i], 0.0) for i in range(9))
+            feats += [class_mass, goal_mass, class_mass * goal_mass]
+    name = "physical_features" if physical_only else ("inference_features" if inference else "belief_features")
     return ca.Function(name, [z], [ca.vertcat(*feats)], ["z"], ["features"])

@@ -33,6 +33,7 @@ class InferenceScoreSettings:
         learning_rate: Adam step size.
         shard_size: rollouts per batch when labelling.
         seed: seeds the data streams (distinct from calibration seeds by construction).
+        features: the scenario feature set h_L reads.
         validation_fraction: share of the training states held out to choose the decision threshold.
         rejection_per_failure: the threshold rejects the validation states with the highest predicted
             failure probability, as many as this multiple of the validation inference-failure rate (the
@@ -50,6 +51,7 @@ class InferenceScoreSettings:
     shard_size: int = 5000
     seed: int = 0
     validation_fraction: float = 0.2
+    features: str = "inference_features"
     rejection_per_failure: float = 1.5
 
 
@@ -108,9 +110,9 @@ def train_inference_score(scenario: InteractionScenario, safety_filter, opponent
                                  progress=progress)
         if cache is not None:
             save_file({"train": y_train.to(torch.uint8), "test": y_test.to(torch.uint8)}, str(cache))
-    feat = scenario.feature_function("belief_features")
+    feat = scenario.feature_function(settings.features)
     in_dim = int(feat(torch.zeros(1, scenario.state_dim, dtype=scenario.dtype)).shape[-1])
-    spec = NetworkSpec(kind="score", features="belief_features", input_dim=in_dim, output_dim=1,
+    spec = NetworkSpec(kind="score", features=settings.features, input_dim=in_dim, output_dim=1,
                        width=settings.width, depth=settings.depth)
     net = ScoreNetwork(spec, feat)
     n_val = int(round(settings.validation_fraction * settings.n_train))
