@@ -2,8 +2,6 @@ site_name: toolbox
 site_description: Build, script and certify belief-space safety filters for robots that interact with people.
 docs_dir: docs
 strict: true
-exclude_docs: |
-  _griffe/
 
 validation:
   anchors: warn
@@ -46,10 +44,6 @@ plugins:
         python:
           paths: [.]
           options:
-            # toolbox/belief and toolbox/dynamics have no __init__.py; griffe skips such folders.
-            # This docs-only extension attaches them (a no-op once they have one).
-            extensions:
-              - docs/_griffe/namespace_subpackages.py:NamespaceSubpackages
             show_source: false
             docstring_style: google
             members_order: source
