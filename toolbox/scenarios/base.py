@@ -378,10 +378,36 @@ class InteractionScenario(abc.ABC):
         best = dist.argmin(dim=1)
         return nearest[torch.arange(states.shape[0], device=states.device), best]
 
+    # ---- P_0 --------------------------------------------------------------------------------------
+    prior_block_size: int = 4096  # P_0 is drawn in blocks of this size: a smaller n gives a prefix of a larger one
+
+    def sample_initial_states(self, n: int, rng: np.random.Generator | int) -> InitialStates:
+        """n i.i.d. draws from P_0: ``draw_prior`` rejected while g(z_0) < 0, with true types θ* ~ b_0.
+
+        ``rng`` is a ``numpy.random.Generator`` or an integer seed.
+        """
+        if rng is None or isinstance(rng, bool) or not isinstance(rng, (np.random.Generator, int, np.integer)):
+            raise ValueError(f"rng must be a numpy.random.Generator or an integer seed, got {rng!r}")
+        rng = np.random.default_rng(rng)
+        if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n <= 0:
+            raise ValueError(f"n must be a positive integer, got {n!r}")
+        states, types, drawn, have = [], [], 0, 0
+        while have < n:
+            z, theta = self.draw_prior(self.prior_block_size, rng)
+            drawn += self.prior_block_size
+            zt = torch.as_tensor(z, dtype=self.dtype, device=self.device)
+            keep = (self.margin(zt, check=False) >= 0).cpu().numpy()
+            states.append(zt[torch.as_tensor(keep, device=self.device)])
+            types.append(theta[keep])
+            have += int(keep.sum())
+        z_all = torch.cat(states)[:n]
+        t_all = torch.as_tensor(np.concatenate(types)[:n], dtype=torch.long, device=self.device)
+        return InitialStates(states=z_all, true_types=t_all, n_drawn=drawn)
+
     # ---- what subclasses declare ----------------------------------------------------------------
     @abc.abstractmethod
-    def sample_initial_states(self, n: int, rng: np.random.Generator) -> InitialStates:
-        """n i.i.d. draws from P_0 (including its rejection on g), with true types θ* ~ b_0."""
+    def draw_prior(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """n raw draws (z_0, θ*) from P_0 before its rejection on g: (n, state_dim) and (n,) numpy arrays."""
 
     @abc.abstractmethod
     def task_completed(self, states: torch.Tensor) -> torch.Tensor:

@@ -36,7 +36,7 @@ from torch import nn
 from toolbox.belief.hypotheses import BoxTypeHypotheses
 from toolbox.dynamics.joint import InteractionSystem
 from toolbox.dynamics.particle import velocity_particle
-from toolbox.scenarios.base import InitialStates, InteractionScenario
+from toolbox.scenarios.base import InteractionScenario
 from toolbox.scenarios.validation import check_batch
 from toolbox.symbolic.lowering import lower
 
@@ -55,7 +55,6 @@ STATE_LAYOUT: dict[str, slice] = {
 CALM, ROGUE = 0, 1  # joint-type indices (one family, product order = member order)
 REGIONS = ("directcp", "jist")
 
-_DRAW_BLOCK = 4096  # P_0 is drawn in blocks of this size, so a smaller n gives a prefix of a larger one
 
 
 @dataclass(frozen=True)
@@ -341,22 +340,6 @@ class CorridorScenario(InteractionScenario):
         theta = np.where(rng.uniform(size=n) < b_rogue, ROGUE, CALM)
         return np.column_stack([x_o + r, x_o, 1.0 - b_rogue, b_rogue]), theta
 
-    def sample_initial_states(self, n: int, rng: np.random.Generator) -> InitialStates:
-        """n i.i.d. draws from P_0, rejected while g(z_0) < 0 (never: |r_0| ≤ 1); θ* ~ b_0."""
-        if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n <= 0:
-            raise ValueError(f"n must be a positive integer, got {n!r}")
-        states, types, drawn, have = [], [], 0, 0
-        while have < n:
-            z, theta = self.draw_prior(_DRAW_BLOCK, rng)
-            drawn += _DRAW_BLOCK
-            zt = torch.as_tensor(z, dtype=self.dtype, device=self.device)
-            keep = (self.margin(zt, check=False) >= 0).cpu().numpy()
-            states.append(zt[torch.as_tensor(keep, device=self.device)])
-            types.append(theta[keep])
-            have += int(keep.sum())
-        z_all = torch.cat(states)[:n]
-        t_all = torch.as_tensor(np.concatenate(types)[:n], dtype=torch.long, device=self.device)
-        return InitialStates(states=z_all, true_types=t_all, n_drawn=drawn)
 
     def task_completed(self, states: torch.Tensor) -> torch.Tensor:
         """x_e ≥ goal_x_m (1 m): 'the task action was never overridden' is not a function of the state."""

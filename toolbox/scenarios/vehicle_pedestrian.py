@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from toolbox.scenarios.base import InitialStates, InteractionScenario
+from toolbox.scenarios.base import InteractionScenario
 from toolbox.scenarios.vehicle_pedestrian_model import (
     VehiclePedestrianParameters,
     build_margin,
@@ -29,7 +29,6 @@ STATE_LAYOUT: dict[str, slice] = {
     "belief_goal": slice(9, 18),  # b(g_1..g_9)
 }
 
-_DRAW_BLOCK = 4096  # P_0 is drawn in blocks of this size, so a smaller n gives a prefix of a larger one
 
 
 @dataclass(frozen=True)
@@ -82,28 +81,6 @@ class VehiclePedestrian(InteractionScenario):
         z = np.column_stack(cols + [b_class, b_goal])
         return z, c_star * n_goal + k_star
 
-    def sample_initial_states(self, n: int, rng: np.random.Generator | int) -> InitialStates:
-        """n i.i.d. draws from P_0: the box of spec §6, rejected while g(z_0) < 0; θ* ~ b_0.
-
-        ``rng`` is a ``numpy.random.Generator`` or an integer seed.
-        """
-        if rng is None or isinstance(rng, bool) or not isinstance(rng, (np.random.Generator, int, np.integer)):
-            raise ValueError(f"rng must be a numpy.random.Generator or an integer seed, got {rng!r}")
-        rng = np.random.default_rng(rng)
-        if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n <= 0:
-            raise ValueError(f"n must be a positive integer, got {n!r}")
-        states, types, drawn, have = [], [], 0, 0
-        while have < n:
-            z, theta = self.draw_prior(_DRAW_BLOCK, rng)
-            drawn += _DRAW_BLOCK
-            zt = torch.as_tensor(z, dtype=self.dtype, device=self.device)
-            keep = (self.margin(zt, check=False) >= 0).cpu().numpy()
-            states.append(zt[torch.as_tensor(keep, device=self.device)])
-            types.append(theta[keep])
-            have += int(keep.sum())
-        z_all = torch.cat(states)[:n]
-        t_all = torch.as_tensor(np.concatenate(types)[:n], dtype=torch.long, device=self.device)
-        return InitialStates(states=z_all, true_types=t_all, n_drawn=drawn)
 
     def draw_training_states(self, n: int, rng: np.random.Generator) -> torch.Tensor:
         """n states from a box wider than P_0 (failures included), for value learning only.
