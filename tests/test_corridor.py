@@ -34,15 +34,6 @@ F64 = torch.float64
 N_TRIALS = 20000
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Small batched ops on 2 shared cores run ~10x faster single-threaded."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.fixture(scope="module")
 def sc64() -> CorridorScenario:
     return CorridorScenario(dtype=F64)

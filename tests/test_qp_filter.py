@@ -14,15 +14,6 @@ F64 = torch.float64
 DT = 0.1
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Small batched ops on 2 shared cores run much faster single-threaded."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.fixture(scope="module")
 def corridor() -> CorridorScenario:
     return CorridorScenario(dtype=F64)

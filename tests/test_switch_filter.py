@@ -13,14 +13,6 @@ F64 = torch.float64
 DT = 0.1
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.fixture(scope="module")
 def corridor() -> CorridorScenario:
     return CorridorScenario(dtype=F64)

@@ -42,7 +42,7 @@ if TYPE_CHECKING:
 # torch, the regions and the rollouts are imported inside the functions that use them: this module is
 # imported by `toolbox.conformal` (and so by its pytest plugin), which must not need the layers below.
 
-__all__ = ["RayExecutor", "RayFuture", "verify"]
+__all__ = ["RayExecutor", "RayFuture", "verify", "rollout_in_shards", "check_safety_scores"]
 
 _DEFAULT_SHARD_SIZE = 2000
 
@@ -125,8 +125,9 @@ def verify(
     region = region_for(method_name, V, delta, h_L)
 
     sample = sample_region(scenario, region, N, seed_value, max_draws=max_draws, progress=progress)
-    rollouts = _rollout_in_shards(scenario, safety_filter, pi_o, sample.initial, T, S, executor, progress)
-    _check_safety_scores(rollouts)
+    rollouts = rollout_in_shards(scenario, safety_filter, pi_o, sample.initial, horizon=T, shard_size=S,
+                                 executor=executor, progress=progress)
+    check_safety_scores(rollouts)
 
     unsafe = rollouts.unsafe
     inference_failed = rollouts.inference_failed
@@ -147,10 +148,17 @@ def verify(
 
 
 # ---- sharded rollouts -------------------------------------------------------------------------------
-def _rollout_in_shards(scenario, safety_filter, opponent, initial: InitialStates, horizon: int, shard_size: int,
-                       executor, progress: bool) -> RolloutResult:
+def rollout_in_shards(scenario, safety_filter, opponent, initial: InitialStates, *, horizon: int, shard_size: int,
+                      executor=None, progress: bool = True, confine_to_inferred_bound: bool = False
+                      ) -> RolloutResult:
+    """`rollout` over fixed-size shards of ``initial``, in this process or on ``executor``, in order.
+
+    Shard i is ``initial[i·S:(i+1)·S]`` whatever the executor, so results are identical for any number of
+    workers. ``confine_to_inferred_bound`` is passed to `rollout`.
+    """
     from toolbox.rollout.closed_loop import RolloutResult
 
+    confine = bool(confine_to_inferred_bound)
     bounds = [(i, min(i + shard_size, len(initial))) for i in range(0, len(initial), shard_size)]
     shards = [_shard_arrays(initial, a, b) for a, b in bounds]
     like = initial.states
@@ -158,16 +166,16 @@ def _rollout_in_shards(scenario, safety_filter, opponent, initial: InitialStates
         from tqdm.auto import tqdm
 
         with tqdm(total=len(shards) * horizon, desc="rollouts", unit="step", disable=not progress) as bar:
-            parts = [_rollout_shard(scenario, safety_filter, opponent, states, types, horizon, bar.update)
+            parts = [_rollout_shard(scenario, safety_filter, opponent, states, types, horizon, confine, bar.update)
                      for states, types in shards]
         return RolloutResult.concatenate([_result_from_arrays(p, like) for p in parts])
 
     if isinstance(executor, ThreadPoolExecutor):
-        futures = [executor.submit(_rollout_shard, scenario, safety_filter, opponent, states, types, horizon)
+        futures = [executor.submit(_rollout_shard, scenario, safety_filter, opponent, states, types, horizon, confine)
                    for states, types in shards]
     else:
         payload = _Payload.of(scenario, safety_filter, opponent, executor)
-        futures = [executor.submit(_rollout_shard_from_payload, payload, states, types, horizon)
+        futures = [executor.submit(_rollout_shard_from_payload, payload, states, types, horizon, confine)
                    for states, types in shards]
     from tqdm.auto import tqdm
 
@@ -189,7 +197,7 @@ _RESULT_FIELDS = ("safety_score", "completed", "inference_failed", "intervention
 
 
 def _rollout_shard(scenario, safety_filter, opponent, states: np.ndarray, true_types: np.ndarray, horizon: int,
-                   progress: Optional[Callable[[int], None]] = None) -> dict[str, np.ndarray]:
+                   confine: bool = False, progress: Optional[Callable[[int], None]] = None) -> dict[str, np.ndarray]:
     """Roll out one shard; the per-trial results as numpy arrays (picklable, exact)."""
     import torch
 
@@ -201,7 +209,8 @@ def _rollout_shard(scenario, safety_filter, opponent, states: np.ndarray, true_t
         true_types=torch.tensor(true_types, dtype=torch.long, device=scenario.device),
         n_drawn=len(states),
     )
-    result = rollout(scenario, safety_filter, opponent, initial, horizon=horizon, progress=progress)
+    result = rollout(scenario, safety_filter, opponent, initial, horizon=horizon, progress=progress,
+                     confine_to_inferred_bound=confine)
     return {name: getattr(result, name).detach().cpu().numpy() for name in _RESULT_FIELDS}
 
 
@@ -213,7 +222,8 @@ def _result_from_arrays(arrays: dict[str, np.ndarray], like: torch.Tensor) -> Ro
     return RolloutResult(**{name: torch.tensor(arrays[name], device=like.device) for name in _RESULT_FIELDS})
 
 
-def _check_safety_scores(rollouts: RolloutResult) -> None:
+def check_safety_scores(rollouts: RolloutResult) -> None:
+    """Raise FloatingPointError if any safety score J is NaN (never counted as safe or unsafe)."""
     import torch
 
     nan = torch.isnan(rollouts.safety_score)
@@ -261,7 +271,7 @@ _WORKER_CACHE_SIZE = 4
 
 
 def _rollout_shard_from_payload(payload: _Payload, states: np.ndarray, true_types: np.ndarray,
-                                horizon: int) -> dict[str, np.ndarray]:
+                                horizon: int, confine: bool = False) -> dict[str, np.ndarray]:
     with _WORKER_LOCK:
         objects = _WORKER_OBJECTS.get(payload.digest)
         if objects is None:
@@ -270,7 +280,7 @@ def _rollout_shard_from_payload(payload: _Payload, states: np.ndarray, true_type
                 _WORKER_OBJECTS.pop(next(iter(_WORKER_OBJECTS)))
             _WORKER_OBJECTS[payload.digest] = objects
     scenario, safety_filter, opponent = objects
-    return _rollout_shard(scenario, safety_filter, opponent, states, true_types, horizon)
+    return _rollout_shard(scenario, safety_filter, opponent, states, true_types, horizon, confine)
 
 
 # ---- Ray ----------------------------------------------------------------------------------------------

@@ -25,7 +25,7 @@ import torch
 from toolbox.conformal.certificate import Certificate, certify
 from toolbox.conformal.regions import SafeSetRegion, TrustedInferenceRegion, sample_region
 from toolbox.conformal.studies import LevelSweep, baseline_level, rejection_rates
-from toolbox.conformal.verify import _check_safety_scores, _rollout_in_shards
+from toolbox.conformal.verify import check_safety_scores, rollout_in_shards
 from toolbox.scenarios.base import InitialStates
 
 __all__ = ["StudySettings", "StudyResult", "run_study", "QUICK", "FULL"]
@@ -148,9 +148,9 @@ def run_study(settings: StudySettings, out_dir: str | Path, *, progress: bool = 
             sj = sample_region(sc, TrustedInferenceRegion(V, level, h_L), settings.n, settings.seed,
                                progress=progress)
             union, idx_d, idx_j = _union(sd.initial, sj.initial)
-            rollouts = _rollout_in_shards(sc, flt, adversary, union, sc.horizon, settings.shard_size, executor,
-                                          progress)
-            _check_safety_scores(rollouts)
+            rollouts = rollout_in_shards(sc, flt, adversary, union, horizon=sc.horizon,
+                                         shard_size=settings.shard_size, executor=executor, progress=progress)
+            check_safety_scores(rollouts)
             elapsed = time.perf_counter() - t0
             for method, sample, idx in (("directcp", sd, idx_d), ("jist", sj, idx_j)):
                 unsafe, inf_failed = rollouts.unsafe[idx], rollouts.inference_failed[idx]

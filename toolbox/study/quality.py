@@ -21,8 +21,8 @@ import numpy as np
 import torch
 
 from toolbox.conformal.regions import SafeSetRegion, sample_region
-from toolbox.rollout.closed_loop import RolloutResult, rollout
-from toolbox.scenarios.base import InitialStates
+from toolbox.conformal.verify import rollout_in_shards
+from toolbox.rollout.closed_loop import RolloutResult
 
 __all__ = ["QualityReport", "evaluate_quality"]
 
@@ -82,22 +82,6 @@ def _one_thread() -> None:
     torch.set_num_threads(1)
 
 
-def _shard(args):
-    scenario, flt, opponent, states, types, confine = args
-    torch.set_num_threads(1)
-    init = InitialStates(torch.as_tensor(states), torch.as_tensor(types), len(states))
-    r = rollout(scenario, flt, opponent, init, confine_to_inferred_bound=confine)
-    return r
-
-
-def _run(scenario, flt, opponent, initial: InitialStates, *, confine: bool, executor, shard_size: int):
-    jobs = [(scenario, flt, opponent, initial.states[i:i + shard_size].numpy().copy(),
-             initial.true_types[i:i + shard_size].numpy().copy(), confine)
-            for i in range(0, len(initial), shard_size)]
-    parts = list(executor.map(_shard, jobs)) if executor is not None else [_shard(j) for j in jobs]
-    return RolloutResult.concatenate(parts)
-
-
 def evaluate_quality(*, n: int = 20000, seed: int = 0, workers: int = 2, shard_size: int = 2500,
                      out: str | Path | None = None, progress: bool = True, log=print) -> QualityReport:
     """Measure the shipped BeliefSF and physical baseline (see the module docstring)."""
@@ -113,14 +97,18 @@ def evaluate_quality(*, n: int = 20000, seed: int = 0, workers: int = 2, shard_s
     init_b = sample_region(sc, SafeSetRegion(sc.value, 0.0), n, quality_seed, progress=progress).initial
     init_p = sample_region(sc, SafeSetRegion(sc.physical_value, 0.0), n, quality_seed, progress=progress).initial
     executor = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_one_thread) if workers > 1 else None
+    def _run(flt, initial, *, confine: bool) -> RolloutResult:
+        return rollout_in_shards(sc, flt, adversary, initial, horizon=sc.horizon, shard_size=shard_size,
+                                 executor=executor, progress=progress, confine_to_inferred_bound=confine)
+
     try:
-        rb = _run(sc, belief, adversary, init_b, confine=False, executor=executor, shard_size=shard_size)
+        rb = _run(belief, init_b, confine=False)
         log(f"BeliefSF: safe {rb.safe_rate:.4f}, completion {rb.completion_rate:.4f}")
-        rc = _run(sc, belief, adversary, init_b, confine=True, executor=executor, shard_size=shard_size)
+        rc = _run(belief, init_b, confine=True)
         log(f"BeliefSF, confined to Û: safe {rc.safe_rate:.4f}")
-        rp = _run(sc, physical, adversary, init_p, confine=False, executor=executor, shard_size=shard_size)
+        rp = _run(physical, init_p, confine=False)
         log(f"physical: safe {rp.safe_rate:.4f}, completion {rp.completion_rate:.4f}")
-        rt = _run(sc, None, adversary, init_b, confine=False, executor=executor, shard_size=shard_size)
+        rt = _run(None, init_b, confine=False)
     finally:
         if executor is not None:
             executor.shutdown()
