@@ -36,15 +36,6 @@ def compile_twin(twin) -> None:
     twin._program = torch.compile(twin._program, dynamic=True)
 
 
-def lower_plausible(scenario: "InteractionScenario"):
-    """The lowered plausibility mask (b, thresholds) -> (n_types,), cached on the scenario."""
-    twin = getattr(scenario, "_plausible_twin", None)
-    if twin is None:
-        twin = lower(scenario.system.hypotheses.plausible())
-        scenario._plausible_twin = twin
-    return twin
-
-
 def _outputs(result: Any) -> tuple[torch.Tensor, ...]:
     return tuple(result) if isinstance(result, (tuple, list)) else (result,)
 
@@ -163,6 +154,7 @@ class InteractionScenario(abc.ABC):
         self._true_box = lower(h.true_type_box())
         self._type_box = lower(h.type_box)
         self._belief_update = lower(h.belief_update())
+        self._plausible = lower(h.plausible())
         self.default_thresholds = tuple(h.thresholds)
         if self.compiled:
             for twin in (self._joint_step, self._ego_step, self._opponent_step, self._margin, self._task,
@@ -370,7 +362,7 @@ class InteractionScenario(abc.ABC):
         enforced. Used to measure the filter when inference holds."""
         low, high = self.type_boxes(states)  # (B, n_types, m)
         nb, np_ = self.system.hypotheses.belief_dim, self.physical_dim
-        (mask,) = _outputs(lower_plausible(self)(states[..., np_:np_ + nb], self._thresholds(thresholds)))
+        (mask,) = _outputs(self._plausible(states[..., np_:np_ + nb], self._thresholds(thresholds)))
         u = opponent_actions[:, None, :]
         nearest = torch.minimum(torch.maximum(u, low), high)
         dist = ((nearest - u) ** 2).sum(-1)
