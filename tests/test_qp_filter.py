@@ -119,7 +119,7 @@ def test_projection_satisfies_linearised_constraint_and_box():
     f = QPFilter(Planar(), keep_away, away_from_opponent)
     out = f(z, u)
     problem = f.projection_problem(z, u)
-    assert torch.equal(problem.rows, (out.status != FilterStatus.TASK).nonzero()[:, 0])
+    assert torch.equal(problem.rows, out.intervened.nonzero()[:, 0])
     projected = out.status[problem.rows] == FilterStatus.PROJECTED
     assert projected.sum() >= 10
     u_star = out.actions[problem.rows][projected]
@@ -127,8 +127,9 @@ def test_projection_satisfies_linearised_constraint_and_box():
     assert (slack >= -1e-12).all()
     assert (u_star >= -1.0).all() and (u_star <= 1.0).all()
     assert (out.value[out.status == FilterStatus.PROJECTED] >= 0.0).all()  # the true check passed
-    kept = out.status == FilterStatus.TASK
-    assert torch.equal(out.actions[kept], u[kept]) and not out.intervened[kept].any()
+    kept = (out.status == FilterStatus.TASK) | (out.status == FilterStatus.TASK_CLIPPED)
+    assert (out.status == FilterStatus.TASK_CLIPPED).sum() >= 3  # kept task actions outside the box: clipped
+    assert torch.equal(out.actions[kept], u[kept].clamp(-1.0, 1.0)) and not out.intervened[kept].any()
 
 
 def test_only_rows_that_need_projection_reach_the_solver(corridor, monkeypatch):

@@ -9,7 +9,10 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["FilterStatus", "FilterOutput", "SafetyFilter", "Policy", "check_level"]
+from toolbox.scenarios.validation import BELIEF_TOLERANCE
+
+__all__ = ["FilterStatus", "FilterOutput", "SafetyFilter", "Policy", "check_level", "check_filter_inputs",
+           "BELIEF_TOLERANCE"]
 
 
 class FilterStatus(enum.IntEnum):
@@ -21,6 +24,8 @@ class FilterStatus(enum.IntEnum):
     QP_INFEASIBLE = 3   # (QP) the QP was infeasible; π^shield applied
     QP_REJECTED = 4     # (QP) the projected action failed the true constraint; π^shield applied
     NAN_VALUE = 5       # V was NaN; treated as an intervention, π^shield applied
+    EMPTY_BOUND = 6     # the opponent set was empty (no plausible type): nothing to check, π^shield applied
+    TASK_CLIPPED = 7    # the task action lay outside the ego control box; clip(u_task) passed the check and was kept
 
 
 @dataclass(frozen=True)
@@ -29,8 +34,10 @@ class FilterOutput:
 
     Attributes:
         actions: (B, m_e) filtered ego actions.
-        intervened: (B,) bool, True where the task action was modified.
-        value: (B,) the value the decision used, min over the opponent set of V(F(z, u, u_o)).
+        intervened: (B,) bool, True where the filter overrode or projected the task action (every
+            status but ``TASK`` and ``TASK_CLIPPED``: the clip is what F applies to u_task anyway).
+        value: (B,) the value the decision used, min over the opponent set of V(F(z, u, u_o)); +inf
+            where the set is empty (status ``EMPTY_BOUND``).
         status: (B,) int, a :class:`FilterStatus` per state.
     """
 
@@ -47,6 +54,24 @@ class FilterOutput:
     @property
     def n_solver_failures(self) -> int:
         return int(((self.status == FilterStatus.QP_INFEASIBLE) | (self.status == FilterStatus.QP_REJECTED)).sum())
+
+    @property
+    def n_empty_bounds(self) -> int:
+        """Rows whose opponent set was empty (π^shield applied)."""
+        return int((self.status == FilterStatus.EMPTY_BOUND).sum())
+
+    @property
+    def n_clipped(self) -> int:
+        """Rows whose task action was clipped to the control box and kept."""
+        return int((self.status == FilterStatus.TASK_CLIPPED).sum())
+
+    @staticmethod
+    def empty(states: torch.Tensor, task_actions: torch.Tensor) -> "FilterOutput":
+        """The output of a batch of 0 states."""
+        return FilterOutput(actions=task_actions.detach().clone(),
+                            intervened=torch.zeros(0, dtype=torch.bool, device=states.device),
+                            value=torch.zeros(0, dtype=states.dtype, device=states.device),
+                            status=torch.zeros(0, dtype=torch.int8, device=states.device))
 
 
 class Policy(abc.ABC):
@@ -81,3 +106,59 @@ def check_level(level: float) -> float:
     if isinstance(level, bool) or not isinstance(level, (int, float)) or not math.isfinite(level):
         raise ValueError(f"level must be a finite number, got {level!r}")
     return float(level)
+
+
+def check_filter_inputs(scenario, states, task_actions) -> tuple[torch.Tensor, torch.Tensor, bool]:
+    """The checks every filter makes on its inputs, the same for one state and for a batch.
+
+    One state (n,) with one action (m_e,) is viewed as a batch of one row *before* any check, so both
+    paths raise the same errors. In order: torch floating-point tensors; 1-D with 1-D or 2-D with 2-D;
+    the widths ``scenario.state_dim`` and ``scenario.ego_control_dim``; the scenario's dtype and device
+    (if it declares them) for the states and the states' dtype for the actions; as many action rows as
+    states; finite values; and, if the scenario has ``check_states`` (an InteractionScenario), beliefs
+    on the simplex within :data:`BELIEF_TOLERANCE`.
+
+    Args:
+        scenario: the filter's system (``state_dim``, ``ego_control_dim``; optionally ``dtype``,
+            ``device``, ``check_states``).
+        states: (B, n) or (n,).
+        task_actions: (B, m_e) or (m_e,).
+
+    Returns:
+        (states (B, n), task_actions (B, m_e), whether the call was for one state).
+
+    Raises:
+        ValueError: naming ``states`` or ``task_actions`` and the expected shape, dtype or range.
+    """
+    n, m = scenario.state_dim, scenario.ego_control_dim
+    for name, x, width in (("states", states, n), ("task_actions", task_actions, m)):
+        if not isinstance(x, torch.Tensor):
+            raise ValueError(f"{name} must be a torch.Tensor of shape (batch, {width}) or ({width},), got "
+                             f"{type(x).__name__}")
+        if not x.is_floating_point():
+            raise ValueError(f"{name} must be a floating-point tensor, got {x.dtype}")
+        if x.ndim not in (1, 2) or x.shape[-1] != width:
+            raise ValueError(f"{name} must have shape (batch, {width}) or ({width},), got {tuple(x.shape)}")
+    if states.ndim != task_actions.ndim:
+        raise ValueError(f"task_actions must be 1-D with one state (n,) and 2-D with a batch (B, n); got states "
+                         f"{tuple(states.shape)} and task_actions {tuple(task_actions.shape)}")
+    single = states.ndim == 1
+    if single:
+        states, task_actions = states[None], task_actions[None]
+    dtype, device = getattr(scenario, "dtype", None), getattr(scenario, "device", None)
+    if dtype is not None and states.dtype != dtype:
+        raise ValueError(f"states must be {dtype} like the scenario, got {states.dtype}")
+    if device is not None and states.device != torch.device(device):
+        raise ValueError(f"states must be on {device} like the scenario, got {states.device}")
+    if task_actions.dtype != states.dtype or task_actions.device != states.device:
+        raise ValueError(f"task_actions must be {states.dtype} on {states.device} like states, got "
+                         f"{task_actions.dtype} on {task_actions.device}")
+    if task_actions.shape[0] != states.shape[0]:
+        raise ValueError(f"task_actions must have {states.shape[0]} rows (one per state), got {task_actions.shape[0]}")
+    for name, x in (("states", states), ("task_actions", task_actions)):
+        if not bool(torch.isfinite(x).all()):
+            bad = (~torch.isfinite(x)).any(dim=-1).nonzero()[0].tolist()
+            raise ValueError(f"{name} contains NaN or inf (first bad row {bad})")
+    if callable(getattr(scenario, "check_states", None)) and states.shape[0]:
+        scenario.check_states(states.detach(), "states")
+    return states, task_actions, single

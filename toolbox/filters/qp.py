@@ -20,6 +20,7 @@ the features, ∇_u V∘F from CasADi's Jacobian and autograd through V's MLP) i
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 
@@ -27,19 +28,34 @@ import numpy as np
 import torch
 
 from toolbox.filters.online import LazyOnlineEvaluator, OnlineEvaluator
-from toolbox.filters.protocol import FilterOutput, FilterStatus, SafetyFilter, check_level
+from toolbox.filters.protocol import FilterOutput, FilterStatus, SafetyFilter, check_filter_inputs, check_level
 from toolbox.filters.qp_solvers import QPSolution, QPSolverSettings, QPStatus, project, solve_projection
+from toolbox.filters.refinement import check_refine_steps, refine_worst
 from toolbox.scenarios.base import InteractionScenario, OpponentBound
-from toolbox.scenarios.validation import check_batch
 
 __all__ = ["QPFilter", "ProjectionProblem", "solve_projection_small", "SMALL_BATCH_ROWS"]
 
 SMALL_BATCH_ROWS = 8
 """At most this many QPs go to the plain-Python closed form instead of the batched torch solver (online use)."""
 
-_FALLBACK_STATUSES = (FilterStatus.NAN_VALUE, FilterStatus.QP_INFEASIBLE, FilterStatus.QP_REJECTED)
+_FALLBACK_STATUSES = (FilterStatus.NAN_VALUE, FilterStatus.QP_INFEASIBLE, FilterStatus.QP_REJECTED,
+                      FilterStatus.EMPTY_BOUND)
 _UNSOLVED_STATUS = {QPStatus.NAN_INPUT: FilterStatus.NAN_VALUE, QPStatus.INFEASIBLE: FilterStatus.QP_INFEASIBLE,
                     QPStatus.SOLVER_ERROR: FilterStatus.QP_REJECTED}
+
+
+@dataclass(frozen=True, eq=False)
+class _Worst:
+    """The true-constraint check on a batch: min value (B,), argmin candidate (B,), NaN / empty rows (B,),
+    and where refinement found the minimum (refined rows (B,): box index (B,), fraction in the box (B, m_o))."""
+
+    value: torch.Tensor
+    argmin: torch.Tensor
+    nan: torch.Tensor
+    empty: torch.Tensor
+    refined: torch.Tensor
+    box: torch.Tensor
+    fraction: torch.Tensor
 
 
 @dataclass(frozen=True, eq=False)
@@ -194,9 +210,13 @@ class QPFilter(SafetyFilter):
     * ``QP_INFEASIBLE``: no action in the control box satisfies the linearised constraint; π^shield acts;
     * ``QP_REJECTED``: u* fails the true constraint after the last linearisation, or the solver failed
       to return an action; π^shield acts;
-    * ``NAN_VALUE``: V (or its gradient) is NaN; π^shield acts.
+    * ``NAN_VALUE``: V (or its gradient) is NaN; π^shield acts;
+    * ``EMPTY_BOUND``: no opponent action is plausible at z (the bound is empty), so nothing can be
+      checked; π^shield acts;
+    * ``TASK_CLIPPED``: as ``TASK``, for a task action outside the ego control box: clip(u_task), which
+      F applies anyway, was checked and is returned.
 
-    Everything but ``TASK`` counts as an intervention; ``QP_INFEASIBLE`` and ``QP_REJECTED`` are
+    Everything but ``TASK`` and ``TASK_CLIPPED`` counts as an intervention; ``QP_INFEASIBLE`` and ``QP_REJECTED`` are
     solver failures (``FilterOutput.n_solver_failures``). Only rows that need projection reach the
     solver. ``FilterOutput.value`` is min_k V(F(z, u, u_o^k)) at the last action checked: the task
     action, or the last u*.
@@ -204,7 +224,9 @@ class QPFilter(SafetyFilter):
     Re-linearisation: a row whose u* fails the true constraint is linearised again at ū = u*, with
     the worst candidate u_o* recomputed there, and u_task projected again; rows that pass stop.
 
-    A single state (n,) gives an output of one row, squeezed.
+    A single state (n,) gives an output of one row, squeezed. Inputs are checked by
+    :func:`~toolbox.filters.protocol.check_filter_inputs` (the same on both paths); a batch of 0 states
+    gives an empty output.
 
     Args:
         scenario: the system whose dynamics F the filter uses (``successors`` must be differentiable).
@@ -214,21 +236,33 @@ class QPFilter(SafetyFilter):
         bound: the opponent set; the scenario's inferred bound Û(z) by default.
         solver: backend and tolerances of the projection QP. With the "exact" backend, calls with at
             most :data:`SMALL_BATCH_ROWS` rows to project use :func:`solve_projection_small`.
-        relinearisations: extra linearise-and-project rounds for rows whose u* fails the true check.
+        relinearisations: extra linearise-and-project rounds for rows whose u* fails the true check
+            (the default is chosen by measurement: docs/reliability.md).
         margin: tightening of the linearised constraint (a·u ≥ c + margin), so that u* on the
             boundary of a constraint linear in u passes the true check despite rounding; None means
             64 machine epsilons of the states' dtype times (1 + |δ|).
         online: filter one-state calls on the CasADi fast path (:mod:`toolbox.filters.online`) when V
             is a ValueNetwork; False keeps the batched torch path for every call.
+        refine_steps: opponent-set refinement (:mod:`toolbox.filters.refinement`) in every true-constraint
+            check (at u_task and at each u*): this many projected-gradient steps on u_o in every
+            plausible box, from its worst vertex, on the rows the vertex check passes; the linearisation
+            then uses the refined worst point as u_o*. 0 is the vertex-only check. Needs a bound with
+            boxes; one-state calls then take the batched path.
+        float64_linearisation: compute the linearisation (F, V and ∇_u V at ū) in float64, with a
+            float64 copy of V if V is a torch module, whatever the states' dtype; a and c are then
+            rounded to the states' dtype. The checks stay in the states' dtype. One-state calls on the
+            fast path already compute F, φ and their Jacobian in float64 (CasADi). Not with
+            :meth:`differentiable` on float32 states (gradients would not reach V's parameters).
 
     Raises:
-        ValueError: on a non-finite level, a negative or non-integer ``relinearisations``, a solver
-            that is not a ``QPSolverSettings``, or a negative / non-finite margin.
+        ValueError: on a non-finite level, a negative or non-integer ``relinearisations`` or
+            ``refine_steps``, a solver that is not a ``QPSolverSettings``, or a negative / non-finite margin.
     """
 
     def __init__(self, scenario: InteractionScenario, value, fallback, *, level: float = 0.0,
                  bound: OpponentBound | None = None, solver: QPSolverSettings = QPSolverSettings(backend="exact"),
-                 relinearisations: int = 0, margin: float | None = None, online: bool = True) -> None:
+                 relinearisations: int = 0, margin: float | None = None, online: bool = True,
+                 refine_steps: int = 0, float64_linearisation: bool = False) -> None:
         if not isinstance(solver, QPSolverSettings):
             raise ValueError(f"solver must be a QPSolverSettings, got {type(solver).__name__}")
         if isinstance(relinearisations, bool) or not isinstance(relinearisations, int) or relinearisations < 0:
@@ -247,16 +281,22 @@ class QPFilter(SafetyFilter):
         self._lo = scenario.ego_control_low
         self._hi = scenario.ego_control_high
         self.online = bool(online)
+        self.refine_steps = check_refine_steps(refine_steps)
+        self.float64_linearisation = bool(float64_linearisation)
+        self._value64 = None
         self._online_evaluator = LazyOnlineEvaluator()
 
     # ---- the protocol ---------------------------------------------------------------------------
     def with_level(self, level: float) -> "QPFilter":
         return QPFilter(self.scenario, self.value, self.fallback, level=level, bound=self.bound, solver=self.solver,
-                        relinearisations=self.relinearisations, margin=self.margin, online=self.online)
+                        relinearisations=self.relinearisations, margin=self.margin, online=self.online,
+                        refine_steps=self.refine_steps, float64_linearisation=self.float64_linearisation)
 
     def describe(self) -> str:
         name = getattr(self.value, "describe", lambda: type(self.value).__name__)()
         relin = f", relinearisations={self.relinearisations}" if self.relinearisations else ""
+        relin += f", refine_steps={self.refine_steps}" if self.refine_steps else ""
+        relin += ", float64 linearisation" if self.float64_linearisation else ""
         return (f"QP filter ({self.solver.backend}), δ={self.level:g}{relin}, V: {name}, "
                 f"bound: {self.bound.describe()}")
 
@@ -280,19 +320,27 @@ class QPFilter(SafetyFilter):
             ValueError: on a NaN / infinite state or task action, wrong shapes, or ``differentiable``
                 with an iterative backend.
         """
-        if states.ndim == 1 and task_actions.ndim == 1:  # one state
-            return self.filter(states[None], task_actions[None], differentiable=differentiable).row(0)
-        self._check_inputs(states, task_actions)
+        states, task_actions, single = check_filter_inputs(self.scenario, states, task_actions)
+        out = self._dispatch(states, task_actions, differentiable=differentiable)
+        return out.row(0) if single else out
+
+    def _dispatch(self, states, task_actions, *, differentiable: bool) -> FilterOutput:
         if differentiable and self.solver.backend != "exact":
             raise ValueError(f"differentiable filtering needs the 'exact' solver backend, got {self.solver.backend!r}")
+        if differentiable and self.float64_linearisation and states.dtype != torch.float64:
+            raise ValueError("differentiable filtering with float64_linearisation needs float64 states")
+        if states.shape[0] == 0:
+            return FilterOutput.empty(states, task_actions)
+        lo, hi = self._box(task_actions.dtype)
+        clipped = ((task_actions < lo) | (task_actions > hi)).any(dim=1)
         if differentiable:
-            return self._filter(states, task_actions, differentiable=True)
+            return self._filter(states, task_actions, clipped, differentiable=True)
         online = self._online_evaluator.get(self.scenario, self.value, self.bound, self.fallback, states,
-                                            task_actions, enabled=self.online)
+                                            task_actions, enabled=self.online and not self.refine_steps)
         with torch.no_grad():
             if online is not None:
-                return self._filter_one(online, states, task_actions)
-            return self._filter(states, task_actions, differentiable=False)
+                return self._filter_one(online, states, task_actions, clipped)
+            return self._filter(states, task_actions, clipped, differentiable=False)
 
     def differentiable(self, states: torch.Tensor, task_actions: torch.Tensor) -> torch.Tensor:
         """(B, m_e) filtered actions that keep the autograd graph to u_task, z and the parameters of V.
@@ -322,26 +370,17 @@ class QPFilter(SafetyFilter):
         Raises:
             ValueError: as :meth:`filter`.
         """
-        self._check_inputs(states, task_actions)
+        states, task_actions, _ = check_filter_inputs(self.scenario, states, task_actions)
         with torch.no_grad():
             candidates, mask = self.bound.candidates(states)
-            worst, argmin, nan = self._worst(states, task_actions, candidates, mask)
-            rows = ((worst < self.level) & ~nan).nonzero(as_tuple=True)[0]
-            u_o = candidates[rows, argmin[rows]]
+            worst = self._worst(states, task_actions, candidates, mask)
+            rows = ((worst.value < self.level) & ~worst.nan & ~worst.empty).nonzero(as_tuple=True)[0]
+            u_o = self._opponent(worst, rows, states, candidates)
             a, c = self._linearise(states[rows], task_actions[rows], u_o, differentiable=False)
         lo, hi = self._box(states.dtype)
         return ProjectionProblem(rows=rows, u_ref=task_actions[rows], a=a, c=c, lo=lo, hi=hi, worst_opponent=u_o)
 
     # ---- internals ------------------------------------------------------------------------------
-    def _check_inputs(self, states, task_actions) -> None:
-        check_batch("states", states, self.scenario.state_dim)
-        check_batch("task_actions", task_actions, self.scenario.ego_control_dim)
-        if states.ndim != 2:
-            raise ValueError(f"states must have shape (batch, {self.scenario.state_dim}), got {tuple(states.shape)}")
-        if task_actions.ndim != 2 or task_actions.shape[0] != states.shape[0]:
-            raise ValueError(f"task_actions must have shape ({states.shape[0]}, {self.scenario.ego_control_dim}), "
-                             f"got {tuple(task_actions.shape)}")
-
     def _box(self, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
         return self._lo.to(dtype), self._hi.to(dtype)
 
@@ -350,8 +389,8 @@ class QPFilter(SafetyFilter):
             return self.margin
         return 64.0 * torch.finfo(dtype).eps * (1.0 + abs(self.level))
 
-    def _worst(self, states, actions, candidates, mask):
-        """min_k V(F(z, u, u_o^k)) (B,), its argmin k (B,), and NaN rows (B,); valid candidates only."""
+    def _worst(self, states, actions, candidates, mask) -> "_Worst":
+        """min_k V(F(z, u, u_o^k)) over the valid candidates, refined (``refine_steps``) where it passes δ."""
         B, K = mask.shape
         rows, cols = mask.nonzero(as_tuple=True)
         successors = self.scenario.successors(states[rows], actions[rows], candidates[rows, cols][:, None, :],
@@ -362,7 +401,35 @@ class QPFilter(SafetyFilter):
         nan = torch.zeros(B, dtype=torch.bool, device=v.device)
         nan[rows[torch.isnan(v)]] = True
         worst, argmin = torch.nan_to_num(table, nan=-math.inf).min(dim=1)
-        return torch.where(nan, math.nan, worst), argmin, nan
+        empty = ~mask.any(dim=1)
+        refined = torch.zeros(B, dtype=torch.bool, device=v.device)
+        box = torch.zeros(B, dtype=torch.long, device=v.device)
+        fraction = torch.zeros(B, candidates.shape[-1], dtype=candidates.dtype, device=v.device)
+        if self.refine_steps:  # refinement can only lower the value: only rows that pass the vertex check
+            check = ((worst >= self.level) & ~nan & ~empty).nonzero(as_tuple=True)[0]
+            if check.numel():
+                r = refine_worst(self.scenario, self.value, self.bound, states[check], actions[check],
+                                 steps=self.refine_steps)
+                lower = r.value.to(worst.dtype) < worst[check]
+                worst[check] = torch.where(lower, r.value.to(worst.dtype), worst[check])
+                nan[check[r.nan]] = True
+                refined[check[lower]] = True
+                box[check], fraction[check] = r.box, r.fraction.to(fraction.dtype)
+        return _Worst(value=torch.where(nan, math.nan, worst), argmin=argmin, nan=nan, empty=empty,
+                      refined=refined, box=box, fraction=fraction)
+
+    def _opponent(self, worst: "_Worst", index: torch.Tensor, states: torch.Tensor, candidates: torch.Tensor
+                  ) -> torch.Tensor:
+        """u_o* (P, m_o) of rows ``index``: their worst candidate, or their refined point, as a function of
+        ``candidates`` and (refined rows) of the bound's boxes at ``states``, so that gradients reach z."""
+        u_o = candidates[index, worst.argmin[index]]
+        refined = worst.refined[index]
+        if bool(refined.any()):
+            low, high, _ = self.bound.boxes(states[index])
+            arange = torch.arange(index.numel(), device=index.device)
+            lo, hi = low[arange, worst.box[index]], high[arange, worst.box[index]]
+            u_o = torch.where(refined[:, None], lo + worst.fraction[index] * (hi - lo), u_o)
+        return u_o
 
     def _linearisation_point(self, u_bar: torch.Tensor) -> torch.Tensor:
         """clip(ū) to the control box, moved inward by a tiny step on coordinates at a bound.
@@ -382,23 +449,36 @@ class QPFilter(SafetyFilter):
 
         ū is taken inside the box (:meth:`_linearisation_point`).
         """
+        dtype = states.dtype
+        value = self.value
         with torch.enable_grad():
             u_bar = self._linearisation_point(u_bar)
+            if self.float64_linearisation and dtype != torch.float64:
+                states, u_bar, u_o = states.double(), u_bar.double(), u_o.double()
+                value = self._value_float64()
             if not differentiable:
-                states, u_bar = states.detach(), u_bar.detach().requires_grad_(True)
+                states, u_o, u_bar = states.detach(), u_o.detach(), u_bar.detach().requires_grad_(True)
             elif not u_bar.requires_grad:
                 u_bar = u_bar.detach().requires_grad_(True)
             successors = self.scenario.successors(states, u_bar, u_o[:, None, :], check=False)[:, 0]
-            v = self.value(successors)
+            v = value(successors)
             if not v.requires_grad:
                 raise ValueError("value must be differentiable by torch autograd (its output has no graph)")
             (a,) = torch.autograd.grad(v.sum(), u_bar, create_graph=differentiable, allow_unused=True)
         if a is None:  # V does not depend on the ego action
             a = torch.zeros_like(u_bar)
-        c = self.level + self._margin(states.dtype) - v + (a * u_bar).sum(1)
+        c = self.level + self._margin(dtype) - v + (a * u_bar).sum(1)
         if not differentiable:
             a, c = a.detach(), c.detach()
-        return a, c
+        return a.to(dtype), c.to(dtype)
+
+    def _value_float64(self):
+        """V in float64: a float64 copy of V if it is a torch module (made once), else V itself."""
+        if not isinstance(self.value, torch.nn.Module):
+            return self.value
+        if self._value64 is None or self._value64[0] is not self.value:
+            self._value64 = (self.value, copy.deepcopy(self.value).double())
+        return self._value64[1]
 
     def _solve(self, u_ref, a, c, *, differentiable: bool) -> QPSolution:
         lo, hi = self._box(u_ref.dtype)
@@ -413,21 +493,24 @@ class QPFilter(SafetyFilter):
                                   backend=solution.backend)
         return solution
 
-    def _filter(self, states, task_actions, *, differentiable: bool) -> FilterOutput:
+    def _filter(self, states, task_actions, clipped, *, differentiable: bool) -> FilterOutput:
         B = states.shape[0]
         device = states.device
+        # the candidates keep their graph to z (they depend on the physical state) when differentiable
+        candidates, mask = self.bound.candidates(states if differentiable else states.detach())
         with torch.no_grad():
-            candidates, mask = self.bound.candidates(states.detach())
-            worst, argmin, nan = self._worst(states.detach(), task_actions.detach(), candidates, mask)
+            worst = self._worst(states.detach(), task_actions.detach(), candidates.detach(), mask)
         status = torch.full((B,), int(FilterStatus.TASK), dtype=torch.int8, device=device)
-        status[nan] = FilterStatus.NAN_VALUE
-        value = worst.clone()
-        project_rows = ((worst < self.level) & ~nan).nonzero(as_tuple=True)[0]
+        status[clipped] = FilterStatus.TASK_CLIPPED
+        status[worst.nan] = FilterStatus.NAN_VALUE
+        status[worst.empty] = FilterStatus.EMPTY_BOUND
+        value = worst.value.clone()
+        project_rows = ((worst.value < self.level) & ~worst.nan & ~worst.empty).nonzero(as_tuple=True)[0]
 
         projected_rows, projected_actions = [], []
         pending = project_rows  # global indices still being linearised
         u_bar = task_actions[pending]
-        u_o = candidates[pending, argmin[pending]]
+        u_o = self._opponent(worst, pending, states, candidates)
         for round_ in range(1 + self.relinearisations):
             if pending.numel() == 0:
                 break
@@ -440,24 +523,25 @@ class QPFilter(SafetyFilter):
             solved = (qp_status == QPStatus.OPTIMAL) | (qp_status == QPStatus.INACCURATE)
             rows, u_star = pending[solved], solution.u[solved]
             with torch.no_grad():  # the true constraint at u*
-                worst_star, argmin_star, nan_star = self._worst(states[rows].detach(), u_star.detach(),
-                                                                candidates[rows], mask[rows])
-            value[rows] = worst_star
-            accepted = (worst_star >= self.level) & ~nan_star
+                at_star = self._worst(states[rows].detach(), u_star.detach(), candidates[rows].detach(), mask[rows])
+            value[rows] = at_star.value
+            accepted = (at_star.value >= self.level) & ~at_star.nan
             status[rows[accepted]] = FilterStatus.PROJECTED
-            status[rows[nan_star]] = FilterStatus.NAN_VALUE
+            status[rows[at_star.nan]] = FilterStatus.NAN_VALUE
             projected_rows.append(rows[accepted])
             projected_actions.append(u_star[accepted])
-            retry = ~accepted & ~nan_star
+            retry = ~accepted & ~at_star.nan
             status[rows[retry]] = FilterStatus.QP_REJECTED  # unless a later round accepts it
             pending, u_bar = rows[retry], u_star[retry]
-            u_o = candidates[pending, argmin_star[retry]]
+            u_o = self._opponent(at_star, retry.nonzero(as_tuple=True)[0], states[rows], candidates[rows])
 
         override = torch.zeros(B, dtype=torch.bool, device=device)
         for s in _FALLBACK_STATUSES:
             override |= status == s
         override_rows = override.nonzero(as_tuple=True)[0]
-        actions = task_actions if differentiable else task_actions.detach().clone()
+        lo, hi = self._box(task_actions.dtype)
+        kept = torch.clamp(task_actions, lo, hi) if bool(clipped.any()) else task_actions  # what F applies
+        actions = kept if differentiable else kept.detach().clone()
         pieces = [(r, u) for r, u in zip(projected_rows, projected_actions) if r.numel()]
         if override_rows.numel():
             pieces.append((override_rows, self.fallback(states[override_rows]).to(task_actions.dtype)))
@@ -466,10 +550,10 @@ class QPFilter(SafetyFilter):
                 actions = actions.index_put((rows,), u)
             else:
                 actions[rows] = u.detach()
-        return FilterOutput(actions=actions, intervened=status != FilterStatus.TASK, value=value.detach(),
-                            status=status)
+        intervened = (status != FilterStatus.TASK) & (status != FilterStatus.TASK_CLIPPED)
+        return FilterOutput(actions=actions, intervened=intervened, value=value.detach(), status=status)
 
-    def _filter_one(self, online: OnlineEvaluator, states, task_actions) -> FilterOutput:
+    def _filter_one(self, online: OnlineEvaluator, states, task_actions, clipped) -> FilterOutput:
         """:meth:`_filter` for one row (1, n) on the online evaluator: same steps, same statuses.
 
         The arithmetic around the evaluator is numpy in the states' dtype, as the batched path's is torch.
@@ -477,8 +561,10 @@ class QPFilter(SafetyFilter):
         successors = online.at(states[0])
         u_task = task_actions.detach().numpy()[0]
         worst, k = successors.worst_case(u_task)
-        value, status, action = worst, FilterStatus.TASK, None
-        if math.isnan(worst):
+        value, status, action = worst, FilterStatus.TASK_CLIPPED if bool(clipped[0]) else FilterStatus.TASK, None
+        if successors.valid.size == 0:
+            status = FilterStatus.EMPTY_BOUND
+        elif math.isnan(worst):
             status = FilterStatus.NAN_VALUE
         elif worst < self.level:
             lo, hi = (bound.numpy() for bound in self._box(task_actions.dtype))
@@ -504,8 +590,12 @@ class QPFilter(SafetyFilter):
                 status = FilterStatus.QP_REJECTED  # unless a later round accepts it
         if status in _FALLBACK_STATUSES:
             action = online.fallback(states)
-        actions = task_actions.detach().clone() if action is None else action.detach().to(task_actions.dtype)
-        return FilterOutput(actions=actions, intervened=torch.tensor([status != FilterStatus.TASK]),
+        if action is None:  # kept: clip(u_task), what F applies
+            lo, hi = self._box(task_actions.dtype)
+            action = torch.clamp(task_actions.detach(), lo, hi)
+        actions = action.detach().to(task_actions.dtype)
+        intervened = status not in (FilterStatus.TASK, FilterStatus.TASK_CLIPPED)
+        return FilterOutput(actions=actions, intervened=torch.tensor([intervened]),
                             value=torch.tensor([value], dtype=states.dtype),
                             status=torch.tensor([int(status)], dtype=torch.int8))
 

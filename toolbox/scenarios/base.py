@@ -75,6 +75,12 @@ class OpponentBound(abc.ABC):
     def describe(self) -> str:
         return type(self).__name__
 
+    def boxes(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
+        """The boxes whose union the bound is: (B, J, m_o) low and high corners and a (B, J) bool mask of
+        the ones in the set, or None if the bound is not a union of boxes (opponent-set refinement,
+        :mod:`toolbox.filters.refinement`, needs them)."""
+        return None
+
 
 def box_vertices_and_centre(low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
     """(B, 2^m + 1, m): the vertices of each box [low, high] (in itertools.product order) and its centre."""
@@ -104,7 +110,7 @@ def compact_candidates(candidates: torch.Tensor, mask: torch.Tensor) -> tuple[to
     duplicate = torch.zeros_like(sorted_m)
     duplicate[:, 1:] = (sorted_c[:, 1:] == sorted_c[:, :-1]).all(dim=-1)
     keep = sorted_m & ~duplicate
-    k_max = max(int(keep.sum(dim=1).max()), 1)
+    k_max = max(int(keep.sum(dim=1).max()), 1) if B else 1  # a batch of 0 rows keeps one (masked) column
     front = torch.sort((~keep).to(torch.int8), dim=1, stable=True).indices[:, :k_max]
     return (
         torch.gather(sorted_c, 1, front[..., None].expand(B, k_max, m)),
@@ -420,6 +426,14 @@ class InferredBound(OpponentBound):
     def contains(self, states, actions):
         return self.scenario.in_inferred_bound(states, actions, self.thresholds, check=False)
 
+    def boxes(self, states):
+        """The type boxes U_θ(x) (B, n_types, m_o) and the plausibility mask b(θ_f) ≥ ε_f (B, n_types)."""
+        low, high = self.scenario.type_boxes(states)
+        nb, np_ = self.scenario.system.hypotheses.belief_dim, self.scenario.physical_dim
+        (mask,) = _outputs(self.scenario._plausible(states[..., np_:np_ + nb],
+                                                    self.scenario._thresholds(self.thresholds)))
+        return low, high, mask > 0.5
+
     def describe(self) -> str:
         return f"inferred bound, thresholds={self.thresholds}"
 
@@ -446,6 +460,13 @@ class FullBound(OpponentBound):
         low = self.scenario.opponent_control_low.to(actions.dtype)
         high = self.scenario.opponent_control_high.to(actions.dtype)
         return ((actions >= low) & (actions <= high)).all(dim=-1)
+
+    def boxes(self, states):
+        """D itself, one box per state."""
+        B = states.shape[0]
+        low = self.scenario.opponent_control_low.to(states.dtype).expand(B, 1, -1)
+        high = self.scenario.opponent_control_high.to(states.dtype).expand(B, 1, -1)
+        return low, high, torch.ones(B, 1, dtype=torch.bool, device=states.device)
 
     def describe(self) -> str:
         return "full opponent box D"

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["check_batch", "check_beliefs"]
+__all__ = ["check_batch", "check_beliefs", "BELIEF_TOLERANCE"]
+
+BELIEF_TOLERANCE = 1e-4
+"""Beliefs on the simplex: every probability ≥ −tolerance and each family's sum within tolerance of 1."""
 
 
 def check_batch(name: str, value: torch.Tensor, last_dim: int, *, finite: bool = True) -> torch.Tensor:
@@ -21,13 +24,21 @@ def check_batch(name: str, value: torch.Tensor, last_dim: int, *, finite: bool =
     return value
 
 
-def check_beliefs(name: str, beliefs: torch.Tensor, slices: list[slice], *, tolerance: float = 1e-4) -> None:
-    """Raise ValueError naming ``name`` unless each family's belief is nonnegative and sums to 1."""
+def check_beliefs(name: str, beliefs: torch.Tensor, slices: list[slice], *, tolerance: float = BELIEF_TOLERANCE
+                  ) -> None:
+    """Raise ValueError naming ``name`` unless each family's belief is nonnegative and sums to 1.
+
+    Args:
+        name: the argument's name, for the message.
+        beliefs: (..., d) tensor holding the families at ``slices`` of its last axis.
+        slices: where each family sits in the last axis.
+        tolerance: the rounding allowed: probabilities ≥ −tolerance, |sum − 1| ≤ tolerance.
+    """
     for k, s in enumerate(slices):
         family = beliefs[..., s]
         if bool((family < -tolerance).any()):
-            raise ValueError(f"{name}: belief family {k} has negative probabilities")
+            raise ValueError(f"{name}: belief family {k} has negative probabilities (must be >= 0 within {tolerance:g})")
         sums = family.sum(dim=-1)
         if bool(((sums - 1.0).abs() > tolerance).any()):
             worst = float((sums - 1.0).abs().max())
-            raise ValueError(f"{name}: belief family {k} must sum to 1 (worst deviation {worst:.3g})")
+            raise ValueError(f"{name}: belief family {k} must sum to 1 within {tolerance:g} (worst deviation {worst:.3g})")
