@@ -359,3 +359,86 @@ def test_make_filter_builds_the_qp_filter():
     f = make_filter(PlanarWithNetworks(), "qp", level=0.2)
     assert isinstance(f, QPFilter) and f.level == 0.2 and f.value is keep_away
     assert f.solver.backend == "exact" and f.relinearisations == 0
+
+
+# ---- gradients through the candidate set (issue 11) -----------------------------------------------
+class _DriftingBound:
+    """The vertices and centre of [−0.5, 0.5]² + 0.3 p_o: candidates that move with the opponent's position."""
+
+    def candidates(self, states):
+        points = torch.tensor([[-0.5, -0.5], [-0.5, 0.5], [0.5, -0.5], [0.5, 0.5], [0.0, 0.0]], dtype=states.dtype)
+        moved = points[None] + 0.3 * states[:, None, 2:]
+        return moved, torch.ones(states.shape[0], 5, dtype=torch.bool)
+
+    def describe(self):
+        return "vertices of [-0.5, 0.5]^2 + 0.3 p_o"
+
+
+def test_gradcheck_wrt_states_through_state_dependent_candidates():
+    """∂u*/∂p_o includes the candidates' dependence on p_o (they were built from states.detach() before)."""
+    z, u = _gradcheck_batch()
+    f = QPFilter(Planar(), keep_away, away_from_opponent, bound=_DriftingBound())
+    out = f(z, u)
+    assert (out.status == FilterStatus.PROJECTED).sum() >= 2
+    assert torch.autograd.gradcheck(lambda u_, z_: f.differentiable(z_, u_), (u.requires_grad_(), z.requires_grad_()),
+                                    eps=1e-6, atol=1e-7)
+
+
+def test_gradcheck_on_the_vehicle_pedestrian_scenario_in_float64():
+    """∂u*/∂z (incl. the opponent position x_H, y_H) and ∂u*/∂u_task of the shipped networks, float64."""
+    from toolbox.scenarios.vehicle_pedestrian import VehiclePedestrian
+
+    sc = VehiclePedestrian(dtype=F64)
+    states = sc.sample_initial_states(400, 3).states[73:74]  # projected strictly inside the box, away from switches
+    task = sc.task_policy(states)
+    f = QPFilter(sc, sc.value, sc.fallback, level=0.997567645288292, online=False)
+    assert f(states, task).status.tolist() == [FilterStatus.PROJECTED]
+    z, u = states.clone().requires_grad_(), task.clone().requires_grad_()
+    assert torch.autograd.gradcheck(lambda u_, z_: f.differentiable(z_, u_), (u, z), eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
+def test_relinearisation_and_float64_linearisation_are_options():
+    from toolbox.filters import make_filter
+
+    class PlanarWithNetworks(Planar):
+        value = physical_value = staticmethod(keep_away)
+        fallback = physical_fallback = staticmethod(away_from_opponent)
+
+        def full_bound(self):
+            return _VertexBound()
+
+    f = make_filter(PlanarWithNetworks(), "qp", relinearisations=3, float64_linearisation=True, refine_steps=0)
+    assert f.relinearisations == 3 and f.float64_linearisation and f.refine_steps == 0
+    assert "relinearisations=3" in f.describe() and "float64" in f.describe()
+    g = f.with_level(0.1)
+    assert g.relinearisations == 3 and g.float64_linearisation
+    with pytest.raises(ValueError, match="refine_steps"):
+        QPFilter(Planar(), keep_away, away_from_opponent, refine_steps=-1)
+
+
+def test_float64_linearisation_of_a_float32_filter_matches_a_float64_linearisation():
+    """float32 states, linearisation in float64: a and c are those of the float64 filter, rounded."""
+    rng = np.random.default_rng(11)
+    z64 = planar_states(rng, 30, distance=(0.4, 0.7))
+    u64 = torch.tensor(rng.uniform(-1, 1, (30, 2)), dtype=F64)
+    z32, u32 = z64.float(), u64.float()
+
+    class Planar32(Planar):
+        ego_control_low = torch.tensor([-1.0, -1.0])
+        ego_control_high = torch.tensor([1.0, 1.0])
+
+    seen = []
+
+    def value(s):
+        seen.append(s.dtype)
+        return keep_away(s)
+
+    f32 = QPFilter(Planar32(), value, away_from_opponent, float64_linearisation=True, margin=1e-3)
+    p32 = f32.projection_problem(z32, u32)
+    assert torch.float64 in seen and torch.float32 in seen
+    assert p32.a.dtype == torch.float32
+    p64 = QPFilter(Planar(), keep_away, away_from_opponent, margin=1e-3).projection_problem(z32.double(),
+                                                                                          u32.double())
+    assert torch.equal(p32.rows, p64.rows) and p32.rows.numel() >= 5
+    torch.testing.assert_close(p32.a, p64.a.float(), atol=0, rtol=0)
+    torch.testing.assert_close(p32.c, p64.c.float(), atol=0, rtol=0)

@@ -193,7 +193,8 @@ def _shard_arrays(initial: InitialStates, start: int, stop: int) -> tuple[np.nda
             initial.true_types[start:stop].detach().cpu().numpy().copy())
 
 
-_RESULT_FIELDS = ("safety_score", "completed", "inference_failed", "interventions", "solver_failures", "nan_values")
+_RESULT_FIELDS = ("safety_score", "completed", "inference_failed", "interventions", "solver_failures", "nan_values",
+                  "empty_bounds")
 
 
 def _rollout_shard(scenario, safety_filter, opponent, states: np.ndarray, true_types: np.ndarray, horizon: int,

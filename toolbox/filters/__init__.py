@@ -26,7 +26,7 @@ QP = QPFilter
 Verified = VerifiedFilter
 
 
-def make_filter(scenario, name: str, *, level: float = 0.0, physical: bool = False) -> SafetyFilter:
+def make_filter(scenario, name: str, *, level: float = 0.0, physical: bool = False, **options) -> SafetyFilter:
     """The shipped BeliefSF (or, with ``physical=True``, the physical baseline) as a ``name`` filter.
 
     Args:
@@ -34,14 +34,16 @@ def make_filter(scenario, name: str, *, level: float = 0.0, physical: bool = Fal
         name: "switch" or "qp".
         level: δ.
         physical: use the physical-space baseline networks and the full opponent box D.
+        **options: keyword arguments of the filter's constructor, e.g. ``refine_steps`` (both),
+            ``relinearisations`` and ``float64_linearisation`` (QP).
     """
     value = scenario.physical_value if physical else scenario.value
     fallback = scenario.physical_fallback if physical else scenario.fallback
     bound = scenario.full_bound() if physical else scenario.inferred_bound()
     if name == "switch":
-        return SwitchFilter(scenario, value, fallback, level=level, bound=bound)
+        return SwitchFilter(scenario, value, fallback, level=level, bound=bound, **options)
     if name == "qp":
         from toolbox.filters.qp import QPFilter
 
-        return QPFilter(scenario, value, fallback, level=level, bound=bound)
+        return QPFilter(scenario, value, fallback, level=level, bound=bound, **options)
     raise ValueError(f"filter name must be 'switch' or 'qp', got {name!r}")

@@ -400,7 +400,7 @@ class QPFilter(SafetyFilter):
         table[rows, cols] = v
         nan = torch.zeros(B, dtype=torch.bool, device=v.device)
         nan[rows[torch.isnan(v)]] = True
-        worst, argmin = torch.nan_to_num(table, nan=-math.inf).min(dim=1)
+        worst, argmin = torch.nan_to_num(table, nan=-math.inf, posinf=math.inf).min(dim=1)
         empty = ~mask.any(dim=1)
         refined = torch.zeros(B, dtype=torch.bool, device=v.device)
         box = torch.zeros(B, dtype=torch.long, device=v.device)

@@ -239,13 +239,18 @@ class VerifiedFilter(SafetyFilter):
         Raises:
             Rejected: if a row is rejected and ``raise_on_reject`` is set.
             ValueError: on bad shapes or non-finite inputs, or, in non-receding mode, a batch size
-                other than the one the episode started with.
+                other than the one the episode started with. A batch of 0 states gives an empty output
+                (no region check, no decision logged).
         """
         batch, single = _as_batch("states", states)
         actions, single_action = _as_batch("task_actions", task_actions)
         if single != single_action or actions.shape[0] != batch.shape[0]:
             raise ValueError(f"task_actions must have one row per state: states {tuple(states.shape)}, "
                              f"task_actions {tuple(task_actions.shape)}")
+        if batch.shape[0] == 0:  # nothing to check or filter; the episode is left as it is
+            return VerifiedOutput(actions=actions.clone(), intervened=torch.zeros(0, dtype=torch.bool),
+                                  value=torch.zeros(0, dtype=batch.dtype), status=torch.zeros(0, dtype=torch.int8),
+                                  mode=torch.zeros(0, dtype=torch.int8))
         decisions: tuple[Decision, ...] = ()
         if self._modes is None:
             self._step = 0

@@ -25,7 +25,8 @@ class RolloutResult:
         solver_failures: (N,) number of steps on which the filter's solver failed (counted, never hidden).
         nan_values: (N,) number of steps on which V was NaN (treated as interventions).
         states: (N, T+1, n) trajectories if recorded, else None.
-        beliefs_recorded: whether ``states`` holds trajectories.
+        empty_bounds: (N,) number of steps on which the filter's opponent set was empty (π^shield
+            applied, ``FilterStatus.EMPTY_BOUND``); zeros if not given.
     """
 
     safety_score: torch.Tensor
@@ -35,6 +36,11 @@ class RolloutResult:
     solver_failures: torch.Tensor
     nan_values: torch.Tensor
     states: torch.Tensor | None = None
+    empty_bounds: torch.Tensor | None = None
+
+    def __post_init__(self) -> None:
+        if self.empty_bounds is None:
+            object.__setattr__(self, "empty_bounds", torch.zeros_like(self.nan_values))
 
     def __len__(self) -> int:
         return int(self.safety_score.shape[0])
@@ -70,6 +76,7 @@ class RolloutResult:
             solver_failures=torch.cat([p.solver_failures for p in parts]),
             nan_values=torch.cat([p.nan_values for p in parts]),
             states=states,
+            empty_bounds=torch.cat([p.empty_bounds for p in parts]),
         )
 
 
@@ -122,6 +129,7 @@ def rollout(
     interventions = torch.zeros(N, dtype=torch.int32, device=z.device)
     solver_failures = torch.zeros(N, dtype=torch.int32, device=z.device)
     nan_values = torch.zeros(N, dtype=torch.int32, device=z.device)
+    empty_bounds = torch.zeros(N, dtype=torch.int32, device=z.device)
     trajectory = [z] if record else None
     for _ in range(T):
         u_task = policy(z)
@@ -132,6 +140,7 @@ def rollout(
             st = out.status
             solver_failures += ((st == FilterStatus.QP_INFEASIBLE) | (st == FilterStatus.QP_REJECTED)).to(torch.int32)
             nan_values += (st == FilterStatus.NAN_VALUE).to(torch.int32)
+            empty_bounds += (st == FilterStatus.EMPTY_BOUND).to(torch.int32)
         else:
             u_e = u_task
         raw = opponent(z, theta).to(z.dtype)
@@ -153,5 +162,5 @@ def rollout(
     return RolloutResult(
         safety_score=J, completed=completed, inference_failed=inference_failed, interventions=interventions,
         solver_failures=solver_failures, nan_values=nan_values,
-        states=torch.stack(trajectory, dim=1) if record else None,
+        states=torch.stack(trajectory, dim=1) if record else None, empty_bounds=empty_bounds,
     )
