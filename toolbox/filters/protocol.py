@@ -155,6 +155,9 @@ def check_filter_inputs(scenario, states, task_actions) -> tuple[torch.Tensor, t
                          f"{task_actions.dtype} on {task_actions.device}")
     if task_actions.shape[0] != states.shape[0]:
         raise ValueError(f"task_actions must have {states.shape[0]} rows (one per state), got {task_actions.shape[0]}")
+    if states.shape[0] <= _SMALL_BATCH and states.device.type == "cpu" and _all_valid_numpy(scenario, states,
+                                                                                          task_actions):
+        return states, task_actions, single  # the common online case: one numpy pass, no torch op
     for name, x in (("states", states), ("task_actions", task_actions)):
         if not bool(torch.isfinite(x).all()):
             bad = (~torch.isfinite(x)).any(dim=-1).nonzero()[0].tolist()
@@ -162,3 +165,27 @@ def check_filter_inputs(scenario, states, task_actions) -> tuple[torch.Tensor, t
     if callable(getattr(scenario, "check_states", None)) and states.shape[0]:
         scenario.check_states(states.detach(), "states")
     return states, task_actions, single
+
+
+_SMALL_BATCH = 8
+
+
+def _all_valid_numpy(scenario, states: torch.Tensor, task_actions: torch.Tensor) -> bool:
+    """Whether the finiteness and belief checks of :func:`check_filter_inputs` pass, in numpy (fast for a few
+    rows); on False the torch checks run and raise their messages."""
+    import numpy as np
+
+    z, u = states.detach().numpy(), task_actions.detach().numpy()
+    if not (np.isfinite(z).all() and np.isfinite(u).all()):
+        return False
+    if not callable(getattr(scenario, "check_states", None)):
+        return True
+    system = getattr(scenario, "system", None)
+    if system is None:
+        return False  # let the scenario's own check decide
+    offset = system.physical_dim
+    for family in system.hypotheses.family_slices():
+        b = z[:, family.start + offset:family.stop + offset]
+        if (b < -BELIEF_TOLERANCE).any() or (np.abs(b.sum(axis=1) - 1.0) > BELIEF_TOLERANCE).any():
+            return False
+    return True
