@@ -191,7 +191,7 @@ def test_rejected_projection_falls_back_and_relinearisation_recovers():
     z = torch.tensor([[0.9, 0.0, 0.0, 0.0], [0.0, 0.9, 0.0, 0.0]], dtype=F64)
     u = torch.tensor([[1.0, 0.0], [0.0, 1.0]], dtype=F64)
     fallback = lambda s: -away_from_opponent(s)  # noqa: E731
-    once = QPFilter(Planar(), stay_close, fallback, level=0.0, margin=1e-3)(z, u)
+    once = QPFilter(Planar(), stay_close, fallback, level=0.0, margin=1e-3, relinearisations=0)(z, u)
     assert (once.status == FilterStatus.QP_REJECTED).all()
     assert once.n_solver_failures == 2
     torch.testing.assert_close(once.actions, fallback(z))
@@ -358,7 +358,7 @@ def test_make_filter_builds_the_qp_filter():
 
     f = make_filter(PlanarWithNetworks(), "qp", level=0.2)
     assert isinstance(f, QPFilter) and f.level == 0.2 and f.value is keep_away
-    assert f.solver.backend == "exact" and f.relinearisations == 0
+    assert f.solver.backend == "exact" and f.relinearisations == 2  # the measured default (docs/reliability.md)
 
 
 # ---- gradients through the candidate set (issue 11) -----------------------------------------------

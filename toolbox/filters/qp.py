@@ -237,7 +237,7 @@ class QPFilter(SafetyFilter):
         solver: backend and tolerances of the projection QP. With the "exact" backend, calls with at
             most :data:`SMALL_BATCH_ROWS` rows to project use :func:`solve_projection_small`.
         relinearisations: extra linearise-and-project rounds for rows whose u* fails the true check
-            (the default is chosen by measurement: docs/reliability.md).
+            (the default, 2, is chosen by measurement: docs/reliability.md).
         margin: tightening of the linearised constraint (a·u ≥ c + margin), so that u* on the
             boundary of a constraint linear in u passes the true check despite rounding; None means
             64 machine epsilons of the states' dtype times (1 + |δ|).
@@ -261,7 +261,7 @@ class QPFilter(SafetyFilter):
 
     def __init__(self, scenario: InteractionScenario, value, fallback, *, level: float = 0.0,
                  bound: OpponentBound | None = None, solver: QPSolverSettings = QPSolverSettings(backend="exact"),
-                 relinearisations: int = 0, margin: float | None = None, online: bool = True,
+                 relinearisations: int = 2, margin: float | None = None, online: bool = True,
                  refine_steps: int = 0, float64_linearisation: bool = False) -> None:
         if not isinstance(solver, QPSolverSettings):
             raise ValueError(f"solver must be a QPSolverSettings, got {type(solver).__name__}")
