@@ -67,6 +67,7 @@ nav:
       - Scale out verification: howto/scale-out.md
       - Retrain the networks: howto/retrain.md
   - Results: results.md
+  - Reliability: reliability.md
   - Deviations from the paper and spec: deviations.md
   - API reference:
       - Symbolic models:
@@ -92,6 +93,7 @@ nav:
           - toolbox.filters.qp: api/filters-qp.md
           - toolbox.filters.qp_solvers: api/filters-qp_solvers.md
           - toolbox.filters.online: api/filters-online.md
+          - toolbox.filters.refinement: api/filters-refinement.md
           - toolbox.filters.verified: api/filters-verified.md
       - Rollouts:
           - toolbox.rollout.closed_loop: api/rollout-closed_loop.md

@@ -371,13 +371,14 @@ class QPFilter(SafetyFilter):
             ValueError: as :meth:`filter`.
         """
         states, task_actions, _ = check_filter_inputs(self.scenario, states, task_actions)
+        lo, hi = self._box(states.dtype)
         with torch.no_grad():
             candidates, mask = self.bound.candidates(states)
-            worst = self._worst(states, task_actions, candidates, mask)
+            checked = torch.clamp(task_actions, lo, hi)  # the check is about clip(u_task), as in filter()
+            worst = self._worst(states, checked, candidates, mask)
             rows = ((worst.value < self.level) & ~worst.nan & ~worst.empty).nonzero(as_tuple=True)[0]
             u_o = self._opponent(worst, rows, states, candidates)
-            a, c = self._linearise(states[rows], task_actions[rows], u_o, differentiable=False)
-        lo, hi = self._box(states.dtype)
+            a, c = self._linearise(states[rows], checked[rows], u_o, differentiable=False)
         return ProjectionProblem(rows=rows, u_ref=task_actions[rows], a=a, c=c, lo=lo, hi=hi, worst_opponent=u_o)
 
     # ---- internals ------------------------------------------------------------------------------
@@ -498,8 +499,10 @@ class QPFilter(SafetyFilter):
         device = states.device
         # the candidates keep their graph to z (they depend on the physical state) when differentiable
         candidates, mask = self.bound.candidates(states if differentiable else states.detach())
+        lo, hi = self._box(task_actions.dtype)
+        checked = torch.clamp(task_actions, lo, hi) if bool(clipped.any()) else task_actions  # what F applies
         with torch.no_grad():
-            worst = self._worst(states.detach(), task_actions.detach(), candidates.detach(), mask)
+            worst = self._worst(states.detach(), checked.detach(), candidates.detach(), mask)
         status = torch.full((B,), int(FilterStatus.TASK), dtype=torch.int8, device=device)
         status[clipped] = FilterStatus.TASK_CLIPPED
         status[worst.nan] = FilterStatus.NAN_VALUE
@@ -509,7 +512,7 @@ class QPFilter(SafetyFilter):
 
         projected_rows, projected_actions = [], []
         pending = project_rows  # global indices still being linearised
-        u_bar = task_actions[pending]
+        u_bar = checked[pending]
         u_o = self._opponent(worst, pending, states, candidates)
         for round_ in range(1 + self.relinearisations):
             if pending.numel() == 0:
@@ -539,9 +542,7 @@ class QPFilter(SafetyFilter):
         for s in _FALLBACK_STATUSES:
             override |= status == s
         override_rows = override.nonzero(as_tuple=True)[0]
-        lo, hi = self._box(task_actions.dtype)
-        kept = torch.clamp(task_actions, lo, hi) if bool(clipped.any()) else task_actions  # what F applies
-        actions = kept if differentiable else kept.detach().clone()
+        actions = checked if differentiable else checked.detach().clone()
         pieces = [(r, u) for r, u in zip(projected_rows, projected_actions) if r.numel()]
         if override_rows.numel():
             pieces.append((override_rows, self.fallback(states[override_rows]).to(task_actions.dtype)))
@@ -560,16 +561,17 @@ class QPFilter(SafetyFilter):
         """
         successors = online.at(states[0])
         u_task = task_actions.detach().numpy()[0]
-        worst, k = successors.worst_case(u_task)
+        lo, hi = (bound.numpy() for bound in self._box(task_actions.dtype))
+        u_checked = np.clip(u_task, lo, hi)  # what F applies
+        worst, k = successors.worst_case(u_checked)
         value, status, action = worst, FilterStatus.TASK_CLIPPED if bool(clipped[0]) else FilterStatus.TASK, None
         if successors.valid.size == 0:
             status = FilterStatus.EMPTY_BOUND
         elif math.isnan(worst):
             status = FilterStatus.NAN_VALUE
         elif worst < self.level:
-            lo, hi = (bound.numpy() for bound in self._box(task_actions.dtype))
             shift = u_task.dtype.type(self.level + self._margin(states.dtype))
-            u_bar = u_task
+            u_bar = u_checked
             for _ in range(1 + self.relinearisations):
                 u_lin = _linearisation_point_numpy(u_bar, lo, hi)
                 v, gradient = successors.value_and_gradient(u_lin, k)
@@ -591,8 +593,7 @@ class QPFilter(SafetyFilter):
         if status in _FALLBACK_STATUSES:
             action = online.fallback(states)
         if action is None:  # kept: clip(u_task), what F applies
-            lo, hi = self._box(task_actions.dtype)
-            action = torch.clamp(task_actions.detach(), lo, hi)
+            action = torch.from_numpy(u_checked)[None]
         actions = action.detach().to(task_actions.dtype)
         intervened = status not in (FilterStatus.TASK, FilterStatus.TASK_CLIPPED)
         return FilterOutput(actions=actions, intervened=torch.tensor([intervened]),
