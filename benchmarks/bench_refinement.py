@@ -1,6 +1,6 @@
 """Opponent-set refinement and QP re-linearisation on rollout states of the 18-D vehicle–pedestrian scenario.
 
-Run: ``python benchmarks/bench_refinement.py`` (about 5 min on one thread with the defaults).
+Run: ``python benchmarks/bench_refinement.py`` (about 10 min on one thread with the defaults).
 
 The states: closed-loop rollouts of the shipped δ switch filter against the shipped adversary from
 ``--starts`` draws of P_0 (seed ``--seed``), T = 100, every ``--stride``-th step of every trajectory;

@@ -138,3 +138,22 @@ def test_vehicle_pedestrian_edge_point_below_every_vertex_changes_the_switch_dec
     assert vertex_filter(z, u).status.tolist() == [FilterStatus.TASK]
     assert refined_filter(z, u).status.tolist() == [FilterStatus.FALLBACK]
     assert refined_filter(z[0], u[0]).status.item() == FilterStatus.FALLBACK  # the one-state call agrees
+
+
+def test_the_differentiable_qp_filter_uses_the_refined_opponent_action():
+    """With refinement, u_o* of the linearisation is the refined point: the differentiable path gives the
+    filter's actions, and its gradient w.r.t. u_task exists."""
+    rng = np.random.default_rng(3)
+    z = EDGE_STATE.repeat(6, 1) + torch.tensor(rng.uniform(-0.01, 0.01, (6, 4)), dtype=F64)
+    u = torch.tensor(rng.uniform(-0.3, 0.3, (6, 2)), dtype=F64)
+    f = QPFilter(Planar(), squared_distance, brake, level=0.0012, refine_steps=4)
+    out = f(z, u)
+    projected = out.status == FilterStatus.PROJECTED
+    assert projected.sum() >= 2
+    vertex_only = QPFilter(Planar(), squared_distance, brake, level=0.0012)(z, u)
+    assert (vertex_only.status[projected] == FilterStatus.TASK).all()  # only refinement finds these
+    u_ = u.clone().requires_grad_()
+    actions = f.differentiable(z, u_)
+    torch.testing.assert_close(actions.detach(), out.actions, atol=1e-12, rtol=0)
+    (gradient,) = torch.autograd.grad(actions.sum(), u_)
+    assert torch.isfinite(gradient).all()
