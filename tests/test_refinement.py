@@ -121,18 +121,23 @@ def test_bad_refine_steps_and_bounds_without_boxes_raise():
 
 # ---- the 18-D scenario ----------------------------------------------------------------------------------
 def test_vehicle_pedestrian_edge_point_below_every_vertex_changes_the_switch_decision():
-    """Shipped networks: at a P_0 state the minimum over a type box is on its edge, below every candidate."""
+    """Shipped networks: at some P_0 states the minimum over a type box is on its edge, below every candidate
+    (today the largest gap of 2000 states, seed 0, is 0.026, at state 1272)."""
     sc = scenarios.get("vehicle_pedestrian")
-    z = sc.sample_initial_states(2000, 0).states[1272:1273]
-    u = sc.task_policy(z)
+    states = sc.sample_initial_states(2000, 0).states
+    task = sc.task_policy(states)
     bound = sc.inferred_bound()
-    vertices = float(worst_successor_value(sc, sc.value, bound, z, u)[0])
+    vertices = worst_successor_value(sc, sc.value, bound, states, task)
+    refined_all = refine_worst(sc, sc.value, bound, states, task, steps=4)
+    assert (refined_all.value >= vertices).logical_not().sum() >= 50  # lower values exist on many states
+    i = int((vertices - refined_all.value).argmax())
+    z, u = states[i:i + 1], task[i:i + 1]
     refined = refine_worst(sc, sc.value, bound, z, u, steps=4)
     assert bool(bound.contains(z, refined.opponent).all())
     fraction = refined.fraction[0]
     assert bool(((fraction == 0) | (fraction == 1)).any()) and bool(((fraction > 0) & (fraction < 1)).any())  # edge
-    assert float(refined.value[0]) < vertices - 0.01
-    level = 0.5 * (vertices + float(refined.value[0]))
+    assert float(refined.value[0]) < float(vertices[i]) - 0.01
+    level = 0.5 * (float(vertices[i]) + float(refined.value[0]))
     vertex_filter = SwitchFilter(sc, sc.value, sc.fallback, level=level)
     refined_filter = SwitchFilter(sc, sc.value, sc.fallback, level=level, refine_steps=4)
     assert vertex_filter(z, u).status.tolist() == [FilterStatus.TASK]
