@@ -30,6 +30,7 @@ from typing import Callable, Iterator, Optional, Union
 import numpy as np
 import torch
 
+from toolbox.conformal.streams import check_seed
 from toolbox.scenarios.base import InitialStates, InteractionScenario
 
 __all__ = [
@@ -410,9 +411,7 @@ def _check_positive_int(value: object, name: str) -> int:
 def _as_seed_sequence(seed: Union[int, np.random.SeedSequence]) -> np.random.SeedSequence:
     if isinstance(seed, np.random.SeedSequence):
         return seed
-    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, numbers.Integral) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
-    return np.random.SeedSequence(int(seed))
+    return np.random.SeedSequence(check_seed(seed))
 
 
 class _NoBar:

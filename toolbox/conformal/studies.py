@@ -26,6 +26,7 @@ import torch
 from toolbox.conformal.bounds import _check_open_unit
 from toolbox.conformal.certificate import METHODS, Certificate
 from toolbox.conformal.regions import _evaluate, sample_region
+from toolbox.conformal.streams import EVALUATION_STREAM, check_seed
 from toolbox.conformal.verify import verify
 
 __all__ = [
@@ -41,11 +42,6 @@ __all__ = [
 
 _DISPLAY_NAMES = {"directcp": "DirectCP", "jist": "JIST"}
 
-EVALUATION_STREAM = 0x52454A
-"""Spawn key of the fresh evaluation states of `rejection_rates`: they are the children of
-``SeedSequence(seed, spawn_key=(EVALUATION_STREAM,))``, while calibration (`sample_region` in `verify`) uses
-the children of ``SeedSequence(seed)``, whose spawn keys have length 1. The two streams never share a
-generator, even when the same integer seed is passed to both."""
 
 
 # ---- the sweep ---------------------------------------------------------------------------------------
@@ -358,9 +354,7 @@ def rejection_rates(
         The rates; ``rate(method, δ)`` also answers off the grid.
     """
     grid = _check_levels(levels)
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
-    stream = np.random.SeedSequence(int(seed), spawn_key=(EVALUATION_STREAM,))
+    stream = np.random.SeedSequence(check_seed(seed), spawn_key=(EVALUATION_STREAM,))
     initial = sample_region(scenario, None, n, stream).initial
     with torch.no_grad():
         V = _as_vector(_evaluate(value, initial.states, "value"))

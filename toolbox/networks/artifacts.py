@@ -7,6 +7,7 @@ metadata, readable): the network spec, the command, seed and commit that made it
 
 from __future__ import annotations
 
+import hashlib
 import json
 import subprocess
 from pathlib import Path
@@ -17,7 +18,7 @@ from safetensors.torch import load_file, save_file
 from toolbox.networks.modules import NetworkSpec, build_network
 
 __all__ = ["ARTIFACT_ROOT", "save_network", "load_network", "load_artifact", "artifact_metadata",
-           "git_commit"]
+           "git_commit", "network_hash"]
 
 ARTIFACT_ROOT = Path(__file__).resolve().parent.parent / "artifacts"
 
@@ -32,6 +33,37 @@ def git_commit() -> str:
         return out.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "") if out.returncode == 0 else "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"
+
+
+def network_hash(module: torch.nn.Module) -> str:
+    """SHA-256 of what a network computes: its class, spec (if any), and every state tensor's name,
+    shape and bytes (as float32 on the CPU, as shipped).
+
+    Two modules with equal hashes compute the same function of the same features; metadata such as
+    the creation time or commit does not enter it. A parameter-free module (a closed form) is hashed
+    by its class and ``describe()`` text.
+
+    Args:
+        module: a torch module, e.g. a shipped network.
+
+    Returns:
+        64 hex digits.
+    """
+    if not isinstance(module, torch.nn.Module):
+        raise ValueError(f"module must be a torch.nn.Module, got {type(module).__name__}")
+    digest = hashlib.sha256()
+    digest.update(f"{type(module).__module__}.{type(module).__qualname__}".encode())
+    spec = getattr(module, "spec", None)
+    if spec is not None and hasattr(spec, "to_dict"):
+        digest.update(json.dumps(spec.to_dict(), sort_keys=True).encode())
+    state = module.state_dict()
+    if not state and hasattr(module, "describe"):
+        digest.update(str(module.describe()).encode())
+    for name in sorted(state):
+        tensor = state[name].detach().to(device="cpu", dtype=torch.float32).contiguous()
+        digest.update(f"{name}|{tuple(tensor.shape)}|".encode())
+        digest.update(tensor.numpy().tobytes())
+    return digest.hexdigest()
 
 
 def save_network(module: torch.nn.Module, path: str | Path, metadata: dict) -> Path:

@@ -17,16 +17,15 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from toolbox.conformal.regions import SafeSetRegion, sample_region
+from toolbox.conformal.streams import generator, stream
 from toolbox.conformal.verify import rollout_in_shards
 from toolbox.rollout.closed_loop import RolloutResult
 
 __all__ = ["QualityReport", "evaluate_quality"]
 
-_QUALITY_SEED_OFFSET = 0x0A11  # a seed stream apart from calibration (which uses the raw seed)
 
 
 @dataclass(frozen=True)
@@ -90,7 +89,7 @@ def evaluate_quality(*, n: int = 20000, seed: int = 0, workers: int = 2, shard_s
 
     start = time.perf_counter()
     sc = scenarios.get("vehicle_pedestrian")
-    quality_seed = seed + _QUALITY_SEED_OFFSET
+    quality_seed = stream(seed, "quality")  # its children are the proposal blocks; never a calibration stream
     belief = make_filter(sc, "switch", level=0.0)
     physical = make_filter(sc, "switch", level=0.0, physical=True)
     adversary = sc.adversary
@@ -112,7 +111,7 @@ def evaluate_quality(*, n: int = 20000, seed: int = 0, workers: int = 2, shard_s
     finally:
         if executor is not None:
             executor.shutdown()
-    fresh = sc.sample_initial_states(n, np.random.default_rng(np.random.SeedSequence([seed, _QUALITY_SEED_OFFSET, 1])))
+    fresh = sc.sample_initial_states(n, generator(seed, "quality_volume"))
     with torch.no_grad():
         vol_b = float((sc.value(fresh.states) >= 0).float().mean())
         vol_p = float((sc.physical_value(fresh.states) >= 0).float().mean())

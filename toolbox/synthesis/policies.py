@@ -19,6 +19,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from toolbox.conformal.streams import generator, torch_seed
 from toolbox.networks.modules import NetworkSpec, OpponentPolicyNetwork, PolicyNetwork
 from toolbox.scenarios.base import InteractionScenario, OpponentBound
 from toolbox.synthesis.minimax import minimax_grid, shaped_margin
@@ -66,8 +67,8 @@ def train_fallback(scenario: InteractionScenario, value, bound: OpponentBound, f
 
     from toolbox.synthesis.value_iteration import _ego_candidates
 
-    torch.manual_seed(settings.seed)
-    rng = np.random.default_rng(np.random.SeedSequence([settings.seed, 0xFA11]))
+    torch.manual_seed(torch_seed(settings.seed, "fallback_init"))
+    rng = generator(settings.seed, "fallback_data")
     feat = scenario.feature_function(features)
     in_dim = int(feat(torch.zeros(1, scenario.state_dim, dtype=scenario.dtype)).shape[-1])
     spec = NetworkSpec(kind="policy", features=features, input_dim=in_dim, output_dim=scenario.ego_control_dim,
@@ -186,8 +187,8 @@ def train_adversary(scenario: InteractionScenario, safety_filter, settings: Adve
     """
     from tqdm.auto import tqdm
 
-    torch.manual_seed(settings.seed)
-    rng = np.random.default_rng(np.random.SeedSequence([settings.seed, 0xADE5]))
+    torch.manual_seed(torch_seed(settings.seed, "adversary_init"))
+    rng = generator(settings.seed, "adversary_data")
     feat = scenario.feature_function("belief_features")
     in_dim = int(feat(torch.zeros(1, scenario.state_dim, dtype=scenario.dtype)).shape[-1]) + scenario.n_types
     spec = NetworkSpec(kind="opponent_policy", features="belief_features", input_dim=in_dim,

@@ -21,6 +21,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from toolbox.conformal.streams import generator, torch_seed
 from toolbox.networks.modules import NetworkSpec, ValueNetwork
 from toolbox.scenarios.base import InteractionScenario, OpponentBound, box_vertices_and_centre
 from toolbox.synthesis.minimax import minimax_grid, shaped_margin
@@ -254,7 +255,7 @@ def train_value(
     """
     from tqdm.auto import tqdm
 
-    torch.manual_seed(settings.seed)
+    torch.manual_seed(torch_seed(settings.seed, "value_init"))
     features = scenario.feature_function(settings.features)
     in_dim = int(features(torch.zeros(1, scenario.state_dim, dtype=scenario.dtype)).shape[-1])
     spec = NetworkSpec(kind="value", features=settings.features, input_dim=in_dim, output_dim=1,
@@ -263,10 +264,9 @@ def train_value(
     target = copy.deepcopy(value).requires_grad_(False)
     opt = torch.optim.Adam(value.parameters(), lr=settings.learning_rate)
     bound = _bound(scenario, settings)
-    ss = np.random.SeedSequence([settings.seed, 0x5EED])
-    data_rng, eval_seed_seq = [np.random.default_rng(s) for s in ss.spawn(2)]
-    torch_gen = torch.Generator().manual_seed(settings.seed)
-    held_out = scenario.sample_initial_states(settings.evaluation_trials, np.random.default_rng(eval_seed_seq))
+    data_rng = generator(settings.seed, "value_data")
+    torch_gen = torch.Generator().manual_seed(torch_seed(settings.seed, "value_torch"))
+    held_out = scenario.sample_initial_states(settings.evaluation_trials, generator(settings.seed, "value_heldout"))
     replay = torch.empty(0, scenario.state_dim, dtype=scenario.dtype)
     state = {"iteration": 0, "elapsed_s": 0.0, "adam_steps": 0, "targets": 0, "best_score": -math.inf,
              "history": []}
@@ -280,8 +280,8 @@ def train_value(
         replay = saved["replay"]
         best_weights = saved.get("best_value")
         state = json.loads(saved["state_json"])
-        data_rng = np.random.default_rng(np.random.SeedSequence([settings.seed, state["iteration"], 1]))
-        torch_gen.manual_seed(settings.seed + state["iteration"])
+        data_rng = generator(settings.seed, "value_resume", state["iteration"], 0)
+        torch_gen.manual_seed(torch_seed(settings.seed, "value_resume", state["iteration"], 1))
         log(f"resumed from {ckpt} at iteration {state['iteration']} ({state['elapsed_s']:.0f} s)")
 
     def fit(states, y, steps):
