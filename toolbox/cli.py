@@ -54,7 +54,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     out = ARTIFACT_ROOT / "vehicle_pedestrian" if args.ship else args.out
     stages = tuple(args.stages.split(",")) if args.stages else STAGES
     metrics = train_all(preset=args.preset, seed=args.seed, work_dir=args.work_dir, out_dir=out, stages=stages,
-                        progress=not args.no_progress)
+                        progress=not args.no_progress, require_clean=args.ship)
     for stage, m in metrics.items():
         brief = {k: v for k, v in m.items() if k not in ("history",)}
         print(f"{stage}: {json.dumps(brief, default=str)[:400]}")

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import json
+import re
 import shutil
 import sys
 import time
@@ -25,7 +26,7 @@ from toolbox.synthesis.inference_score import InferenceScoreSettings, train_infe
 from toolbox.synthesis.policies import AdversarySettings, FallbackSettings, train_adversary, train_fallback
 from toolbox.synthesis.value_iteration import ValueIterationSettings, train_value
 
-__all__ = ["TrainingPreset", "PRESETS", "train_all", "STAGES"]
+__all__ = ["TrainingPreset", "PRESETS", "train_all", "STAGES", "check_clean_provenance"]
 
 STAGES = ("value", "physical_value", "fallback", "physical_fallback", "adversary", "inference_score")
 
@@ -107,12 +108,37 @@ def _metadata(stage: str, preset: TrainingPreset, settings, seed: int, command: 
     }
 
 
+_CLEAN_COMMIT = re.compile(r"[0-9a-f]{40}")
+
+
+def check_clean_provenance(work_dir: str | Path, stages: tuple[str, ...]) -> None:
+    """Raise a ValueError unless every finished stage in ``work_dir`` records a clean commit (no ``-dirty``)."""
+    bad = []
+    for stage in stages:
+        meta_path = Path(work_dir) / f"{stage}.json"
+        if meta_path.exists():
+            commit = json.loads(meta_path.read_text()).get("commit", "")
+            if not _CLEAN_COMMIT.fullmatch(str(commit)):
+                bad.append(f"{stage} ({commit!r})")
+    if bad:
+        raise ValueError(f"shipping needs artifacts made from a clean commit; {', '.join(bad)} in {work_dir} "
+                         f"were not: retrain them from a clean checkout (delete them from the work dir)")
+
+
 def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "runs/train",
               out_dir: str | Path | None = None, stages: tuple[str, ...] = STAGES, progress: bool = True,
-              command: str | None = None) -> dict:
-    """Run the training stages; return their metrics. Finished stages in ``work_dir`` are reused."""
+              command: str | None = None, require_clean: bool = False) -> dict:
+    """Run the training stages; return their metrics. Finished stages in ``work_dir`` are reused.
+
+    With ``require_clean`` (``toolbox train --ship``), the checkout must be a clean commit and every
+    stage copied to ``out_dir`` must record one; otherwise a ValueError is raised before anything is
+    trained or copied.
+    """
     from toolbox import scenarios
 
+    if require_clean and not _CLEAN_COMMIT.fullmatch(git_commit()):
+        raise ValueError(f"shipping needs a clean commit, the checkout is at {git_commit()!r}: commit or stash "
+                         f"your changes first")
     if preset not in PRESETS:
         raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
     unknown = set(stages) - set(STAGES)
@@ -172,6 +198,8 @@ def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "ru
         info["wall_time_s"] = round(time.perf_counter() - t)
         record("inference_score", net, cfg.inference_score, info)
     if out_dir is not None:
+        if require_clean:
+            check_clean_provenance(work, stages)
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         for stage in stages:
