@@ -14,6 +14,9 @@ from toolbox.conformal import (
     certify,
     compare_at_equal_coverage,
     rejection_rates,
+    directcp_certifier,
+    family_confidence,
+    locate_baseline_level,
     sample_region,
     sweep_levels,
     verify,
@@ -145,3 +148,121 @@ def test_compare_at_equal_coverage_puts_directcp_at_the_baseline_level(corridor)
     assert comparison.family_confidence == sweep.family_confidence
     unreached = compare_at_equal_coverage(constructed_sweep([40, 30, 20, 16], [15, 12, 9, 6]), rates)
     assert unreached.baseline_level is None and unreached.directcp_rejection_rate is None
+
+
+# ---- δ_baseline ≥ δ_JIST, by bisection -------------------------------------------------------------------
+def linear_directcp(offset=45.0, slope=50.0, confidence=BETA, calls=None):
+    """A DirectCP certifier whose k = round(offset − slope·δ): coverage increases with δ, crossing known."""
+    def certify_directcp(level):
+        if calls is not None:
+            calls.append(level)
+        return certificate("directcp", level, int(round(offset - slope * level)), confidence=confidence)
+    return certify_directcp
+
+
+def test_baseline_level_is_never_below_the_jist_level():
+    # DirectCP at δ = 0.1 (k = 10) already beats JIST at δ = 0.3 (k = 12); the paper's δ_baseline ≥ δ_JIST
+    sweep = constructed_sweep([10, 30, 20, 12], [15, 12, 9, 6])
+    assert baseline_level(sweep, reference_level=0.3) == 0.7
+    located = locate_baseline_level(sweep, reference_level=0.3)
+    assert located.level == 0.7 and located.lower_level == 0.5 and located.search == "grid"
+
+
+def test_bisection_narrows_the_grid_bracket_with_extra_directcp_certificates():
+    sweep = constructed_sweep([40, 30, 20, 10], [15, 12, 9, 6])  # k = 45 − 50 δ on the grid
+    grid = locate_baseline_level(sweep)  # JIST at 0.1: k = 15, reached by DirectCP at δ = 0.6
+    assert (grid.search, grid.level, grid.lower_level, grid.n_extra_certificates) == ("grid", 0.7, 0.5, 0)
+    assert grid.coverage == sweep.certificate("directcp", 0.7).coverage
+    assert grid.lower_coverage == sweep.certificate("directcp", 0.5).coverage < grid.target_coverage
+    calls = []
+    located = locate_baseline_level(sweep, certify_directcp=linear_directcp(calls=calls), tolerance=0.025)
+    assert located.search == "bisection"
+    assert calls == [0.6, 0.55, 0.575]  # k = 15 (reached), 17.5 → 18, 16.25 → 16
+    assert located.level == 0.6 and located.lower_level == 0.575 and located.bracket_width <= 0.025
+    assert located.coverage >= located.target_coverage > located.lower_coverage
+    assert [c.level for c in located.extra_certificates] == calls
+    # the family β counts every certificate run: 8 in the sweep + 3 extra
+    assert family_confidence(sweep, [located]) == pytest.approx(11 * BETA)
+    assert family_confidence(sweep, [located, located]) == pytest.approx(11 * BETA)  # same certificates once
+    capped = locate_baseline_level(sweep, certify_directcp=linear_directcp(), tolerance=1e-6, max_steps=2)
+    assert capped.n_extra_certificates == 2 and capped.bracket_width == pytest.approx(0.05)
+    as_dict = located.to_dict()
+    assert as_dict["search"] == "bisection" and as_dict["n_extra_certificates"] == 3
+    assert len(as_dict["extra_certificates"]) == 3
+
+
+def test_bisection_runs_nothing_when_not_needed_or_impossible():
+    def refuse(level):
+        raise AssertionError(f"no extra certificate is needed, got a call at {level}")
+
+    exact = locate_baseline_level(constructed_sweep([14, 30, 20, 10], [15, 12, 9, 6]), certify_directcp=refuse)
+    assert exact.level == 0.1 and exact.lower_level is None and exact.bracket_width == 0.0
+    never = locate_baseline_level(constructed_sweep([40, 30, 20, 16], [15, 12, 9, 6]), certify_directcp=refuse)
+    assert never.level is None and never.lower_level == 0.7 and never.search == "grid"
+
+
+def test_bisection_refuses_wrong_extra_certificates():
+    sweep = constructed_sweep([40, 30, 20, 10], [15, 12, 9, 6])
+    with pytest.raises(ValueError, match="sweep's confidence"):
+        locate_baseline_level(sweep, certify_directcp=linear_directcp(confidence=0.5))
+    with pytest.raises(ValueError, match="DirectCP certificate at δ = 0.6"):
+        locate_baseline_level(sweep, certify_directcp=lambda level: certificate("jist", level, 3))
+    with pytest.raises(ValueError, match="tolerance"):
+        locate_baseline_level(sweep, certify_directcp=linear_directcp(), tolerance=0.0)
+    with pytest.raises(ValueError, match="max_steps"):
+        locate_baseline_level(sweep, certify_directcp=linear_directcp(), max_steps=-1)
+
+
+def test_compare_at_equal_coverage_reports_the_search_and_the_bracket(corridor):
+    levels = (0.1, 0.3, 0.5, 0.7)
+    sweep = constructed_sweep([40, 30, 20, 10], [15, 12, 9, 6], levels=levels)
+    rates = rejection_rates(corridor, corridor.value, corridor.inference_score, levels, n=4000, seed=21)
+    grid = compare_at_equal_coverage(sweep, rates)
+    assert (grid.search, grid.baseline_level, grid.lower_level) == ("grid", 0.7, 0.5)
+    assert grid.lower_rejection_rate == rates.rate("directcp", 0.5) < grid.directcp_rejection_rate
+    bisected = compare_at_equal_coverage(sweep, rates, certify_directcp=linear_directcp())
+    assert bisected.search == "bisection" and bisected.baseline_level == 0.6 and bisected.n_extra_certificates == 3
+    assert bisected.directcp_rejection_rate == rates.rate("directcp", 0.6) < grid.directcp_rejection_rate
+    assert bisected.family_confidence == pytest.approx(11 * BETA) and grid.family_confidence == pytest.approx(8 * BETA)
+    assert bisected.to_dict()["search"] == "bisection"
+
+
+def test_directcp_certifier_runs_verify_at_the_requested_level_once(corridor):
+    make = lambda level: SwitchFilter(corridor, corridor.value, corridor.fallback, level=level)  # noqa: E731
+    certify_directcp = directcp_certifier(corridor, make, n=200, confidence=0.01, seed=5, progress=False)
+    first = certify_directcp(0.35)
+    assert first.method == "directcp" and first.level == 0.35 and first.n_samples == 200
+    assert certify_directcp(0.35) is first  # cached: one run per level
+    again = verify(corridor, make(0.35), method="directcp", n=200, confidence=0.01, seed=5, progress=False)
+    assert first.same_result_as(again)
+
+
+def test_the_study_table_and_json_show_how_delta_baseline_was_located(corridor):
+    from toolbox.study.case_study import StudyResult, StudySettings, locate_baselines
+
+    levels = (0.1, 0.3, 0.5, 0.7)
+    sweep = constructed_sweep([40, 30, 20, 10], [15, 12, 9, 6], levels=levels)
+    rates = rejection_rates(corridor, corridor.value, corridor.inference_score, levels, n=2000, seed=3)
+    settings = StudySettings(n=1000, confidence=BETA, levels=levels)
+    calls = []
+    rows, extra = locate_baselines(sweep, rates, settings, linear_directcp(calls=calls))
+    assert [r["search"] for r in rows] == ["bisection", "bisection", "grid", "grid"]  # 0.5, 0.7: never reached
+    assert rows[0]["baseline_level"] == 0.6 and rows[0]["lower_level"] == 0.575
+    assert rows[1]["baseline_level"] == 0.65 and rows[1]["extra_levels"] == [0.6, 0.65, 0.625]
+    assert rows[2]["baseline_level"] is None and rows[2]["lower_level"] == 0.7
+    assert [c.level for c in extra] == [0.55, 0.575, 0.6, 0.625, 0.65]  # 0.6 is shared by both bisections
+    result = StudyResult(settings=settings, sweep=sweep, rows=[], baseline=rows, rejection=rates.to_dict(),
+                         wall_time_s=0.0, extra_certificates=extra)
+    assert result.n_certificates == 13 and result.family_confidence == pytest.approx(13 * BETA)
+    table = result.table()
+    assert "over 13 certificates: 8 on the grid, 5 to locate δ_baseline" in table
+    assert "δ_baseline = 0.6 [bisection]" in table and "not reached at δ = 0.575" in table
+    data = result.to_dict()
+    assert data["family_confidence"] == result.family_confidence and len(data["extra_certificates"]) == 5
+    assert data["baseline"][0]["search"] == "bisection"
+    grid_rows, grid_extra = locate_baselines(sweep, rates, StudySettings(n=1000, confidence=BETA, levels=levels,
+                                                                         baseline_search="grid"), None)
+    assert grid_rows[0]["search"] == "grid" and grid_rows[0]["baseline_level"] == 0.7 and not grid_extra
+    assert grid_rows[0]["lower_rejection_rate"] == rates.rate("directcp", 0.5)
+    with pytest.raises(ValueError, match="baseline_search"):
+        locate_baselines(sweep, rates, StudySettings(baseline_search="fit"), None)

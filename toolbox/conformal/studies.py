@@ -4,8 +4,11 @@
   the sweep is a multiple comparison, so the sweep reports the Bonferroni family confidence
   β·m beside each per-certificate β (m certificates): with probability ≥ 1 − β·m, all of them
   hold at once, so any one picked after looking at the results holds.
-* `baseline_level` is δ_baseline, the least restrictive grid level at which DirectCP certifies
-  JIST's coverage.
+* `baseline_level` is δ_baseline on the grid: the least grid level δ' ≥ δ_JIST at which DirectCP
+  certifies JIST's coverage; `locate_baseline_level` refines it by bisection between the two
+  bracketing grid levels with extra DirectCP certificates (or reports the bracket when no extra
+  run is allowed), and `family_confidence` charges every certificate actually run to the
+  Bonferroni β.
 * `rejection_rates` measures, on fresh states from P_0, how often each method's deployment check
   (Algorithm 2) rejects z_0; `compare_at_equal_coverage` puts DirectCP at δ_baseline beside JIST at δ.
 """
@@ -30,12 +33,17 @@ from toolbox.conformal.streams import EVALUATION_STREAM, check_seed
 from toolbox.conformal.verify import verify
 
 __all__ = [
+    "BASELINE_SEARCHES",
+    "BaselineLevel",
     "EVALUATION_STREAM",
     "EqualCoverageComparison",
     "LevelSweep",
     "RejectionRates",
     "baseline_level",
     "compare_at_equal_coverage",
+    "directcp_certifier",
+    "family_confidence",
+    "locate_baseline_level",
     "rejection_rates",
     "sweep_levels",
 ]
@@ -249,32 +257,222 @@ def sweep_levels(
 
 
 def baseline_level(sweep: LevelSweep, *, reference_level: Optional[float] = None) -> Optional[float]:
-    """δ_baseline: the smallest grid δ at which DirectCP certifies at least JIST's coverage at the reference δ.
+    """δ_baseline on the grid: the smallest grid δ' ≥ δ_JIST at which DirectCP certifies at least JIST's coverage.
 
-    Precisely, with c = coverage 1 − ε of JIST at ``reference_level`` (default: the smallest grid δ),
-    δ_baseline = min {δ in the grid : coverage of DirectCP at δ ≥ c}. DirectCP's coverage need not be
-    monotone in δ, so this is the least restrictive level that reaches c, not the first crossing of a
-    fitted curve. It may lie below the reference δ, when DirectCP is not more conservative there.
+    Precisely, with c = coverage 1 − ε of JIST at ``reference_level`` = δ_JIST (default: the smallest
+    grid δ), δ_baseline = min {δ' in the grid : δ' ≥ δ_JIST, coverage of DirectCP at δ' ≥ c}. The paper
+    defines δ_baseline ≥ δ (DirectCP is compared at a level at least as restrictive as JIST's), so
+    grid levels below δ_JIST are never returned. DirectCP's coverage need not be monotone in δ', so
+    this is the least restrictive such level, not the first crossing of a fitted curve. The grid
+    rounds δ_baseline *up* to the next grid level; `locate_baseline_level` narrows it.
 
     Args:
         sweep: a sweep holding both methods.
-        reference_level: the JIST level whose coverage is matched; a grid level.
+        reference_level: the JIST level δ_JIST whose coverage is matched; a grid level.
 
     Returns:
-        δ_baseline, or ``None`` if DirectCP reaches c at no grid level.
+        δ_baseline, or ``None`` if DirectCP reaches c at no grid level ≥ δ_JIST.
 
     Raises:
         ValueError: if the sweep lacks a method or ``reference_level`` is not a grid level.
     """
+    reference, target = _baseline_target(sweep, reference_level)
+    for level in sweep.levels:  # increasing
+        if level >= reference and sweep.certificate("directcp", level).coverage >= target:
+            return level
+    return None
+
+
+BASELINE_SEARCHES = ("bisection", "grid")
+"""How `locate_baseline_level` located δ_baseline: refined by bisection with extra DirectCP
+certificates, or reported as the bracketing grid levels."""
+
+
+@dataclass(frozen=True)
+class BaselineLevel:
+    """δ_baseline for one JIST level, with how it was found and the certificates that found it.
+
+    DirectCP certifies the target at ``level`` and did not at ``lower_level``, the greatest level
+    tried between δ_JIST and ``level``; δ_baseline lies in (``lower_level``, ``level``] if DirectCP's
+    coverage is monotone there (bisection assumes it; the certificates it ran are in
+    ``extra_certificates``).
+
+    Attributes:
+        reference_level: δ_JIST.
+        target_coverage: JIST's certified coverage at δ_JIST.
+        search: "bisection" (refined with extra DirectCP runs) or "grid" (the bracketing grid levels).
+        level: δ_baseline, the least level ≥ δ_JIST found where DirectCP certifies the target; None if
+            no grid level reaches it.
+        coverage: DirectCP's certified coverage at ``level`` (None if unreached).
+        lower_level: the greatest level tried in [δ_JIST, ``level``) where DirectCP fell short; None if
+            DirectCP already reaches the target at δ_JIST (then δ_baseline = δ_JIST exactly). When
+            ``level`` is None, the greatest grid level.
+        lower_coverage: DirectCP's certified coverage at ``lower_level``.
+        tolerance: the bisection stopped once ``level − lower_level`` ≤ this (or after ``max_steps``).
+        extra_certificates: the DirectCP certificates run by the bisection, in order (empty for "grid").
+    """
+
+    reference_level: float
+    target_coverage: float
+    search: str
+    level: Optional[float]
+    coverage: Optional[float]
+    lower_level: Optional[float]
+    lower_coverage: Optional[float]
+    tolerance: float
+    extra_certificates: tuple[Certificate, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.search not in BASELINE_SEARCHES:
+            raise ValueError(f"search must be one of {BASELINE_SEARCHES}, got {self.search!r}")
+        object.__setattr__(self, "extra_certificates", tuple(self.extra_certificates))
+
+    @property
+    def n_extra_certificates(self) -> int:
+        """Certificates run beyond the sweep to locate δ_baseline."""
+        return len(self.extra_certificates)
+
+    @property
+    def bracket_width(self) -> Optional[float]:
+        """``level − lower_level`` (0 when δ_baseline = δ_JIST; None when unreached)."""
+        if self.level is None:
+            return None
+        return 0.0 if self.lower_level is None else round(self.level - self.lower_level, 9)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Built-in types only; the extra certificates as dicts."""
+        return {"reference_level": self.reference_level, "target_coverage": self.target_coverage,
+                "search": self.search, "level": self.level, "coverage": self.coverage,
+                "lower_level": self.lower_level, "lower_coverage": self.lower_coverage, "tolerance": self.tolerance,
+                "bracket_width": self.bracket_width, "n_extra_certificates": self.n_extra_certificates,
+                "extra_certificates": [c.to_dict() for c in self.extra_certificates]}
+
+
+def locate_baseline_level(
+    sweep: LevelSweep,
+    *,
+    reference_level: Optional[float] = None,
+    certify_directcp: Optional[Callable[[float], Certificate]] = None,
+    tolerance: float = 0.025,
+    max_steps: int = 8,
+) -> BaselineLevel:
+    """δ_baseline ≥ δ_JIST, refined between the bracketing grid levels by bisection with extra DirectCP runs.
+
+    First the grid: the least grid level ≥ δ_JIST where DirectCP reaches JIST's coverage (as
+    `baseline_level`) and the grid level below it. If DirectCP reaches the target at δ_JIST, that
+    is δ_baseline and nothing more is run. Otherwise, with ``certify_directcp``, the bracket is
+    bisected: DirectCP is certified at the midpoint and the half that still brackets the crossing
+    is kept, until the bracket is at most ``tolerance`` wide or ``max_steps`` certificates were run.
+    Without ``certify_directcp`` (or with ``max_steps = 0``) the two bracketing grid levels are
+    reported (``search = "grid"``). Every extra certificate is part of the family: report
+    `family_confidence` (sweep and extra certificates), not the sweep's alone.
+
+    Args:
+        sweep: a sweep holding both methods.
+        reference_level: δ_JIST, a grid level (default: the smallest).
+        certify_directcp: δ' -> the DirectCP certificate at δ', with the sweep's β (and, for
+            common random numbers, its N and seed); see `directcp_certifier`.
+        tolerance: stop when the bracket is at most this wide (≥ 1e-6).
+        max_steps: at most this many extra certificates (≥ 0).
+
+    Returns:
+        The located δ_baseline with its bracket and the extra certificates.
+
+    Raises:
+        ValueError: on a bad argument, or if ``certify_directcp`` returns anything but a DirectCP
+            certificate at the requested level with the sweep's confidence.
+    """
+    reference, target = _baseline_target(sweep, reference_level)
+    if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float)) or not (
+            math.isfinite(tolerance) and tolerance >= 1e-6):
+        raise ValueError(f"tolerance must be a finite number ≥ 1e-6, got {tolerance!r}")
+    if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 0:
+        raise ValueError(f"max_steps must be a non-negative integer, got {max_steps!r}")
+    if certify_directcp is not None and not callable(certify_directcp):
+        raise ValueError(f"certify_directcp must be callable (δ -> Certificate), got {certify_directcp!r}")
+    coverage = {level: sweep.certificate("directcp", level).coverage for level in sweep.levels if level >= reference}
+    upper = next((level for level in sorted(coverage) if coverage[level] >= target), None)
+    below = [level for level in sorted(coverage) if upper is None or level < upper]
+    lower = below[-1] if below else None
+    search = "bisection" if (certify_directcp is not None and max_steps > 0 and upper is not None
+                             and lower is not None) else "grid"
+    extra: list[Certificate] = []
+    if search == "bisection":
+        while round(upper - lower, 9) > tolerance and len(extra) < max_steps:
+            middle = round(0.5 * (lower + upper), 9)  # readable levels; tolerance ≥ 1e-6 keeps it inside
+            certificate = certify_directcp(middle)
+            _check_extra_certificate(certificate, middle, sweep.confidence)
+            extra.append(certificate)
+            if certificate.coverage >= target:
+                upper = middle
+            else:
+                lower = middle
+            coverage[middle] = certificate.coverage
+    return BaselineLevel(reference_level=reference, target_coverage=target, search=search, level=upper,
+                         coverage=None if upper is None else coverage[upper], lower_level=lower,
+                         lower_coverage=None if lower is None else coverage[lower], tolerance=float(tolerance),
+                         extra_certificates=tuple(extra))
+
+
+def family_confidence(sweep: LevelSweep, baselines: Sequence[BaselineLevel] = ()) -> float:
+    """Bonferroni β·m over every certificate actually run: the sweep's and the bisections' (capped at 1).
+
+    A certificate at the same (method, δ) reached by two bisections (the same seed gives the same
+    certificate) is one event and counted once; any other repeat is counted again.
+
+    Args:
+        sweep: the sweep.
+        baselines: the located δ_baseline, whose extra certificates enter the count.
+    """
+    seen = {(c.method, c.level): c for c in sweep.certificates}
+    m = len(sweep.certificates)
+    for baseline in baselines:
+        for certificate in baseline.extra_certificates:
+            key = (certificate.method, certificate.level)
+            if key in seen and seen[key].same_result_as(certificate):
+                continue
+            seen[key] = certificate
+            m += 1
+    return min(1.0, sweep.confidence * m)
+
+
+def directcp_certifier(scenario, make_filter: Callable[[float], Any], *, n: int, confidence: float, seed: int,
+                       **verify_options: Any) -> Callable[[float], Certificate]:
+    """A ``certify_directcp`` for `locate_baseline_level`: δ' -> `verify` with DirectCP at δ', cached by δ'.
+
+    Use the sweep's ``n``, ``confidence`` and ``seed``, so the extra certificates share its proposals.
+
+    Args:
+        scenario, make_filter, n, confidence, seed, **verify_options: as `sweep_levels`.
+    """
+    cache: dict[float, Certificate] = {}
+
+    def certify_directcp(level: float) -> Certificate:
+        if level not in cache:
+            cache[level] = verify(scenario, make_filter(level), method="directcp", n=n, confidence=confidence,
+                                  seed=seed, level=level, **verify_options)
+        return cache[level]
+
+    return certify_directcp
+
+
+def _baseline_target(sweep: LevelSweep, reference_level: Optional[float]) -> tuple[float, float]:
     for method in ("directcp", "jist"):
         if method not in sweep.methods:
             raise ValueError(f"sweep must hold method {method!r}, has {sweep.methods}")
     reference = sweep.levels[0] if reference_level is None else reference_level
-    target = sweep.certificate("jist", reference).coverage
-    for level in sweep.levels:  # increasing
-        if sweep.certificate("directcp", level).coverage >= target:
-            return level
-    return None
+    return reference, sweep.certificate("jist", reference).coverage
+
+
+def _check_extra_certificate(certificate: object, level: float, confidence: float) -> None:
+    if not isinstance(certificate, Certificate):
+        raise ValueError(f"certify_directcp must return a Certificate, got {type(certificate).__name__}")
+    if certificate.method != "directcp" or certificate.level != level:
+        raise ValueError(f"certify_directcp({level!r}) must return a DirectCP certificate at δ = {level!r}, got "
+                         f"{certificate.method} at δ = {certificate.level!r}")
+    if certificate.confidence != confidence:
+        raise ValueError(f"certify_directcp must certify with the sweep's confidence {confidence:g}, got "
+                         f"{certificate.confidence:g}")
 
 
 # ---- rejection rates ------------------------------------------------------------------------------
@@ -381,10 +579,18 @@ class EqualCoverageComparison:
         jist_level: δ of JIST (the reference level).
         jist_coverage: JIST's certified coverage there, the target.
         jist_rejection_rate: P(V < δ or h_L < 0).
-        baseline_level: δ_baseline, or None if DirectCP reaches the target nowhere on the grid.
+        baseline_level: δ_baseline ≥ δ, or None if DirectCP reaches the target nowhere on the grid.
         directcp_coverage: DirectCP's certified coverage at δ_baseline (None if unreached).
         directcp_rejection_rate: P(V < δ_baseline) (None if unreached).
-        family_confidence: the sweep's Bonferroni β·m, under which both coverages hold together.
+        family_confidence: Bonferroni β·m over the sweep *and* the extra bisection certificates,
+            under which all coverages hold together.
+        search: how δ_baseline was located, "bisection" or "grid" (see `BaselineLevel`).
+        lower_level: the greatest level tried below δ_baseline where DirectCP fell short (None if
+            δ_baseline = δ).
+        lower_coverage: DirectCP's certified coverage there.
+        lower_rejection_rate: P(V < lower_level): with "grid", δ_baseline's rejection rate lies
+            between this and ``directcp_rejection_rate``.
+        n_extra_certificates: DirectCP certificates run beyond the sweep.
     """
 
     jist_level: float
@@ -394,6 +600,11 @@ class EqualCoverageComparison:
     directcp_coverage: Optional[float]
     directcp_rejection_rate: Optional[float]
     family_confidence: float
+    search: str = "grid"
+    lower_level: Optional[float] = None
+    lower_coverage: Optional[float] = None
+    lower_rejection_rate: Optional[float] = None
+    n_extra_certificates: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         """Built-in types only."""
@@ -401,24 +612,35 @@ class EqualCoverageComparison:
 
 
 def compare_at_equal_coverage(sweep: LevelSweep, rates: RejectionRates, *,
-                              reference_level: Optional[float] = None) -> EqualCoverageComparison:
+                              reference_level: Optional[float] = None,
+                              certify_directcp: Optional[Callable[[float], Certificate]] = None,
+                              tolerance: float = 0.025, max_steps: int = 8) -> EqualCoverageComparison:
     """Rejection rate of DirectCP at δ_baseline vs JIST at the reference δ (paper Fig. "rejection rates").
 
     Args:
-        sweep: certificates of both methods (see `baseline_level`).
-        rates: rejection rates on fresh states, from the same V and h_L as the sweep.
+        sweep: certificates of both methods (see `locate_baseline_level`).
+        rates: rejection rates on fresh states, from the same V and h_L as the sweep; they answer
+            at any δ, so a bisected δ_baseline needs no new evaluation states.
         reference_level: JIST's δ; default the smallest grid level.
+        certify_directcp, tolerance, max_steps: as `locate_baseline_level`; without
+            ``certify_directcp`` the bracketing grid levels are reported (``search = "grid"``).
     """
-    reference = sweep.levels[0] if reference_level is None else reference_level
-    baseline = baseline_level(sweep, reference_level=reference)
+    located = locate_baseline_level(sweep, reference_level=reference_level, certify_directcp=certify_directcp,
+                                    tolerance=tolerance, max_steps=max_steps)
+    baseline, lower = located.level, located.lower_level
     return EqualCoverageComparison(
-        jist_level=reference,
-        jist_coverage=sweep.certificate("jist", reference).coverage,
-        jist_rejection_rate=rates.rate("jist", reference),
+        jist_level=located.reference_level,
+        jist_coverage=located.target_coverage,
+        jist_rejection_rate=rates.rate("jist", located.reference_level),
         baseline_level=baseline,
-        directcp_coverage=None if baseline is None else sweep.certificate("directcp", baseline).coverage,
+        directcp_coverage=located.coverage,
         directcp_rejection_rate=None if baseline is None else rates.rate("directcp", baseline),
-        family_confidence=sweep.family_confidence,
+        family_confidence=family_confidence(sweep, [located]),
+        search=located.search,
+        lower_level=lower,
+        lower_coverage=located.lower_coverage,
+        lower_rejection_rate=None if lower is None else rates.rate("directcp", lower),
+        n_extra_certificates=located.n_extra_certificates,
     )
 
 

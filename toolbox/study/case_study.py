@@ -7,6 +7,11 @@ by both methods is rolled out once: the union of the two calibration sets is sim
 shards, and each certificate reads its own N trials. Each certificate is exactly the one an
 independent ``verify`` run with that seed would compute, up to float rounding from a different
 batch composition.
+
+δ_baseline (the DirectCP level ≥ δ_JIST that certifies JIST's coverage) is located per JIST level by
+bisection between the bracketing grid levels, with extra DirectCP certificates at the same N, β and
+seed (``baseline_search="bisection"``), or reported as the bracketing grid levels
+(``baseline_search="grid"``). The family-wise β counts every certificate run, the extra ones included.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ import torch
 
 from toolbox.conformal.certificate import Certificate, certify
 from toolbox.conformal.regions import SafeSetRegion, TrustedInferenceRegion, sample_region
-from toolbox.conformal.studies import LevelSweep, baseline_level, rejection_rates
+from toolbox.conformal.studies import LevelSweep, locate_baseline_level, rejection_rates
 from toolbox.conformal.verify import check_safety_scores, rollout_in_shards
 from toolbox.scenarios.base import InitialStates
 
@@ -45,6 +50,10 @@ class StudySettings:
         shard_size: rollouts per shard (fixed, so results do not depend on the workers).
         workers: processes for the rollouts (1 runs in this process).
         trajectory_seed: seed of the one closed-loop belief trajectory that is plotted.
+        baseline_search: "bisection" (extra DirectCP certificates between the bracketing grid levels)
+            or "grid" (report the two bracketing grid levels and both rejection rates).
+        baseline_tolerance: bisection stops once δ_baseline is bracketed this tightly.
+        baseline_max_steps: at most this many extra DirectCP certificates per JIST level.
     """
 
     n: int = 20000
@@ -56,6 +65,9 @@ class StudySettings:
     shard_size: int = 2500
     workers: int = 2
     trajectory_seed: int = 7
+    baseline_search: str = "bisection"
+    baseline_tolerance: float = 0.025
+    baseline_max_steps: int = 4
 
 
 FULL = StudySettings()
@@ -74,16 +86,31 @@ class StudyResult:
     wall_time_s: float
     figures: list[str] = field(default_factory=list)
 
+    extra_certificates: list[Certificate] = field(default_factory=list)  # run to locate δ_baseline
+
+    @property
+    def n_certificates(self) -> int:
+        """Every certificate run: the grid's and the δ_baseline bisections'."""
+        return len(self.sweep.certificates) + len(self.extra_certificates)
+
+    @property
+    def family_confidence(self) -> float:
+        """Bonferroni β × every certificate run (grid and bisection), capped at 1."""
+        return min(1.0, self.settings.confidence * self.n_certificates)
+
     def to_dict(self) -> dict:
         return {"settings": asdict(self.settings), "rows": self.rows, "baseline": self.baseline,
-                "rejection": self.rejection, "family_confidence": self.sweep.family_confidence,
-                "certificates": [c.to_dict() for c in self.sweep.certificates], "wall_time_s": self.wall_time_s,
+                "rejection": self.rejection, "family_confidence": self.family_confidence,
+                "n_certificates": self.n_certificates, "grid_family_confidence": self.sweep.family_confidence,
+                "certificates": [c.to_dict() for c in self.sweep.certificates],
+                "extra_certificates": [c.to_dict() for c in self.extra_certificates], "wall_time_s": self.wall_time_s,
                 "figures": self.figures}
 
     def table(self) -> str:
         lines = [f"DirectCP vs JIST, N = {self.settings.n}, β = {self.settings.confidence:g} per certificate "
-                 f"(family-wise β = {self.sweep.family_confidence:.2g} over {len(self.sweep.certificates)} "
-                 f"certificates), T = 100, filter: {self.settings.filter}",
+                 f"(family-wise β = {self.family_confidence:.2g} over {self.n_certificates} certificates: "
+                 f"{len(self.sweep.certificates)} on the grid, {len(self.extra_certificates)} to locate δ_baseline), "
+                 f"T = 100, filter: {self.settings.filter}",
                  f"{'δ':>5} {'method':>8} {'k':>6} {'1−ε cert.':>10} {'1−k/N emp.':>11} {'inf.fail':>9} "
                  f"{'k∧inf.fail':>10} {'accept':>7} {'reject':>7}"]
         for r in self.rows:
@@ -92,14 +119,25 @@ class StudyResult:
                          f"{r['failures_with_inference_failure']:10d} {100 * r['acceptance_rate']:6.1f}% "
                          f"{100 * r['rejection_rate']:6.2f}%")
         lines.append("")
-        lines.append("at equal coverage (DirectCP needs δ_baseline to certify JIST's 1−ε at δ):")
+        lines.append("at equal coverage (DirectCP needs δ_baseline ≥ δ to certify JIST's 1−ε at δ):")
         for b in self.baseline:
-            base = "not reached on the grid" if b["baseline_level"] is None else (
-                f"δ_baseline = {b['baseline_level']:.2f}, DirectCP rejects {100 * b['directcp_rejection_rate']:.2f}%")
             lines.append(f"  JIST δ = {b['jist_level']:.2f}: 1−ε = {100 * b['jist_coverage']:.2f}%, rejects "
-                         f"{100 * b['jist_rejection_rate']:.2f}%; {base}")
+                         f"{100 * b['jist_rejection_rate']:.2f}%; {_describe_baseline(b)}")
         lines.append(f"JIST's floor P(h_L < 0) = {100 * self.rejection['inference_rejection_rate']:.2f}%")
         return "\n".join(lines)
+
+
+def _describe_baseline(b: dict) -> str:
+    """One line: δ_baseline, how it was located (bisection or the grid bracket), and the bracket's rejection rates."""
+    if b["baseline_level"] is None:
+        return f"not reached on the grid (DirectCP at δ = {b['lower_level']:.3g}: 1−ε = {100 * b['lower_coverage']:.2f}%)"
+    text = (f"δ_baseline = {b['baseline_level']:.4g} [{b['search']}], DirectCP 1−ε = "
+            f"{100 * b['directcp_coverage']:.2f}%, rejects {100 * b['directcp_rejection_rate']:.2f}%")
+    if b["lower_level"] is None:
+        return text + " (δ_baseline = δ)"
+    where = f"{b['n_extra_certificates']} extra DirectCP certificates" if b["search"] == "bisection" else "grid"
+    return (text + f"; not reached at δ = {b['lower_level']:.4g} (1−ε = {100 * b['lower_coverage']:.2f}%, rejects "
+            f"{100 * b['lower_rejection_rate']:.2f}%; {where})")
 
 
 def _union(a: InitialStates, b: InitialStates) -> tuple[InitialStates, torch.Tensor, torch.Tensor]:
@@ -132,6 +170,7 @@ def run_study(settings: StudySettings, out_dir: str | Path, *, progress: bool = 
     from toolbox.filters import make_filter
     from toolbox.study import figures
 
+    _check_baseline_settings(settings)  # before any rollout
     start = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -181,19 +220,90 @@ def run_study(settings: StudySettings, out_dir: str | Path, *, progress: bool = 
                          "failures_with_inference_failure": c.n_failures_with_inference_failure,
                          "acceptance_rate": c.acceptance_rate, "rejection_rate": rej.rate(m, d),
                          "solver_failures": c.n_solver_failures})
-    baseline = []
-    for d in levels:
-        b = baseline_level(sweep, reference_level=d)
-        baseline.append({"jist_level": d, "jist_coverage": certificates[("jist", d)].coverage,
-                         "jist_rejection_rate": rej.rate("jist", d), "baseline_level": b,
-                         "directcp_coverage": None if b is None else certificates[("directcp", b)].coverage,
-                         "directcp_rejection_rate": None if b is None else rej.rate("directcp", b)})
+    baseline, extra = locate_baselines(sweep, rej, settings, _directcp_certifier(sc, settings, progress, log))
     result = StudyResult(settings=settings, sweep=sweep, rows=rows, baseline=baseline, rejection=rej.to_dict(),
-                         wall_time_s=0.0)
+                         wall_time_s=0.0, extra_certificates=extra)
     result.figures = _figures(sc, V, h_L, adversary, settings, result, out)
     result.wall_time_s = time.perf_counter() - start
     (out / "study.json").write_text(json.dumps(result.to_dict(), indent=2, default=str) + "\n")
     return result
+
+
+def locate_baselines(sweep: LevelSweep, rates, settings: StudySettings, certify_directcp
+                     ) -> tuple[list[dict], list[Certificate]]:
+    """δ_baseline ≥ δ for every JIST level δ of the sweep: the baseline rows and the extra certificates run.
+
+    Args:
+        sweep: the grid certificates of both methods.
+        rates: the rejection rates (they answer at any δ).
+        settings: ``baseline_search``, ``baseline_tolerance`` and ``baseline_max_steps`` are used.
+        certify_directcp: δ' -> the DirectCP certificate at δ' (cached, so a level reached by two
+            bisections is run once); unused with ``baseline_search="grid"``.
+    """
+    _check_baseline_settings(settings)
+    certifier = certify_directcp if settings.baseline_search == "bisection" else None
+    rows, located_all, extra = [], [], {}
+    for d in sweep.levels:
+        located = locate_baseline_level(sweep, reference_level=d, certify_directcp=certifier,
+                                        tolerance=settings.baseline_tolerance, max_steps=settings.baseline_max_steps)
+        located_all.append(located)
+        for c in located.extra_certificates:
+            extra.setdefault(c.level, c)
+        b, lower = located.level, located.lower_level
+        rows.append({"jist_level": d, "jist_coverage": located.target_coverage,
+                     "jist_rejection_rate": rates.rate("jist", d), "baseline_level": b,
+                     "directcp_coverage": located.coverage,
+                     "directcp_rejection_rate": None if b is None else rates.rate("directcp", b),
+                     "search": located.search, "lower_level": lower, "lower_coverage": located.lower_coverage,
+                     "lower_rejection_rate": None if lower is None else rates.rate("directcp", lower),
+                     "tolerance": located.tolerance, "n_extra_certificates": located.n_extra_certificates,
+                     "extra_levels": [c.level for c in located.extra_certificates]})
+    unique = [extra[level] for level in sorted(extra)]  # = the certificates family_confidence(sweep, located_all) counts
+    return rows, unique
+
+
+def _check_baseline_settings(settings: StudySettings) -> None:
+    if settings.baseline_search not in ("bisection", "grid"):
+        raise ValueError(f"baseline_search must be 'bisection' or 'grid', got {settings.baseline_search!r}")
+    if not settings.baseline_tolerance >= 1e-6:
+        raise ValueError(f"baseline_tolerance must be ≥ 1e-6, got {settings.baseline_tolerance!r}")
+    if isinstance(settings.baseline_max_steps, bool) or not isinstance(settings.baseline_max_steps, int) \
+            or settings.baseline_max_steps < 0:
+        raise ValueError(f"baseline_max_steps must be a non-negative integer, got {settings.baseline_max_steps!r}")
+
+
+def _directcp_certifier(sc, settings: StudySettings, progress: bool, log):
+    """δ' -> the DirectCP certificate of the shipped filter at δ' (N, β and seed of the study), cached by δ'."""
+    from toolbox.filters import make_filter
+
+    cache: dict[float, Certificate] = {}
+
+    def certify_directcp(level: float) -> Certificate:
+        if level in cache:
+            return cache[level]
+        t0 = time.perf_counter()
+        flt = make_filter(sc, settings.filter, level=level)
+        sample = sample_region(sc, SafeSetRegion(sc.value, level), settings.n, settings.seed, progress=progress)
+        executor = ProcessPoolExecutor(settings.workers, mp_context=multiprocessing.get_context("spawn"),
+                                       initializer=_worker_init) if settings.workers > 1 else None
+        try:
+            rollouts = rollout_in_shards(sc, flt, sc.adversary, sample.initial, horizon=sc.horizon,
+                                         shard_size=settings.shard_size, executor=executor, progress=progress)
+        finally:
+            if executor is not None:
+                executor.shutdown()
+        check_safety_scores(rollouts)
+        unsafe, inf_failed = rollouts.unsafe, rollouts.inference_failed
+        cache[level] = certify(
+            "directcp", level, settings.n, int(unsafe.sum()), settings.confidence, seed=settings.seed,
+            horizon=sc.horizon, acceptance_rate=sample.acceptance_rate, n_inference_failures=int(inf_failed.sum()),
+            n_failures_with_inference_failure=int((unsafe & inf_failed).sum()),
+            n_solver_failures=int((rollouts.solver_failures > 0).sum()), wall_time_s=time.perf_counter() - t0,
+            scenario=sc.name, filter=flt.describe(), opponent="shipped adversary π_o(z, θ*)")
+        log(f"δ_baseline bisection, δ = {level:g}: DirectCP {cache[level]}")
+        return cache[level]
+
+    return certify_directcp
 
 
 def _figures(sc, V, h_L, adversary, settings, result: StudyResult, out: Path) -> list[str]:
