@@ -220,3 +220,47 @@ def test_bad_names_and_repeated_checks(pytester):
 def test_option_is_documented_in_help(pytester):
     result = pytester.runpytest(*plugin_arguments(), "--help")
     result.stdout.fnmatch_lines(["*--update-certificates*", "*rewrite golden certificate files*"])
+
+
+PROVENANCE_TEST = """
+import json, pathlib
+from toolbox.conformal import Certificate
+
+def test_jist(certificate_regression):
+    here = pathlib.Path(__file__).parent
+    certificate = Certificate.from_json((here / "new.json").read_text())
+    certificate_regression.check(certificate, provenance=json.loads((here / "hashes.json").read_text()))
+"""
+
+
+@pytest.fixture
+def provenance_session(pytester):
+    def run(hashes, *options):
+        pytester.makepyfile(test_inner=PROVENANCE_TEST)
+        golden_certificate().to_json(pytester.path / "new.json")
+        (pytester.path / "hashes.json").write_text(json.dumps(hashes))
+        return pytester.runpytest(*plugin_arguments(), "-p", "no:cacheprovider", *options)
+
+    return run
+
+
+def test_provenance_is_pinned_and_a_change_fails_until_updated(provenance_session, pytester):
+    shipped = {"value": "a" * 64, "fallback": "b" * 64}
+    provenance_session(shipped, "--update-certificates").assert_outcomes(passed=1)
+    written = json.loads((pytester.path / "certificates" / "test_jist.json").read_text())
+    assert written["provenance"] == shipped and written["n_failures"] == 107
+    provenance_session(shipped).assert_outcomes(passed=1)
+    # re-shipped value network, same certificate: still a failure
+    reshipped = dict(shipped, value="c" * 64)
+    result = provenance_session(reshipped)
+    result.assert_outcomes(failed=1)
+    result.stdout.fnmatch_lines(["*provenance differs from golden*", f"*value: {'a' * 64} -> {'c' * 64}*",
+                                 "*--update-certificates*"])
+    provenance_session(reshipped, "--update-certificates").assert_outcomes(passed=1)
+    provenance_session(reshipped).assert_outcomes(passed=1)
+
+
+def test_a_golden_without_provenance_fails_a_check_with_provenance(session, pytester):
+    result = session(golden_certificate(), golden_certificate(), arguments=", provenance={'value': 'x'}")
+    result.assert_outcomes(failed=1)
+    result.stdout.fnmatch_lines(["*provenance differs*", "*the golden records no provenance*"])

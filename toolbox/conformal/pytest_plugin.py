@@ -14,11 +14,17 @@ golden is missing, if the new certificate's result differs from it (all fields b
 ``wall_time_s`` and ``toolbox_version``, compared exactly), or if its coverage 1 − ε falls
 below the golden's (or below ``min_coverage``). ``pytest --update-certificates`` writes
 goldens whose result changed, then passes.
+
+``check(..., provenance={...})`` also pins what made the certificate, e.g. the content hashes of
+the networks under test (`toolbox.networks.artifacts.network_hash`): the golden stores them under
+``"provenance"``, and a check fails when they differ, even if the certificate happens to match.
+So re-shipping networks without ``--update-certificates`` fails the tests.
 """
 
+import json
 import re
 from pathlib import Path
-from typing import Optional
+from typing import Mapping, Optional
 
 import pytest
 
@@ -87,6 +93,7 @@ class CertificateRegression:
         certificate: Certificate,
         name: Optional[str] = None,
         min_coverage: Optional[float] = None,
+        provenance: Optional[Mapping[str, str]] = None,
     ) -> None:
         """Fail the test unless ``certificate`` matches its golden file.
 
@@ -96,6 +103,8 @@ class CertificateRegression:
             min_coverage: coverage floor 1 − ε; replaces the golden's coverage as the floor,
                 and is enforced under ``--update-certificates`` too (nothing is written
                 when it fails).
+            provenance: what made the certificate, as ``{name: str}`` (e.g. network content
+                hashes); compared exactly with the golden's, and stored with it on update.
 
         Raises:
             TypeError: if ``certificate`` is not a Certificate.
@@ -105,13 +114,18 @@ class CertificateRegression:
             raise TypeError(f"certificate must be a Certificate, got {type(certificate).__name__}")
         if min_coverage is not None and not 0.0 <= min_coverage <= 1.0:
             raise ValueError(f"min_coverage must be in [0, 1], got {min_coverage!r}")
+        if provenance is not None:
+            if not isinstance(provenance, Mapping) or not all(
+                    isinstance(k, str) and isinstance(v, str) for k, v in provenance.items()):
+                raise ValueError(f"provenance must be a mapping of str to str, got {provenance!r}")
+            provenance = dict(sorted(provenance.items()))
         path = self.golden_path(name)
         if path in self._checked_names:
             raise ValueError(f"name {path.stem!r} was already checked in this test")
         self._checked_names.add(path)
 
         if self._update:
-            self._write(certificate, path, min_coverage)
+            self._write(certificate, path, min_coverage, provenance)
             return
         if not path.exists():
             pytest.fail(
@@ -119,8 +133,10 @@ class CertificateRegression:
                 f"to create it",
                 pytrace=False,
             )
-        golden = _read_golden(path)
+        golden, golden_provenance = _read_golden(path)
         problems = []
+        if provenance is not None and golden_provenance != provenance:
+            problems.append(_provenance_report(golden_provenance, provenance, path))
         floor = golden.coverage if min_coverage is None else min_coverage
         if certificate.coverage < floor:
             source = "min_coverage" if min_coverage is not None else "golden coverage"
@@ -133,7 +149,8 @@ class CertificateRegression:
         if problems:
             pytest.fail("\n\n".join(problems), pytrace=False)
 
-    def _write(self, certificate: Certificate, path: Path, min_coverage: Optional[float]) -> None:
+    def _write(self, certificate: Certificate, path: Path, min_coverage: Optional[float],
+               provenance: Optional[dict[str, str]] = None) -> None:
         if min_coverage is not None and certificate.coverage < min_coverage:
             new_text, floor_text = _distinct_percents(certificate.coverage, min_coverage)
             pytest.fail(
@@ -141,10 +158,16 @@ class CertificateRegression:
                 f"min_coverage {floor_text}; golden {path} not updated",
                 pytrace=False,
             )
-        if path.exists() and _read_golden(path).same_result_as(certificate):
-            return  # unchanged result: keep the file, avoid churn in wall_time_s
+        if path.exists():
+            golden, golden_provenance = _read_golden(path)
+            if golden.same_result_as(certificate) and golden_provenance == provenance:
+                return  # unchanged result: keep the file, avoid churn in wall_time_s
         path.parent.mkdir(parents=True, exist_ok=True)
-        certificate.to_json(path)
+        if provenance is None:
+            certificate.to_json(path)
+        else:
+            data = dict(certificate.to_dict(), provenance=provenance)
+            path.write_text(json.dumps(data, sort_keys=True, indent=2, allow_nan=False) + "\n", encoding="utf-8")
         self._updated_paths.append(path)
 
 
@@ -159,11 +182,29 @@ def certificate_regression(request: pytest.FixtureRequest) -> CertificateRegress
     )
 
 
-def _read_golden(path: Path) -> Certificate:
+def _read_golden(path: Path) -> tuple[Certificate, Optional[dict[str, str]]]:
+    """The golden certificate and its provenance (None if the golden has none)."""
     try:
-        return Certificate.from_json(path)
-    except ValueError as error:  # json.JSONDecodeError is a ValueError
+        data = json.loads(path.read_text(encoding="utf-8"))
+        if not isinstance(data, dict):
+            raise ValueError("the JSON is not an object")
+        provenance = data.pop("provenance", None)
+        return Certificate.from_dict(data), provenance
+    except (ValueError, TypeError) as error:  # json.JSONDecodeError is a ValueError
         pytest.fail(f"golden certificate {path} is unreadable: {error}", pytrace=False)
+
+
+def _provenance_report(golden: Optional[dict[str, str]], new: dict[str, str], path: Path) -> str:
+    lines = [f"provenance differs from golden {path} (e.g. the networks were re-shipped)"]
+    if golden is None:
+        lines.append("  the golden records no provenance")
+    else:
+        for key in sorted(set(golden) | set(new)):
+            old, current = golden.get(key, "<missing>"), new.get(key, "<missing>")
+            if old != current:
+                lines.append(f"  {key}: {old} -> {current}")
+    lines.append(f"check the new certificates, then run pytest with {_UPDATE_OPTION} to accept them")
+    return "\n".join(lines)
 
 
 def _difference_report(golden: Certificate, new: Certificate, path: Path) -> str:
