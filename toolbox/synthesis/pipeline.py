@@ -5,12 +5,17 @@ their fallback actors, the adversarial opponent (against the BeliefSF switch fil
 inference score h_L. Each stage writes a weights-only safetensors file plus metadata (command, seed,
 commit, settings, metrics) into the work directory; a rerun skips finished stages and resumes the
 value iteration from its checkpoint. ``--out`` receives the finished artifacts.
+
+Finished stages and checkpoints are caches keyed by everything that made them (`stage_key`: the
+stage, preset, settings, seed, scenario, and the content hashes of the upstream networks): a work
+directory made by other inputs is refused with a ValueError instead of being silently reused.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import datetime
+import hashlib
 import json
 import re
 import shutil
@@ -21,12 +26,18 @@ from pathlib import Path
 
 import torch
 
-from toolbox.networks.artifacts import git_commit, load_network, save_network
+from toolbox.networks.artifacts import git_commit, load_network, network_hash, save_network
 from toolbox.synthesis.inference_score import InferenceScoreSettings, train_inference_score
 from toolbox.synthesis.policies import AdversarySettings, FallbackSettings, train_adversary, train_fallback
 from toolbox.synthesis.value_iteration import ValueIterationSettings, train_value
 
-__all__ = ["TrainingPreset", "PRESETS", "train_all", "STAGES", "check_clean_provenance"]
+__all__ = ["TrainingPreset", "PRESETS", "train_all", "STAGES", "check_clean_provenance", "stage_key"]
+
+UPSTREAM: dict[str, tuple[str, ...]] = {
+    "value": (), "physical_value": (), "fallback": ("value",), "physical_fallback": ("physical_value",),
+    "adversary": ("value", "fallback"), "inference_score": ("value", "fallback", "adversary"),
+}
+"""The finished stages each stage is trained from (their content hashes enter its cache key)."""
 
 STAGES = ("value", "physical_value", "fallback", "physical_fallback", "adversary", "inference_score")
 
@@ -93,6 +104,15 @@ PRESETS: dict[str, TrainingPreset] = {
 }
 
 
+def stage_key(stage: str, preset: str, settings, seed: int, scenario, inputs: dict[str, str]) -> str:
+    """SHA-256 of everything that makes a stage: its name, the preset, settings and seed, the scenario
+    (name and parameters), and the content hashes of its upstream networks (``inputs``)."""
+    description = {"stage": stage, "preset": preset, "settings": dataclasses.asdict(settings), "seed": int(seed),
+                   "scenario": {"name": scenario.name, "parameters": repr(getattr(scenario, "parameters", None))},
+                   "inputs": dict(sorted(inputs.items()))}
+    return hashlib.sha256(json.dumps(description, sort_keys=True, default=str).encode()).hexdigest()
+
+
 def _metadata(stage: str, preset: TrainingPreset, settings, seed: int, command: str, metrics: dict) -> dict:
     return {
         "artifact": stage,
@@ -152,21 +172,48 @@ def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "ru
     sc = scenarios.get("vehicle_pedestrian")
     metrics: dict = {}
 
-    def done(stage: str) -> Path | None:
-        p = work / f"{stage}.safetensors"
-        return p if p.exists() else None
+    stage_settings = {"value": cfg.value, "physical_value": cfg.physical_value, "fallback": cfg.fallback,
+                      "physical_fallback": cfg.physical_fallback, "adversary": cfg.adversary,
+                      "inference_score": cfg.inference_score}
 
     def load(stage: str):
         meta = json.loads((work / f"{stage}.json").read_text())
         return load_network(work / f"{stage}.safetensors", sc.feature_function(meta["spec"]["features"]))
 
+    def inputs(stage: str) -> dict[str, str]:
+        return {up: network_hash(load(up)) for up in UPSTREAM[stage]}
+
+    def key(stage: str) -> str:
+        return stage_key(stage, cfg.name, stage_settings[stage], seed, sc, inputs(stage))
+
+    def done(stage: str) -> Path | None:
+        p = work / f"{stage}.safetensors"
+        if not p.exists():
+            return None
+        recorded = json.loads((work / f"{stage}.json").read_text()).get("cache_key")
+        if recorded != key(stage):
+            raise ValueError(f"{p} was made by other inputs (preset, settings, seed or upstream networks) than "
+                             f"this run (preset {cfg.name!r}, seed {seed}); use another work_dir or delete it")
+        return p
+
+    def check_checkpoint(stage: str) -> None:
+        ckpt, sidecar = work / f"{stage}.ckpt", work / f"{stage}.ckpt.key"
+        if ckpt.exists() and (not sidecar.exists() or sidecar.read_text().strip() != key(stage)):
+            raise ValueError(f"checkpoint {ckpt} was made by other inputs than this run (preset {cfg.name!r}, "
+                             f"seed {seed}); use another work_dir or delete it")
+        sidecar.write_text(key(stage) + "\n")
+
     def record(stage, net, settings, m):
-        save_network(net, work / f"{stage}.safetensors", _metadata(stage, cfg, settings, seed, command, m))
+        meta = _metadata(stage, cfg, settings, seed, command, m)
+        meta["inputs"] = inputs(stage)
+        meta["cache_key"] = key(stage)
+        save_network(net, work / f"{stage}.safetensors", meta)
         metrics[stage] = m
 
     for stage, settings in (("value", cfg.value), ("physical_value", cfg.physical_value)):
         if stage in stages and not done(stage):
             t = time.perf_counter()
+            check_checkpoint(stage)
             r = train_value(sc, settings, checkpoint=work / f"{stage}.ckpt", progress=progress)
             record(stage, r.value, settings, {"best_heldout": r.history[-1] if r.history else {},
                                               "best_score": r.best_score, "iterations": r.iterations,
