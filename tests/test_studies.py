@@ -266,3 +266,21 @@ def test_the_study_table_and_json_show_how_delta_baseline_was_located(corridor):
     assert grid_rows[0]["lower_rejection_rate"] == rates.rate("directcp", 0.5)
     with pytest.raises(ValueError, match="baseline_search"):
         locate_baselines(sweep, rates, StudySettings(baseline_search="fit"), None)
+
+
+def test_the_study_certifier_matches_verify_at_an_off_grid_level():
+    """The extra DirectCP certificates of `toolbox study` are the ones `verify` computes (N, β, seed of the study)."""
+    from toolbox.filters import make_filter
+    from toolbox.study.case_study import StudySettings, _directcp_certifier
+
+    sc = scenarios.get("vehicle_pedestrian")
+    settings = StudySettings(n=24, confidence=BETA, seed=2, workers=1, shard_size=24)
+    logged = []
+    certify_directcp = _directcp_certifier(sc, settings, False, logged.append)
+    extra = certify_directcp(0.15)
+    assert certify_directcp(0.15) is extra and len(logged) == 1  # cached
+    again = verify(sc, make_filter(sc, "switch", level=0.15), method="directcp", n=24, confidence=BETA, seed=2,
+                   progress=False)
+    assert (extra.method, extra.level, extra.n_samples, extra.confidence) == ("directcp", 0.15, 24, BETA)
+    assert (extra.n_failures, extra.violation, extra.acceptance_rate, extra.n_inference_failures) == (
+        again.n_failures, again.violation, again.acceptance_rate, again.n_inference_failures)
