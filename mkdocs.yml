@@ -67,6 +67,7 @@ nav:
       - Scale out verification: howto/scale-out.md
       - Retrain the networks: howto/retrain.md
   - Results: results.md
+  - Provenance and validity at scale: provenance.md
   - Deviations from the paper and spec: deviations.md
   - API reference:
       - Symbolic models:

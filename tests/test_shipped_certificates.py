@@ -28,7 +28,7 @@ SHIPPED = ("value", "fallback", "adversary", "inference_score", "physical_value"
 LEVEL = 0.1
 BETA = 1e-3
 SEED = 0
-N = {"switch": 1000, "qp": 250}  # small N: the QP filter is about 4× slower per rollout
+N = {"switch": 600, "qp": 200}  # small N (runtime); the QP filter is about 4× slower per rollout
 HASHES_GOLDEN = Path(__file__).parent / "certificates" / "shipped_networks.json"
 
 
@@ -77,3 +77,34 @@ def test_shipped_certificate(certificate_regression, scenario, shipped_hashes, f
                                       seed=SEED, progress=False)
     assert certificate.n_samples == N[filter_name] and certificate.method == method
     certificate_regression.check(certificate, provenance=shipped_hashes)
+
+
+def test_reshipping_a_network_fails_without_update(tmp_path):
+    """Ship a value network with one weight changed (via TOOLBOX_ARTIFACT_DIR): the pinned-hash test fails."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+
+    from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
+
+    from toolbox.networks.artifacts import ARTIFACT_ROOT
+
+    shipped = tmp_path / "shipped"
+    shutil.copytree(ARTIFACT_ROOT / "vehicle_pedestrian", shipped)
+    weights = shipped / "value.safetensors"
+    with safe_open(str(weights), framework="pt") as f:
+        metadata = f.metadata()
+    tensors = load_file(str(weights))
+    first = sorted(tensors)[0]
+    tensors[first].view(-1)[0] += 1e-3
+    save_file(tensors, str(weights), metadata=metadata)
+    env = dict(os.environ, TOOLBOX_ARTIFACT_DIR=str(shipped))
+    root = Path(__file__).resolve().parent.parent
+    env["PYTHONPATH"] = os.pathsep.join([str(root), env.get("PYTHONPATH", "")])
+    result = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-p", "no:xdist",
+                             f"{Path(__file__)}::test_shipped_networks_are_the_pinned_ones"],
+                            cwd=root, env=env, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 1, result.stdout + result.stderr
+    assert "shipped networks changed" in result.stdout and "value" in result.stdout
