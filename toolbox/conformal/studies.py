@@ -443,7 +443,12 @@ def directcp_certifier(scenario, make_filter: Callable[[float], Any], *, n: int,
     Use the sweep's ``n``, ``confidence`` and ``seed``, so the extra certificates share its proposals.
 
     Args:
-        scenario, make_filter, n, confidence, seed, **verify_options: as `sweep_levels`.
+        scenario: the system.
+        make_filter: δ -> the safety filter at that level.
+        n: N per certificate (the sweep's).
+        confidence: β per certificate (the sweep's).
+        seed: the sweep's seed.
+        **verify_options: passed to `verify`, as in `sweep_levels`.
     """
     cache: dict[float, Certificate] = {}
 
@@ -622,8 +627,10 @@ def compare_at_equal_coverage(sweep: LevelSweep, rates: RejectionRates, *,
         rates: rejection rates on fresh states, from the same V and h_L as the sweep; they answer
             at any δ, so a bisected δ_baseline needs no new evaluation states.
         reference_level: JIST's δ; default the smallest grid level.
-        certify_directcp, tolerance, max_steps: as `locate_baseline_level`; without
-            ``certify_directcp`` the bracketing grid levels are reported (``search = "grid"``).
+        certify_directcp: as `locate_baseline_level`; without it the bracketing grid levels are
+            reported (``search = "grid"``).
+        tolerance: as `locate_baseline_level`.
+        max_steps: as `locate_baseline_level`.
     """
     located = locate_baseline_level(sweep, reference_level=reference_level, certify_directcp=certify_directcp,
                                     tolerance=tolerance, max_steps=max_steps)
