@@ -103,6 +103,7 @@ nav:
           - toolbox.conformal.regions: api/conformal-regions.md
           - toolbox.conformal.verify: api/conformal-verify.md
           - toolbox.conformal.studies: api/conformal-studies.md
+          - toolbox.conformal.streams: api/conformal-streams.md
       - Synthesis:
           - toolbox.synthesis.value_iteration: api/synthesis-value_iteration.md
           - toolbox.synthesis.minimax: api/synthesis-minimax.md

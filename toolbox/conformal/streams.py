@@ -5,15 +5,13 @@ seed 2577's stream, and ``SeedSequence([seed, tag])`` equals ``SeedSequence(seed
 a legitimate calibration seed. Here every stream is ``SeedSequence(seed, spawn_key=key)`` with a key
 whose *length* says what it is for:
 
-======================================  =======================================  ==============
-stream                                   spawn key                                 key length
-======================================  =======================================  ==============
-root (``default_rng(seed)``; simulate)   ``()``                                    0
-calibration, proposal block i            ``(i,)`` (`sample_region` with a seed)    1
-rejection-rate states, block i           ``(EVALUATION_STREAM, i)``                2
-named stream ``name``                    ``(STREAM_NAMESPACE, STREAMS[name], *path)``  ≥ 2
-its proposal block i (`sample_region`)   ``(STREAM_NAMESPACE, STREAMS[name], *path, i)``  ≥ 3
-======================================  =======================================  ==============
+| stream | spawn key | key length |
+|---|---|---|
+| root (``default_rng(seed)``; ``toolbox simulate``) | ``()`` | 0 |
+| calibration, proposal block i (`sample_region` with a seed) | ``(i,)`` | 1 |
+| rejection-rate states, block i | ``(EVALUATION_STREAM, i)`` | 2 |
+| named stream ``name`` | ``(STREAM_NAMESPACE, STREAMS[name], *path)`` | ≥ 2 |
+| its proposal block i (`sample_region`) | ``(STREAM_NAMESPACE, STREAMS[name], *path, i)`` | ≥ 3 |
 
 Why two streams never coincide (the structural argument, checked in ``tests/test_streams.py``):
 numpy hashes the *assembled entropy*: the seed's 32-bit words, zero-padded to the 4-word pool when a
@@ -22,7 +20,8 @@ seed part is exactly 4 words, so two (seed, key) pairs have the same assembled e
 seeds are equal *and* the keys are equal. Calibration keys have length 1; every other stream's key
 has another length, or starts with `STREAM_NAMESPACE` / `EVALUATION_STREAM` where a length-2 key
 could otherwise meet another length-2 key. The named streams differ in their second word, and the
-namespaces differ from each other. Seeds at or above 2**64 are refused (`check_seed`): with 5+
+namespaces differ from each other. A root stream (no key) is the seed's own 1–2 words, shorter than any
+keyed stream's 5 or more. Seeds at or above 2**64 are refused (`check_seed`): with 5+
 words, ``SeedSequence(s + i · 2**128)`` would equal ``SeedSequence(s, spawn_key=(i,))``.
 
 This module is a leaf (numpy only), so every layer above ``conformal`` may draw from it.
