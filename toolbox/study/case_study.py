@@ -85,7 +85,6 @@ class StudyResult:
     rejection: dict
     wall_time_s: float
     figures: list[str] = field(default_factory=list)
-
     extra_certificates: list[Certificate] = field(default_factory=list)  # run to locate δ_baseline
 
     @property

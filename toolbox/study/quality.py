@@ -27,7 +27,6 @@ from toolbox.rollout.closed_loop import RolloutResult
 __all__ = ["QualityReport", "evaluate_quality"]
 
 
-
 @dataclass(frozen=True)
 class QualityReport:
     """Measured rates; every number comes from rollouts in this run."""
