@@ -284,3 +284,23 @@ def test_the_study_certifier_matches_verify_at_an_off_grid_level():
     assert (extra.method, extra.level, extra.n_samples, extra.confidence) == ("directcp", 0.15, 24, BETA)
     assert (extra.n_failures, extra.violation, extra.acceptance_rate, extra.n_inference_failures) == (
         again.n_failures, again.violation, again.acceptance_rate, again.n_inference_failures)
+
+
+def test_cli_study_passes_the_baseline_search(monkeypatch, tmp_path):
+    import toolbox.study as study
+    from toolbox.cli import main
+
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def fake_run_study(settings, out, progress):
+        seen.append(settings)
+        raise Stop
+
+    monkeypatch.setattr(study, "run_study", fake_run_study)
+    for argv, expected in (([], "bisection"), (["--baseline-search", "grid"], "grid")):
+        with pytest.raises(Stop):
+            main(["study", "--quick", "--out", str(tmp_path), *argv])
+        assert seen[-1].baseline_search == expected

@@ -68,7 +68,8 @@ def _cmd_study(args: argparse.Namespace) -> int:
 
     from toolbox.study import FULL, QUICK, run_study
 
-    settings = replace(QUICK if args.quick else FULL, filter=args.filter, workers=args.workers)
+    settings = replace(QUICK if args.quick else FULL, filter=args.filter, workers=args.workers,
+                       baseline_search=args.baseline_search)
     if args.n is not None:
         settings = replace(settings, n=args.n)
     if args.seed is not None:
@@ -136,6 +137,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n", type=_positive_int, default=None, help="override N")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--workers", type=_positive_int, default=2, help="rollout processes (one torch thread each)")
+    p.add_argument("--baseline-search", choices=("bisection", "grid"), default="bisection",
+                   help="δ_baseline: bisect between the bracketing grid levels with extra DirectCP certificates "
+                        "(default), or report the two grid levels")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=_cmd_study)
 
