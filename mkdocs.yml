@@ -68,6 +68,7 @@ nav:
       - Retrain the networks: howto/retrain.md
   - Results: results.md
   - Reliability: reliability.md
+  - Provenance and validity at scale: provenance.md
   - Deviations from the paper and spec: deviations.md
   - API reference:
       - Symbolic models:
@@ -104,6 +105,7 @@ nav:
           - toolbox.conformal.regions: api/conformal-regions.md
           - toolbox.conformal.verify: api/conformal-verify.md
           - toolbox.conformal.studies: api/conformal-studies.md
+          - toolbox.conformal.streams: api/conformal-streams.md
       - Synthesis:
           - toolbox.synthesis.value_iteration: api/synthesis-value_iteration.md
           - toolbox.synthesis.minimax: api/synthesis-minimax.md
