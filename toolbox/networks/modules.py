@@ -8,10 +8,19 @@ from typing import Callable
 import torch
 from torch import nn
 
-__all__ = ["NetworkSpec", "MLP", "ValueNetwork", "PolicyNetwork", "OpponentPolicyNetwork", "ScoreNetwork",
-           "build_network"]
+__all__ = ["BLOCK_ROWS", "NetworkSpec", "MLP", "ValueNetwork", "PolicyNetwork", "OpponentPolicyNetwork",
+           "ScoreNetwork", "build_network"]
 
 _ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "silu": nn.SiLU}
+
+BLOCK_ROWS = 256
+"""Rows of the canonical blocks in which every `MLP` is evaluated (see `MLP.forward`).
+
+A BLAS matrix product may round a row differently depending on how many rows it is multiplied with
+(measured: 1-ulp differences of V between a batch of 2999 rows and sub-batches of the same rows). Run
+through blocks of exactly this many rows, a row's value no longer depends on the batch it came in, so
+certificates are bit-identical for any shard size, worker count and executor (``tests/test_determinism.py``).
+256 rows cost about the same as one large product on large batches (``benchmarks/bench_blocks.py``)."""
 
 
 @dataclass(frozen=True)
@@ -63,9 +72,23 @@ class NetworkSpec:
 
 
 class MLP(nn.Module):
-    """Fully connected network: input → (width, activation) × depth → output."""
+    """Fully connected network: input → (width, activation) × depth → output, evaluated in canonical row blocks.
 
-    def __init__(self, input_dim: int, output_dim: int, width: int, depth: int, activation: str = "relu"):
+    Args:
+        input_dim: size of the input.
+        output_dim: size of the output.
+        width: hidden width.
+        depth: number of hidden layers.
+        activation: "relu" | "tanh" | "silu".
+        block_rows: rows per canonical block (default `BLOCK_ROWS`); ``None`` multiplies the whole batch at
+            once, which is not bit-reproducible across batch sizes.
+
+    Attributes:
+        block_rows: as above; may be changed on a built network (e.g. ``None`` to benchmark against).
+    """
+
+    def __init__(self, input_dim: int, output_dim: int, width: int, depth: int, activation: str = "relu",
+                 block_rows: int | None = BLOCK_ROWS):
         super().__init__()
         layers: list[nn.Module] = []
         d = input_dim
@@ -74,9 +97,31 @@ class MLP(nn.Module):
             d = width
         layers.append(nn.Linear(d, output_dim))
         self.layers = nn.Sequential(*layers)
+        if block_rows is not None and (isinstance(block_rows, bool) or not isinstance(block_rows, int)
+                                       or block_rows <= 0):
+            raise ValueError(f"block_rows must be a positive integer or None, got {block_rows!r}")
+        self.block_rows = block_rows
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.layers(x)
+        """(…, input_dim) -> (…, output_dim), each row bit-identical whatever the batch it is in.
+
+        The rows are copied, row-major, into ⌈B / block_rows⌉ blocks of exactly ``block_rows`` rows (the last
+        one padded with zeros), each block goes through the layers on its own, and the padding is dropped.
+        Every matrix product therefore has the same shape and memory layout, whatever B and the input's
+        strides. Gradients flow through as usual.
+        """
+        rows = getattr(self, "block_rows", BLOCK_ROWS)  # networks pickled before block_rows existed
+        if rows is None:
+            return self.layers(x)
+        lead, width = x.shape[:-1], x.shape[-1]
+        n = lead.numel()
+        if n == 0:
+            return self.layers(x)
+        blocks = -(-n // rows)
+        buffer = x.new_zeros(blocks * rows, width)
+        buffer[:n] = x.reshape(n, width)
+        out = torch.cat([self.layers(buffer[i * rows:(i + 1) * rows]) for i in range(blocks)])
+        return out[:n].reshape(*lead, out.shape[-1])
 
 
 class _FeatureNetwork(nn.Module):
