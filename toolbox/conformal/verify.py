@@ -7,25 +7,39 @@ trials (J = min_t g(z_t) < 0, eq. 6) and returns the `Certificate` with ε from 
 N is fixed in advance and every trial is counted: there is no early stopping, which would void
 the binomial-tail guarantee.
 
-Reproducibility: the states depend only on ``(seed, n)`` (see `sample_region`); shard ``i`` is
-``states[i·S:(i+1)·S]`` for the shard size S, and shards are submitted and gathered in order. So
-for a given S the certificate is bit-identical with no executor, a thread pool, a process pool or
-Ray, for any number of workers. Across different S it is bit-identical whenever the batched
-numerics are row-wise exact (closed-form V, CasADi-lowered dynamics); a torch matrix product may
-round a row differently at another batch size, so with network values keep S fixed to compare.
-Opponents must be deterministic functions of (z, θ*) for this to hold.
+Streaming: the initial states are drawn shard by shard, as the region sampler accepts them, and at most a
+window of shards is in flight at once, so memory is bounded by the shard size, not by N. Only per-trial
+scalar outcomes are kept (18 bytes per trial), or, with ``keep_trials=False``, only the counts.
+
+Reproducibility: the states depend only on ``(seed, n)`` (see `sample_region`; the streaming sampler
+draws the same states, in the same order); shard ``i`` is ``states[i·S:(i+1)·S]`` for the shard size S,
+and shards are gathered in order. Every network is evaluated in canonical row blocks
+(`toolbox.networks.BLOCK_ROWS`) and a one-row shard is padded to two rows (a one-row batch would take the
+filters' one-state path, whose CasADi arithmetic rounds differently), so a trial's outcome does not depend
+on the shard it ran in: the certificate and every per-trial array are bit-identical for any shard size,
+number of workers and executor (no executor, a thread pool, a process pool, Ray); see
+``tests/test_determinism.py``. Opponents must be deterministic functions of (z, θ*) for this to hold.
+
+Faults: with ``checkpoint_dir``, every finished shard and the certificate are saved
+(`toolbox.conformal.checkpoint`); a killed run restarted with the same arguments redoes no finished shard
+and gives the identical certificate. A worker process that dies (a broken process pool, a crashed Ray
+worker) is retried up to ``retries`` times (a broken pool is replaced by a new one of the same size);
+after that `ShardFailedError` names the shards: no shard is ever silently lost.
 """
 
 from __future__ import annotations
 
+import collections
 import hashlib
 import numbers
+import os
 import pickle
 import threading
 import time
+import warnings
 from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Callable, Optional, Union
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Optional, Union
 
 import numpy as np
 
@@ -35,6 +49,7 @@ from toolbox.conformal.certificate import METHODS, Certificate, certify
 if TYPE_CHECKING:
     import torch
 
+    from toolbox.conformal.checkpoint import CheckpointStore
     from toolbox.filters.protocol import SafetyFilter
     from toolbox.rollout.closed_loop import RolloutResult
     from toolbox.scenarios.base import InitialStates, InteractionScenario
@@ -42,9 +57,18 @@ if TYPE_CHECKING:
 # torch, the regions and the rollouts are imported inside the functions that use them: this module is
 # imported by `toolbox.conformal` (and so by its pytest plugin), which must not need the layers below.
 
-__all__ = ["RayExecutor", "RayFuture", "verify", "rollout_in_shards", "check_safety_scores"]
+__all__ = ["RayExecutor", "RayFuture", "ShardFailedError", "verify", "rollout_in_shards", "check_safety_scores"]
 
 _DEFAULT_SHARD_SIZE = 2000
+_DEFAULT_RETRIES = 2
+FAULT_SHARD_ENV = "TOOLBOX_TEST_KILL_SHARD"
+"""Test hook: a worker process (never the caller) that starts the shard with this index calls ``os._exit``."""
+FAULT_ONCE_ENV = "TOOLBOX_TEST_KILL_ONCE"
+"""Test hook: a marker file; when set, the worker dies only if it can create the file (so only once)."""
+
+
+class ShardFailedError(RuntimeError):
+    """Shards whose worker died more often than the retries allow; they were not computed, so no result is given."""
 
 
 def verify(
@@ -65,12 +89,17 @@ def verify(
     max_draws: Optional[int] = None,
     progress: bool = True,
     return_rollouts: bool = False,
+    keep_trials: bool = True,
+    checkpoint_dir: Union[str, os.PathLike, None] = None,
+    retries: int = _DEFAULT_RETRIES,
+    max_in_flight: Optional[int] = None,
 ) -> Union[Certificate, tuple[Certificate, RolloutResult]]:
     """Certify a safety filter: P(unsafe) ≤ ε from z_0 in the method's region, with probability ≥ 1 − β.
 
     Steps: (1) N initial states i.i.d. from P_0 restricted to Ω_δ = {V ≥ δ} (DirectCP) or
-    Ω_δ|h = {V ≥ δ, h_L ≥ 0} (JIST); (2) N closed-loop rollouts of the filtered task policy
-    against the opponent over T steps, in shards; (3) k = #{J < 0}; (4) ε = violation_bound(N, k, β).
+    Ω_δ|h = {V ≥ δ, h_L ≥ 0} (JIST), drawn shard by shard; (2) N closed-loop rollouts of the filtered task
+    policy against the opponent over T steps, one shard at a time (or a window of shards on ``executor``);
+    (3) k = #{J < 0}; (4) ε = violation_bound(N, k, β).
 
     Args:
         scenario: the system, P_0, the margin g and the task policy.
@@ -89,10 +118,17 @@ def verify(
             process. Except for a ThreadPoolExecutor, the scenario, filter and opponent are sent
             as one serialised payload (pickle, or cloudpickle when pickle cannot), deserialised
             once per worker.
-        shard_size: S, rollouts per shard (a positive integer).
+        shard_size: S, rollouts per shard (a positive integer); memory grows with S, not with N.
         max_draws: cap on P_0 draws of the region sampler; defaults to 200 × N.
-        progress: show tqdm bars (region sampling, then steps or shards).
+        progress: show tqdm bars (rollouts, with their rate in rollouts per second).
         return_rollouts: also return the per-trial `RolloutResult` (trajectories not recorded).
+        keep_trials: keep the per-trial outcomes (18 bytes per trial); ``False`` keeps only the counts the
+            certificate needs (then ``return_rollouts`` must be False).
+        checkpoint_dir: save every finished shard and the certificate under this directory
+            (`toolbox.conformal.checkpoint.CheckpointStore`); a rerun with the same arguments reuses them.
+        retries: how many times a shard whose worker process died is resubmitted (a non-negative integer).
+        max_in_flight: shards submitted to ``executor`` ahead of the one being gathered; defaults to twice
+            the executor's workers (at least 4).
 
     Returns:
         The `Certificate`, or ``(certificate, rollouts)`` with ``return_rollouts=True``.
@@ -100,12 +136,14 @@ def verify(
     Raises:
         ValueError: a bad argument (the message names it): N ≤ 0, β outside (0, 1), an unknown
             method, JIST without an inference score, a filter without ``level`` or ``value``, a
-            non-positive shard size or horizon, a negative seed.
+            non-positive shard size or horizon, a negative seed or retries, ``return_rollouts`` without
+            ``keep_trials``.
         TypeError: the executor has no ``submit``, or the payload cannot be serialised for it.
         FloatingPointError: a rollout produced a NaN safety score (never silently counted).
         RegionSamplingError: the region is too rare under P_0 to reach N within ``max_draws``.
+        ShardFailedError: a shard's worker died more than ``retries`` times.
     """
-    from toolbox.conformal.regions import region_for, sample_region
+    from toolbox.conformal.regions import region_for
 
     start = time.perf_counter()
     method_name = _check_method(method)
@@ -114,8 +152,12 @@ def verify(
     seed_value = _check_seed(seed)
     S = _check_positive_int(shard_size, "shard_size")
     T = scenario.horizon if horizon is None else _check_positive_int(horizon, "horizon")
+    retry_count = _check_nonnegative_int(retries, "retries")
+    window = None if max_in_flight is None else _check_positive_int(max_in_flight, "max_in_flight")
     if executor is not None and not callable(getattr(executor, "submit", None)):
         raise TypeError(f"executor must have a submit(fn, *args) method, got {type(executor).__name__}")
+    if return_rollouts and not keep_trials:
+        raise ValueError("return_rollouts=True needs keep_trials=True (the per-trial outcomes are not kept)")
     delta = _filter_attribute(safety_filter, "level") if level is None else level
     V = _filter_attribute(safety_filter, "value") if value is None else value
     h_L = None
@@ -124,67 +166,322 @@ def verify(
     pi_o = _scenario_attribute(scenario, "adversary") if opponent is None else opponent
     region = region_for(method_name, V, delta, h_L)
 
-    sample = sample_region(scenario, region, N, seed_value, max_draws=max_draws, progress=progress)
-    rollouts = rollout_in_shards(scenario, safety_filter, pi_o, sample.initial, horizon=T, shard_size=S,
-                                 executor=executor, progress=progress)
-    check_safety_scores(rollouts)
+    store = None
+    if checkpoint_dir is not None:
+        from toolbox.conformal.checkpoint import CheckpointStore, fingerprint
 
-    unsafe = rollouts.unsafe
-    inference_failed = rollouts.inference_failed
+        store = CheckpointStore(checkpoint_dir, {
+            "what": "verify", "method": method_name, "level": float(region.level), "n": N, "confidence": beta,
+            "seed": seed_value, "horizon": T, "shard_size": S, "max_draws": max_draws,
+            "scenario": str(getattr(scenario, "name", type(scenario).__name__)), "filter": _describe(safety_filter),
+            "opponent": _describe(pi_o), "fingerprint": fingerprint(scenario, safety_filter, pi_o, V, h_L)},
+            kind="verify")
+        finished = store.load_certificate()
+        if finished is not None and not return_rollouts:
+            return finished
+
+    sampler = _StreamingSampler(scenario, region, N, seed_value, S, max_draws)
+    outcomes = _Outcomes(keep_trials)
+    with _rollout_bar(progress, N) as bar:
+        _run_shards(scenario, safety_filter, pi_o, sampler, horizon=T, executor=executor, confine=False,
+                    on_part=outcomes.add, checkpoint=store, retries=retry_count, window=window, bar=bar)
+    sampler.warn_nan()
     certificate = certify(
-        method_name, region.level, N, int(unsafe.sum()), beta,  # ε = violation_bound(N, k, β)   (Prop. 1 / Thm. 1)
+        method_name, region.level, N, outcomes.n_unsafe, beta,  # ε = violation_bound(N, k, β)   (Prop. 1 / Thm. 1)
         seed=seed_value,
         horizon=T,
-        acceptance_rate=sample.acceptance_rate,
-        n_inference_failures=int(inference_failed.sum()),
-        n_failures_with_inference_failure=int((unsafe & inference_failed).sum()),
-        n_solver_failures=int((rollouts.solver_failures > 0).sum()),
+        acceptance_rate=sampler.acceptance_rate,
+        n_inference_failures=outcomes.n_inference_failed,
+        n_failures_with_inference_failure=outcomes.n_unsafe_and_inference_failed,
+        n_solver_failures=outcomes.n_solver_failed,
         wall_time_s=time.perf_counter() - start,
         scenario=str(getattr(scenario, "name", type(scenario).__name__)),
         filter=_describe(safety_filter),
         opponent=_describe(pi_o),
     )
-    return (certificate, rollouts) if return_rollouts else certificate
+    if store is not None:
+        finished = store.load_certificate()
+        if finished is not None:  # the run was restarted after its certificate was saved: keep that one
+            certificate = finished
+        else:
+            store.save_certificate(certificate)
+    return (certificate, outcomes.result()) if return_rollouts else certificate
+
+
+# ---- streaming sampler ------------------------------------------------------------------------------
+class _StreamingSampler:
+    """`sample_region`'s states, shard by shard: iterating gives ``(index, states, true_types)`` numpy shards.
+
+    The same proposal blocks, tested in the same order and stopped at the same block as `sample_region`,
+    so the concatenated shards are exactly its N states, and the acceptance rate is the same number; only
+    up to one shard plus one proposal block of states is held at a time.
+    """
+
+    def __init__(self, scenario, region, n: int, seed: int, shard_size: int, max_draws: Optional[int]) -> None:
+        from toolbox.conformal.regions import _DEFAULT_MAX_DRAWS_PER_SAMPLE, _as_seed_sequence
+
+        self.scenario, self.region, self.n, self.shard_size = scenario, region, n, shard_size
+        self.root = _as_seed_sequence(seed)
+        self.cap = _DEFAULT_MAX_DRAWS_PER_SAMPLE * n if max_draws is None else _check_positive_int(max_draws,
+                                                                                                   "max_draws")
+        self.n_accepted = self.n_drawn = self.n_nan = self.n_blocks = 0
+
+    @property
+    def acceptance_rate(self) -> float:
+        return self.n_accepted / self.n_drawn
+
+    def __iter__(self) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+        from toolbox.conformal.regions import (PROPOSAL_BLOCK_SIZE, RegionSamplingError, _too_rare_message,
+                                               proposal_generator)
+
+        states: list[np.ndarray] = []
+        types: list[np.ndarray] = []
+        buffered = emitted = index = 0
+        while emitted < self.n:
+            while buffered < min(self.shard_size, self.n - emitted):
+                if self.n_accepted >= self.n:
+                    break
+                if self.n_drawn >= self.cap:
+                    raise RegionSamplingError(_too_rare_message(self.region, self.n, self.n_accepted,
+                                                                self.n_drawn, self.cap))
+                block = self.scenario.sample_initial_states(PROPOSAL_BLOCK_SIZE,
+                                                            proposal_generator(self.root, self.n_blocks))
+                membership = self.region.classify(block.states)
+                keep = membership.inside
+                self.n_nan += membership.n_nan
+                take = min(int(keep.sum()), self.n - (emitted + buffered))
+                states.append(block.states[keep][:take].detach().cpu().numpy().copy())
+                types.append(block.true_types[keep][:take].detach().cpu().numpy().copy())
+                buffered += take
+                self.n_accepted += int(keep.sum())
+                self.n_drawn += len(block)
+                self.n_blocks += 1
+            size = min(self.shard_size, self.n - emitted)
+            all_states, all_types = np.concatenate(states), np.concatenate(types)
+            yield index, all_states[:size].copy(), all_types[:size].copy()
+            states, types = [all_states[size:]], [all_types[size:]]
+            buffered -= size
+            emitted += size
+            index += 1
+
+    def warn_nan(self) -> None:
+        if self.n_nan:
+            warnings.warn(f"{self.n_nan} of {self.n_drawn} proposals were rejected from {self.region.describe()} "
+                          f"because V or h_L was NaN", RuntimeWarning, stacklevel=3)
+
+
+class _Outcomes:
+    """The shards' outcomes, gathered in order: per-trial arrays (``keep_trials``) or only the counts."""
+
+    def __init__(self, keep_trials: bool) -> None:
+        self.keep_trials = bool(keep_trials)
+        self.parts: list[dict[str, np.ndarray]] = []
+        self.n_trials = self.n_unsafe = self.n_inference_failed = 0
+        self.n_unsafe_and_inference_failed = self.n_solver_failed = 0
+
+    def add(self, index: int, arrays: dict[str, np.ndarray]) -> None:
+        _check_shard_scores(index, arrays["safety_score"], self.n_trials)
+        unsafe = arrays["safety_score"] < 0
+        inference_failed = arrays["inference_failed"]
+        self.n_trials += len(unsafe)
+        self.n_unsafe += int(unsafe.sum())
+        self.n_inference_failed += int(inference_failed.sum())
+        self.n_unsafe_and_inference_failed += int((unsafe & inference_failed).sum())
+        self.n_solver_failed += int((arrays["solver_failures"] > 0).sum())
+        if self.keep_trials:
+            self.parts.append({name: arrays[name] for name in _RESULT_FIELDS})
+
+    def result(self) -> RolloutResult:
+        import torch
+
+        from toolbox.rollout.closed_loop import RolloutResult
+
+        return RolloutResult(**{name: torch.from_numpy(np.concatenate([p[name] for p in self.parts]))
+                                for name in _RESULT_FIELDS})
+
+
+def _check_shard_scores(index: int, safety_score: np.ndarray, offset: int) -> None:
+    nan = np.isnan(safety_score)
+    if nan.any():
+        trials = (np.flatnonzero(nan) + offset)[:5].tolist()
+        raise FloatingPointError(
+            f"{int(nan.sum())} of the {len(safety_score)} rollouts of shard {index} have a NaN safety score J "
+            f"(first trials {trials}); a NaN is neither safe nor unsafe, so no certificate is issued. "
+            f"Check the margin g and the policies")
 
 
 # ---- sharded rollouts -------------------------------------------------------------------------------
 def rollout_in_shards(scenario, safety_filter, opponent, initial: InitialStates, *, horizon: int, shard_size: int,
-                      executor=None, progress: bool = True, confine_to_inferred_bound: bool = False
-                      ) -> RolloutResult:
+                      executor=None, progress: bool = True, confine_to_inferred_bound: bool = False,
+                      checkpoint: Optional[CheckpointStore] = None, retries: int = _DEFAULT_RETRIES,
+                      max_in_flight: Optional[int] = None) -> RolloutResult:
     """`rollout` over fixed-size shards of ``initial``, in this process or on ``executor``, in order.
 
-    Shard i is ``initial[i·S:(i+1)·S]`` whatever the executor, so results are identical for any number of
-    workers. ``confine_to_inferred_bound`` is passed to `rollout`.
+    Shard i is ``initial[i·S:(i+1)·S]`` whatever the executor, and every trial's outcome is bit-identical
+    whatever S, the executor and the number of workers (module docstring).
+
+    Args:
+        scenario, safety_filter, opponent: as for `verify`.
+        initial: the initial states and true types.
+        horizon: T.
+        shard_size: S.
+        executor: as for `verify`.
+        progress: show a bar of rollouts (with rollouts per second).
+        confine_to_inferred_bound: passed to `rollout`.
+        checkpoint: save each finished shard there and reuse the ones already saved.
+        retries: resubmissions of a shard whose worker died.
+        max_in_flight: as for `verify`.
     """
-    from toolbox.rollout.closed_loop import RolloutResult
+    S = _check_positive_int(shard_size, "shard_size")
+    shards = ((j, *_shard_arrays(initial, i, min(i + S, len(initial))))
+              for j, i in enumerate(range(0, len(initial), S)))
+    parts: list[dict[str, np.ndarray]] = []  # NaN safety scores are the caller's check (check_safety_scores)
+    with _rollout_bar(progress, len(initial)) as bar:
+        _run_shards(scenario, safety_filter, opponent, shards, horizon=horizon, executor=executor,
+                    confine=bool(confine_to_inferred_bound), on_part=lambda index, arrays: parts.append(arrays),
+                    checkpoint=checkpoint, retries=_check_nonnegative_int(retries, "retries"),
+                    window=max_in_flight, bar=bar)
+    return _result_from_arrays({name: np.concatenate([p[name] for p in parts]) for name in _RESULT_FIELDS},
+                               initial.states)
 
-    confine = bool(confine_to_inferred_bound)
-    bounds = [(i, min(i + shard_size, len(initial))) for i in range(0, len(initial), shard_size)]
-    shards = [_shard_arrays(initial, a, b) for a, b in bounds]
-    like = initial.states
-    if executor is None:
-        from tqdm.auto import tqdm
 
-        with tqdm(total=len(shards) * horizon, desc="rollouts", unit="step", disable=not progress) as bar:
-            parts = [_rollout_shard(scenario, safety_filter, opponent, states, types, horizon, confine, bar.update)
-                     for states, types in shards]
-        return RolloutResult.concatenate([_result_from_arrays(p, like) for p in parts])
-
-    if isinstance(executor, ThreadPoolExecutor):
-        futures = [executor.submit(_rollout_shard, scenario, safety_filter, opponent, states, types, horizon, confine)
-                   for states, types in shards]
-    else:
-        payload = _Payload.of(scenario, safety_filter, opponent, executor)
-        futures = [executor.submit(_rollout_shard_from_payload, payload, states, types, horizon, confine)
-                   for states, types in shards]
+def _rollout_bar(progress: bool, total: int):
     from tqdm.auto import tqdm
 
-    parts = []
-    with tqdm(total=len(futures), desc="rollout shards", unit="shard", disable=not progress) as bar:
-        for future in futures:  # gathered in submission order
-            parts.append(future.result())
-            bar.update(1)
-    return RolloutResult.concatenate([_result_from_arrays(p, like) for p in parts])
+    return tqdm(total=total, desc="rollouts", unit="rollout", unit_scale=True, disable=not progress,
+                smoothing=0.1, bar_format="{l_bar}{bar}| {n:.0f}/{total_fmt} [{elapsed}<{remaining}, {rate_fmt}]")
+
+
+def _run_shards(scenario, safety_filter, opponent, shards: Iterable[tuple[int, np.ndarray, np.ndarray]], *,
+                horizon: int, executor, confine: bool, on_part: Callable[[int, dict], None],
+                checkpoint: Optional[CheckpointStore], retries: int, window: Optional[int], bar) -> None:
+    """Roll out ``shards`` (lazily, in order) and call ``on_part(index, arrays)`` for each, in order.
+
+    Finished shards found in ``checkpoint`` are read instead of rolled out; new ones are saved there. On an
+    executor, at most ``window`` shards are in flight; a shard whose worker died is resubmitted (a broken
+    process pool is replaced by a new one of the same size) up to ``retries`` times, then `ShardFailedError`.
+    """
+    def finish(index: int, arrays: dict, computed: bool) -> None:
+        if computed and checkpoint is not None:
+            checkpoint.save_shard(index, arrays)
+        on_part(index, arrays)
+
+    if executor is None:
+        for index, states, types in shards:
+            if checkpoint is not None and checkpoint.has_shard(index):
+                arrays = checkpoint.load_shard(index)
+                bar.update(len(arrays["safety_score"]))
+                finish(index, arrays, computed=False)
+                continue
+            step = (lambda _, rows=len(states): bar.update(rows / horizon))
+            finish(index, _rollout_shard(scenario, safety_filter, opponent, states, types, horizon, confine, step),
+                   computed=True)
+        return
+
+    threads = isinstance(executor, ThreadPoolExecutor)
+    payload = None if threads else _Payload.of(scenario, safety_filter, opponent, executor)
+    limit = window or max(4, 2 * int(getattr(executor, "_max_workers", 2) or 2))
+    current, owned = executor, None
+
+    def submit(index: int, states: np.ndarray, types: np.ndarray):
+        if threads:
+            return current.submit(_rollout_shard, scenario, safety_filter, opponent, states, types, horizon, confine)
+        return current.submit(_rollout_shard_from_payload, payload, index, states, types, horizon, confine)
+
+    pending: collections.deque = collections.deque()  # [index, states, types, future | arrays, deaths]
+    iterator = iter(shards)
+
+    def fill() -> None:
+        while len(pending) < limit:
+            item = next(iterator, None)
+            if item is None:
+                return
+            index, states, types = item
+            if checkpoint is not None and checkpoint.has_shard(index):
+                pending.append([index, None, None, checkpoint.load_shard(index), 0])
+            else:
+                pending.append([index, states, types, submit(index, states, types), 0])
+
+    try:
+        fill()
+        while pending:
+            entry = pending[0]
+            index, states, types, job, _ = entry
+            if isinstance(job, dict):  # read from the checkpoint
+                pending.popleft()
+                bar.update(len(job["safety_score"]))
+                finish(index, job, computed=False)
+                fill()
+                continue
+            try:
+                arrays = job.result()
+            except Exception as error:  # noqa: BLE001 (only a worker death is retried; the rest re-raises)
+                if not _is_worker_death(error):
+                    raise
+                broken_pool = _is_broken_pool(error)
+                failed = [e for e in pending if not isinstance(e[3], dict)
+                          and (e is entry or (broken_pool and _failed_with_worker_death(e[3])))]
+                for e in failed:
+                    e[4] += 1
+                lost = [e[0] for e in failed if e[4] > retries]
+                if lost:
+                    raise ShardFailedError(
+                        f"shards {lost} were not computed: their worker process died {retries + 1} times "
+                        f"(last error: {type(error).__name__}: {error}); no certificate is issued") from error
+                warnings.warn(f"a worker died running shard {index} ({type(error).__name__}); resubmitting "
+                              f"{len(failed)} shard(s) (retry {max(e[4] for e in failed)} of {retries})",
+                              RuntimeWarning, stacklevel=2)
+                if broken_pool:
+                    if owned is not None:
+                        owned.shutdown(wait=False, cancel_futures=True)
+                    current = owned = _fresh_pool(current, error)
+                for e in failed:
+                    e[3] = submit(e[0], e[1], e[2])
+                continue
+            pending.popleft()
+            bar.update(len(arrays["safety_score"]))
+            finish(index, arrays, computed=True)
+            fill()
+    finally:
+        if owned is not None:
+            owned.shutdown(wait=True, cancel_futures=True)
+
+
+def _is_broken_pool(error: BaseException) -> bool:
+    from concurrent.futures.process import BrokenProcessPool
+
+    return isinstance(error, BrokenProcessPool)
+
+
+_RAY_WORKER_DEATHS = frozenset({"WorkerCrashedError", "NodeDiedError", "ActorDiedError", "LocalRayletDiedError",
+                                "OwnerDiedError", "ObjectLostError", "ObjectReconstructionFailedError"})
+
+
+def _is_worker_death(error: BaseException) -> bool:
+    """A worker process died (a broken process pool or a crashed Ray worker), as opposed to an error in the shard."""
+    if _is_broken_pool(error):
+        return True
+    return any(cls.__name__ in _RAY_WORKER_DEATHS and cls.__module__.startswith("ray")
+               for cls in type(error).__mro__)
+
+
+def _failed_with_worker_death(future) -> bool:
+    if not future.done():
+        return False
+    error = future.exception()
+    return error is not None and _is_worker_death(error)
+
+
+def _fresh_pool(pool, error: BaseException):
+    """A new ProcessPoolExecutor like the broken ``pool`` (same size, start method and initializer)."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    try:
+        return ProcessPoolExecutor(pool._max_workers, mp_context=pool._mp_context, initializer=pool._initializer,
+                                   initargs=pool._initargs)
+    except AttributeError as missing:
+        raise ShardFailedError(f"the process pool broke ({error}) and cannot be rebuilt ({missing}); pass a fresh "
+                               f"executor") from error
 
 
 def _shard_arrays(initial: InitialStates, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
@@ -198,12 +495,19 @@ _RESULT_FIELDS = ("safety_score", "completed", "inference_failed", "intervention
 
 def _rollout_shard(scenario, safety_filter, opponent, states: np.ndarray, true_types: np.ndarray, horizon: int,
                    confine: bool = False, progress: Optional[Callable[[int], None]] = None) -> dict[str, np.ndarray]:
-    """Roll out one shard; the per-trial results as numpy arrays (picklable, exact)."""
+    """Roll out one shard; the per-trial results as numpy arrays (picklable, exact).
+
+    A one-row shard is rolled out beside a copy of itself: a one-row batch would take the filters' one-state
+    path (CasADi features, an unblocked MLP), which rounds differently from the batched path.
+    """
     import torch
 
     from toolbox.rollout.closed_loop import rollout
     from toolbox.scenarios.base import InitialStates
 
+    rows = len(states)
+    if rows == 1:
+        states, true_types = np.concatenate([states, states]), np.concatenate([true_types, true_types])
     initial = InitialStates(
         states=torch.tensor(states, dtype=scenario.dtype, device=scenario.device),  # copies: Ray's arrays are read-only
         true_types=torch.tensor(true_types, dtype=torch.long, device=scenario.device),
@@ -211,7 +515,7 @@ def _rollout_shard(scenario, safety_filter, opponent, states: np.ndarray, true_t
     )
     result = rollout(scenario, safety_filter, opponent, initial, horizon=horizon, progress=progress,
                      confine_to_inferred_bound=confine)
-    return {name: getattr(result, name).detach().cpu().numpy() for name in _RESULT_FIELDS}
+    return {name: getattr(result, name).detach().cpu().numpy()[:rows] for name in _RESULT_FIELDS}
 
 
 def _result_from_arrays(arrays: dict[str, np.ndarray], like: torch.Tensor) -> RolloutResult:
@@ -270,8 +574,9 @@ _WORKER_LOCK = threading.Lock()
 _WORKER_CACHE_SIZE = 4
 
 
-def _rollout_shard_from_payload(payload: _Payload, states: np.ndarray, true_types: np.ndarray,
+def _rollout_shard_from_payload(payload: _Payload, index: int, states: np.ndarray, true_types: np.ndarray,
                                 horizon: int, confine: bool = False) -> dict[str, np.ndarray]:
+    _inject_fault(index)
     with _WORKER_LOCK:
         objects = _WORKER_OBJECTS.get(payload.digest)
         if objects is None:
@@ -281,6 +586,20 @@ def _rollout_shard_from_payload(payload: _Payload, states: np.ndarray, true_type
             _WORKER_OBJECTS[payload.digest] = objects
     scenario, safety_filter, opponent = objects
     return _rollout_shard(scenario, safety_filter, opponent, states, true_types, horizon, confine)
+
+
+def _inject_fault(index: int) -> None:
+    """The test hook `FAULT_SHARD_ENV`: kill this worker process at the start of that shard (once, with a marker)."""
+    target = os.environ.get(FAULT_SHARD_ENV)
+    if target is None or int(target) != index:
+        return
+    marker = os.environ.get(FAULT_ONCE_ENV)
+    if marker:
+        try:
+            os.close(os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+        except FileExistsError:
+            return
+    os._exit(70)
 
 
 # ---- Ray ----------------------------------------------------------------------------------------------
@@ -313,6 +632,8 @@ class RayExecutor:
         num_cpus: CPUs of the local cluster started when Ray is not initialised yet.
         address: address of an existing cluster to connect to instead (e.g. ``"auto"``).
         num_cpus_per_task: CPUs Ray reserves for each shard.
+        max_retries: Ray's own resubmissions of a task whose worker died (default 0: `verify`'s ``retries``
+            resubmits the shard, so the bound is the same for every executor).
         init_options: further keyword arguments of ``ray.init``.
 
     Raises:
@@ -320,7 +641,7 @@ class RayExecutor:
     """
 
     def __init__(self, *, num_cpus: Optional[int] = None, address: Optional[str] = None,
-                 num_cpus_per_task: float = 1, **init_options: Any) -> None:
+                 num_cpus_per_task: float = 1, max_retries: int = 0, **init_options: Any) -> None:
         ray = _import_ray()
         self._started_ray = False
         if not ray.is_initialized():
@@ -330,7 +651,7 @@ class RayExecutor:
                 init_options["address"] = address
             ray.init(**init_options)
             self._started_ray = True
-        self._task = ray.remote(num_cpus=num_cpus_per_task)(_call)
+        self._task = ray.remote(num_cpus=num_cpus_per_task, max_retries=max_retries)(_call)
 
     def submit(self, fn: Callable, *args: Any, **kwargs: Any) -> RayFuture:
         """Run ``fn(*args, **kwargs)`` as a Ray task."""
@@ -374,6 +695,12 @@ def _check_method(method: object) -> str:
 def _check_positive_int(value: object, name: str) -> int:
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral) or value <= 0:
         raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
+
+
+def _check_nonnegative_int(value: object, name: str) -> int:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral) or value < 0:
+        raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
     return int(value)
 
 
