@@ -2,6 +2,7 @@
 
 from toolbox.networks.artifacts import ARTIFACT_ROOT, artifact_metadata, load_artifact, load_network, save_network
 from toolbox.networks.modules import (
+    BLOCK_ROWS,
     MLP,
     NetworkSpec,
     OpponentPolicyNetwork,
@@ -11,5 +12,5 @@ from toolbox.networks.modules import (
     build_network,
 )
 
-__all__ = ["ARTIFACT_ROOT", "artifact_metadata", "load_artifact", "load_network", "save_network", "MLP",
+__all__ = ["ARTIFACT_ROOT", "BLOCK_ROWS", "artifact_metadata", "load_artifact", "load_network", "save_network", "MLP",
            "NetworkSpec", "OpponentPolicyNetwork", "PolicyNetwork", "ScoreNetwork", "ValueNetwork", "build_network"]
