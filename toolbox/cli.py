@@ -73,7 +73,7 @@ def _cmd_study(args: argparse.Namespace) -> int:
         settings = replace(settings, n=args.n)
     if args.seed is not None:
         settings = replace(settings, seed=args.seed)
-    result = run_study(settings, args.out, progress=not args.no_progress)
+    result = run_study(settings, args.out, progress=not args.no_progress, checkpoint_dir=args.checkpoint_dir)
     print(result.table())
     print(f"figures: {', '.join(result.figures)}")
     print(f"results: {args.out}/study.json  (wall time {result.wall_time_s:.0f} s)")
@@ -136,6 +136,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n", type=_positive_int, default=None, help="override N")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--workers", type=_positive_int, default=2, help="rollout processes (one torch thread each)")
+    p.add_argument("--checkpoint-dir", default=None,
+                   help="where finished certificates and shards are saved, so a killed run resumes "
+                        "(default: OUT/checkpoints)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=_cmd_study)
 

@@ -46,6 +46,13 @@ def add_verify_command(subparsers: "argparse._SubParsersAction") -> argparse.Arg
     p.add_argument("--shard-size", type=_positive_int, default=2000, help="rollouts per shard (default: 2000)")
     p.add_argument("--workers", type=_nonnegative_int, default=0,
                    help="worker processes for the shards (default 0: in this process)")
+    p.add_argument("--checkpoint-dir", metavar="DIR", default=None,
+                   help="save every finished shard and the certificate under DIR; rerunning the same command "
+                        "resumes a killed run without redoing finished shards")
+    p.add_argument("--retries", type=_nonnegative_int, default=2,
+                   help="resubmissions of a shard whose worker process died (default: 2)")
+    p.add_argument("--counts-only", action="store_true",
+                   help="keep only the counts, not the per-trial outcomes (N = 10^6 and more)")
     p.add_argument("--json", metavar="FILE", help="also write the certificate as JSON to FILE")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     p.set_defaults(run=run_verify)
@@ -58,11 +65,12 @@ def run_verify(args: argparse.Namespace) -> int:
 
     from toolbox import scenarios
     from toolbox.conformal.regions import RegionSamplingError
-    from toolbox.conformal.verify import verify
+    from toolbox.conformal.verify import ShardFailedError, verify
     from toolbox.filters import make_filter
 
     options = dict(method=args.method, n=args.n, confidence=args.beta, seed=args.seed, level=args.delta,
-                   horizon=args.horizon, shard_size=args.shard_size, progress=not args.no_progress)
+                   horizon=args.horizon, shard_size=args.shard_size, progress=not args.no_progress,
+                   checkpoint_dir=args.checkpoint_dir, retries=args.retries, keep_trials=not args.counts_only)
     try:
         scenario = scenarios.get(args.scenario)
         safety_filter = make_filter(scenario, args.filter, level=args.delta)
@@ -73,7 +81,7 @@ def run_verify(args: argparse.Namespace) -> int:
                 certificate = verify(scenario, safety_filter, executor=executor, **options)
         else:
             certificate = verify(scenario, safety_filter, **options)
-    except (FileNotFoundError, RegionSamplingError) as error:  # missing networks, a region too rare to sample
+    except (FileNotFoundError, RegionSamplingError, ShardFailedError) as error:  # missing networks, a rare region, lost shards
         print(f"toolbox verify: error: {error}", file=sys.stderr)
         return 1
     print(certificate)

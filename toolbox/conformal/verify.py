@@ -419,8 +419,9 @@ def _run_shards(scenario, safety_filter, opponent, shards: Iterable[tuple[int, n
                 if not _is_worker_death(error):
                     raise
                 broken_pool = _is_broken_pool(error)
+                # a broken pool runs nothing more: every shard in it that has not returned is resubmitted
                 failed = [e for e in pending if not isinstance(e[3], dict)
-                          and (e is entry or (broken_pool and _failed_with_worker_death(e[3])))]
+                          and (e is entry or (broken_pool and not _returned(e[3])))]
                 for e in failed:
                     e[4] += 1
                 lost = [e[0] for e in failed if e[4] > retries]
@@ -465,11 +466,9 @@ def _is_worker_death(error: BaseException) -> bool:
                for cls in type(error).__mro__)
 
 
-def _failed_with_worker_death(future) -> bool:
-    if not future.done():
-        return False
-    error = future.exception()
-    return error is not None and _is_worker_death(error)
+def _returned(future) -> bool:
+    """The future finished with a result (not an exception)."""
+    return future.done() and future.exception() is None
 
 
 def _fresh_pool(pool, error: BaseException):

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from toolbox.conformal.certificate import Certificate, certify
+from toolbox.conformal.checkpoint import CheckpointStore, fingerprint
 from toolbox.conformal.regions import SafeSetRegion, TrustedInferenceRegion, sample_region
 from toolbox.conformal.studies import LevelSweep, baseline_level, rejection_rates
 from toolbox.conformal.verify import check_safety_scores, rollout_in_shards
@@ -126,8 +127,13 @@ def _worker_init() -> None:
 
 
 def run_study(settings: StudySettings, out_dir: str | Path, *, progress: bool = True,
-              log=print) -> StudyResult:
-    """Run the case study, write ``study.json`` and the figures into ``out_dir``, and return it."""
+              log=print, checkpoint_dir: str | Path | None = None) -> StudyResult:
+    """Run the case study, write ``study.json`` and the figures into ``out_dir``, and return it.
+
+    Every certificate, and every finished rollout shard, is checkpointed under ``checkpoint_dir`` (default
+    ``out_dir/checkpoints``; `toolbox.conformal.checkpoint`): a killed study restarted with the same settings
+    reads the finished certificates back instead of recomputing them, and gives identical results.
+    """
     from toolbox import scenarios
     from toolbox.filters import make_filter
     from toolbox.study import figures
@@ -140,19 +146,30 @@ def run_study(settings: StudySettings, out_dir: str | Path, *, progress: bool = 
     executor = ProcessPoolExecutor(settings.workers, mp_context=multiprocessing.get_context("spawn"),
                                    initializer=_worker_init) if settings.workers > 1 else None
     certificates: dict[tuple[str, float], Certificate] = {}
+    checkpoints = out / "checkpoints" if checkpoint_dir is None else Path(checkpoint_dir)
     try:
         for level in settings.levels:
             t0 = time.perf_counter()
             flt = make_filter(sc, settings.filter, level=level)
+            store = _checkpoint(checkpoints, settings, sc, flt, adversary, h_L, level)
+            restored = {method: store.load_certificate(method) for method in ("directcp", "jist")}
+            certificates.update({(method, level): c for method, c in restored.items() if c is not None})
+            if all(c is not None for c in restored.values()):
+                log(f"δ = {level:g}: DirectCP and JIST certificates restored from {store.directory}")
+                continue
             sd = sample_region(sc, SafeSetRegion(V, level), settings.n, settings.seed, progress=progress)
             sj = sample_region(sc, TrustedInferenceRegion(V, level, h_L), settings.n, settings.seed,
                                progress=progress)
             union, idx_d, idx_j = _union(sd.initial, sj.initial)
             rollouts = rollout_in_shards(sc, flt, adversary, union, horizon=sc.horizon,
-                                         shard_size=settings.shard_size, executor=executor, progress=progress)
+                                         shard_size=settings.shard_size, executor=executor, progress=progress,
+                                         checkpoint=store)
             check_safety_scores(rollouts)
             elapsed = time.perf_counter() - t0
             for method, sample, idx in (("directcp", sd, idx_d), ("jist", sj, idx_j)):
+                if restored[method] is not None:
+                    log(f"δ = {level:g}: {method} certificate restored from {store.directory}")
+                    continue
                 unsafe, inf_failed = rollouts.unsafe[idx], rollouts.inference_failed[idx]
                 certificates[(method, level)] = certify(
                     method, level, settings.n, int(unsafe.sum()), settings.confidence, seed=settings.seed,
@@ -161,6 +178,7 @@ def run_study(settings: StudySettings, out_dir: str | Path, *, progress: bool = 
                     n_failures_with_inference_failure=int((unsafe & inf_failed).sum()),
                     n_solver_failures=int((rollouts.solver_failures[idx] > 0).sum()), wall_time_s=elapsed,
                     scenario=sc.name, filter=flt.describe(), opponent="shipped adversary π_o(z, θ*)")
+                store.save_certificate(certificates[(method, level)], method)
             log(f"δ = {level:g}: DirectCP {certificates[('directcp', level)]}")
             log(f"δ = {level:g}: JIST     {certificates[('jist', level)]}  ({len(union)} rollouts, {elapsed:.0f} s)")
     finally:
@@ -194,6 +212,14 @@ def run_study(settings: StudySettings, out_dir: str | Path, *, progress: bool = 
     result.wall_time_s = time.perf_counter() - start
     (out / "study.json").write_text(json.dumps(result.to_dict(), indent=2, default=str) + "\n")
     return result
+
+
+def _checkpoint(root: Path, settings: StudySettings, sc, flt, adversary, h_L, level: float) -> CheckpointStore:
+    """The checkpoint of one δ of the study: keyed by everything its two certificates depend on (not the workers)."""
+    identity = {"what": "study", "level": float(level), "n": settings.n, "confidence": settings.confidence,
+                "seed": settings.seed, "shard_size": settings.shard_size, "horizon": sc.horizon,
+                "filter": flt.describe(), "fingerprint": fingerprint(sc, flt, adversary, h_L)}
+    return CheckpointStore(root, identity, kind=f"study-delta{level:g}")
 
 
 def _figures(sc, V, h_L, adversary, settings, result: StudyResult, out: Path) -> list[str]:

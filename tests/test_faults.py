@@ -1,0 +1,199 @@
+"""Runs that survive faults (issue 11, deliverable 9): checkpoints, restarts after a kill, workers that die.
+
+* A study (and a `toolbox verify`) killed after its first checkpoint, restarted, gives the results of an
+  uninterrupted run and recomputes nothing it had finished (the finished files are not rewritten, and the
+  restored certificate keeps its first run's wall time).
+* A worker process that dies (``os._exit`` through the test hook `FAULT_SHARD_ENV`) is retried, and one that
+  always dies is reported by `ShardFailedError`, in a process pool and on Ray.
+"""
+
+import json
+import multiprocessing
+import os
+import signal
+import subprocess
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import pytest
+import torch
+
+import toolbox
+from toolbox import scenarios
+from toolbox.conformal import Certificate, verify
+from toolbox.conformal.verify import FAULT_ONCE_ENV, FAULT_SHARD_ENV, ShardFailedError
+from toolbox.filters import make_filter
+
+ROOT = Path(toolbox.__file__).resolve().parents[1]
+
+STUDY_SCRIPT = """
+import sys, torch
+torch.set_num_threads(1)
+from toolbox.study import StudySettings, run_study
+settings = StudySettings(n=6, levels=(0.0, 0.3), rejection_samples=256, shard_size=4, workers=1)
+run_study(settings, sys.argv[1], progress=False, log=lambda line: print(line, flush=True))
+"""
+
+
+def _environment() -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
+    env["MPLBACKEND"] = "Agg"
+    env.pop(FAULT_SHARD_ENV, None)
+    return env
+
+
+def _start(args: list[str]) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, *args], env=_environment(), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def _run(args: list[str], timeout: float = 900) -> str:
+    process = _start(args)
+    out, _ = process.communicate(timeout=timeout)
+    assert process.returncode == 0, out
+    return out
+
+
+def _kill_when(process: subprocess.Popen, directory: Path, pattern: str, timeout: float = 600) -> list[Path]:
+    """SIGKILL ``process`` as soon as a file matching ``pattern`` exists under ``directory``; those files."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        found = sorted(directory.glob(pattern)) if directory.exists() else []
+        if found:
+            process.send_signal(signal.SIGKILL)
+            process.communicate()
+            return sorted(directory.glob(pattern))
+        if process.poll() is not None:
+            pytest.fail(f"the run ended before writing {pattern}: {process.communicate()[0]}")
+        time.sleep(0.05)
+    process.kill()
+    pytest.fail(f"no {pattern} under {directory} within {timeout} s")
+
+
+@pytest.mark.slow
+def test_killed_study_restarts_with_identical_results_and_redoes_no_finished_certificate(tmp_path):
+    out = tmp_path / "killed"
+    first = _kill_when(_start(["-c", STUDY_SCRIPT, str(out)]), out / "checkpoints", "*/certificate-*.json")
+    assert not (out / "study.json").exists()  # killed before the end
+    finished = {path: (path.read_text(), path.stat().st_mtime_ns) for path in first}
+
+    log = _run(["-c", STUDY_SCRIPT, str(out)])
+    assert "restored from" in log
+    for path, (text, mtime) in finished.items():  # never rewritten
+        assert path.read_text() == text and path.stat().st_mtime_ns == mtime
+    restarted = json.loads((out / "study.json").read_text())
+    restarted_certificates = [Certificate.from_dict(c) for c in restarted["certificates"]]
+    for text, _ in finished.values():  # the very certificate of the killed run, wall time included
+        assert Certificate.from_json(text) in restarted_certificates
+
+    reference = json.loads((_run(["-c", STUDY_SCRIPT, str(tmp_path / "reference")]) and
+                            (tmp_path / "reference" / "study.json")).read_text())
+    assert len(restarted_certificates) == len(reference["certificates"]) == 4
+    for a, b in zip(restarted_certificates, reference["certificates"]):
+        assert a.same_result_as(Certificate.from_dict(b)), a.result_differences(Certificate.from_dict(b))
+    assert restarted["rows"] == reference["rows"] and restarted["baseline"] == reference["baseline"]
+
+
+VERIFY_ARGS = ["-m", "toolbox.cli", "verify", "--method", "jist", "--delta", "0.1", "--n", "24", "--beta", "1e-3",
+               "--seed", "2", "--horizon", "20", "--shard-size", "4", "--no-progress"]
+
+
+@pytest.mark.slow
+def test_killed_verify_restarts_from_its_finished_shards(tmp_path):
+    checkpoints = tmp_path / "checkpoints"
+    args = VERIFY_ARGS + ["--checkpoint-dir", str(checkpoints), "--json", str(tmp_path / "restarted.json")]
+    first = _kill_when(_start(args), checkpoints, "verify-*/shard-*.npz")
+    assert not (tmp_path / "restarted.json").exists()
+    finished = {path: path.stat().st_mtime_ns for path in first}
+
+    _run(args)
+    for path, mtime in finished.items():  # finished shards were read back, not recomputed
+        assert path.stat().st_mtime_ns == mtime
+    (run_directory,) = checkpoints.glob("verify-*")
+    assert len(list(run_directory.glob("shard-*.npz"))) == 6
+    _run(VERIFY_ARGS + ["--json", str(tmp_path / "reference.json")])
+    restarted = Certificate.from_json(tmp_path / "restarted.json")
+    reference = Certificate.from_json(tmp_path / "reference.json")
+    assert restarted.same_result_as(reference), restarted.result_differences(reference)
+    # a third run returns the saved certificate itself
+    again = _run(args[:-2] + ["--json", str(tmp_path / "again.json")])
+    assert Certificate.from_json(tmp_path / "again.json") == restarted, again
+
+
+# ---- workers that die ---------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def corridor():
+    return scenarios.get("corridor")
+
+
+@pytest.fixture(scope="module")
+def corridor_filter(corridor):
+    return make_filter(corridor, "switch", level=0.1)
+
+
+def _corridor_run(corridor, corridor_filter, executor=None, **options):
+    return verify(corridor, corridor_filter, method="directcp", n=60, confidence=1e-3, seed=4, shard_size=10,
+                  executor=executor, progress=False, return_rollouts=True, **options)
+
+
+def _same(first, second):
+    assert first[0].same_result_as(second[0])
+    for name in ("safety_score", "inference_failed", "interventions"):
+        assert torch.equal(getattr(first[1], name), getattr(second[1], name))
+
+
+def _pool():
+    return ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn"), initializer=torch.set_num_threads,
+                               initargs=(1,))
+
+
+def test_a_worker_killed_in_a_process_pool_is_retried(corridor, corridor_filter, tmp_path, monkeypatch):
+    reference = _corridor_run(corridor, corridor_filter)
+    marker = tmp_path / "died"
+    monkeypatch.setenv(FAULT_SHARD_ENV, "3")
+    monkeypatch.setenv(FAULT_ONCE_ENV, str(marker))
+    with _pool() as pool, pytest.warns(RuntimeWarning, match="worker died running shard"):
+        retried = _corridor_run(corridor, corridor_filter, pool)
+    assert marker.exists()  # a worker really died on shard 3
+    _same(reference, retried)
+
+
+def test_a_worker_that_always_dies_is_reported_not_lost(corridor, corridor_filter, monkeypatch):
+    monkeypatch.setenv(FAULT_SHARD_ENV, "2")
+    with _pool() as pool, pytest.warns(RuntimeWarning), pytest.raises(ShardFailedError, match=r"shards \[.*2.*\]"):
+        _corridor_run(corridor, corridor_filter, pool, retries=1)
+
+
+def test_checkpointed_shards_are_reused_by_a_later_run(corridor, corridor_filter, tmp_path, monkeypatch):
+    reference = _corridor_run(corridor, corridor_filter, checkpoint_dir=tmp_path)
+    (run_directory,) = tmp_path.glob("verify-*")
+    assert len(list(run_directory.glob("shard-*.npz"))) == 6
+    (run_directory / "certificate-certificate.json").unlink()
+    calls = []
+    module = sys.modules["toolbox.conformal.verify"]  # toolbox.conformal.verify is also the function's name
+    original = module._rollout_shard
+    monkeypatch.setattr(module, "_rollout_shard", lambda *a, **k: calls.append(1) or original(*a, **k))
+    again = _corridor_run(corridor, corridor_filter, checkpoint_dir=tmp_path)
+    assert not calls  # every shard read back
+    _same(reference, again)
+
+
+@pytest.mark.slow
+def test_a_ray_worker_killed_is_retried(corridor, corridor_filter, tmp_path, monkeypatch):
+    ray = pytest.importorskip("ray", reason="Ray is an optional extra (pip install 'toolbox[ray]')")
+    from toolbox.conformal import RayExecutor
+
+    if ray.is_initialized():
+        pytest.skip("a Ray instance started elsewhere would not see the fault-injection environment")
+    reference = _corridor_run(corridor, corridor_filter)
+    marker = tmp_path / "died"
+    monkeypatch.setenv(FAULT_SHARD_ENV, "1")  # Ray's workers inherit the environment of ray.init
+    monkeypatch.setenv(FAULT_ONCE_ENV, str(marker))
+    with RayExecutor(num_cpus=2, include_dashboard=False, log_to_driver=False) as executor, \
+            pytest.warns(RuntimeWarning, match="worker died running shard"):
+        retried = _corridor_run(corridor, corridor_filter, executor)
+    assert marker.exists()
+    _same(reference, retried)
