@@ -101,6 +101,7 @@ nav:
           - toolbox.conformal.certificate: api/conformal-certificate.md
           - toolbox.conformal.regions: api/conformal-regions.md
           - toolbox.conformal.verify: api/conformal-verify.md
+          - toolbox.conformal.checkpoint: api/conformal-checkpoint.md
           - toolbox.conformal.studies: api/conformal-studies.md
       - Synthesis:
           - toolbox.synthesis.value_iteration: api/synthesis-value_iteration.md
