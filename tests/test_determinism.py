@@ -80,6 +80,7 @@ def _one_thread():
     torch.set_num_threads(1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("filter_name", ["switch", "qp"])
 def test_certificate_is_bit_identical_for_three_shard_sizes_and_two_executors(scenario, filter_name):
     safety_filter = make_filter(scenario, filter_name, level=0.1)
@@ -93,6 +94,7 @@ def test_certificate_is_bit_identical_for_three_shard_sizes_and_two_executors(sc
         _assert_identical(reference, run, f"{filter_name}, {executor}, shard size {s}")
 
 
+@pytest.mark.slow
 def test_ray_gives_the_same_certificate_as_serial(scenario):
     pytest.importorskip("ray", reason="Ray is an optional extra (pip install 'toolbox[ray]')")
     from toolbox.conformal import RayExecutor

@@ -150,6 +150,7 @@ def _pool():
                                initargs=(1,))
 
 
+@pytest.mark.slow
 def test_a_worker_killed_in_a_process_pool_is_retried(corridor, corridor_filter, tmp_path, monkeypatch):
     reference = _corridor_run(corridor, corridor_filter)
     marker = tmp_path / "died"
@@ -161,6 +162,7 @@ def test_a_worker_killed_in_a_process_pool_is_retried(corridor, corridor_filter,
     _same(reference, retried)
 
 
+@pytest.mark.slow
 def test_a_worker_that_always_dies_is_reported_not_lost(corridor, corridor_filter, monkeypatch):
     monkeypatch.setenv(FAULT_SHARD_ENV, "2")
     with _pool() as pool, pytest.warns(RuntimeWarning), pytest.raises(ShardFailedError, match=r"shards \[.*2.*\]"):
