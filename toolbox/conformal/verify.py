@@ -349,7 +349,7 @@ def _rollout_bar(progress: bool, total: int):
     from tqdm.auto import tqdm
 
     return tqdm(total=total, desc="rollouts", unit="rollout", unit_scale=True, disable=not progress,
-                smoothing=0.1, bar_format="{l_bar}{bar}| {n:.0f}/{total_fmt} [{elapsed}<{remaining}, {rate_fmt}]")
+                smoothing=0.1, bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}<{remaining}, {rate_fmt}]")
 
 
 def _run_shards(scenario, safety_filter, opponent, shards: Iterable[tuple[int, np.ndarray, np.ndarray]], *,
