@@ -89,8 +89,8 @@ def test_killed_study_restarts_with_identical_results_and_redoes_no_finished_cer
     for text, _ in finished.values():  # the very certificate of the killed run, wall time included
         assert Certificate.from_json(text) in restarted_certificates
 
-    reference = json.loads((_run(["-c", STUDY_SCRIPT, str(tmp_path / "reference")]) and
-                            (tmp_path / "reference" / "study.json")).read_text())
+    _run(["-c", STUDY_SCRIPT, str(tmp_path / "reference")])  # uninterrupted
+    reference = json.loads((tmp_path / "reference" / "study.json").read_text())
     assert len(restarted_certificates) == len(reference["certificates"]) == 4
     for a, b in zip(restarted_certificates, reference["certificates"]):
         assert a.same_result_as(Certificate.from_dict(b)), a.result_differences(Certificate.from_dict(b))
