@@ -104,6 +104,7 @@ nav:
           - toolbox.conformal.certificate: api/conformal-certificate.md
           - toolbox.conformal.regions: api/conformal-regions.md
           - toolbox.conformal.verify: api/conformal-verify.md
+          - toolbox.conformal.checkpoint: api/conformal-checkpoint.md
           - toolbox.conformal.studies: api/conformal-studies.md
           - toolbox.conformal.streams: api/conformal-streams.md
       - Synthesis:

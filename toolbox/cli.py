@@ -74,7 +74,7 @@ def _cmd_study(args: argparse.Namespace) -> int:
         settings = replace(settings, n=args.n)
     if args.seed is not None:
         settings = replace(settings, seed=args.seed)
-    result = run_study(settings, args.out, progress=not args.no_progress)
+    result = run_study(settings, args.out, progress=not args.no_progress, checkpoint_dir=args.checkpoint_dir)
     print(result.table())
     print(f"figures: {', '.join(result.figures)}")
     print(f"results: {args.out}/study.json  (wall time {result.wall_time_s:.0f} s)")
@@ -140,6 +140,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--baseline-search", choices=("bisection", "grid"), default="bisection",
                    help="δ_baseline: bisect between the bracketing grid levels with extra DirectCP certificates "
                         "(default), or report the two grid levels")
+    p.add_argument("--checkpoint-dir", default=None,
+                   help="where finished certificates and shards are saved, so a killed run resumes "
+                        "(default: OUT/checkpoints)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=_cmd_study)
 
