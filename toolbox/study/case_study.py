@@ -237,7 +237,8 @@ def run_study(settings: StudySettings, out_dir: str | Path, *, progress: bool = 
                          "failures_with_inference_failure": c.n_failures_with_inference_failure,
                          "acceptance_rate": c.acceptance_rate, "rejection_rate": rej.rate(m, d),
                          "solver_failures": c.n_solver_failures})
-    baseline, extra = locate_baselines(sweep, rej, settings, _directcp_certifier(sc, settings, progress, log))
+    certify_directcp = _directcp_certifier(sc, settings, progress, log, checkpoints)
+    baseline, extra = locate_baselines(sweep, rej, settings, certify_directcp)
     result = StudyResult(settings=settings, sweep=sweep, rows=rows, baseline=baseline, rejection=rej.to_dict(),
                          wall_time_s=0.0, extra_certificates=extra)
     result.figures = _figures(sc, V, h_L, adversary, settings, result, out)
@@ -289,8 +290,12 @@ def _check_baseline_settings(settings: StudySettings) -> None:
         raise ValueError(f"baseline_max_steps must be a non-negative integer, got {settings.baseline_max_steps!r}")
 
 
-def _directcp_certifier(sc, settings: StudySettings, progress: bool, log):
-    """δ' -> the DirectCP certificate of the shipped filter at δ' (N, β and seed of the study), cached by δ'."""
+def _directcp_certifier(sc, settings: StudySettings, progress: bool, log, checkpoints: Path | None = None):
+    """δ' -> the DirectCP certificate of the shipped filter at δ' (N, β and seed of the study), cached by δ'.
+
+    With ``checkpoints``, each certificate (and its finished shards) is checkpointed like the grid's, so a
+    killed study does not redo a finished bisection step.
+    """
     from toolbox.filters import make_filter
 
     cache: dict[float, Certificate] = {}
@@ -300,12 +305,22 @@ def _directcp_certifier(sc, settings: StudySettings, progress: bool, log):
             return cache[level]
         t0 = time.perf_counter()
         flt = make_filter(sc, settings.filter, level=level)
+        store = None
+        if checkpoints is not None:
+            store = _checkpoint(checkpoints, settings, sc, flt, sc.adversary, sc.inference_score, level)
+            store = store.child("baseline-directcp")
+            restored = store.load_certificate("directcp")
+            if restored is not None:
+                log(f"δ_baseline bisection, δ = {level:g}: DirectCP restored from {store.directory}")
+                cache[level] = restored
+                return restored
         sample = sample_region(sc, SafeSetRegion(sc.value, level), settings.n, settings.seed, progress=progress)
         executor = ProcessPoolExecutor(settings.workers, mp_context=multiprocessing.get_context("spawn"),
                                        initializer=_worker_init) if settings.workers > 1 else None
         try:
             rollouts = rollout_in_shards(sc, flt, sc.adversary, sample.initial, horizon=sc.horizon,
-                                         shard_size=settings.shard_size, executor=executor, progress=progress)
+                                         shard_size=settings.shard_size, executor=executor, progress=progress,
+                                         checkpoint=store)
         finally:
             if executor is not None:
                 executor.shutdown()
@@ -317,6 +332,8 @@ def _directcp_certifier(sc, settings: StudySettings, progress: bool, log):
             n_failures_with_inference_failure=int((unsafe & inf_failed).sum()),
             n_solver_failures=int((rollouts.solver_failures > 0).sum()), wall_time_s=time.perf_counter() - t0,
             scenario=sc.name, filter=flt.describe(), opponent="shipped adversary π_o(z, θ*)")
+        if store is not None:
+            store.save_certificate(cache[level], "directcp")
         log(f"δ_baseline bisection, δ = {level:g}: DirectCP {cache[level]}")
         return cache[level]
 
