@@ -295,7 +295,7 @@ def test_cli_study_passes_the_baseline_search(monkeypatch, tmp_path):
     class Stop(Exception):
         pass
 
-    def fake_run_study(settings, out, progress):
+    def fake_run_study(settings, out, progress, checkpoint_dir=None):
         seen.append(settings)
         raise Stop
 
