@@ -328,6 +328,12 @@ class InteractionScenario(abc.ABC):
                                             self._thresholds(thresholds)))
         return inside[..., 0] > 0.5
 
+    def plausible_types(self, states: torch.Tensor, thresholds=None) -> torch.Tensor:
+        """(B, n_types) bool: the joint types inside Û(z), i.e. b(θ_f) ≥ ε_f in every family."""
+        nb, np_ = self.system.hypotheses.belief_dim, self.physical_dim
+        (mask,) = _outputs(self._plausible(states[..., np_:np_ + nb], self._thresholds(thresholds)))
+        return mask > 0.5
+
     def type_boxes(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, n_types, m_o) low and high corners of every U_θ(x)."""
         low, high = _outputs(self._type_box(states[..., :self.physical_dim]))
