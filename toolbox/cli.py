@@ -91,6 +91,26 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_attack(args: argparse.Namespace) -> int:
+    from toolbox.study.attack import run_attack
+
+    adversary = None
+    if args.adversary:
+        from toolbox import scenarios
+        from toolbox.networks.artifacts import load_network
+
+        sc = scenarios.get("vehicle_pedestrian")
+        adversary = load_network(args.adversary, sc.feature_function("belief_features"))
+    members = tuple(m for m in args.members.split(",") if m) if args.members else None
+    report = run_attack(filter_name=args.filter, physical=args.physical, n=args.n, seed=args.seed, members=members,
+                        mpc_plans=args.mpc_plans, mpc_pieces=args.mpc_pieces, adversary=adversary, out=args.json,
+                        progress=not args.no_progress, log=None if args.no_progress else print)
+    print(report.report())
+    if args.json:
+        print(f"wrote {args.json}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="toolbox", description="Build, script and certify belief-space "
                                      "safety filters.")
@@ -146,6 +166,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=_cmd_evaluate)
+
+    p = sub.add_parser("attack", help="a shipped filter vs the opponent league on the same N starts in Ω_0")
+    # gameplay arrives with the gameplay filter; make_filter raises for a name it does not know
+    p.add_argument("--filter", choices=("switch", "qp", "gameplay"), default="switch")
+    p.add_argument("--physical", action="store_true", help="the physical-space baseline filter")
+    p.add_argument("--n", type=_positive_int, default=2000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--members", default=None,
+                   help="comma-separated member names or groups (constant, lead_pursuit, scripted, all); default all")
+    p.add_argument("--mpc-plans", type=_positive_int, default=32, help="M, plans of the model-predictive search")
+    p.add_argument("--mpc-pieces", type=_positive_int, default=4, help="P, pieces per plan")
+    p.add_argument("--adversary", default=None, metavar="FILE",
+                   help="an opponent network (.safetensors) as the learned member instead of the shipped one")
+    p.add_argument("--json", metavar="FILE")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(run=_cmd_attack)
 
     from toolbox.conformal.cli import add_verify_command
 

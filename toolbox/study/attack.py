@@ -1,0 +1,161 @@
+"""``toolbox attack``: a shipped filter against the opponent league, on the same N starts in its Ω_0.
+
+Starts are drawn from P_0 restricted to Ω_0 = {V ≥ 0} of the filter's own V (BeliefSF or, with
+``physical``, the physical baseline) with `sample_region`. Every random stream comes from a numpy
+SeedSequence with its own spawn key (``(ATTACK_STREAM, i)`` under the user's seed): stream 0 draws
+the starts, stream 1 the model-predictive search's plans. Reported, per member and for the per-start
+best response: safe rate, completion, inference failure rate, unsafe rate given failed / held
+inference, and the share of failures with failed inference.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from toolbox.conformal.regions import SafeSetRegion, sample_region
+from toolbox.rollout.league import League, LeagueMember, MemberResult, default_members
+
+__all__ = ["ATTACK_STREAM", "AttackReport", "MEMBER_GROUPS", "attack_stream", "run_attack", "select_members"]
+
+ATTACK_STREAM = 0xA77AC
+"""The spawn key under which every ``toolbox attack`` stream lives (apart from calibration and evaluate)."""
+
+MEMBER_GROUPS = {
+    "constant": lambda name: name.startswith("const_"),
+    "lead_pursuit": lambda name: name.startswith("lead_pursuit"),
+    "scripted": lambda name: name not in ("adversary", "mpc_search"),
+    "all": lambda name: True,
+}
+"""Names accepted by ``--members`` besides the member names themselves."""
+
+
+def attack_stream(seed: int, index: int) -> np.random.SeedSequence:
+    """The ``index``-th stream of ``toolbox attack`` under ``seed``: SeedSequence(seed, spawn_key=(ATTACK_STREAM, index))."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    return np.random.SeedSequence(int(seed), spawn_key=(ATTACK_STREAM, int(index)))
+
+
+def select_members(members: list[LeagueMember], names: list[str] | tuple[str, ...] | None) -> list[LeagueMember]:
+    """The members named in ``names`` (member names or `MEMBER_GROUPS`), in league order; all if None."""
+    if names is None:
+        return list(members)
+    known = {m.name for m in members}
+    for n in names:
+        if n not in known and n not in MEMBER_GROUPS:
+            raise ValueError(f"members: unknown member {n!r}; choose from {sorted(known | set(MEMBER_GROUPS))}")
+    chosen = [m for m in members if m.name in names or any(MEMBER_GROUPS[g](m.name) for g in names
+                                                            if g in MEMBER_GROUPS)]
+    return chosen
+
+
+@dataclass(frozen=True)
+class AttackReport:
+    """The measured league table of one filter; every number comes from rollouts in this run."""
+
+    filter: str
+    physical: bool
+    n: int
+    seed: int
+    horizon: int
+    mpc_plans: int
+    mpc_pieces: int
+    members: tuple[MemberResult, ...]
+    best_response: MemberResult
+    wins: tuple[tuple[str, int], ...]
+    failure_wins: tuple[tuple[str, int], ...]
+    wall_time_s: float
+
+    def to_dict(self) -> dict:
+        return {"filter": self.filter, "physical": self.physical, "n": self.n, "seed": self.seed,
+                "horizon": self.horizon, "mpc_plans": self.mpc_plans, "mpc_pieces": self.mpc_pieces,
+                "members": [m.to_dict() for m in self.members], "best_response": self.best_response.to_dict(),
+                "wins": dict(self.wins), "failure_wins": dict(self.failure_wins), "wall_time_s": self.wall_time_s}
+
+    @staticmethod
+    def from_dict(data: dict) -> "AttackReport":
+        return AttackReport(
+            filter=data["filter"], physical=bool(data["physical"]), n=int(data["n"]), seed=int(data["seed"]),
+            horizon=int(data["horizon"]), mpc_plans=int(data["mpc_plans"]), mpc_pieces=int(data["mpc_pieces"]),
+            members=tuple(MemberResult.from_dict(m) for m in data["members"]),
+            best_response=MemberResult.from_dict(data["best_response"]), wins=tuple(data["wins"].items()),
+            failure_wins=tuple(data["failure_wins"].items()), wall_time_s=float(data["wall_time_s"]))
+
+    def table(self) -> str:
+        from toolbox.rollout.league import LeagueResult
+
+        empty = torch.zeros(0)
+        return LeagueResult(self.members, self.best_response, self.wins, self.failure_wins, empty, empty,
+                            empty).table()
+
+    def report(self) -> str:
+        kind = "physical baseline" if self.physical else "BeliefSF"
+        return "\n".join([
+            f"{kind} {self.filter} filter (δ = 0) vs the opponent league: N = {self.n} starts in Ω_0, "
+            f"T = {self.horizon}, seed {self.seed}" + (f", search M = {self.mpc_plans}, P = {self.mpc_pieces}"
+                                                       if any(m.name == "mpc_search" for m in self.members) else ""),
+            self.table(),
+            "safe: J ≥ 0; inf.fail: u_o ∉ Û(z) at some step; unsafe|fail, unsafe|held: unsafe share given failed / "
+            "held inference; fail w/ inf.: share of unsafe runs with failed inference; BR wins / fails: starts (all / "
+            "unsafe) on which the member was the per-start best response (ties to the earlier member)",
+            f"wall time {self.wall_time_s:.0f} s",
+        ])
+
+    def member(self, name: str) -> MemberResult:
+        for m in self.members + (self.best_response,):
+            if m.name == name:
+                return m
+        raise KeyError(name)
+
+
+def run_attack(*, filter_name: str = "switch", physical: bool = False, n: int = 2000, seed: int = 0,
+               members: list[str] | tuple[str, ...] | None = None, mpc_plans: int = 32, mpc_pieces: int = 4,
+               adversary=None, out: str | Path | None = None, progress: bool = True, log=print) -> AttackReport:
+    """Run the league against the shipped ``filter_name`` filter (see the module docstring).
+
+    Args:
+        filter_name: any name `toolbox.filters.make_filter` accepts ("switch", "qp", …).
+        physical: the physical-space baseline networks instead of BeliefSF.
+        n: number of starts.
+        seed: the user's seed (streams are spawned from it, see `attack_stream`).
+        members: member names or groups (`MEMBER_GROUPS`); None runs the whole league.
+        mpc_plans, mpc_pieces: M and P of the model-predictive search.
+        adversary: the learned member's network (None: the scenario's shipped adversary).
+        out: write the report as JSON here.
+        progress: show the rejection sampler's progress bar.
+        log: one line per finished member (None: silent).
+    """
+    from toolbox import scenarios
+    from toolbox.filters import make_filter
+
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n <= 0:
+        raise ValueError(f"n must be a positive integer, got {n!r}")
+    start = time.perf_counter()
+    sc = scenarios.get("vehicle_pedestrian")
+    flt = make_filter(sc, filter_name, level=0.0, physical=physical)
+    value = getattr(flt, "value", None)
+    if value is None:
+        value = sc.physical_value if physical else sc.value
+    pool = default_members(sc, flt, adversary=sc.adversary if adversary is None else adversary,
+                           mpc_plans=mpc_plans, mpc_pieces=mpc_pieces, seed=attack_stream(seed, 1))
+    chosen = select_members(pool, list(members) if members is not None else None)
+    if not chosen:
+        raise ValueError(f"members: {members!r} selects no league member")
+    initial = sample_region(sc, SafeSetRegion(value, 0.0), n, attack_stream(seed, 0), progress=progress).initial
+    with torch.no_grad():
+        result = League(sc, flt, chosen).run(initial, log=log)
+    report = AttackReport(filter=filter_name, physical=bool(physical), n=int(n), seed=int(seed), horizon=sc.horizon,
+                          mpc_plans=int(mpc_plans), mpc_pieces=int(mpc_pieces), members=result.members,
+                          best_response=result.best_response, wins=result.wins, failure_wins=result.failure_wins,
+                          wall_time_s=round(time.perf_counter() - start, 1))
+    if out is not None:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_text(json.dumps(report.to_dict(), indent=2) + "\n")
+    return report
