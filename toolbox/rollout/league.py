@@ -155,7 +155,7 @@ class LeadPursuit(LeagueMember):
             raise ValueError("lead pursuit needs a scenario whose layout has 'ego' (x, y, v, ψ, …) and 'human' (x, y)")
         if lookahead_s is not None and not (isinstance(lookahead_s, (int, float)) and 0 < lookahead_s < math.inf):
             raise ValueError(f"lookahead_s must be a positive number or None, got {lookahead_s!r}")
-        super().__init__(scenario, name or ("lead_pursuit" if lookahead_s is None else f"lead_pursuit_{lookahead_s:g}s"))
+        super().__init__(scenario, name or ("lead_pursuit_adaptive" if lookahead_s is None else f"lead_pursuit_{lookahead_s:g}s"))
         self.lookahead_s = None if lookahead_s is None else float(lookahead_s)
         self.aim_offset_m = float(aim_offset_m)
         self._ego = layout["ego"].start
