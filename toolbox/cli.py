@@ -145,7 +145,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--work-dir", default="runs/train", help="checkpoints and finished stages (resume point)")
     p.add_argument("--out", default=None, help="copy the finished artifacts here")
     p.add_argument("--ship", action="store_true", help="copy the finished artifacts into the package")
-    p.add_argument("--stages", default=None, help="comma-separated subset of stages")
+    p.add_argument("--stages", default=None, help="comma-separated subset of stages; the optional stage "
+                   "adversary_br distils the opponent league's best responses into the adversary (DAgger)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=_cmd_train)
 

@@ -21,6 +21,7 @@ from pathlib import Path
 import torch
 
 from toolbox.networks.artifacts import git_commit, load_network, save_network
+from toolbox.synthesis.best_response import BestResponseSettings, train_best_response
 from toolbox.synthesis.inference_score import InferenceScoreSettings, train_inference_score
 from toolbox.synthesis.policies import AdversarySettings, FallbackSettings, train_adversary, train_fallback
 from toolbox.synthesis.value_iteration import ValueIterationSettings, train_value
@@ -28,6 +29,8 @@ from toolbox.synthesis.value_iteration import ValueIterationSettings, train_valu
 __all__ = ["TrainingPreset", "PRESETS", "train_all", "STAGES"]
 
 STAGES = ("value", "physical_value", "fallback", "physical_fallback", "adversary", "inference_score")
+OPTIONAL_STAGES = ("adversary_br",)  # run only when named: the best-response adversary (DAgger over the league)
+_SHIPPED_AS = {"adversary_br": "adversary"}  # --out / --ship name of an optional stage's artifact
 
 
 @dataclass(frozen=True)
@@ -43,12 +46,14 @@ class TrainingPreset:
     inference_score: InferenceScoreSettings
     threads: int = 1
     description: str = field(default="")
+    adversary_br: BestResponseSettings = field(default=BestResponseSettings())
 
     def with_seed(self, seed: int) -> "TrainingPreset":
         r = dataclasses.replace
         return r(self, value=r(self.value, seed=seed), physical_value=r(self.physical_value, seed=seed),
                  fallback=r(self.fallback, seed=seed), physical_fallback=r(self.physical_fallback, seed=seed),
-                 adversary=r(self.adversary, seed=seed), inference_score=r(self.inference_score, seed=seed))
+                 adversary=r(self.adversary, seed=seed), inference_score=r(self.inference_score, seed=seed),
+                 adversary_br=r(self.adversary_br, seed=seed))
 
 
 PRESETS: dict[str, TrainingPreset] = {
@@ -88,6 +93,8 @@ PRESETS: dict[str, TrainingPreset] = {
         inference_score=InferenceScoreSettings(n_train=128, n_test=64, width=32, depth=2, epochs=2, batch_size=64,
                                                shard_size=128),
         description="a CI smoke run: every stage, tiny budgets (minutes)",
+        adversary_br=BestResponseSettings(iterations=1, rollouts=8, labels=8, label_horizon=5, mpc_plans=9,
+                                          mpc_pieces=2, fit_steps=5, batch_size=8, heldout=8, time_budget_s=60),
     ),
 }
 
@@ -115,9 +122,9 @@ def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "ru
 
     if preset not in PRESETS:
         raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
-    unknown = set(stages) - set(STAGES)
+    unknown = set(stages) - set(STAGES) - set(OPTIONAL_STAGES)
     if unknown:
-        raise ValueError(f"unknown stages {sorted(unknown)}; stages are {STAGES}")
+        raise ValueError(f"unknown stages {sorted(unknown)}; stages are {STAGES + OPTIONAL_STAGES}")
     cfg = PRESETS[preset].with_seed(seed)
     torch.set_num_threads(cfg.threads)
     command = command or " ".join(["toolbox"] + sys.argv[1:])
@@ -135,7 +142,8 @@ def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "ru
         return load_network(work / f"{stage}.safetensors", sc.feature_function(meta["spec"]["features"]))
 
     def record(stage, net, settings, m):
-        save_network(net, work / f"{stage}.safetensors", _metadata(stage, cfg, settings, seed, command, m))
+        save_network(net, work / f"{stage}.safetensors",
+                     _metadata(_SHIPPED_AS.get(stage, stage), cfg, settings, seed, command, m))
         metrics[stage] = m
 
     for stage, settings in (("value", cfg.value), ("physical_value", cfg.physical_value)):
@@ -171,11 +179,27 @@ def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "ru
                                           label_cache=work / "inference_labels.safetensors")
         info["wall_time_s"] = round(time.perf_counter() - t)
         record("inference_score", net, cfg.inference_score, info)
+    if "adversary_br" in stages and not done("adversary_br"):
+        # against the deployed filter: this run's V and π^shield if it trained them, else the shipped ones
+        t = time.perf_counter()
+        if done("value") and done("fallback"):
+            from toolbox.filters.switch import SwitchFilter
+
+            flt = SwitchFilter(sc, load("value"), load("fallback"), level=0.0)
+        else:
+            from toolbox.filters import make_filter
+
+            flt = make_filter(sc, "switch", level=0.0)
+        warm = load("adversary") if done("adversary") else sc.adversary
+        adversary, info = train_best_response(sc, flt, warm, cfg.adversary_br, progress=progress)
+        info["wall_time_s"] = round(time.perf_counter() - t)
+        info["filter"] = flt.describe()
+        record("adversary_br", adversary, cfg.adversary_br, info)
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         for stage in stages:
             for suffix in (".safetensors", ".json"):
                 if (work / f"{stage}{suffix}").exists():
-                    shutil.copy2(work / f"{stage}{suffix}", out / f"{stage}{suffix}")
+                    shutil.copy2(work / f"{stage}{suffix}", out / f"{_SHIPPED_AS.get(stage, stage)}{suffix}")
     return metrics

@@ -1,0 +1,194 @@
+"""The best-response adversary: the opponent league's per-state best responses distilled into one network (DAgger).
+
+Each iteration (Ross et al., "A reduction of imitation learning ...", 2011):
+
+1. roll the *current* adversary out against the deployed filter from starts in Ω_0 = {V ≥ 0};
+2. pick visited states (z_t, θ*) on those trajectories (before any failure);
+3. label each with the first action of its best-response member: every league member (and the
+   model-predictive search) is rolled out from z_t for ``label_horizon`` steps against the filter, and
+   the member with the lowest safety score J gives the label (ties: the earlier member; greedy comes
+   first, so a state where nothing matters is labelled with the greedy attack);
+4. aggregate the labels with those of earlier iterations and refit the network on all of them.
+
+Every iterate is scored on held-out starts in Ω_0 (safe rate against the filter, lower is stronger);
+the strongest iterate is returned, so the result is never weaker on those starts than the warm start.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import torch
+
+from toolbox.conformal.regions import SafeSetRegion, sample_region
+from toolbox.rollout.closed_loop import rollout
+from toolbox.rollout.league import (ConstantPlan, DeceiveThenStrike, GreedyMember, League, LeadPursuit,
+                                    ModelPredictiveSearch, NominalMember, default_constant_coordinates)
+from toolbox.scenarios.base import InitialStates, InteractionScenario
+
+__all__ = ["BestResponseSettings", "train_best_response", "distillation_members"]
+
+
+@dataclass(frozen=True)
+class BestResponseSettings:
+    """Settings of :func:`train_best_response`.
+
+    Attributes:
+        iterations: DAgger iterations.
+        rollouts: starts rolled out with the current adversary per iteration.
+        labels: visited states labelled per iteration.
+        label_horizon: steps each member is rolled out from a visited state to score it.
+        mpc_plans, mpc_pieces: the search among the experts (``mpc_plans = 0`` leaves it out).
+        fit_steps: Adam steps per refit (on the aggregated data).
+        batch_size: samples per step.
+        learning_rate: Adam step size.
+        heldout: held-out starts on which every iterate is scored.
+        time_budget_s: wall-clock cap; no new iteration starts after it.
+        seed: seeds every stream (numpy SeedSequence spawn keys).
+    """
+
+    iterations: int = 4
+    rollouts: int = 384
+    labels: int = 1024
+    label_horizon: int = 40
+    mpc_plans: int = 16
+    mpc_pieces: int = 4
+    fit_steps: int = 1500
+    batch_size: int = 1024
+    learning_rate: float = 1e-3
+    heldout: int = 512
+    time_budget_s: float = 1000.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("iterations", "rollouts", "labels", "label_horizon", "mpc_pieces", "fit_steps", "batch_size",
+                     "heldout"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if isinstance(self.mpc_plans, bool) or not isinstance(self.mpc_plans, int) or self.mpc_plans < 0:
+            raise ValueError(f"mpc_plans must be a non-negative integer, got {self.mpc_plans!r}")
+        if not (self.learning_rate > 0 and self.time_budget_s > 0):
+            raise ValueError("learning_rate and time_budget_s must be positive")
+
+
+def _stream(seed: int, *key: int) -> np.random.SeedSequence:
+    return np.random.SeedSequence(int(seed), spawn_key=(0xB357, *key))
+
+
+def distillation_members(scenario: InteractionScenario, safety_filter, settings: BestResponseSettings) -> list:
+    """The experts, greedy first (it gets the ties): greedy, deceive-then-strike, the search, lead pursuits,
+    constant plans, nominal."""
+    members = [GreedyMember(scenario, safety_filter), DeceiveThenStrike(scenario, safety_filter)]
+    if settings.mpc_plans > 0:
+        members.append(ModelPredictiveSearch(scenario, plans=max(settings.mpc_plans, 3 ** scenario.opponent_control_dim),
+                                             pieces=settings.mpc_pieces, seed=_stream(settings.seed, 1)))
+    members += [LeadPursuit(scenario), LeadPursuit(scenario, 1.0)]
+    members += [ConstantPlan(scenario, c) for c in default_constant_coordinates(scenario.opponent_control_dim)]
+    members.append(NominalMember(scenario))
+    return members
+
+
+@torch.no_grad()
+def _visited(scenario, safety_filter, adversary, initial: InitialStates, n: int, rng: np.random.Generator
+             ) -> InitialStates:
+    """``n`` states visited by the adversary's filtered rollouts from ``initial``, before any failure."""
+    r = rollout(scenario, safety_filter, adversary, initial, record=True)
+    z = r.states  # (N, T+1, n)
+    N, T1, _ = z.shape
+    g = scenario.margin(z.reshape(-1, z.shape[-1]), check=False).reshape(N, T1)
+    alive = torch.cummin(g, dim=1).values >= 0  # no failure up to and including t
+    alive[:, -1] = False  # the last state has no step left
+    rows, cols = alive.nonzero(as_tuple=True)
+    pick = torch.as_tensor(rng.choice(rows.numel(), size=min(n, rows.numel()), replace=False))
+    return InitialStates(z[rows[pick], cols[pick]], initial.true_types[rows[pick]], initial.n_drawn)
+
+
+def train_best_response(scenario: InteractionScenario, safety_filter, warm_start: torch.nn.Module,
+                        settings: BestResponseSettings = BestResponseSettings(), *, progress: bool = True,
+                        log: Callable[[str], None] = print) -> tuple[torch.nn.Module, dict]:
+    """Distil the league's best responses against ``safety_filter`` into a copy of ``warm_start`` (DAgger).
+
+    Args:
+        scenario: the system.
+        safety_filter: the deployed filter φ the adversary attacks (and the experts are scored against).
+        warm_start: an `OpponentPolicyNetwork` (e.g. the shipped adversary); it is copied, not modified.
+        settings: the budget.
+        progress: log one line per iteration.
+        log: where the lines go.
+
+    Returns:
+        The strongest iterate on the held-out starts, and metrics (per-iteration held-out safe rate,
+        labels, which experts gave the labels).
+    """
+    torch.manual_seed(settings.seed)
+    start = time.perf_counter()
+    from toolbox.networks.modules import build_network
+
+    net = build_network(warm_start.spec, warm_start._features)
+    net.load_state_dict(warm_start.state_dict())
+    net.train().requires_grad_(True)
+    value = getattr(safety_filter, "value", None)
+    if value is None:
+        raise ValueError("safety_filter must have a value function (attribute `value`) to sample Ω_0")
+    region = SafeSetRegion(value, 0.0)
+    heldout = sample_region(scenario, region, settings.heldout, _stream(settings.seed, 2), progress=False).initial
+    members = distillation_members(scenario, safety_filter, settings)
+    league = League(scenario, safety_filter, members, horizon=settings.label_horizon)
+    span = (scenario.opponent_control_high - scenario.opponent_control_low).to(scenario.dtype)
+    opt = torch.optim.Adam(net.parameters(), lr=settings.learning_rate)
+    fit_rng = np.random.default_rng(_stream(settings.seed, 3))
+
+    def score(module) -> tuple[float, float]:
+        module.eval()
+        with torch.no_grad():
+            r = rollout(scenario, safety_filter, module, heldout)
+        module.train()
+        return r.safe_rate, float(r.safety_score.clamp(max=1.0).mean())
+
+    best_rate, best_j = score(net)
+    best_state = copy.deepcopy(net.state_dict())
+    history = [{"iteration": 0, "heldout_safe_rate": best_rate, "heldout_mean_J": best_j, "labels": 0}]
+    log(f"best response: warm start, held-out safe rate {best_rate:.4f}")
+    zs, ts, us = [], [], []
+    label_wins = {m.name: 0 for m in members}
+    for it in range(1, settings.iterations + 1):
+        if time.perf_counter() - start > settings.time_budget_s:
+            break
+        rng = np.random.default_rng(_stream(settings.seed, 4, it))
+        initial = sample_region(scenario, region, settings.rollouts, _stream(settings.seed, 5, it),
+                                progress=False).initial
+        net.eval()
+        visited = _visited(scenario, safety_filter, net, initial, settings.labels, rng)
+        net.train()
+        result = league.run(visited)
+        zs.append(visited.states), ts.append(visited.true_types), us.append(result.best_response_actions())
+        for name, c in result.wins:
+            label_wins[name] += c
+        zs[-1] = net._features(visited.states).to(net.low.dtype)  # the fit reads features, computed once
+        Z, Th, U = torch.cat(zs), torch.cat(ts), torch.cat(us)
+        X = torch.cat([Z, scenario.true_type_onehot(Th).to(Z.dtype)], dim=-1)
+        for _ in range(settings.fit_steps):
+            idx = torch.as_tensor(fit_rng.integers(0, Z.shape[0], settings.batch_size))
+            loss = (((net.squash(net.body(X[idx])) - U[idx].to(X.dtype)) / span) ** 2).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        rate, mean_j = score(net)
+        history.append({"iteration": it, "heldout_safe_rate": rate, "heldout_mean_J": mean_j, "labels": int(Z.shape[0]),
+                        "fit_loss": float(loss.detach()), "label_safe_rate": result.best_response.safe_rate,
+                        "wall_time_s": round(time.perf_counter() - start)})
+        if progress:
+            log(f"best response: iteration {it}, {Z.shape[0]} labels, fit loss {float(loss.detach()):.4f}, "
+                f"held-out safe rate {rate:.4f} (best {best_rate:.4f})")
+        if (rate, mean_j) < (best_rate, best_j):
+            best_rate, best_j, best_state = rate, mean_j, copy.deepcopy(net.state_dict())
+    net.load_state_dict(best_state)
+    net.eval().requires_grad_(False)
+    chosen = min(history, key=lambda h: (h["heldout_safe_rate"], h["heldout_mean_J"]))["iteration"]
+    return net, {"history": history, "chosen_iteration": chosen, "heldout_safe_rate": best_rate,
+                 "label_wins": label_wins, "experts": [m.name for m in members]}
