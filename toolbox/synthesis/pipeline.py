@@ -73,6 +73,8 @@ PRESETS: dict[str, TrainingPreset] = {
                                     imitation_trajectories=1500, imitation_steps=3000),
         inference_score=InferenceScoreSettings(n_train=30000, n_test=10000, epochs=30),
         description="the shipped networks: about 75 minutes on 2 CPU cores",
+        adversary_br=BestResponseSettings(iterations=4, rollouts=256, labels=768, label_horizon=30, mpc_plans=12,
+                                          mpc_pieces=4, fit_steps=1000, heldout=512, time_budget_s=780),
     ),
     "smoke": TrainingPreset(
         name="smoke",
