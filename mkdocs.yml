@@ -60,6 +60,7 @@ nav:
       - Safety filters: concepts/filters.md
       - Verification (DirectCP and JIST): concepts/verification.md
       - Synthesis of V, π^shield, the adversary and h_L: concepts/synthesis.md
+      - Opponents (league, search, best response): concepts/opponents.md
   - How-to guides:
       - Script filter variants: howto/script-filter-variants.md
       - Verify your own system: howto/verify-your-own-system.md
