@@ -97,6 +97,7 @@ nav:
       - Rollouts:
           - toolbox.rollout.closed_loop: api/rollout-closed_loop.md
           - toolbox.rollout.opponents: api/rollout-opponents.md
+          - toolbox.rollout.league: api/rollout-league.md
       - Conformal verification:
           - toolbox.conformal.bounds: api/conformal-bounds.md
           - toolbox.conformal.certificate: api/conformal-certificate.md
@@ -107,5 +108,6 @@ nav:
           - toolbox.synthesis.value_iteration: api/synthesis-value_iteration.md
           - toolbox.synthesis.minimax: api/synthesis-minimax.md
           - toolbox.synthesis.policies: api/synthesis-policies.md
+          - toolbox.synthesis.best_response: api/synthesis-best_response.md
           - toolbox.synthesis.inference_score: api/synthesis-inference_score.md
           - toolbox.synthesis.pipeline: api/synthesis-pipeline.md
