@@ -542,7 +542,8 @@ def default_members(scenario: InteractionScenario, safety_filter, *, adversary=N
         scenario: the system.
         safety_filter: φ (the greedy members' V and anticipated ego action).
         adversary: a trained opponent network, or None to leave it out.
-        mpc_plans, mpc_pieces: M and P of the search.
+        mpc_plans: M, plans of the search.
+        mpc_pieces: P, pieces per plan.
         seed: the search's plan seed (an integer or a numpy SeedSequence).
         include_mpc: add the search.
     """

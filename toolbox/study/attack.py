@@ -126,7 +126,8 @@ def run_attack(*, filter_name: str = "switch", physical: bool = False, n: int = 
         n: number of starts.
         seed: the user's seed (streams are spawned from it, see `attack_stream`).
         members: member names or groups (`MEMBER_GROUPS`); None runs the whole league.
-        mpc_plans, mpc_pieces: M and P of the model-predictive search.
+        mpc_plans: M, plans of the model-predictive search.
+        mpc_pieces: P, pieces per plan.
         adversary: the learned member's network (None: the scenario's shipped adversary).
         out: write the report as JSON here.
         progress: show the rejection sampler's progress bar.

@@ -42,7 +42,8 @@ class BestResponseSettings:
         rollouts: starts rolled out with the current adversary per iteration.
         labels: visited states labelled per iteration.
         label_horizon: steps each member is rolled out from a visited state to score it.
-        mpc_plans, mpc_pieces: the search among the experts (``mpc_plans = 0`` leaves it out).
+        mpc_plans: plans of the search among the experts (0 leaves it out).
+        mpc_pieces: pieces per plan.
         fit_steps: Adam steps per refit (on the aggregated data).
         batch_size: samples per step.
         learning_rate: Adam step size.
