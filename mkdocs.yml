@@ -60,6 +60,7 @@ nav:
       - Safety filters: concepts/filters.md
       - Verification (DirectCP and JIST): concepts/verification.md
       - Synthesis of V, π^shield, the adversary and h_L: concepts/synthesis.md
+      - Opponents (league, search, best response): concepts/opponents.md
   - How-to guides:
       - Script filter variants: howto/script-filter-variants.md
       - Verify your own system: howto/verify-your-own-system.md
@@ -99,6 +100,7 @@ nav:
       - Rollouts:
           - toolbox.rollout.closed_loop: api/rollout-closed_loop.md
           - toolbox.rollout.opponents: api/rollout-opponents.md
+          - toolbox.rollout.league: api/rollout-league.md
       - Conformal verification:
           - toolbox.conformal.bounds: api/conformal-bounds.md
           - toolbox.conformal.certificate: api/conformal-certificate.md
@@ -111,5 +113,6 @@ nav:
           - toolbox.synthesis.value_iteration: api/synthesis-value_iteration.md
           - toolbox.synthesis.minimax: api/synthesis-minimax.md
           - toolbox.synthesis.policies: api/synthesis-policies.md
+          - toolbox.synthesis.best_response: api/synthesis-best_response.md
           - toolbox.synthesis.inference_score: api/synthesis-inference_score.md
           - toolbox.synthesis.pipeline: api/synthesis-pipeline.md
