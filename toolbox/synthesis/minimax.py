@@ -1,13 +1,14 @@
-"""The max–min over finite control candidates in the Isaacs equation (paper eq. 4), batched."""
+"""The max–min over finite control candidates in the Isaacs equation (paper eq. 4), and the shaped margin.
+
+The batched max–min kernel lives in :mod:`toolbox.filters.maxmin` (the exact fallback uses it too);
+it is re-exported here for value iteration.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Callable
-
 import torch
 
-from toolbox.scenarios.base import InteractionScenario, OpponentBound
+from toolbox.filters.maxmin import MinimaxGrid, minimax_grid
 
 __all__ = ["MinimaxGrid", "minimax_grid", "shaped_margin"]
 
@@ -18,76 +19,3 @@ def shaped_margin(g: torch.Tensor) -> torch.Tensor:
     The offset lets a discounted value at γ ≈ 0.99 see a shallow failure a few steps ahead.
     """
     return torch.where(g >= 0, g.clamp(max=1.0), -1.0 + g.clamp(min=-1.0))
-
-
-@dataclass(frozen=True)
-class MinimaxGrid:
-    """V(F(z, u_e^i, u_o^k)) for every ego candidate i and valid opponent candidate k.
-
-    Attributes:
-        table: (B, I, K) values, +inf where the opponent candidate is invalid.
-        ego_candidates: (B, I, m_e).
-        opponent_candidates: (B, K, m_o).
-        opponent_mask: (B, K) bool.
-    """
-
-    table: torch.Tensor
-    ego_candidates: torch.Tensor
-    opponent_candidates: torch.Tensor
-    opponent_mask: torch.Tensor
-
-    @property
-    def worst_case(self) -> torch.Tensor:
-        """(B, I): min over the opponent's candidates, per ego candidate."""
-        return self.table.amin(dim=2)
-
-    @property
-    def maxmin(self) -> torch.Tensor:
-        """(B,): max_i min_k V(F(z, u_e^i, u_o^k))."""
-        return self.worst_case.amax(dim=1)
-
-    @property
-    def best_ego_index(self) -> torch.Tensor:
-        return self.worst_case.argmax(dim=1)
-
-    @property
-    def best_ego_action(self) -> torch.Tensor:
-        """(B, m_e): the greedy minimax ego action (a fallback policy)."""
-        i = self.best_ego_index
-        return self.ego_candidates[torch.arange(i.shape[0], device=i.device), i]
-
-
-def minimax_grid(
-    scenario: InteractionScenario,
-    value: Callable[[torch.Tensor], torch.Tensor],
-    bound: OpponentBound,
-    states: torch.Tensor,
-    ego_candidates: torch.Tensor,
-    *,
-    chunk_rows: int = 32768,
-) -> MinimaxGrid:
-    """Evaluate V on F(z, u_e^i, u_o^k) for all valid pairs; the opponent candidates come from ``bound``.
-
-    The ego part of F depends on u_e only and the opponent/belief part on u_o only, so each is
-    stepped once and the pairs are formed at the network input. Rows are evaluated in chunks.
-    """
-    B, I = ego_candidates.shape[:2]
-    cands, mask = bound.candidates(states)
-    K = mask.shape[1]
-    ego_next = scenario._ego_step(states[:, None, :], ego_candidates)  # (B, I, ne)
-    ego_next = ego_next[0] if isinstance(ego_next, tuple) else ego_next
-    rows, cols = mask.nonzero(as_tuple=True)
-    opp_next = scenario._opponent_step(states[rows], cands[rows, cols])  # (P, n - ne)
-    opp_next = opp_next[0] if isinstance(opp_next, tuple) else opp_next
-    P = rows.shape[0]
-    values = torch.empty(P, I, dtype=states.dtype, device=states.device)
-    step = max(1, chunk_rows // I)
-    for start in range(0, P, step):
-        r = rows[start:start + step]
-        e = ego_next[r]  # (p, I, ne)
-        o = opp_next[start:start + step, None, :].expand(-1, I, -1)
-        values[start:start + step] = value(torch.cat([e, o], dim=-1).reshape(-1, states.shape[1])).reshape(-1, I)
-    table = torch.full((B, K, I), float("inf"), dtype=states.dtype, device=states.device)
-    table[rows, cols] = values
-    return MinimaxGrid(table=table.transpose(1, 2), ego_candidates=ego_candidates, opponent_candidates=cands,
-                       opponent_mask=mask)

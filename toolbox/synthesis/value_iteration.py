@@ -21,6 +21,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from toolbox.filters.maxmin import ego_candidates, task_candidate_index
 from toolbox.networks.modules import NetworkSpec, ValueNetwork
 from toolbox.scenarios.base import InteractionScenario, OpponentBound, box_vertices_and_centre
 from toolbox.synthesis.minimax import minimax_grid, shaped_margin
@@ -119,20 +120,11 @@ def _bound(scenario: InteractionScenario, settings: ValueIterationSettings) -> O
 
 
 def _ego_candidates(scenario, states):
-    if hasattr(scenario, "ego_action_candidates"):
-        return scenario.ego_action_candidates(states)
-    low, high = scenario.ego_control_low, scenario.ego_control_high
-    grid = torch.stack(torch.meshgrid(*[torch.linspace(float(a), float(b), 3) for a, b in zip(low, high)],
-                                      indexing="ij"), -1).reshape(-1, low.numel()).to(states)
-    return torch.cat([grid.expand(states.shape[0], *grid.shape), scenario.task_policy(states)[:, None]], 1)
+    return ego_candidates(scenario, states)
 
 
 def _task_index(scenario, n_candidates: int) -> int:
-    """Column of the task action among the ego candidates: the scenario's ``task_candidate_index`` when it
-    declares ``ego_action_candidates``, else the last column (the default grid appends it)."""
-    if hasattr(scenario, "ego_action_candidates"):
-        return int(scenario.task_candidate_index)
-    return n_candidates - 1
+    return task_candidate_index(scenario, n_candidates)
 
 
 def bellman_targets(scenario, value_target, bound, states, gamma: float, chunk_rows: int):
