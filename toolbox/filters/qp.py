@@ -257,8 +257,10 @@ class QPFilter(SafetyFilter):
     def describe(self) -> str:
         name = getattr(self.value, "describe", lambda: type(self.value).__name__)()
         relin = f", relinearisations={self.relinearisations}" if self.relinearisations else ""
+        shield = getattr(self.fallback, "describe", None)
+        shield = f", π^shield: {shield()}" if callable(shield) else ""
         return (f"QP filter ({self.solver.backend}), δ={self.level:g}{relin}, V: {name}, "
-                f"bound: {self.bound.describe()}")
+                f"bound: {self.bound.describe()}{shield}")
 
     def filter(self, states: torch.Tensor, task_actions: torch.Tensor, *, differentiable: bool = False
                ) -> FilterOutput:

@@ -71,7 +71,9 @@ class SwitchFilter(SafetyFilter):
 
     def describe(self) -> str:
         name = getattr(self.value, "describe", lambda: type(self.value).__name__)()
-        return f"switch filter, δ={self.level:g}, V: {name}, bound: {self.bound.describe()}"
+        shield = getattr(self.fallback, "describe", None)
+        shield = f", π^shield: {shield()}" if callable(shield) else ""
+        return f"switch filter, δ={self.level:g}, V: {name}, bound: {self.bound.describe()}{shield}"
 
     def filter(self, states: torch.Tensor, task_actions: torch.Tensor) -> FilterOutput:
         check_batch("states", states, self.scenario.state_dim)
