@@ -38,7 +38,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from toolbox.simulate import simulate
 
     summary = simulate(n=args.n, seed=args.seed, filter_name=args.filter, level=args.level,
-                       opponent_name=args.opponent, physical=args.physical, progress=not args.no_progress)
+                       opponent_name=args.opponent, physical=args.physical, progress=not args.no_progress,
+                       fallback=args.fallback)
     print(summary.report())
     if args.json:
         with open(args.json, "w") as f:
@@ -68,7 +69,7 @@ def _cmd_study(args: argparse.Namespace) -> int:
 
     from toolbox.study import FULL, QUICK, run_study
 
-    settings = replace(QUICK if args.quick else FULL, filter=args.filter, workers=args.workers)
+    settings = replace(QUICK if args.quick else FULL, filter=args.filter, workers=args.workers, fallback=args.fallback)
     if args.n is not None:
         settings = replace(settings, n=args.n)
     if args.seed is not None:
@@ -84,11 +85,18 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from toolbox.study.quality import evaluate_quality
 
     report = evaluate_quality(n=args.n, seed=args.seed, workers=args.workers, out=args.json,
-                              progress=not args.no_progress)
+                              progress=not args.no_progress, filter_name=args.filter, fallback=args.fallback,
+                              physical=not args.no_physical, task_only=not args.no_task_only)
     print(report.report())
     if args.json:
         print(f"wrote {args.json}")
     return 0
+
+
+def _add_fallback_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--fallback", choices=("exact", "network"), default="exact",
+                   help="π^shield: exact max–min over the ego candidates E(z) with the fallback network's action as "
+                        "one more candidate (default), or the fallback network alone")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -108,7 +116,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("simulate", help="N batched closed-loop trials of the 18-D scenario")
     p.add_argument("--n", type=_positive_int, default=1000)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--filter", choices=("none", "switch", "qp"), default="none")
+    p.add_argument("--filter", choices=("none", "switch", "qp", "gameplay"), default="none")
+    _add_fallback_argument(p)
     p.add_argument("--level", type=float, default=0.0, help="δ of the filter")
     p.add_argument("--opponent", choices=("nominal", "adversary", "greedy"), default="nominal",
                    help="nominal: a scripted goal-reaching human (the default); adversary: the shipped one; "
@@ -131,7 +140,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("study", help="the paper's case study: DirectCP vs JIST over a δ grid, table and figures")
     p.add_argument("--quick", action="store_true", help="N = 2000 and a short δ grid (minutes)")
-    p.add_argument("--filter", choices=("switch", "qp"), default="switch")
+    p.add_argument("--filter", choices=("switch", "qp", "gameplay"), default="switch")
+    _add_fallback_argument(p)
     p.add_argument("--out", required=True, help="directory for study.json and the figures")
     p.add_argument("--n", type=_positive_int, default=None, help="override N")
     p.add_argument("--seed", type=int, default=None)
@@ -143,6 +153,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n", type=_positive_int, default=20000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=_positive_int, default=2)
+    p.add_argument("--filter", choices=("switch", "qp", "gameplay"), default="switch",
+                   help="the filter measured for BeliefSF and the physical baseline (default: switch)")
+    _add_fallback_argument(p)
+    p.add_argument("--no-physical", action="store_true", help="skip the physical baseline's rollouts")
+    p.add_argument("--no-task-only", action="store_true", help="skip the unfiltered task policy's rollouts")
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=_cmd_evaluate)

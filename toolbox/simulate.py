@@ -48,8 +48,12 @@ class SimulationSummary:
 
 
 def simulate(*, n: int, seed: int, filter_name: str = "none", level: float = 0.0,
-             opponent_name: str = "nominal", physical: bool = False, progress: bool = True) -> SimulationSummary:
-    """Closed-loop trials from P_0 of the task policy (optionally filtered) against an opponent."""
+             opponent_name: str = "nominal", physical: bool = False, progress: bool = True,
+             fallback: str = "exact") -> SimulationSummary:
+    """Closed-loop trials from P_0 of the task policy (optionally filtered) against an opponent.
+
+    ``fallback`` selects π^shield of the filter: "exact" (max–min over E(z) plus the network) or "network".
+    """
     from tqdm.auto import tqdm
 
     from toolbox import scenarios
@@ -62,7 +66,7 @@ def simulate(*, n: int, seed: int, filter_name: str = "none", level: float = 0.0
     else:
         from toolbox.filters import make_filter
 
-        flt = make_filter(sc, filter_name, level=level, physical=physical)
+        flt = make_filter(sc, filter_name, level=level, physical=physical, fallback=fallback)
         ftext = flt.describe()
     if opponent_name == "nominal":
         opp = NominalOpponent(sc)

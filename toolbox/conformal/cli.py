@@ -21,8 +21,8 @@ def _one_thread() -> None:
 def add_verify_command(subparsers: "argparse._SubParsersAction") -> argparse.ArgumentParser:
     """Add the ``verify`` sub-command to the ``toolbox`` parser.
 
-    ``toolbox verify --method {directcp,jist} --delta D --n N --beta B --seed S [--filter switch|qp]
-    [--json FILE]`` certifies the scenario's shipped filter at δ = D against its shipped adversary
+    ``toolbox verify --method {directcp,jist} --delta D --n N --beta B --seed S [--filter switch|qp|gameplay]
+    [--fallback exact|network] [--json FILE]`` certifies the scenario's shipped filter at δ = D against its shipped adversary
     and prints the certificate.
 
     Args:
@@ -40,7 +40,10 @@ def add_verify_command(subparsers: "argparse._SubParsersAction") -> argparse.Arg
     p.add_argument("--n", type=_positive_int, required=True, help="N, number of rollouts (fixed in advance)")
     p.add_argument("--beta", type=_unit_interval, required=True, help="β, confidence parameter in (0, 1)")
     p.add_argument("--seed", type=_nonnegative_int, required=True, help="seed of the initial-state sampler")
-    p.add_argument("--filter", choices=("switch", "qp"), default="switch", help="safety filter (default: switch)")
+    p.add_argument("--filter", choices=("switch", "qp", "gameplay"), default="switch",
+                   help="safety filter (default: switch)")
+    p.add_argument("--fallback", choices=("exact", "network"), default="exact",
+                   help="π^shield: exact max–min over the ego candidates plus the network (default), or the network")
     p.add_argument("--scenario", default="vehicle_pedestrian", help="registered scenario (default: %(default)s)")
     p.add_argument("--horizon", type=_positive_int, default=None, help="T in steps (default: the scenario's)")
     p.add_argument("--shard-size", type=_positive_int, default=2000, help="rollouts per shard (default: 2000)")
@@ -65,7 +68,7 @@ def run_verify(args: argparse.Namespace) -> int:
                    horizon=args.horizon, shard_size=args.shard_size, progress=not args.no_progress)
     try:
         scenario = scenarios.get(args.scenario)
-        safety_filter = make_filter(scenario, args.filter, level=args.delta)
+        safety_filter = make_filter(scenario, args.filter, level=args.delta, fallback=args.fallback)
         if args.workers:
             from concurrent.futures import ProcessPoolExecutor
 

@@ -41,7 +41,8 @@ class StudySettings:
         levels: the δ grid.
         seed: calibration seed (P_0 proposal stream).
         rejection_samples: fresh P_0 states for the rejection rates (their own seed stream).
-        filter: "switch" or "qp".
+        filter: "switch", "qp" or "gameplay".
+        fallback: π^shield, "exact" (the max–min over E(z) plus the network) or "network".
         shard_size: rollouts per shard (fixed, so results do not depend on the workers).
         workers: processes for the rollouts (1 runs in this process).
         trajectory_seed: seed of the one closed-loop belief trajectory that is plotted.
@@ -56,6 +57,7 @@ class StudySettings:
     shard_size: int = 2500
     workers: int = 2
     trajectory_seed: int = 7
+    fallback: str = "exact"
 
 
 FULL = StudySettings()
@@ -143,7 +145,7 @@ def run_study(settings: StudySettings, out_dir: str | Path, *, progress: bool = 
     try:
         for level in settings.levels:
             t0 = time.perf_counter()
-            flt = make_filter(sc, settings.filter, level=level)
+            flt = make_filter(sc, settings.filter, level=level, fallback=settings.fallback)
             sd = sample_region(sc, SafeSetRegion(V, level), settings.n, settings.seed, progress=progress)
             sj = sample_region(sc, TrustedInferenceRegion(V, level, h_L), settings.n, settings.seed,
                                progress=progress)
@@ -214,7 +216,7 @@ def _figures(sc, V, h_L, adversary, settings, result: StudyResult, out: Path) ->
         sc, V, h_L, {"δ_JIST": ref["jist_level"], "δ_baseline": ref["baseline_level"]},
         out / "level_set_slices.png", reference_state=reference_state))
     init = sc.sample_initial_states(64, np.random.default_rng(settings.trajectory_seed))
-    flt = make_filter(sc, settings.filter, level=levels[0])
+    flt = make_filter(sc, settings.filter, level=levels[0], fallback=settings.fallback)
     traj = rollout(sc, flt, adversary, init, record=True)
     # show the trajectory whose class belief stayed closest to uniform the longest (the deceptive kind)
     b_ped = traj.states[:, :, 7]

@@ -1,6 +1,7 @@
 """``toolbox evaluate``: the quality of the shipped filters, measured with the toolbox's own rollouts.
 
-From N starts in each filter's Ω_0 = {V ≥ 0} (P_0 restricted, seeded), the δ = 0 switch filter runs
+From N starts in each filter's Ω_0 = {V ≥ 0} (P_0 restricted, seeded), the δ = 0 filter (switch by
+default; ``filter_name`` and ``fallback`` choose it, see :func:`toolbox.filters.make_filter`) runs
 against the shipped adversary for T = 100 steps. Reported: safe rate and completion; the same with
 the opponent confined to Û(z) (the Inference Hypothesis enforced); safe rate conditional on inference
 holding; failures with and without failed inference; and the volume P_0(V ≥ 0) of BeliefSF vs the
@@ -51,6 +52,12 @@ class QualityReport:
     task_only_safe_rate: float
     task_only_completion_rate: float
     wall_time_s: float
+    filter: str = "switch"
+    fallback: str = "exact"
+    belief_intervention_rate: float = float("nan")
+    physical_intervention_rate: float = float("nan")
+    belief_seconds_per_step: float = float("nan")
+    physical_seconds_per_step: float = float("nan")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -58,9 +65,11 @@ class QualityReport:
     def report(self) -> str:
         p = lambda x: f"{100 * x:6.2f} %"  # noqa: E731
         return "\n".join([
-            f"Quality of the shipped filters (δ = 0 switch filters vs the shipped adversary, N = {self.n} starts "
-            f"in each Ω_0, T = 100, seed {self.seed})",
+            f"Quality of the shipped filters (δ = 0 {self.filter} filters, {self.fallback} fallback, vs the shipped "
+            f"adversary, N = {self.n} starts in each Ω_0, T = 100, seed {self.seed})",
             f"BeliefSF  safe rate {p(self.belief_safe_rate)}   completion {p(self.belief_completion_rate)}",
+            f"          interventions on {p(self.belief_intervention_rate)} of steps; "
+            f"{1e3 * self.belief_seconds_per_step:.2f} ms of rollout per step of N trials",
             f"          inference failed on {p(self.belief_inference_failure_rate)} of trajectories",
             f"          safe | inference held {p(self.belief_safe_rate_inference_held)}   "
             f"safe | inference failed {p(self.belief_safe_rate_inference_failed)}",
@@ -68,7 +77,9 @@ class QualityReport:
             f"{self.belief_failures_inference_held} with correct inference",
             f"          opponent confined to Û(z): safe {p(self.belief_confined_safe_rate)}   "
             f"completion {p(self.belief_confined_completion_rate)}",
-            f"Physical  safe rate {p(self.physical_safe_rate)}   completion {p(self.physical_completion_rate)}",
+            f"Physical  safe rate {p(self.physical_safe_rate)}   completion {p(self.physical_completion_rate)}   "
+            f"interventions on {p(self.physical_intervention_rate)} of steps; "
+            f"{1e3 * self.physical_seconds_per_step:.2f} ms per step",
             f"Volume    P_0(V ≥ 0): BeliefSF {p(self.belief_volume)}   physical baseline {p(self.physical_volume)}",
             f"Task policy alone (no filter), same BeliefSF starts: safe {p(self.task_only_safe_rate)}   "
             f"completion {p(self.task_only_completion_rate)}",
@@ -83,32 +94,55 @@ def _one_thread() -> None:
 
 
 def evaluate_quality(*, n: int = 20000, seed: int = 0, workers: int = 2, shard_size: int = 2500,
-                     out: str | Path | None = None, progress: bool = True, log=print) -> QualityReport:
-    """Measure the shipped BeliefSF and physical baseline (see the module docstring)."""
+                     out: str | Path | None = None, progress: bool = True, log=print, filter_name: str = "switch",
+                     fallback: str = "exact", physical: bool = True, task_only: bool = True) -> QualityReport:
+    """Measure the shipped BeliefSF and physical baseline (see the module docstring).
+
+    Args:
+        n: starts per filter.
+        seed: the seed (the starts use their own stream derived from it).
+        workers: rollout processes.
+        shard_size: rollouts per shard.
+        out: also write the report as JSON here.
+        progress: show progress bars.
+        log: where progress lines go.
+        filter_name: "switch", "qp" or "gameplay", for BeliefSF and the physical baseline.
+        fallback: π^shield, "exact" or "network".
+        physical: also roll out the physical baseline (else its fields are NaN).
+        task_only: also roll out the unfiltered task policy (else its fields are NaN).
+    """
     from toolbox import scenarios
     from toolbox.filters import make_filter
 
     start = time.perf_counter()
     sc = scenarios.get("vehicle_pedestrian")
     quality_seed = seed + _QUALITY_SEED_OFFSET
-    belief = make_filter(sc, "switch", level=0.0)
-    physical = make_filter(sc, "switch", level=0.0, physical=True)
+    belief = make_filter(sc, filter_name, level=0.0, fallback=fallback)
+    physical_filter = make_filter(sc, filter_name, level=0.0, physical=True, fallback=fallback)
     adversary = sc.adversary
     init_b = sample_region(sc, SafeSetRegion(sc.value, 0.0), n, quality_seed, progress=progress).initial
-    init_p = sample_region(sc, SafeSetRegion(sc.physical_value, 0.0), n, quality_seed, progress=progress).initial
+    init_p = (sample_region(sc, SafeSetRegion(sc.physical_value, 0.0), n, quality_seed, progress=progress).initial
+              if physical else None)
     executor = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_one_thread) if workers > 1 else None
     def _run(flt, initial, *, confine: bool) -> RolloutResult:
         return rollout_in_shards(sc, flt, adversary, initial, horizon=sc.horizon, shard_size=shard_size,
                                  executor=executor, progress=progress, confine_to_inferred_bound=confine)
 
+    def _timed(flt, initial, *, confine: bool) -> tuple[RolloutResult, float]:
+        t0 = time.perf_counter()
+        result = _run(flt, initial, confine=confine)
+        return result, (time.perf_counter() - t0) / sc.horizon
+
+    nan = float("nan")
     try:
-        rb = _run(belief, init_b, confine=False)
+        rb, step_b = _timed(belief, init_b, confine=False)
         log(f"BeliefSF: safe {rb.safe_rate:.4f}, completion {rb.completion_rate:.4f}")
         rc = _run(belief, init_b, confine=True)
         log(f"BeliefSF, confined to Û: safe {rc.safe_rate:.4f}")
-        rp = _run(physical, init_p, confine=False)
-        log(f"physical: safe {rp.safe_rate:.4f}, completion {rp.completion_rate:.4f}")
-        rt = _run(None, init_b, confine=False)
+        rp, step_p = _timed(physical_filter, init_p, confine=False) if physical else (None, nan)
+        if rp is not None:
+            log(f"physical: safe {rp.safe_rate:.4f}, completion {rp.completion_rate:.4f}")
+        rt = _run(None, init_b, confine=False) if task_only else None
     finally:
         if executor is not None:
             executor.shutdown()
@@ -126,10 +160,15 @@ def evaluate_quality(*, n: int = 20000, seed: int = 0, workers: int = 2, shard_s
         belief_failures_inference_held=int((unsafe & held).sum()),
         belief_failures_inference_failed=int((unsafe & ~held).sum()),
         belief_confined_safe_rate=rc.safe_rate, belief_confined_completion_rate=rc.completion_rate,
-        physical_safe_rate=rp.safe_rate, physical_completion_rate=rp.completion_rate,
+        physical_safe_rate=rp.safe_rate if rp is not None else nan,
+        physical_completion_rate=rp.completion_rate if rp is not None else nan,
         belief_volume=vol_b, physical_volume=vol_p,
-        task_only_safe_rate=rt.safe_rate, task_only_completion_rate=rt.completion_rate,
-        wall_time_s=time.perf_counter() - start)
+        task_only_safe_rate=rt.safe_rate if rt is not None else nan,
+        task_only_completion_rate=rt.completion_rate if rt is not None else nan,
+        wall_time_s=time.perf_counter() - start, filter=filter_name, fallback=fallback,
+        belief_intervention_rate=float(rb.interventions.float().mean()) / sc.horizon,
+        physical_intervention_rate=float(rp.interventions.float().mean()) / sc.horizon if rp is not None else nan,
+        belief_seconds_per_step=step_b, physical_seconds_per_step=step_p)
     if out is not None:
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         Path(out).write_text(json.dumps(report.to_dict(), indent=2) + "\n")
