@@ -9,6 +9,9 @@ Run: ``python benchmarks/bench_filters.py`` (with the package installed, ``pip i
 * Verification: states per second of one call on N = 20000 states (cvxpy on a subsample, scaled).
 * Per QP: the exact batched solver, OSQP and cvxpy on the filter's own QP instances at those states,
   and the single-instance paths (plain-Python closed form, batched exact solver at B = 1).
+* Exact fallback vs network fallback (issue 9): the switch filter with π^shield = the max–min over
+  E(z) ∪ {network} against the network alone, batched (N states) and at one state, as ratios; and the
+  gameplay filter's one-state latency (``--skip-fallback`` leaves this section out).
 
 The shipped networks are used if they exist; otherwise freshly initialised V and π^shield
 (width 128, depth 3, on "belief_features") stand in, which the output says. δ defaults to the
@@ -23,7 +26,8 @@ import numpy as np
 import torch
 
 import toolbox.scenarios as scenarios
-from toolbox.filters import FilterStatus, QPFilter, QPSolverSettings, SwitchFilter
+from toolbox.filters import (FilterStatus, GameplayFilter, GameplaySettings, MaxMinFallback, QPFilter,
+                             QPSolverSettings, SwitchFilter)
 from toolbox.filters.online import OnlineEvaluator
 from toolbox.filters.qp import solve_projection_small
 from toolbox.filters.qp_solvers import solve_projection_cvxpy, solve_projection_exact, solve_projection_osqp
@@ -78,6 +82,8 @@ def main():
     parser.add_argument("--level", type=float, default=None, help="δ (default: median worst-case value)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--skip-fallback", action="store_true", help="leave out the exact-fallback section")
+    parser.add_argument("--only-fallback", action="store_true", help="run only the exact-fallback section")
     args = parser.parse_args()
     if args.online_calls < 200:
         parser.error("--online-calls must be >= 200")
@@ -92,6 +98,11 @@ def main():
     level = float(worst.median()) if args.level is None else args.level
     print(f"vehicle_pedestrian, {source}; {sc.dtype}, torch {torch.__version__}, {torch.get_num_threads()} thread(s)")
     print(f"δ = {level:.4g}" + (" (median worst-case value at the task action)" if args.level is None else ""))
+
+    if not args.skip_fallback:
+        bench_exact_fallback(sc, value, fallback, states, task, args.online_calls)
+    if args.only_fallback:
+        return
 
     filters = make_filters(sc, value, fallback, level, online=True)
 
@@ -193,6 +204,61 @@ def main():
     print(f"\nonline QP-filter call {target * 1e3:.3f} ms (batched path {latency['QP exact'][3] * 1e3:.2f} ms): "
           f"{verdict} the 1 ms target; switch {max(latency['switch'][:2]) * 1e3:.3f} ms; "
           f"exact batched QP is {osqp_s / exact_s:.0f}x faster per QP than OSQP (target >= 20x)")
+
+
+def bench_exact_fallback(sc, value, network, states, task, online_calls: int) -> None:
+    """Extra cost of the exact fallback over the network fallback, and the gameplay filter's latency (δ = 0)."""
+    bound = sc.inferred_bound()
+    shield = MaxMinFallback(sc, value, bound, network)
+    switch_net = SwitchFilter(sc, value, network, level=0.0, bound=bound)
+    switch_exact = SwitchFilter(sc, value, shield, level=0.0, bound=bound)
+    gameplay = GameplayFilter(sc, value, shield, level=0.0, bound=bound, settings=GameplaySettings())
+    n = states.shape[0]
+    print(f"\nexact fallback vs network fallback (switch filter, δ = 0, N = {n} P_0 states)")
+    for f in (switch_net, switch_exact, gameplay):
+        f(states[:64], task[:64])  # warm-up
+    with torch.no_grad():
+        t_net = median_seconds(lambda: switch_net(states, task), repeats=3)
+        t_exact = median_seconds(lambda: switch_exact(states, task), repeats=3)
+        out = switch_net(states, task)
+        fallback_rows = out.intervened.nonzero()[:, 0]
+        z_fb = states[fallback_rows]
+        t_pol_net = median_seconds(lambda: network(z_fb), repeats=3)
+        t_pol_exact = median_seconds(lambda: shield(z_fb), repeats=3)
+        t_game = median_seconds(lambda: gameplay(states, task), repeats=1)
+        game = gameplay(states, task)
+    share = fallback_rows.numel() / n
+    print(f"  one filter call on N states: network fallback {t_net:7.3f} s, exact {t_exact:7.3f} s "
+          f"= {t_exact / t_net:5.2f} x  ({100 * share:.2f} % of the states fall back)")
+    print(f"  π^shield alone on the {fallback_rows.numel()} fallback states: network {t_pol_net * 1e3:8.2f} ms, "
+          f"exact {t_pol_exact * 1e3:8.2f} ms = {t_pol_exact / t_pol_net:6.1f} x "
+          f"({t_pol_exact / max(fallback_rows.numel(), 1) * 1e6:.0f} us per fallback state)")
+    counts = {s.name: int((game.status == s).sum()) for s in FilterStatus if bool((game.status == s).any())}
+    print(f"  gameplay filter (H = {gameplay.settings.horizon}, gate band {gameplay.settings.gate_band:g}): "
+          f"{t_game:7.3f} s = {t_game / t_net:5.2f} x the switch filter with the network fallback   {counts}")
+    fb = int(fallback_rows[0])
+    kept = int((~out.intervened).nonzero()[0, 0])
+    gated_rows = ((out.value >= 0) & (out.value < gameplay.settings.gate_band)).nonzero()[:, 0]
+    gated = int(gated_rows[0]) if gated_rows.numel() else kept
+    calls = max(online_calls // 5, 40)
+    print(f"  one state (median of {calls} calls; the switch filter's check on its CasADi fast path)")
+    rows = {}
+    for name, f, i in (("switch, network fallback", switch_net, fb), ("switch, exact fallback", switch_exact, fb),
+                       ("π^shield network alone", None, fb), ("π^shield exact alone", None, fb),
+                       ("gameplay, task kept, no game", gameplay, kept), ("gameplay, game played", gameplay, gated),
+                       ("gameplay, falls back", gameplay, fb)):
+        z1, u1 = states[i], task[i]
+        if f is None:
+            policy = network if "network" in name else shield
+            call = lambda: policy(z1[None])  # noqa: E731
+        else:
+            call = lambda: f(z1, u1)  # noqa: E731
+        for _ in range(3):
+            call()
+        rows[name] = median_seconds(call, repeats=calls)
+        print(f"    {name:<30} {rows[name] * 1e3:8.3f} ms")
+    print(f"  one state, switch filter: exact / network fallback = "
+          f"{rows['switch, exact fallback'] / rows['switch, network fallback']:.1f} x where it falls back")
 
 
 if __name__ == "__main__":

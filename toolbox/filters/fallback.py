@@ -90,8 +90,8 @@ class MaxMinFallback(Policy):
                  chunk_rows: int = 32768) -> None:
         if not callable(value) or not callable(network):
             raise ValueError("value and network must be callables on (B, n) states")
-        if not isinstance(bound, OpponentBound):
-            raise ValueError(f"bound must be an OpponentBound, got {type(bound).__name__}")
+        if not callable(getattr(bound, "candidates", None)):
+            raise ValueError(f"bound must be an OpponentBound (with candidates(states)), got {type(bound).__name__}")
         if isinstance(chunk_rows, bool) or not isinstance(chunk_rows, int) or chunk_rows <= 0:
             raise ValueError(f"chunk_rows must be a positive integer, got {chunk_rows!r}")
         self.scenario = scenario
