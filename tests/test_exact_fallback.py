@@ -175,3 +175,17 @@ def test_deterministic(sc, states):
     b = make_fallback(sc).decide(states)
     assert torch.equal(a.actions, b.actions) and torch.equal(a.index, b.index)
     np.testing.assert_array_equal(a.value.numpy(), b.value.numpy())
+
+
+@pytest.mark.parametrize("argv", [["simulate"], ["evaluate"], ["study", "--out", "x"],
+                                  ["verify", "--method", "jist", "--delta", "0", "--n", "5", "--beta", "0.1",
+                                   "--seed", "0"]])
+def test_cli_takes_fallback_and_gameplay(argv):
+    from toolbox.cli import build_parser
+
+    parser = build_parser()
+    assert parser.parse_args(argv).fallback == "exact"
+    args = parser.parse_args(argv + ["--fallback", "network", "--filter", "gameplay"])
+    assert args.fallback == "network" and args.filter == "gameplay"
+    with pytest.raises(SystemExit):
+        parser.parse_args(argv + ["--fallback", "grid"])
