@@ -89,6 +89,9 @@ nav:
       - Filters:
           - toolbox.filters.protocol: api/filters-protocol.md
           - toolbox.filters.switch: api/filters-switch.md
+          - toolbox.filters.maxmin: api/filters-maxmin.md
+          - toolbox.filters.fallback: api/filters-fallback.md
+          - toolbox.filters.gameplay: api/filters-gameplay.md
           - toolbox.filters.qp: api/filters-qp.md
           - toolbox.filters.qp_solvers: api/filters-qp_solvers.md
           - toolbox.filters.online: api/filters-online.md
