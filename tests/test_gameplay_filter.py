@@ -124,3 +124,15 @@ def test_verify_runs_with_the_gameplay_filter(sc):
     for method in ("directcp", "jist"):
         cert = verify(sc, flt, method=method, n=16, confidence=0.1, seed=3, horizon=10, progress=False)
         assert cert.n_samples == 16 and "gameplay filter" in cert.filter
+
+
+def test_filters_with_the_exact_fallback_pickle(sc, batch):
+    """Spawned rollout workers receive the filter by pickle: the copy decides the same."""
+    import pickle
+
+    z, u = batch
+    z, u = z[50:70], u[50:70]
+    for flt in (make_filter(sc, "switch"), make_filter(sc, "gameplay"), make_filter(sc, "qp", physical=True)):
+        copy = pickle.loads(pickle.dumps(flt))
+        a, b = flt(z, u), copy(z, u)
+        assert torch.equal(a.actions, b.actions) and torch.equal(a.status, b.status)
