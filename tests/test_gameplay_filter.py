@@ -136,3 +136,19 @@ def test_filters_with_the_exact_fallback_pickle(sc, batch):
         copy = pickle.loads(pickle.dumps(flt))
         a, b = flt(z, u), copy(z, u)
         assert torch.equal(a.actions, b.actions) and torch.equal(a.status, b.status)
+
+
+def test_greedy_opponent_is_the_exact_fallbacks_attaining_candidate(sc, batch):
+    """The imagined opponent: the same reply whether it comes from the exact fallback's table or is computed."""
+    from toolbox.filters import greedy_opponent
+
+    z = batch[0][:30]
+    shield = make_filter(sc, "switch").fallback
+    decision = shield.decide(z)
+    reply = greedy_opponent(sc, sc.value, shield.bound, z, decision.actions)
+    torch.testing.assert_close(reply, decision.opponent_actions)
+    # with the network as π^shield the game uses the computed reply; it still never keeps more than switch
+    z, u = batch
+    gameplay = make_filter(sc, "gameplay", fallback="network", settings=GameplaySettings(horizon=2, gate_band=0.3))
+    game, switch = gameplay(z[:40], u[:40]), _switch(sc, sc.fallback)(z[:40], u[:40])
+    assert bool((game.intervened | ~switch.intervened).all())
