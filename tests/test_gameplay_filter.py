@@ -152,3 +152,27 @@ def test_greedy_opponent_is_the_exact_fallbacks_attaining_candidate(sc, batch):
     gameplay = make_filter(sc, "gameplay", fallback="network", settings=GameplaySettings(horizon=2, gate_band=0.3))
     game, switch = gameplay(z[:40], u[:40]), _switch(sc, sc.fallback)(z[:40], u[:40])
     assert bool((game.intervened | ~switch.intervened).all())
+
+
+def test_empty_opponent_set_at_z_fails_closed(sc, batch):
+    from toolbox.scenarios.base import OpponentBound
+
+    class EmptyOnFirstRow(OpponentBound):
+        def __init__(self, inner):
+            self.inner = inner
+
+        def candidates(self, states):
+            cands, mask = self.inner.candidates(states)
+            mask = mask.clone()
+            mask[0] = False
+            return cands, mask
+
+        def contains(self, states, actions):
+            return self.inner.contains(states, actions)
+
+    z, u = batch
+    far = batch[0][80:83], batch[1][80:83]  # rows whose one-step worst value is ≥ 0.3: kept without a game
+    flt = GameplayFilter(sc, sc.value, sc.fallback, bound=EmptyOnFirstRow(sc.inferred_bound()))
+    out = flt(*far)
+    assert out.status.tolist() == [FilterStatus.FALLBACK, FilterStatus.TASK, FilterStatus.TASK]
+    torch.testing.assert_close(out.actions[0], sc.fallback(far[0][:1])[0])

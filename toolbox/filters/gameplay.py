@@ -14,7 +14,8 @@ V(s_H) ≥ δ; the task action is kept iff the game passes for every k.
 Gated: the game runs only where the one-step check passes within a band, δ ≤ min_k V(s_0^k) < δ + band.
 Below δ the filter falls back at once (as the switch filter); at or above δ + band it keeps the task action
 (as the switch filter). With band 0 or H = 0 it is the switch filter. A NaN anywhere in a game, or an
-imagined state with no valid opponent candidate, fails the game (fail closed).
+imagined state with no valid opponent candidate, fails the game (fail closed). A state z with no valid
+opponent candidate gets π^shield (status ``FALLBACK``): there is nothing to check the task action against.
 """
 
 from __future__ import annotations
@@ -143,7 +144,8 @@ class GameplayFilter(SafetyFilter):
                                 value=states.new_zeros(0), status=torch.zeros(0, dtype=torch.int8))
         worst = worst_successor_value(self.scenario, self.value, self.bound, states, task_actions)
         nan = torch.isnan(worst)
-        passed = (worst >= self.level) & ~nan
+        empty = worst == float("inf")  # no valid opponent candidate at z: fail closed
+        passed = (worst >= self.level) & ~nan & ~empty
         gated = passed & (worst < self.level + self.settings.gate_band)
         game_failed = torch.zeros_like(passed)
         if self.settings.horizon > 0 and bool(gated.any()):

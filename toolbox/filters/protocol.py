@@ -21,7 +21,7 @@ class FilterStatus(enum.IntEnum):
     QP_INFEASIBLE = 3   # (QP) the QP was infeasible; π^shield applied
     QP_REJECTED = 4     # (QP) the projected action failed the true constraint; π^shield applied
     NAN_VALUE = 5       # V was NaN; treated as an intervention, π^shield applied
-    GAME_FAILED = 6     # (gameplay) the one-step check passed but the imagined game failed; π^shield applied
+    GAME_FAILED = 8     # (gameplay) the one-step check passed but the imagined game failed; π^shield applied
 
 
 @dataclass(frozen=True)
