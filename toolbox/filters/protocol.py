@@ -26,6 +26,7 @@ class FilterStatus(enum.IntEnum):
     NAN_VALUE = 5       # V was NaN; treated as an intervention, π^shield applied
     EMPTY_BOUND = 6     # the opponent set was empty (no plausible type): nothing to check, π^shield applied
     TASK_CLIPPED = 7    # the task action lay outside the ego control box; clip(u_task) passed the check and was kept
+    GAME_FAILED = 8     # (gameplay) the one-step check passed but the imagined game failed; π^shield applied
 
 
 @dataclass(frozen=True)

@@ -297,8 +297,10 @@ class QPFilter(SafetyFilter):
         relin = f", relinearisations={self.relinearisations}" if self.relinearisations else ""
         relin += f", refine_steps={self.refine_steps}" if self.refine_steps else ""
         relin += ", float64 linearisation" if self.float64_linearisation else ""
+        shield = getattr(self.fallback, "describe", None)
+        shield = f", π^shield: {shield()}" if callable(shield) else ""
         return (f"QP filter ({self.solver.backend}), δ={self.level:g}{relin}, V: {name}, "
-                f"bound: {self.bound.describe()}")
+                f"bound: {self.bound.describe()}{shield}")
 
     def filter(self, states: torch.Tensor, task_actions: torch.Tensor, *, differentiable: bool = False
                ) -> FilterOutput:

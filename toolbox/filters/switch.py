@@ -101,7 +101,9 @@ class SwitchFilter(SafetyFilter):
     def describe(self) -> str:
         name = getattr(self.value, "describe", lambda: type(self.value).__name__)()
         refine = f", refine_steps={self.refine_steps}" if self.refine_steps else ""
-        return f"switch filter, δ={self.level:g}{refine}, V: {name}, bound: {self.bound.describe()}"
+        shield = getattr(self.fallback, "describe", None)
+        shield = f", π^shield: {shield()}" if callable(shield) else ""
+        return f"switch filter, δ={self.level:g}{refine}, V: {name}, bound: {self.bound.describe()}{shield}"
 
     def _box(self, dtype):
         lo, hi = getattr(self.scenario, "ego_control_low", None), getattr(self.scenario, "ego_control_high", None)

@@ -47,7 +47,8 @@ class StudySettings:
         levels: the δ grid.
         seed: calibration seed (P_0 proposal stream).
         rejection_samples: fresh P_0 states for the rejection rates (their own seed stream).
-        filter: "switch" or "qp".
+        filter: "switch", "qp" or "gameplay".
+        fallback: π^shield, "exact" (the max–min over E(z) plus the network) or "network".
         shard_size: rollouts per shard (fixed, so results do not depend on the workers).
         workers: processes for the rollouts (1 runs in this process).
         trajectory_seed: seed of the one closed-loop belief trajectory that is plotted.
@@ -69,6 +70,7 @@ class StudySettings:
     baseline_search: str = "bisection"
     baseline_tolerance: float = 0.025
     baseline_max_steps: int = 4
+    fallback: str = "exact"
 
 
 FULL = StudySettings()
@@ -188,7 +190,7 @@ def run_study(settings: StudySettings, out_dir: str | Path, *, progress: bool = 
     try:
         for level in settings.levels:
             t0 = time.perf_counter()
-            flt = make_filter(sc, settings.filter, level=level)
+            flt = make_filter(sc, settings.filter, level=level, fallback=settings.fallback)
             store = _checkpoint(checkpoints, settings, sc, flt, adversary, h_L, level)
             restored = {method: store.load_certificate(method) for method in ("directcp", "jist")}
             certificates.update({(method, level): c for method, c in restored.items() if c is not None})
@@ -304,7 +306,7 @@ def _directcp_certifier(sc, settings: StudySettings, progress: bool, log, checkp
         if level in cache:
             return cache[level]
         t0 = time.perf_counter()
-        flt = make_filter(sc, settings.filter, level=level)
+        flt = make_filter(sc, settings.filter, level=level, fallback=settings.fallback)
         store = None
         if checkpoints is not None:
             store = _checkpoint(checkpoints, settings, sc, flt, sc.adversary, sc.inference_score, level)
@@ -364,7 +366,7 @@ def _figures(sc, V, h_L, adversary, settings, result: StudyResult, out: Path) ->
         sc, V, h_L, {"δ_JIST": ref["jist_level"], "δ_baseline": ref["baseline_level"]},
         out / "level_set_slices.png", reference_state=reference_state))
     init = sc.sample_initial_states(64, np.random.default_rng(settings.trajectory_seed))
-    flt = make_filter(sc, settings.filter, level=levels[0])
+    flt = make_filter(sc, settings.filter, level=levels[0], fallback=settings.fallback)
     traj = rollout(sc, flt, adversary, init, record=True)
     # show the trajectory whose class belief stayed closest to uniform the longest (the deceptive kind)
     b_ped = traj.states[:, :, 7]
