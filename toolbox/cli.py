@@ -107,7 +107,8 @@ def _cmd_attack(args: argparse.Namespace) -> int:
     members = tuple(m for m in args.members.split(",") if m) if args.members else None
     report = run_attack(filter_name=args.filter, physical=args.physical, n=args.n, seed=args.seed, members=members,
                         mpc_plans=args.mpc_plans, mpc_pieces=args.mpc_pieces, adversary=adversary, out=args.json,
-                        progress=not args.no_progress, log=None if args.no_progress else print)
+                        progress=not args.no_progress, log=None if args.no_progress else print,
+                        fallback=args.fallback)
     print(report.report())
     if args.json:
         print(f"wrote {args.json}")
@@ -198,6 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--members", default=None,
                    help="comma-separated member names or groups (constant, lead_pursuit, scripted, all); default all")
+    _add_fallback_argument(p)
     p.add_argument("--mpc-plans", type=_positive_int, default=32, help="M, plans of the model-predictive search")
     p.add_argument("--mpc-pieces", type=_positive_int, default=4, help="P, pieces per plan")
     p.add_argument("--adversary", default=None, metavar="FILE",

@@ -117,7 +117,8 @@ class AttackReport:
 
 def run_attack(*, filter_name: str = "switch", physical: bool = False, n: int = 2000, seed: int = 0,
                members: list[str] | tuple[str, ...] | None = None, mpc_plans: int = 32, mpc_pieces: int = 4,
-               adversary=None, out: str | Path | None = None, progress: bool = True, log=print) -> AttackReport:
+               adversary=None, out: str | Path | None = None, progress: bool = True, log=print,
+               fallback: str = "exact") -> AttackReport:
     """Run the league against the shipped ``filter_name`` filter (see the module docstring).
 
     Args:
@@ -132,6 +133,7 @@ def run_attack(*, filter_name: str = "switch", physical: bool = False, n: int = 
         out: write the report as JSON here.
         progress: show the rejection sampler's progress bar.
         log: one line per finished member (None: silent).
+        fallback: the filter's π^shield, "exact" (default) or "network" (see `toolbox.filters.make_filter`).
     """
     from toolbox import scenarios
     from toolbox.filters import make_filter
@@ -140,7 +142,7 @@ def run_attack(*, filter_name: str = "switch", physical: bool = False, n: int = 
         raise ValueError(f"n must be a positive integer, got {n!r}")
     start = time.perf_counter()
     sc = scenarios.get("vehicle_pedestrian")
-    flt = make_filter(sc, filter_name, level=0.0, physical=physical)
+    flt = make_filter(sc, filter_name, level=0.0, physical=physical, fallback=fallback)
     value = getattr(flt, "value", None)
     if value is None:
         value = sc.physical_value if physical else sc.value
