@@ -236,9 +236,9 @@ def test_lowered_function_rejects_integer_and_mixed_dtypes(sc):
 
 
 # ---- the filters (issue 11: fail closed) -----------------------------------------------------------
-from toolbox.filters import FilterStatus, QPFilter, SwitchFilter, VerifiedFilter  # noqa: E402
+from toolbox.filters import FilterStatus, GameplayFilter, QPFilter, SwitchFilter, VerifiedFilter  # noqa: E402
 
-FILTERS = {"switch": SwitchFilter, "qp": QPFilter}
+FILTERS = {"switch": SwitchFilter, "qp": QPFilter, "gameplay": GameplayFilter}
 
 
 @pytest.fixture(scope="module")

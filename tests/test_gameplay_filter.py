@@ -174,5 +174,5 @@ def test_empty_opponent_set_at_z_fails_closed(sc, batch):
     far = batch[0][80:83], batch[1][80:83]  # rows whose one-step worst value is ≥ 0.3: kept without a game
     flt = GameplayFilter(sc, sc.value, sc.fallback, bound=EmptyOnFirstRow(sc.inferred_bound()))
     out = flt(*far)
-    assert out.status.tolist() == [FilterStatus.FALLBACK, FilterStatus.TASK, FilterStatus.TASK]
+    assert out.status.tolist() == [FilterStatus.EMPTY_BOUND, FilterStatus.TASK, FilterStatus.TASK]
     torch.testing.assert_close(out.actions[0], sc.fallback(far[0][:1])[0])

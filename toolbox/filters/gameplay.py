@@ -27,10 +27,9 @@ from typing import Callable
 import torch
 
 from toolbox.filters.fallback import MaxMinFallback
-from toolbox.filters.protocol import FilterOutput, FilterStatus, SafetyFilter, check_level
+from toolbox.filters.protocol import FilterOutput, FilterStatus, SafetyFilter, check_filter_inputs, check_level
 from toolbox.filters.switch import worst_successor_value
 from toolbox.scenarios.base import InteractionScenario, OpponentBound
-from toolbox.scenarios.validation import check_batch
 
 __all__ = ["GameplaySettings", "GameplayFilter", "greedy_opponent"]
 
@@ -131,17 +130,20 @@ class GameplayFilter(SafetyFilter):
 
     @torch.no_grad()
     def filter(self, states: torch.Tensor, task_actions: torch.Tensor) -> FilterOutput:
-        check_batch("states", states, self.scenario.state_dim)
-        check_batch("task_actions", task_actions, self.scenario.ego_control_dim)
-        if states.ndim == 1 and task_actions.ndim == 1:  # one state
-            return self.filter(states[None], task_actions[None]).row(0)
-        if states.ndim != task_actions.ndim or task_actions.shape[0] != states.shape[0]:
-            raise ValueError(f"task_actions must be ({states.shape[0]}, {self.scenario.ego_control_dim}) like "
-                             f"states, got {tuple(task_actions.shape)}")
+        states, task_actions, single = check_filter_inputs(self.scenario, states, task_actions)
+        out = self._filter(states, task_actions)
+        return out.row(0) if single else out
+
+    def _filter(self, states: torch.Tensor, task_actions: torch.Tensor) -> FilterOutput:
         B = states.shape[0]
         if B == 0:
-            return FilterOutput(actions=task_actions.clone(), intervened=torch.zeros(0, dtype=torch.bool),
-                                value=states.new_zeros(0), status=torch.zeros(0, dtype=torch.int8))
+            return FilterOutput.empty(states, task_actions)
+        # out-of-box task actions are clipped (F applies the clip anyway) and counted, as in the switch filter
+        lo = self.scenario.ego_control_low.to(task_actions.dtype)
+        hi = self.scenario.ego_control_high.to(task_actions.dtype)
+        clipped = ((task_actions < lo) | (task_actions > hi)).any(dim=1)
+        if bool(clipped.any()):
+            task_actions = torch.minimum(torch.maximum(task_actions, lo), hi)
         worst = worst_successor_value(self.scenario, self.value, self.bound, states, task_actions)
         nan = torch.isnan(worst)
         empty = worst == float("inf")  # no valid opponent candidate at z: fail closed
@@ -160,6 +162,8 @@ class GameplayFilter(SafetyFilter):
         status[~passed] = FilterStatus.FALLBACK
         status[nan] = FilterStatus.NAN_VALUE
         status[game_failed] = FilterStatus.GAME_FAILED
+        status[empty] = FilterStatus.EMPTY_BOUND
+        status[keep & clipped] = FilterStatus.TASK_CLIPPED
         return FilterOutput(actions=actions, intervened=~keep, value=worst, status=status)
 
     @torch.no_grad()
