@@ -55,3 +55,12 @@ def _corridor(**options) -> InteractionScenario:
 
 
 register("corridor", _corridor)
+
+
+def _vehicle_pedestrian_noisy(**options) -> InteractionScenario:
+    from toolbox.scenarios.vehicle_pedestrian_noisy import VehiclePedestrianNoisy
+
+    return VehiclePedestrianNoisy(**options)
+
+
+register("vehicle_pedestrian_noisy", _vehicle_pedestrian_noisy)
