@@ -51,10 +51,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from toolbox.networks.artifacts import ARTIFACT_ROOT
     from toolbox.synthesis.pipeline import STAGES, train_all
 
-    out = ARTIFACT_ROOT / "vehicle_pedestrian" if args.ship else args.out
+    out = ARTIFACT_ROOT / args.scenario if args.ship else args.out
     stages = tuple(args.stages.split(",")) if args.stages else STAGES
     metrics = train_all(preset=args.preset, seed=args.seed, work_dir=args.work_dir, out_dir=out, stages=stages,
-                        progress=not args.no_progress)
+                        progress=not args.no_progress, scenario=args.scenario)
     for stage, m in metrics.items():
         brief = {k: v for k, v in m.items() if k not in ("history",)}
         print(f"{stage}: {json.dumps(brief, default=str)[:400]}")
@@ -119,8 +119,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(run=_cmd_simulate)
 
     p = sub.add_parser("train", help="retrain every network of the 18-D scenario from a seed (resumable)")
-    p.add_argument("--preset", choices=("full", "smoke"), default="full",
-                   help="full: the shipped networks (about 75 min on 2 cores); smoke: every stage in minutes")
+    p.add_argument("--preset", choices=("full", "smoke", "short"), default="full",
+                   help="full: the shipped networks (about 75 min on 2 cores); smoke: every stage in minutes; "
+                        "short: about 20 min on one core")
+    p.add_argument("--scenario", default="vehicle_pedestrian", help="registered scenario (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--work-dir", default="runs/train", help="checkpoints and finished stages (resume point)")
     p.add_argument("--out", default=None, help="copy the finished artifacts here")

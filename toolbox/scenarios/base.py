@@ -396,6 +396,10 @@ class InteractionScenario(abc.ABC):
         t_all = torch.as_tensor(np.concatenate(types)[:n], dtype=torch.long, device=self.device)
         return InitialStates(states=z_all, true_types=t_all, n_drawn=drawn)
 
+    def sampled_opponent(self, opponent):
+        """``opponent`` as it acts when trials are sampled (e.g. with a simulated sensor); itself by default."""
+        return opponent
+
     # ---- what subclasses declare ----------------------------------------------------------------
     @abc.abstractmethod
     def draw_prior(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

@@ -52,6 +52,7 @@ class NoisySensorParameters:
         process_noise_velocity_m2ps2: tracker process noise on v̂ per step (variance), on top of each
             type's box variance.
         initial_velocity_sigma_mps: σ of the tracker's initial velocity estimate (v̂₀ = 0).
+        warmup_steps: steps the ego tracks the human before t = 0 (see ``draw_prior``).
     """
 
     position_sigma_m: float = 0.3
@@ -59,6 +60,7 @@ class NoisySensorParameters:
     process_noise_position_m2: float = 1e-4
     process_noise_velocity_m2ps2: float = 1e-2
     initial_velocity_sigma_mps: tuple[float, float] = (0.75, 3.0)
+    warmup_steps: int = 5
 
     def __post_init__(self) -> None:
         for name in ("position_sigma_m", "noise_bound_sigmas", "process_noise_position_m2",
@@ -66,6 +68,8 @@ class NoisySensorParameters:
             value = getattr(self, name)
             if not (value > 0 and math.isfinite(value)):
                 raise ValueError(f"{name} must be positive and finite, got {value}")
+        if not isinstance(self.warmup_steps, int) or self.warmup_steps < 0:
+            raise ValueError(f"warmup_steps must be a nonnegative integer, got {self.warmup_steps}")
         if len(self.initial_velocity_sigma_mps) != 2 or any(not (s > 0) for s in self.initial_velocity_sigma_mps):
             raise ValueError(f"initial_velocity_sigma_mps must be two positive values, got "
                              f"{self.initial_velocity_sigma_mps}")
@@ -164,9 +168,37 @@ class VehiclePedestrianNoisy(VehiclePedestrian):
         return np.column_stack([p_h + noise, np.zeros((n, 2)), L, np.zeros((n, 2))])
 
     def draw_prior(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-        """The 18-D scenario's P_0 (spec §6), then the tracker initialised from one noisy measurement."""
+        """The 18-D scenario's P_0 (spec §6), then ``warmup_steps`` of tracking before t = 0.
+
+        The tracker starts from one noisy measurement (v̂ = 0); the human then walks its true type's
+        nominal action for ``warmup_steps`` while the ego (held where it is) filters the noisy
+        measurements with the hybrid belief. b_0 is therefore the posterior of the calibrated prior
+        given that short track, and the confidence signals at t = 0 carry information.
+        """
         z, theta = super().draw_prior(n, rng)
-        return np.column_stack([z, self._initial_tracker(z[:, 5:7], rng)]), theta
+        tracker = self._initial_tracker(z[:, 5:7], rng)
+        if self.sensor.warmup_steps:
+            update = self._hybrid_update_twin()
+            x = torch.as_tensor(z[:, :7], dtype=torch.float64)
+            b = torch.as_tensor(z[:, 7:18], dtype=torch.float64)
+            s = torch.as_tensor(tracker[:, :14], dtype=torch.float64)
+            signals = torch.zeros(n, 2, dtype=torch.float64)
+            onehot = torch.nn.functional.one_hot(torch.as_tensor(theta, dtype=torch.long), self.n_types).double()
+            bound = self.sensor.noise_bound_m
+            for _ in range(self.sensor.warmup_steps):
+                low, high = self._true_box(x, onehot)
+                x = torch.cat([x[:, :5], x[:, 5:7] + self.dt_s * 0.5 * (low[:, :2] + high[:, :2])], 1)
+                w = np.clip(rng.normal(scale=self.sensor.position_sigma_m, size=(n, 2)), -bound, bound)
+                b, s, nis, log_evidence = update(b, s, x[:, :5], x[:, 5:7] + torch.as_tensor(w))
+                signals = torch.cat([nis, log_evidence], 1)
+            z = np.column_stack([x.numpy(), b.numpy()])
+            tracker = np.column_stack([s.numpy(), signals.numpy()])
+        return np.column_stack([z, tracker]), theta
+
+    def _hybrid_update_twin(self):
+        if "hybrid_update" not in self._artifacts:
+            self._artifacts["hybrid_update"] = lower(self.system.belief.update())
+        return self._artifacts["hybrid_update"]
 
     def draw_training_states(self, n: int, rng: np.random.Generator) -> torch.Tensor:
         """The 18-D scenario's broad training states with trackers of random accuracy and signals."""
@@ -192,7 +224,7 @@ class VehiclePedestrianNoisy(VehiclePedestrian):
         return self._artifacts[key]
 
     # ---- sensing ---------------------------------------------------------------------------------
-    def sensed_opponent(self, opponent, seed: int = 0) -> "GaussianSensorOpponent":
+    def sampled_opponent(self, opponent, seed: int = 0) -> "GaussianSensorOpponent":
         """``opponent`` with its sensor errors replaced by seeded random Gaussian ones."""
         return GaussianSensorOpponent(opponent, self, seed=seed)
 
@@ -204,7 +236,7 @@ class VehiclePedestrianNoisy(VehiclePedestrian):
     @property
     def adversary(self):
         """The shipped adversarial human with a random (seed 0) Gaussian sensor: what certificates use."""
-        return self.sensed_opponent(self.adversary_network, seed=0)
+        return self.sampled_opponent(self.adversary_network, seed=0)
 
 
 _MASK32 = 0xFFFFFFFF

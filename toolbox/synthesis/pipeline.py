@@ -89,13 +89,36 @@ PRESETS: dict[str, TrainingPreset] = {
                                                shard_size=128),
         description="a CI smoke run: every stage, tiny budgets (minutes)",
     ),
+    "short": TrainingPreset(
+        name="short",
+        value=ValueIterationSettings(features="belief_features", bound="inferred", width=64, depth=2,
+                                     time_budget_s=420, fresh_states=256, broad_states=256, replay_states=512,
+                                     rollouts=8, rollout_horizon=50, fit_steps=20, batch_size=512,
+                                     warmup_steps=200, evaluate_every=10, evaluation_trials=96),
+        physical_value=ValueIterationSettings(features="physical_features", bound="full", width=64, depth=2,
+                                              time_budget_s=180, fresh_states=256, broad_states=256,
+                                              replay_states=512, rollouts=8, rollout_horizon=50, fit_steps=20,
+                                              batch_size=512, warmup_steps=200, evaluate_every=10,
+                                              evaluation_trials=96),
+        fallback=FallbackSettings(width=64, depth=2, steps=400, imitation_steps=150, batch_size=256,
+                                  time_budget_s=150),
+        physical_fallback=FallbackSettings(width=64, depth=2, steps=300, imitation_steps=100, batch_size=256,
+                                           time_budget_s=90),
+        adversary=AdversarySettings(width=64, depth=2, steps=0, batch_size=64, horizon=20, time_budget_s=60,
+                                    imitation_trajectories=192, imitation_steps=600),
+        inference_score=InferenceScoreSettings(n_train=3000, n_test=1000, width=64, depth=2, epochs=30,
+                                               batch_size=256, shard_size=500),
+        description="a short run (about 20 minutes on one core): for variants and experiments, not shipping "
+                    "quality",
+    ),
 }
 
 
-def _metadata(stage: str, preset: TrainingPreset, settings, seed: int, command: str, metrics: dict) -> dict:
+def _metadata(stage: str, preset: TrainingPreset, settings, seed: int, command: str, metrics: dict,
+              scenario: str = "vehicle_pedestrian") -> dict:
     return {
         "artifact": stage,
-        "scenario": "vehicle_pedestrian",
+        "scenario": scenario,
         "command": command,
         "seed": seed,
         "commit": git_commit(),
@@ -109,8 +132,9 @@ def _metadata(stage: str, preset: TrainingPreset, settings, seed: int, command: 
 
 def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "runs/train",
               out_dir: str | Path | None = None, stages: tuple[str, ...] = STAGES, progress: bool = True,
-              command: str | None = None) -> dict:
-    """Run the training stages; return their metrics. Finished stages in ``work_dir`` are reused."""
+              command: str | None = None, scenario: str = "vehicle_pedestrian") -> dict:
+    """Run the training stages of the registered ``scenario``; return their metrics. Finished stages in
+    ``work_dir`` are reused."""
     from toolbox import scenarios
 
     if preset not in PRESETS:
@@ -123,7 +147,7 @@ def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "ru
     command = command or " ".join(["toolbox"] + sys.argv[1:])
     work = Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)
-    sc = scenarios.get("vehicle_pedestrian")
+    sc = scenarios.get(scenario)
     metrics: dict = {}
 
     def done(stage: str) -> Path | None:
@@ -135,7 +159,7 @@ def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "ru
         return load_network(work / f"{stage}.safetensors", sc.feature_function(meta["spec"]["features"]))
 
     def record(stage, net, settings, m):
-        save_network(net, work / f"{stage}.safetensors", _metadata(stage, cfg, settings, seed, command, m))
+        save_network(net, work / f"{stage}.safetensors", _metadata(stage, cfg, settings, seed, command, m, scenario))
         metrics[stage] = m
 
     for stage, settings in (("value", cfg.value), ("physical_value", cfg.physical_value)):
@@ -167,7 +191,7 @@ def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "ru
 
         t = time.perf_counter()
         flt = SwitchFilter(sc, load("value"), load("fallback"), level=0.0)
-        net, info = train_inference_score(sc, flt, load("adversary"), cfg.inference_score, progress=progress,
+        net, info = train_inference_score(sc, flt, sc.sampled_opponent(load("adversary")), cfg.inference_score, progress=progress,
                                           label_cache=work / "inference_labels.safetensors")
         info["wall_time_s"] = round(time.perf_counter() - t)
         record("inference_score", net, cfg.inference_score, info)
