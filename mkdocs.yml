@@ -79,6 +79,7 @@ nav:
           - toolbox.dynamics.particle: api/dynamics-particle.md
       - Belief:
           - toolbox.belief.hypotheses: api/belief-hypotheses.md
+          - Kalman filters and noisy sensing: api/belief-kalman.md
       - Scenarios:
           - toolbox.scenarios.base: api/scenarios-base.md
           - toolbox.scenarios.vehicle_pedestrian: api/scenarios-vehicle_pedestrian.md

@@ -38,7 +38,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from toolbox.simulate import simulate
 
     summary = simulate(n=args.n, seed=args.seed, filter_name=args.filter, level=args.level,
-                       opponent_name=args.opponent, physical=args.physical, progress=not args.no_progress)
+                       opponent_name=args.opponent, physical=args.physical, progress=not args.no_progress,
+                       scenario=args.scenario)
     print(summary.report())
     if args.json:
         with open(args.json, "w") as f:
@@ -114,6 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="nominal: a scripted goal-reaching human (the default); adversary: the shipped one; "
                         "greedy: one-step argmin of the shipped V over the vertices of A*(x)")
     p.add_argument("--physical", action="store_true", help="use the physical-space baseline filter")
+    p.add_argument("--scenario", default="vehicle_pedestrian", help="registered scenario (default: %(default)s)")
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=_cmd_simulate)

@@ -28,13 +28,14 @@ class SimulationSummary:
     intervention_rate: float
     solver_failures: int
     wall_time_s: float
+    scenario: str = "vehicle_pedestrian"
 
     def to_dict(self) -> dict:
         return asdict(self)
 
     def report(self) -> str:
         return "\n".join([
-            f"scenario vehicle_pedestrian, N = {self.n}, seed = {self.seed}, T = 100 steps",
+            f"scenario {self.scenario}, N = {self.n}, seed = {self.seed}, T = 100 steps",
             f"ego:      task policy with {self.filter}",
             f"opponent: {self.opponent}",
             f"safe rate              {100 * self.safe_rate:7.2f} %",
@@ -48,13 +49,15 @@ class SimulationSummary:
 
 
 def simulate(*, n: int, seed: int, filter_name: str = "none", level: float = 0.0,
-             opponent_name: str = "nominal", physical: bool = False, progress: bool = True) -> SimulationSummary:
-    """Closed-loop trials from P_0 of the task policy (optionally filtered) against an opponent."""
+             opponent_name: str = "nominal", physical: bool = False, progress: bool = True,
+             scenario: str = "vehicle_pedestrian") -> SimulationSummary:
+    """Closed-loop trials from P_0 of the registered ``scenario``'s task policy (optionally filtered)
+    against an opponent (as :meth:`~toolbox.scenarios.InteractionScenario.sampled_opponent` makes it act)."""
     from tqdm.auto import tqdm
 
     from toolbox import scenarios
 
-    sc = scenarios.get("vehicle_pedestrian")
+    sc = scenarios.get(scenario)
     rng = np.random.default_rng(seed)
     init = sc.sample_initial_states(n, rng)
     if filter_name == "none":
@@ -65,7 +68,7 @@ def simulate(*, n: int, seed: int, filter_name: str = "none", level: float = 0.0
         flt = make_filter(sc, filter_name, level=level, physical=physical)
         ftext = flt.describe()
     if opponent_name == "nominal":
-        opp = NominalOpponent(sc)
+        opp = sc.sampled_opponent(NominalOpponent(sc))
         otext = opp.describe() + " (scripted; projected into A*)"
     elif opponent_name == "greedy":
         from toolbox.rollout import GreedyOpponent
@@ -73,7 +76,7 @@ def simulate(*, n: int, seed: int, filter_name: str = "none", level: float = 0.0
         anticipated = flt if flt is not None else None
         ego = (lambda s: anticipated.filter(s, sc.task_policy(s, check=False)).actions) if anticipated is not None \
             else (lambda s: sc.task_policy(s, check=False))
-        opp = GreedyOpponent(sc, sc.value, ego)
+        opp = sc.sampled_opponent(GreedyOpponent(sc, sc.value, ego))
         otext = opp.describe() + ", anticipating the filtered ego action"
     elif opponent_name == "adversary":
         opp = sc.adversary
@@ -91,5 +94,5 @@ def simulate(*, n: int, seed: int, filter_name: str = "none", level: float = 0.0
         completion_rate=result.completion_rate, inference_failure_rate=result.inference_failure_rate,
         safe_rate_given_inference_held=safe_held,
         intervention_rate=float(result.interventions.float().mean()) / sc.horizon,
-        solver_failures=int(result.solver_failures.sum()), wall_time_s=elapsed,
+        solver_failures=int(result.solver_failures.sum()), wall_time_s=elapsed, scenario=scenario,
     )
