@@ -182,3 +182,15 @@ def test_noisy_rollout_tracks_the_human(noisy):
     error = (z[:, -1, 18:20] - z[:, -1, 5:7]).norm(dim=-1)
     assert float(error.mean()) < noisy.sensor.position_sigma_m
     assert bool(torch.isfinite(z).all())
+
+
+def test_cli_takes_a_scenario_for_train_and_simulate(tmp_path):
+    from toolbox.cli import build_parser
+    from toolbox.synthesis.pipeline import PRESETS, train_all
+
+    args = build_parser().parse_args(["train", "--scenario", "vehicle_pedestrian_noisy", "--preset", "short"])
+    assert args.scenario == "vehicle_pedestrian_noisy" and args.preset in PRESETS
+    args = build_parser().parse_args(["simulate", "--scenario", "vehicle_pedestrian_noisy"])
+    assert args.scenario == "vehicle_pedestrian_noisy"
+    with pytest.raises(ValueError, match="unknown scenario"):
+        train_all(scenario="no_such_scenario", preset="smoke", stages=("value",), work_dir=tmp_path)
