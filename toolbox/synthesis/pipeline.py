@@ -106,7 +106,7 @@ PRESETS: dict[str, TrainingPreset] = {
                                            time_budget_s=90),
         adversary=AdversarySettings(width=64, depth=2, steps=0, batch_size=64, horizon=20, time_budget_s=60,
                                     imitation_trajectories=192, imitation_steps=600),
-        inference_score=InferenceScoreSettings(n_train=2000, n_test=1000, width=64, depth=2, epochs=40,
+        inference_score=InferenceScoreSettings(n_train=1500, n_test=750, width=64, depth=2, epochs=40,
                                                batch_size=256, shard_size=500),
         description="a short run (about 20 minutes on one core): for variants and experiments, not shipping "
                     "quality",
