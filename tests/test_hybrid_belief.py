@@ -194,3 +194,28 @@ def test_cli_takes_a_scenario_for_train_and_simulate(tmp_path):
     assert args.scenario == "vehicle_pedestrian_noisy"
     with pytest.raises(ValueError, match="unknown scenario"):
         train_all(scenario="no_such_scenario", preset="smoke", stages=("value",), work_dir=tmp_path)
+
+
+def test_what_the_ego_computes_does_not_read_the_true_human_position(noisy):
+    """Successors, Û(z) and the Inference Hypothesis read the estimate p̂_H, never the true p_H."""
+    z = noisy.sample_initial_states(32, 4).states
+    moved = z.clone()
+    moved[:, 5:7] += 0.7
+    u_e = noisy.task_policy(z)
+    cands, mask = noisy.opponent_candidates(z, compact=False)
+    cands_moved, mask_moved = noisy.opponent_candidates(moved, compact=False)
+    assert torch.equal(cands, cands_moved) and torch.equal(mask, mask_moved)
+    assert torch.equal(noisy.successors(z, u_e, cands), noisy.successors(moved, u_e, cands))
+    u = cands[:, 0]
+    assert torch.equal(noisy.in_inferred_bound(z, u), noisy.in_inferred_bound(moved, u))
+    assert not torch.equal(noisy.step(z, u_e, u), noisy.step(moved, u_e, u))  # the simulator does
+
+
+def test_shipped_noisy_networks_load_and_evaluate(noisy):
+    z = noisy.sample_initial_states(16, 0).states
+    for name in ("value", "fallback", "physical_value", "physical_fallback", "inference_score"):
+        net = getattr(noisy, name)
+        assert net.metadata["scenario"] == "vehicle_pedestrian_noisy"
+        assert bool(torch.isfinite(net(z)).all())
+    actions = noisy.adversary(z, torch.zeros(16, dtype=torch.long))
+    assert actions.shape == (16, 4) and bool(torch.isfinite(actions).all())

@@ -7,10 +7,14 @@ w ~ N(0, σ² I) truncated to ±``noise_bound_sigmas`` σ, and tracks (p_H, v_H)
 
     z = (x_e (5), p_H (2, true), b (11), μ = (p̂_H, v̂_H) (4), tril L (10), min_type_nis, log_evidence).
 
-The true p_H is kept for the margin g (safety is about the real human) and the simulator; the
-networks' features read only the information part (x_e, p̂_H, b, L, confidence signals). In the
-safety game the sensor error w is part of the opponent's action, inside the noise box; the sampled
-opponents used for certificates draw it at random with :class:`GaussianSensorOpponent`.
+The true p_H is kept for the margin g (safety is about the real human), the true type box A*(x) and
+the simulator's step. Everything the ego computes reads only the information part (x_e, p̂_H, b, L,
+confidence signals): the networks' features, the inferred bound Û(z) (at (x_e, p̂_H)) and the
+successors F(z, u_e, u_o) that the filters' checks evaluate (predicted from p̂_H, see
+:meth:`VehiclePedestrianNoisy.successors`). The value iteration's Bellman backups
+(:func:`toolbox.synthesis.minimax.minimax_grid`) step the simulator's true state, over the same Û(z). In the safety game the sensor error w is part of the
+opponent's action, inside the noise box; the sampled opponents used for certificates draw it at random
+with :class:`GaussianSensorOpponent`.
 """
 
 from __future__ import annotations
@@ -222,6 +226,32 @@ class VehiclePedestrianNoisy(VehiclePedestrian):
             self._artifacts[key] = _SingleOutput(lower(build_noisy_features(
                 self.parameters, physical_only=(name == "physical_features"), inference=(name == "inference_features"))))
         return self._artifacts[key]
+
+    # ---- what the ego can compute: everything below reads only the information part of z ----------
+    def information_states(self, states: torch.Tensor) -> torch.Tensor:
+        """z with the true p_H replaced by its estimate p̂_H: the state as the ego can know it."""
+        view = states.clone()
+        view[..., 5:7] = states[..., 18:20]
+        return view
+
+    def successors(self, states, ego_actions, opponent_actions, *, check: bool = True):
+        """The ego's prediction of F(z, u_e, u_o^k): from p̂_H (it does not know p_H), so a filter's check
+        reads only the information state."""
+        return super().successors(self.information_states(states), ego_actions, opponent_actions, check=check)
+
+    def successors_grid(self, states, ego_actions, opponent_actions):
+        return super().successors_grid(self.information_states(states), ego_actions, opponent_actions)
+
+    def opponent_candidates(self, states, thresholds=None, *, compact: bool = True):
+        """Û(z) evaluated at the estimated physical state (x_e, p̂_H)."""
+        return super().opponent_candidates(self.information_states(states), thresholds, compact=compact)
+
+    def in_inferred_bound(self, states, opponent_actions, thresholds=None, *, check: bool = True):
+        """The Inference Hypothesis u_o ∈ Û(z), Û evaluated at (x_e, p̂_H) as the ego computes it."""
+        return super().in_inferred_bound(self.information_states(states), opponent_actions, thresholds, check=check)
+
+    def type_boxes(self, states):
+        return super().type_boxes(self.information_states(states))
 
     # ---- sensing ---------------------------------------------------------------------------------
     def sampled_opponent(self, opponent, seed: int = 0) -> "GaussianSensorOpponent":
