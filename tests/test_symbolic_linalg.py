@@ -31,7 +31,8 @@ def test_cholesky_and_solves_equal_numpy(n, condition):
     np.testing.assert_allclose(L_ref @ outs[2], B, rtol=0, atol=1e-9)
     np.testing.assert_allclose(L_ref.T @ outs[3], B, rtol=0, atol=1e-9)
     twin = lower(f, matrix_outputs=True)
-    torch_L = twin(torch.tensor(A).reshape(n * n) if n == 1 else torch.tensor(A), torch.tensor(B))[0].numpy().reshape(n, n)
+    A_in = torch.tensor(A).reshape(1) if n == 1 else torch.tensor(A)  # a 1 × 1 input is a (1,) tensor
+    torch_L = twin(A_in, torch.tensor(B))[0].numpy().reshape(n, n)
     np.testing.assert_allclose(torch_L, outs[0], rtol=0, atol=1e-13)
 
 

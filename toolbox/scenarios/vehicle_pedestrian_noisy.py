@@ -12,9 +12,9 @@ the simulator's step. Everything the ego computes reads only the information par
 confidence signals): the networks' features, the inferred bound Û(z) (at (x_e, p̂_H)) and the
 successors F(z, u_e, u_o) that the filters' checks evaluate (predicted from p̂_H, see
 :meth:`VehiclePedestrianNoisy.successors`). The value iteration's Bellman backups
-(:func:`toolbox.synthesis.minimax.minimax_grid`) step the simulator's true state, over the same Û(z). In the safety game the sensor error w is part of the
-opponent's action, inside the noise box; the sampled opponents used for certificates draw it at random
-with :class:`GaussianSensorOpponent`.
+(:func:`toolbox.synthesis.minimax.minimax_grid`) step the simulator's true state, over the same Û(z).
+In the safety game the sensor error w is part of the opponent's action, inside the noise box; the
+sampled opponents used for certificates draw it at random with :class:`GaussianSensorOpponent`.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ from toolbox.scenarios.vehicle_pedestrian_model import VehiclePedestrianParamete
 from toolbox.symbolic.lowering import lower
 
 __all__ = ["NoisySensorParameters", "VehiclePedestrianNoisy", "GaussianSensorOpponent", "build_tracker",
-           "build_sensed_system", "NOISY_STATE_LAYOUT"]
+           "build_sensed_system", "build_noisy_features", "NOISY_STATE_LAYOUT"]
 
 NOISY_STATE_LAYOUT: dict[str, slice] = {
     "ego": slice(0, 5), "ego_position": slice(0, 2), "human": slice(5, 7), "physical": slice(0, 7),
@@ -223,8 +223,9 @@ class VehiclePedestrianNoisy(VehiclePedestrian):
             raise ValueError(f"unknown feature set {name!r}; expected one of {self.FEATURES}")
         key = "features:" + name
         if key not in self._artifacts:
-            self._artifacts[key] = _SingleOutput(lower(build_noisy_features(
-                self.parameters, physical_only=(name == "physical_features"), inference=(name == "inference_features"))))
+            features = build_noisy_features(self.parameters, physical_only=(name == "physical_features"),
+                                            inference=(name == "inference_features"))
+            self._artifacts[key] = _SingleOutput(lower(features))
         return self._artifacts[key]
 
     # ---- what the ego can compute: everything below reads only the information part of z ----------

@@ -39,7 +39,8 @@ def cholesky_lower(A: ca.SX) -> ca.SX:
     for i in range(n):
         for j in range(i + 1):
             s = A[i, j] - sum((L[i][k] * L[j][k] for k in range(j)), ca.SX(0.0))
-            L[i][j] = ca.sqrt(s) if i == j else s / L[j][j]  # L_jj² = A_jj − Σ L_jk²;  L_ij = (A_ij − Σ L_ik L_jk) / L_jj
+            # L_jj = √(A_jj − Σ_k L_jk²);  L_ij = (A_ij − Σ_k L_ik L_jk) / L_jj
+            L[i][j] = ca.sqrt(s) if i == j else s / L[j][j]
     return ca.vertcat(*[ca.horzcat(*row) for row in L])
 
 
