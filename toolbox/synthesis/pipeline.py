@@ -111,6 +111,28 @@ PRESETS: dict[str, TrainingPreset] = {
         adversary_br=BestResponseSettings(iterations=1, rollouts=8, labels=8, label_horizon=5, mpc_plans=9,
                                           mpc_pieces=2, fit_steps=5, batch_size=8, heldout=8, time_budget_s=60),
     ),
+    "short": TrainingPreset(
+        name="short",
+        value=ValueIterationSettings(features="belief_features", bound="inferred", width=64, depth=2,
+                                     time_budget_s=420, fresh_states=256, broad_states=256, replay_states=512,
+                                     rollouts=8, rollout_horizon=50, fit_steps=20, batch_size=512,
+                                     warmup_steps=200, evaluate_every=10, evaluation_trials=96),
+        physical_value=ValueIterationSettings(features="physical_features", bound="full", width=64, depth=2,
+                                              time_budget_s=180, fresh_states=256, broad_states=256,
+                                              replay_states=512, rollouts=8, rollout_horizon=50, fit_steps=20,
+                                              batch_size=512, warmup_steps=200, evaluate_every=10,
+                                              evaluation_trials=96),
+        fallback=FallbackSettings(width=64, depth=2, steps=400, imitation_steps=150, batch_size=256,
+                                  time_budget_s=150),
+        physical_fallback=FallbackSettings(width=64, depth=2, steps=300, imitation_steps=100, batch_size=256,
+                                           time_budget_s=90),
+        adversary=AdversarySettings(width=64, depth=2, steps=0, batch_size=64, horizon=20, time_budget_s=60,
+                                    imitation_trajectories=192, imitation_steps=600),
+        inference_score=InferenceScoreSettings(n_train=1500, n_test=750, width=64, depth=2, epochs=40,
+                                               batch_size=256, shard_size=500),
+        description="a short run (about 20 minutes on one core): for variants and experiments, not shipping "
+                    "quality",
+    ),
 }
 
 
@@ -123,10 +145,11 @@ def stage_key(stage: str, preset: str, settings, seed: int, scenario, inputs: di
     return hashlib.sha256(json.dumps(description, sort_keys=True, default=str).encode()).hexdigest()
 
 
-def _metadata(stage: str, preset: TrainingPreset, settings, seed: int, command: str, metrics: dict) -> dict:
+def _metadata(stage: str, preset: TrainingPreset, settings, seed: int, command: str, metrics: dict,
+              scenario: str = "vehicle_pedestrian") -> dict:
     return {
         "artifact": stage,
-        "scenario": "vehicle_pedestrian",
+        "scenario": scenario,
         "command": command,
         "seed": seed,
         "commit": git_commit(),
@@ -157,8 +180,9 @@ def check_clean_provenance(work_dir: str | Path, stages: tuple[str, ...]) -> Non
 
 def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "runs/train",
               out_dir: str | Path | None = None, stages: tuple[str, ...] = STAGES, progress: bool = True,
-              command: str | None = None, require_clean: bool = False) -> dict:
-    """Run the training stages; return their metrics. Finished stages in ``work_dir`` are reused.
+              command: str | None = None, require_clean: bool = False, scenario: str = "vehicle_pedestrian") -> dict:
+    """Run the training stages of the registered ``scenario``; return their metrics. Finished stages in
+    ``work_dir`` are reused.
 
     With ``require_clean`` (``toolbox train --ship``), the checkout must be a clean commit and every
     stage copied to ``out_dir`` must record one; otherwise a ValueError is raised before anything is
@@ -179,7 +203,7 @@ def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "ru
     command = command or " ".join(["toolbox"] + sys.argv[1:])
     work = Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)
-    sc = scenarios.get("vehicle_pedestrian")
+    sc = scenarios.get(scenario)
     metrics: dict = {}
 
     stage_settings = {"value": cfg.value, "physical_value": cfg.physical_value, "fallback": cfg.fallback,
@@ -216,7 +240,7 @@ def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "ru
         sidecar.write_text(key(stage) + "\n")
 
     def record(stage, net, settings, m):
-        meta = _metadata(_SHIPPED_AS.get(stage, stage), cfg, settings, seed, command, m)
+        meta = _metadata(_SHIPPED_AS.get(stage, stage), cfg, settings, seed, command, m, scenario)
         meta["inputs"] = inputs(stage)
         meta["cache_key"] = key(stage)
         save_network(net, work / f"{stage}.safetensors", meta)
@@ -252,7 +276,7 @@ def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "ru
 
         t = time.perf_counter()
         flt = SwitchFilter(sc, load("value"), load("fallback"), level=0.0)
-        net, info = train_inference_score(sc, flt, load("adversary"), cfg.inference_score, progress=progress,
+        net, info = train_inference_score(sc, flt, sc.sampled_opponent(load("adversary")), cfg.inference_score, progress=progress,
                                           label_cache=work / "inference_labels.safetensors")
         info["wall_time_s"] = round(time.perf_counter() - t)
         record("inference_score", net, cfg.inference_score, info)
