@@ -28,6 +28,12 @@ all at values that are already NaN: ``fmin`` / ``fmax`` propagate NaN (C ignores
 ``if_else`` is ``torch.where``, so a NaN or infinity in the branch not taken still poisons the
 gradient (the value is right).
 
+Interval mode: :meth:`TorchFunction.interval` evaluates a second generated program in which every work
+register is a pair (lo, hi) and every operation is its interval extension
+(:mod:`toolbox.symbolic.intervals`): it returns bounds of every output over boxes of inputs, batched
+like the point program. Where a box reaches a NaN or a pole of some operation, the bounds are NaN.
+:func:`interval_operations` lists the operations with an interval rule.
+
 Each call runs one elementwise torch kernel per SX instruction, so throughput grows with the batch.
 On a few shared cores, ``torch.set_num_threads(1)`` avoids stalls in torch's intra-op thread pool.
 """
@@ -46,7 +52,9 @@ from typing import Any
 import casadi as ca
 import torch
 
-__all__ = ["TorchFunction", "lower", "lower_cached", "supported_operations"]
+from toolbox.symbolic.intervals import INTERVAL_RULES, interval_rule
+
+__all__ = ["TorchFunction", "lower", "lower_cached", "supported_operations", "interval_operations"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,6 +126,17 @@ def supported_operations() -> frozenset[str]:
     """
     structural = {"OP_INPUT", "OP_OUTPUT", "OP_CONST", "OP_ASSIGN"}
     return frozenset(name for name in _OPERATION_NAMES.values() if name in _OPERATION_TEMPLATES or name in structural)
+
+
+def interval_operations() -> frozenset[str]:
+    """The ``OP_*`` names that :meth:`TorchFunction.interval` bounds, among those :func:`lower` translates.
+
+    Returns:
+        Operation names, including the structural ``OP_INPUT``, ``OP_OUTPUT``, ``OP_CONST`` and
+        ``OP_ASSIGN``. Equal to :func:`supported_operations` unless an operation lacks an interval rule.
+    """
+    with_rule = set(INTERVAL_RULES) | {"OP_ERFINV", "OP_INPUT", "OP_OUTPUT", "OP_CONST", "OP_ASSIGN"}
+    return frozenset(name for name in supported_operations() if name in with_rule)
 
 
 def _remainder(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -286,6 +305,102 @@ class _SourceWriter:
         return _Program("\n".join(lines) + "\n", tuple(self._constants))
 
 
+class _IntervalWriter:
+    """Translates an SX Function's instruction list into the source of ``_interval_program``.
+
+    Work register ``r`` is the pair of Python locals ``l{r}``, ``h{r}`` (lower and upper bound); a
+    register holding a constant is the 0-d tensor ``_k{j}`` for both bounds. Each operation calls its
+    interval rule ``_rule_OP_*`` from :mod:`toolbox.symbolic.intervals`.
+    """
+
+    def __init__(self, function: ca.Function) -> None:
+        self._function = function
+        self._lines: list[str] = []
+        self._constants: list[float] = []
+        self._constant_index: dict[str, int] = {}
+        self._literals: dict[int, str] = {}  # register → the constant tensor it holds
+        self.rules: set[str] = set()
+
+    def _constant_tensor(self, value: float) -> str:
+        key = repr(value)
+        if key not in self._constant_index:
+            self._constant_index[key] = len(self._constants)
+            self._constants.append(value)
+        return f"_k{self._constant_index[key]}"
+
+    def _operand(self, register: int) -> tuple[str, str]:
+        if register in self._literals:
+            return self._literals[register], self._literals[register]
+        return f"l{register}", f"h{register}"
+
+    def write(self) -> _Program:
+        """Returns the generated program; raises NotImplementedError on an operation without a rule."""
+        f = self._function
+        dense_in = [f.sparsity_in(i).find() for i in range(f.n_in())]
+        dense_out = [f.sparsity_out(i).find() for i in range(f.n_out())]
+        elements: list[dict[int, tuple[str, str]]] = [{} for _ in range(f.n_out())]
+        for k in range(f.n_instructions()):
+            code = f.instruction_id(k)
+            name = _OPERATION_NAMES.get(code, f"<operation code {code}>")
+            if name == "OP_INPUT":
+                input_index, nonzero = f.instruction_input(k)
+                register, position = f.instruction_output(k)[0], dense_in[input_index][nonzero]
+                self._lines.append(f"l{register}, h{register} = xl{input_index}_{position}, xh{input_index}_{position}")
+                self._literals.pop(register, None)
+            elif name == "OP_OUTPUT":
+                output_index, nonzero = f.instruction_output(k)
+                position = dense_out[output_index][nonzero]
+                lo, hi = self._operand(f.instruction_input(k)[0])
+                if lo.startswith("l"):  # the register may be reused before the outputs are stacked
+                    self._lines.append(f"yl{output_index}_{position}, yh{output_index}_{position} = {lo}, {hi}")
+                    lo, hi = f"yl{output_index}_{position}", f"yh{output_index}_{position}"
+                elements[output_index][position] = (lo, hi)
+            elif name == "OP_CONST":
+                self._literals[f.instruction_output(k)[0]] = self._constant_tensor(float(f.instruction_constant(k)))
+            elif name == "OP_ASSIGN":
+                source, register = f.instruction_input(k)[0], f.instruction_output(k)[0]
+                if source in self._literals:
+                    self._literals[register] = self._literals[source]
+                else:
+                    self._lines.append(f"l{register}, h{register} = l{source}, h{source}")
+                    self._literals.pop(register, None)
+            elif name in _OPERATION_TEMPLATES and name in interval_operations():
+                n_operands = len(_OPERATION_TEMPLATES[name].operands)
+                operands = [text for r in f.instruction_input(k)[:n_operands] for text in self._operand(r)]
+                register = f.instruction_output(k)[0]
+                self.rules.add(name)
+                self._lines.append(f"l{register}, h{register} = _rule_{name}({', '.join(operands)})")
+                self._literals.pop(register, None)
+            else:
+                raise NotImplementedError(
+                    f"no interval rule for CasADi operation {name} in function '{f.name()}' (instruction {k}); "
+                    f"see toolbox.symbolic.lowering.interval_operations()"
+                )
+        returns = []
+        for i in range(f.n_out()):
+            size = f.numel_out(i)
+            if size == 0:
+                empty = f"{self._constant_tensor(0.0)}.new_zeros((0, *_batch_shape))"
+                returns.append(f"({empty}, {empty})")
+                continue
+            entries = [elements[i].get(p) or (self._constant_tensor(0.0),) * 2 for p in range(size)]
+            stacks = ["torch.stack((" + "".join(f"{e[j]}.expand(_batch_shape), " for e in entries) + "))"
+                      for j in (0, 1)]
+            returns.append(f"({stacks[0]}, {stacks[1]})")
+        lines = [f"def _interval_program(_k, _batch_shape, "
+                 f"{''.join(f'xl{i}, xh{i}, ' for i in range(f.n_in()))}):"]
+        lines.append(f'    """Interval bounds of CasADi Function {f.name()!r} ({f.n_instructions()} instructions)."""')
+        if self._constants:
+            lines.append(f"    {''.join(f'_k{j}, ' for j in range(len(self._constants)))}= _k")
+        for i in range(f.n_in()):
+            if f.numel_in(i):
+                for side in "lh":
+                    lines.append(f"    {''.join(f'x{side}{i}_{p}, ' for p in range(f.numel_in(i)))}= x{side}{i}.unbind(-1)")
+        lines.extend(f"    {line}" for line in self._lines)
+        lines.append(f"    return ({''.join(f'{r}, ' for r in returns)})")
+        return _Program("\n".join(lines) + "\n", tuple(self._constants))
+
+
 _PROGRAM_COUNTER = itertools.count()
 
 
@@ -302,7 +417,7 @@ class TorchFunction:
     """
 
     __slots__ = ("_function", "_names_in", "_names_out", "_shapes_in", "_shapes_out", "_matrix_outputs",
-                 "_program", "_source", "_constant_values", "_constants")
+                 "_program", "_source", "_constant_values", "_constants", "_interval")
 
     def __init__(self, function: ca.Function, *, matrix_outputs: bool = False) -> None:
         """Lowers ``function``; prefer :func:`lower`, which has the same arguments."""
@@ -320,6 +435,7 @@ class TorchFunction:
         self._source = program.source
         self._constant_values = program.constants
         self._constants: dict[tuple[torch.dtype, torch.device], tuple[torch.Tensor, ...]] = {}
+        self._interval: _CompiledInterval | None = None  # built on the first call of interval()
 
     @property
     def function(self) -> ca.Function:
@@ -368,6 +484,96 @@ class TorchFunction:
     def __repr__(self) -> str:
         return (f"TorchFunction({self.name!r}, inputs={list(self.name_in)}, outputs={list(self.name_out)}, "
                 f"instructions={self._function.n_instructions()})")
+
+    @property
+    def interval_source(self) -> str:
+        """The generated Python source of the interval program, one interval rule per SX instruction."""
+        return self._interval_program().source
+
+    def _interval_program(self) -> "_CompiledInterval":
+        if self._interval is None:
+            writer = _IntervalWriter(self._function)
+            program = writer.write()
+            filename = f"<interval bounds of CasADi Function {self._function.name()!r} #{next(_PROGRAM_COUNTER)}>"
+            linecache.cache[filename] = (len(program.source), None, program.source.splitlines(True), filename)
+            namespace: dict[str, Any] = {"torch": torch}
+            for name in writer.rules:
+                namespace[f"_rule_{name}"] = interval_rule(name, erfinv=_CasadiErfinv.apply)
+            exec(compile(program.source, filename, "exec"), namespace)
+            self._interval = _CompiledInterval(namespace["_interval_program"], program.source, program.constants)
+        return self._interval
+
+    def interval(self, *args: Any, as_dict: bool = False, **kwargs: Any) -> Any:
+        """Bounds of every output over boxes of inputs, batched: the interval twin.
+
+        Args:
+            *args: Inputs in CasADi order, each a pair ``(lo, hi)`` of tensors laid out as for
+                :meth:`__call__` (a box per batch element), or one tensor (a degenerate box, lo = hi).
+            as_dict: Return ``{output name: (lo, hi)}``.
+            **kwargs: Inputs by CasADi input name.
+
+        Returns:
+            ``(lo, hi)`` for a single output, a tuple of such pairs for several, or a dict: shapes as
+            :meth:`__call__`. For every point of the boxes at which the Function is not NaN, each output
+            lies in ``[lo, hi]`` (up to floating-point rounding, a few ulps per operation); where a box
+            reaches a NaN or a pole of some operation, both bounds are NaN.
+
+        Raises:
+            TypeError: An input is missing, duplicated or unknown.
+            ValueError: As for :meth:`__call__`, or ``lo > hi`` somewhere, or lo and hi of one input
+                have different shapes.
+        """
+        names = self.name_in
+        values = dict(zip(names, args))
+        if len(args) > len(names):
+            raise TypeError(f"'{self.name}' takes {len(names)} inputs {list(names)}, got {len(args)} positional")
+        for key, value in kwargs.items():
+            if key in values:
+                raise TypeError(f"input {key!r} of '{self.name}' given twice")
+            values[key] = value
+        lows, highs = {}, {}
+        for key, value in values.items():
+            if isinstance(value, (tuple, list)):
+                if len(value) != 2:
+                    raise ValueError(f"input {key!r} of '{self.name}' must be a tensor or a pair (lo, hi), "
+                                     f"got a sequence of {len(value)}")
+                lows[key], highs[key] = value
+            else:
+                lows[key] = highs[key] = value
+        lo_inputs, hi_inputs = self._bind((), lows), self._bind((), highs)
+        for name, lo, hi in zip(names, lo_inputs, hi_inputs):
+            if lo.shape != hi.shape:
+                raise ValueError(f"input '{name}' of '{self.name}': lo and hi have shapes {tuple(lo.shape)} and "
+                                 f"{tuple(hi.shape)}; give them one shape")
+            if lo is not hi and bool((lo > hi).any()):
+                raise ValueError(f"input '{name}' of '{self.name}': lo > hi somewhere; a box needs lo <= hi")
+        inputs = lo_inputs + hi_inputs
+        dtype, device = (inputs[0].dtype, inputs[0].device) if inputs else (torch.float64, torch.device("cpu"))
+        for name, hi in zip(names, hi_inputs):
+            if hi.dtype != dtype or hi.device != device:
+                raise ValueError(f"input '{name}' of '{self.name}': hi is {hi.dtype} on {hi.device}, lo is "
+                                 f"{dtype} on {device}")
+        try:
+            batch_shape = torch.broadcast_shapes(*(x.shape[:-1] for x in inputs))
+        except RuntimeError as error:
+            raise ValueError(f"batch shapes of the inputs of '{self.name}' do not broadcast") from error
+        compiled = self._interval_program()
+        key = (dtype, device)
+        if key not in compiled.constants:
+            compiled.constants[key] = tuple(torch.tensor(v, dtype=dtype, device=device) for v in compiled.values)
+        pairs = [x for pair in zip(lo_inputs, hi_inputs) for x in pair]
+        stacked = compiled.program(compiled.constants[key], batch_shape, *pairs)
+        outputs = []
+        for i, (lo, hi) in enumerate(stacked):
+            if self._matrix_outputs:
+                shape = self._shapes_out[i][::-1]
+                lo, hi = (y.unflatten(0, shape).movedim((0, 1), (-1, -2)) for y in (lo, hi))
+            else:
+                lo, hi = lo.movedim(0, -1), hi.movedim(0, -1)
+            outputs.append((lo, hi))
+        if as_dict:
+            return dict(zip(self.name_out, outputs))
+        return outputs[0] if len(outputs) == 1 else tuple(outputs)
 
     def __call__(
         self, *args: Any, as_dict: bool = False, **kwargs: Any
@@ -451,6 +657,16 @@ class TorchFunction:
             return x.transpose(-1, -2).reshape(*x.shape[:-2], rows * cols)  # column-major, as CasADi
         raise ValueError(f"input '{name}' of '{self.name}' expects last dimension {rows * cols} "
                          f"(CasADi shape ({rows}, {cols}), flattened column-major), got shape {tuple(x.shape)}")
+
+
+@dataclasses.dataclass
+class _CompiledInterval:
+    """The interval program of one TorchFunction, its constants, and their tensors per dtype and device."""
+
+    program: Callable[..., tuple[tuple[torch.Tensor, torch.Tensor], ...]]
+    source: str
+    values: tuple[float, ...]
+    constants: dict = dataclasses.field(default_factory=dict)
 
 
 def _check_is_function(function: Any) -> None:
