@@ -149,6 +149,64 @@ class BoxTypeHypotheses:
         b_next = ca.vertcat(*families)
         return ca.Function("belief_update", [b, x, y], [b_next], ["b", "x", "y"], ["b_next"])
 
+    def belief_update_bounds(self) -> ca.Function:
+        """Bounds of f_L over a box of observations: (b, x, y_lo, y_hi) -> (b_next_lo, b_next_hi).
+
+        For a fixed (b, x), every y in [y_lo, y_hi] gives a b_next = f_L(b, x, y) inside the returned
+        bounds (in exact arithmetic). Tighter than the natural interval extension of
+        :meth:`belief_update`, because it uses the structure of the Gaussian likelihood: the common
+        factor exp(−|y|² / 2σ²) cancels in Bayes' rule, so each joint weight is exp(e_θ(y)) with e_θ
+        affine in y, and each family marginal is 1 / (1 + Σ_{θ ∉ S} 1 / Σ_{θ' ∈ S} exp(e_θ' − e_θ)),
+        whose exponent differences are affine in y and bounded exactly over the box. The floor and
+        renormalisation are then bounded with Σ_m marginal_m = 1.
+        """
+        b = ca.SX.sym("b", self.belief_dim)
+        x = ca.SX.sym("x", self.physical_dim)
+        y_lo = ca.SX.sym("y_lo", self.control_dim)
+        y_hi = ca.SX.sym("y_hi", self.control_dim)
+        _, _, mean = self._type_means(x)
+        var = self.likelihood_sigma**2
+        offsets, slopes = [], []
+        for i, log_prior in enumerate(self._log_prior(b)):
+            mu = mean[i, :].T
+            offsets.append(log_prior - 0.5 * ca.sumsqr(mu) / var)
+            slopes.append(mu / var)
+
+        def affine_range(i: int, j: int) -> tuple[ca.SX, ca.SX]:
+            """min and max over the box of e_j(y) − e_i(y)."""
+            c = offsets[j] - offsets[i]
+            lo, hi = c, c
+            for k in range(self.control_dim):
+                a = slopes[j][k] - slopes[i][k]
+                lo = lo + ca.fmin(a * y_lo[k], a * y_hi[k])
+                hi = hi + ca.fmax(a * y_lo[k], a * y_hi[k])
+            return lo, hi
+
+        types = self.joint_types()
+        lows, highs = [], []
+        for f, n in enumerate(self.family_sizes):
+            m_lo, m_hi = [], []
+            for m in range(n):
+                inside = [i for i, t in enumerate(types) if t[f] == m]
+                outside = [i for i, t in enumerate(types) if t[f] != m]
+                ratio_lo, ratio_hi = 0, 0  # bounds of Σ_{θ ∉ S} w_θ / Σ_{θ' ∈ S} w_θ'
+                for i in outside:
+                    ranges = [affine_range(i, j) for j in inside]
+                    ratio_lo = ratio_lo + 1 / sum(ca.exp(hi) for _, hi in ranges)
+                    ratio_hi = ratio_hi + 1 / sum(ca.exp(lo) for lo, _ in ranges)
+                m_lo.append(1 / (1 + ratio_hi))
+                m_hi.append(1 / (1 + ratio_lo))
+            floor = self.belief_floor
+            floored_lo = [ca.fmax(v, floor) for v in m_lo]
+            floored_hi = [ca.fmax(v, floor) for v in m_hi]
+            # Σ_m max(marginal_m, floor) = 1 + Σ_m max(floor − marginal_m, 0), as Σ_m marginal_m = 1
+            total_lo = 1 + sum(ca.fmax(floor - v, 0) for v in m_hi)
+            total_hi = 1 + sum(ca.fmax(floor - v, 0) for v in m_lo)
+            lows += [ca.fmin(v / total_hi, 1) for v in floored_lo]
+            highs += [ca.fmin(v / total_lo, 1) for v in floored_hi]
+        return ca.Function("belief_update_bounds", [b, x, y_lo, y_hi], [ca.vertcat(*lows), ca.vertcat(*highs)],
+                           ["b", "x", "y_lo", "y_hi"], ["b_next_lo", "b_next_hi"])
+
     def plausible(self) -> ca.Function:
         """(b, thresholds) -> mask (n_types): 1 iff every member of θ has b_f(θ_f) ≥ ε_f."""
         b = ca.SX.sym("b", self.belief_dim)

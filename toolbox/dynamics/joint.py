@@ -113,3 +113,23 @@ class InteractionSystem:
             return ca.Function("F_opponent", [z, uo], [ca.vertcat(xo, b_next)], ["z", "u_o"], ["x_o_b_next"])
 
         return self._cached("F_opponent", build)
+
+    def belief_step_bounds(self) -> ca.Function:
+        """(z, u_o_lo, u_o_hi) -> (b_next_lo, b_next_hi): bounds of the belief part of F over a box of u_o.
+
+        The applied (clipped) control of a box is the box of the clipped ends (clipping is monotone);
+        the bounds are :meth:`~toolbox.belief.hypotheses.BoxTypeHypotheses.belief_update_bounds`.
+        """
+
+        def build() -> ca.Function:
+            np_ = self.physical_dim
+            z = ca.SX.sym("z", self.state_dim)
+            lo = ca.SX.sym("u_o_lo", self.opponent.control_dim)
+            hi = ca.SX.sym("u_o_hi", self.opponent.control_dim)
+            low, high = ca.DM(self.opponent.control_low), ca.DM(self.opponent.control_high)
+            applied = [ca.fmin(ca.fmax(v, low), high) for v in (lo, hi)]
+            b_lo, b_hi = self.hypotheses.belief_update_bounds().call([z[np_:], z[:np_], *applied])
+            return ca.Function("F_belief_bounds", [z, lo, hi], [b_lo, b_hi], ["z", "u_o_lo", "u_o_hi"],
+                               ["b_next_lo", "b_next_hi"])
+
+        return self._cached("F_belief_bounds", build)

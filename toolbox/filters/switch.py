@@ -7,6 +7,7 @@ from typing import Callable
 
 import torch
 
+from toolbox.filters.early_exit import supports_early_exit, worst_value_with_early_exit
 from toolbox.filters.online import LazyOnlineEvaluator, OnlineEvaluator
 from toolbox.filters.protocol import FilterOutput, FilterStatus, SafetyFilter, check_level
 from toolbox.scenarios.base import InteractionScenario, OpponentBound
@@ -51,23 +52,29 @@ class SwitchFilter(SafetyFilter):
         bound: the opponent set to check; the scenario's inferred bound Û(z) by default.
         online: filter one-state calls on the CasADi fast path (:mod:`toolbox.filters.online`) when V
             is a ValueNetwork; False keeps the batched torch path for every call.
+        early_exit: on the batched path, keep π_task without enumerating the candidates where a certified
+            lower bound of V over the successor box is ≥ δ (:mod:`toolbox.filters.early_exit`); the
+            decisions and actions are those of the full check. On those rows ``value`` is that lower
+            bound (≤ the enumerated min), not the min. Used only when V is a feature network whose
+            features have an interval twin; otherwise every row is enumerated.
 
     A single state (n,) gives an output of one row, squeezed.
     """
 
     def __init__(self, scenario: InteractionScenario, value, fallback, *, level: float = 0.0,
-                 bound: OpponentBound | None = None, online: bool = True) -> None:
+                 bound: OpponentBound | None = None, online: bool = True, early_exit: bool = True) -> None:
         self.scenario = scenario
         self.value = value
         self.fallback = fallback
         self.level = check_level(level)
         self.bound = bound if bound is not None else scenario.inferred_bound()
         self.online = bool(online)
+        self.early_exit = bool(early_exit)
         self._online_evaluator = LazyOnlineEvaluator()
 
     def with_level(self, level: float) -> "SwitchFilter":
         return SwitchFilter(self.scenario, self.value, self.fallback, level=level, bound=self.bound,
-                            online=self.online)
+                            online=self.online, early_exit=self.early_exit)
 
     def describe(self) -> str:
         name = getattr(self.value, "describe", lambda: type(self.value).__name__)()
@@ -84,7 +91,13 @@ class SwitchFilter(SafetyFilter):
                                             task_actions, enabled=self.online)
         if online is not None:
             return self._filter_one(online, states, task_actions)
-        worst = worst_successor_value(self.scenario, self.value, self.bound, states, task_actions)
+        # ---- certified early exit (toolbox.filters.early_exit): same decisions, fewer enumerations ----
+        if self.early_exit and supports_early_exit(self.scenario, self.value):
+            worst = worst_value_with_early_exit(self.scenario, self.value, self.bound, states, task_actions,
+                                                self.level, enumerate_worst=worst_successor_value).worst
+        else:
+            worst = worst_successor_value(self.scenario, self.value, self.bound, states, task_actions)
+        # ---- end of the early exit ----
         nan = torch.isnan(worst)
         keep = (worst >= self.level) & ~nan  # a NaN value counts as an intervention
         actions = task_actions.clone()

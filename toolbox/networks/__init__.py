@@ -1,6 +1,7 @@
 """Networks over symbolic features, and weights-only artifacts with metadata."""
 
 from toolbox.networks.artifacts import ARTIFACT_ROOT, artifact_metadata, load_artifact, load_network, save_network
+from toolbox.networks.bounds import mlp_interval, network_interval, supports_interval
 from toolbox.networks.modules import (
     MLP,
     NetworkSpec,
@@ -12,4 +13,5 @@ from toolbox.networks.modules import (
 )
 
 __all__ = ["ARTIFACT_ROOT", "artifact_metadata", "load_artifact", "load_network", "save_network", "MLP",
-           "NetworkSpec", "OpponentPolicyNetwork", "PolicyNetwork", "ScoreNetwork", "ValueNetwork", "build_network"]
+           "NetworkSpec", "OpponentPolicyNetwork", "PolicyNetwork", "ScoreNetwork", "ValueNetwork", "build_network",
+           "mlp_interval", "network_interval", "supports_interval"]

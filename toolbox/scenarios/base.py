@@ -18,7 +18,7 @@ from toolbox.dynamics.joint import InteractionSystem
 from toolbox.scenarios.validation import check_batch, check_beliefs
 from toolbox.symbolic.lowering import lower
 
-__all__ = ["InteractionScenario", "InitialStates", "OpponentBound", "InferredBound", "FullBound"]
+__all__ = ["InteractionScenario", "InitialStates", "OpponentBound", "InferredBound", "FullBound", "candidate_box"]
 
 
 def _compile_requested() -> bool:
@@ -72,8 +72,25 @@ class OpponentBound(abc.ABC):
     def contains(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """(B,) bool: whether each action lies in the bound at its state."""
 
+    def bounding_box(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(B, m_o) low and high corners of a box holding every valid candidate, and (B,) bool "has a
+        valid candidate" (where False, the corners are 0). By default the box of the candidates."""
+        candidates, mask = self.candidates(states)
+        return candidate_box(candidates, mask)
+
     def describe(self) -> str:
         return type(self).__name__
+
+
+def candidate_box(candidates: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Bounding box of the valid candidates (B, K, m) under mask (B, K): low, high (B, m) and (B,) any valid."""
+    big = torch.finfo(candidates.dtype).max
+    valid = mask[..., None]
+    any_valid = mask.any(dim=1)
+    low = torch.where(valid, candidates, torch.full_like(candidates, big)).amin(dim=1)
+    high = torch.where(valid, candidates, torch.full_like(candidates, -big)).amax(dim=1)
+    keep = any_valid[:, None]
+    return torch.where(keep, low, 0.0), torch.where(keep, high, 0.0), any_valid
 
 
 def box_vertices_and_centre(low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
@@ -256,6 +273,24 @@ class InteractionScenario(abc.ABC):
         opp_next = _outputs(self._opponent_step(states[:, None, :], opponent_actions))[0]
         return torch.cat([ego_next[:, None, :].expand(B, K, ego_next.shape[-1]), opp_next], dim=-1)
 
+    def successor_box(self, states: torch.Tensor, ego_actions: torch.Tensor, opponent_low: torch.Tensor,
+                      opponent_high: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Box of F(z, u_e, u_o) over u_o in [opponent_low, opponent_high]: (B, n) low and high.
+
+        The ego part, which does not depend on u_o, is the point F_ego(z, u_e), as in :meth:`successors`;
+        the opponent's physical part is the interval twin of its step; the belief part is
+        :meth:`~toolbox.dynamics.joint.InteractionSystem.belief_step_bounds` (much tighter than the
+        natural interval extension of Bayes' rule). Where a box reaches a NaN, its bounds are NaN.
+        """
+        if getattr(self, "_box_twins", None) is None:
+            self._box_twins = (lower(self.system.opponent.step), lower(self.system.belief_step_bounds()))
+        opponent_step, belief_bounds = self._box_twins
+        ne, np_ = self.system.ego.state_dim, self.physical_dim
+        ego_next = _outputs(self._ego_step(states, ego_actions))[0]
+        opp_lo, opp_hi = opponent_step.interval(states[..., ne:np_], (opponent_low, opponent_high))
+        b_lo, b_hi = _outputs(belief_bounds(states, opponent_low, opponent_high))
+        return torch.cat([ego_next, opp_lo, b_lo], dim=-1), torch.cat([ego_next, opp_hi, b_hi], dim=-1)
+
     def successors_grid(self, states: torch.Tensor, ego_actions: torch.Tensor, opponent_actions: torch.Tensor
                         ) -> torch.Tensor:
         """F for every (u_e^i, u_o^k) pair: (B, n), (B, I, m_e), (B, K, m_o) -> (B, I, K, n)."""
@@ -316,6 +351,15 @@ class InteractionScenario(abc.ABC):
         if compact:
             return compact_candidates(cands, mask)
         return cands, mask
+
+    def inferred_bounding_box(self, states: torch.Tensor, thresholds=None
+                              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Box of Û(z), the union of the plausible type boxes: (B, m_o) low, high, (B,) bool "Û(z) ≠ ∅"
+        (where False, the corners are 0). Equal to the box of :meth:`opponent_candidates`."""
+        low, high = self.type_boxes(states)  # (B, n_types, m)
+        nb, np_ = self.system.hypotheses.belief_dim, self.physical_dim
+        (mask,) = _outputs(self._plausible(states[..., np_:np_ + nb], self._thresholds(thresholds)))
+        return candidate_box(torch.cat([low, high], dim=1), torch.cat([mask, mask], dim=-1) > 0.5)
 
     def in_inferred_bound(self, states: torch.Tensor, opponent_actions: torch.Tensor, thresholds=None,
                           *, check: bool = True) -> torch.Tensor:
@@ -420,6 +464,10 @@ class InferredBound(OpponentBound):
     def contains(self, states, actions):
         return self.scenario.in_inferred_bound(states, actions, self.thresholds, check=False)
 
+    def bounding_box(self, states):
+        """The box of the union of the plausible type boxes: the box of the candidates, without them."""
+        return self.scenario.inferred_bounding_box(states, self.thresholds)
+
     def describe(self) -> str:
         return f"inferred bound, thresholds={self.thresholds}"
 
@@ -441,6 +489,12 @@ class FullBound(OpponentBound):
         B = states.shape[0]
         pts = self._points.to(states.dtype)
         return pts.expand(B, *pts.shape), torch.ones(B, pts.shape[0], dtype=torch.bool, device=states.device)
+
+    def bounding_box(self, states):
+        B = states.shape[0]
+        pts = self._points.to(states.dtype)
+        low, high = pts.amin(dim=0).expand(B, -1), pts.amax(dim=0).expand(B, -1)
+        return low, high, torch.ones(B, dtype=torch.bool, device=states.device)
 
     def contains(self, states, actions):
         low = self.scenario.opponent_control_low.to(actions.dtype)

@@ -188,6 +188,11 @@ class _SingleOutput:
         out = self.twin(states)
         return out[0] if isinstance(out, (tuple, list)) else out
 
+    def interval(self, lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Bounds of the only output over the boxes [lo, hi] (the twin's interval mode)."""
+        out = self.twin.interval((lo, hi))
+        return out if isinstance(out[0], torch.Tensor) else out[0]
+
 
 def _softmax(logits: np.ndarray) -> np.ndarray:
     e = np.exp(logits - logits.max(axis=1, keepdims=True))

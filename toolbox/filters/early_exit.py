@@ -1,0 +1,126 @@
+"""Certified early exit for the switch filter: keep π_task without enumerating Û(z) when a lower bound
+of V over the whole successor box already clears δ.
+
+For a state z and the task action u, every candidate u_o^k of the bound lies in the bounding box
+[u_lo, u_hi] of the valid candidates (:meth:`~toolbox.scenarios.base.OpponentBound.bounding_box`) (for Û(z): the bounding box of the plausible type boxes). The
+successors F(z, u, u_o) for u_o in that box lie in a box of states
+(:meth:`~toolbox.scenarios.base.InteractionScenario.successor_box`: the ego part is the point F_ego(z, u),
+the opponent part the interval twin of F_opponent, the belief part a bound of Bayes' rule). The features'
+interval twin and a linear relaxation of V's ReLU MLP (CROWN with IBP pre-activation bounds,
+:mod:`toolbox.networks.bounds`; IBP for other activations) bound V over that box below by ``lower``. If ``lower >= δ + margin``, then min_k V(F(z, u, u_o^k)) ≥ δ: the full
+check keeps u too, so the early exit decides exactly as the enumeration. The other states are enumerated.
+
+``margin`` absorbs floating-point rounding between the interval program and the point program (both run
+in the scenario's dtype): a bound is exact in real arithmetic, the enumerated values carry rounding. It
+is relative to the scale of V, ``margin = rtol · (1 + |δ|)``; see :data:`DEFAULT_RTOL`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+
+from toolbox.networks.bounds import network_interval, supports_interval
+from toolbox.scenarios.base import InteractionScenario, OpponentBound
+
+__all__ = ["DEFAULT_RTOL", "EarlyExitCheck", "successor_value_lower_bound",
+           "supports_early_exit", "worst_value_with_early_exit"]
+
+DEFAULT_RTOL = 1e-4
+"""Margin of the early exit relative to 1 + |δ|; float32 rounding of V is below 1e-5 of it."""
+
+
+def supports_early_exit(scenario: InteractionScenario, value) -> bool:
+    """Whether the early exit can bound ``value``: a feature network whose features have an interval
+    twin, on a scenario whose opponent step is lowered (every built-in scenario)."""
+    return supports_interval(value) and callable(getattr(scenario, "successor_box", None))
+
+
+def successor_value_lower_bound(scenario: InteractionScenario, value, bound: OpponentBound, states: torch.Tensor,
+                                ego_actions: torch.Tensor, *, method: str = "crown") -> torch.Tensor:
+    """(B,) lower bound of V(F(z, u_e, u_o)) over the bounding box of the bound's valid candidates; NaN
+    where there is none (no valid candidate, or a NaN anywhere in the box).
+
+    Args:
+        scenario: the system.
+        value: V, a feature network with interval bounds.
+        bound: the opponent set (its :meth:`~toolbox.scenarios.base.OpponentBound.bounding_box`).
+        states: (B, n).
+        ego_actions: (B, m_e).
+        method: the MLP bound, "crown" (linear relaxation; ReLU networks) or "ibp".
+    """
+    low, high, any_valid = bound.bounding_box(states)
+    s_lo, s_hi = scenario.successor_box(states, ego_actions, low, high)
+    lower, _ = network_interval(value, s_lo, s_hi, method=method, lower_only=True)
+    return torch.where(any_valid, lower, torch.full_like(lower, float("nan")))
+
+
+def _is_relu_mlp(value) -> bool:
+    layers = getattr(getattr(value, "body", None), "layers", None)
+    return isinstance(layers, torch.nn.Sequential) and all(
+        isinstance(m, (torch.nn.Linear, torch.nn.ReLU)) for m in layers)
+
+
+@dataclass(frozen=True)
+class EarlyExitCheck:
+    """What one early-exit pass decided.
+
+    Attributes:
+        worst: (B,) the value the decision used: the certified lower bound where ``certified``, else the
+            enumerated min over the candidates (NaN if any V is NaN).
+        certified: (B,) bool, the states kept by the bound alone, without enumeration.
+        lower_bound: (B,) the lower bound of V over each successor box (NaN: no bound).
+    """
+
+    worst: torch.Tensor
+    certified: torch.Tensor
+    lower_bound: torch.Tensor
+
+    @property
+    def fraction_certified(self) -> float:
+        return float(self.certified.float().mean()) if self.certified.numel() else 0.0
+
+
+def worst_value_with_early_exit(
+    scenario: InteractionScenario,
+    value,
+    bound: OpponentBound,
+    states: torch.Tensor,
+    ego_actions: torch.Tensor,
+    level: float,
+    *,
+    enumerate_worst: Callable[..., torch.Tensor],
+    rtol: float = DEFAULT_RTOL,
+    method: str | None = None,
+) -> EarlyExitCheck:
+    """The switch filter's check with the certified early exit.
+
+    Args:
+        scenario: the system.
+        value: V, a feature network with interval bounds (see :func:`supports_early_exit`).
+        bound: the opponent set; its candidates define the box.
+        states: (B, n).
+        ego_actions: (B, m_e), the actions to check (the task actions).
+        level: δ.
+        enumerate_worst: ``(scenario, value, bound, states, ego_actions) -> (B,)``, the full check run
+            on the states the bound does not decide (``worst_successor_value``).
+        rtol: the margin relative to 1 + |δ|.
+        method: the MLP bound, "crown" or "ibp"; by default "crown" for a ReLU MLP, else "ibp".
+
+    Returns:
+        The per-state worst value and which states exited early. ``worst >= level`` decides exactly as
+        the full enumeration on every state.
+    """
+    if not (rtol >= 0):
+        raise ValueError(f"rtol must be >= 0, got {rtol!r}")
+    if method is None:
+        method = "crown" if _is_relu_mlp(value) else "ibp"
+    lower = successor_value_lower_bound(scenario, value, bound, states, ego_actions, method=method)
+    certified = lower >= level + rtol * (1.0 + abs(level))  # False where NaN
+    worst = lower.clone()
+    rest = (~certified).nonzero(as_tuple=True)[0]
+    if rest.numel():
+        worst[rest] = enumerate_worst(scenario, value, bound, states[rest], ego_actions[rest]).to(worst.dtype)
+    return EarlyExitCheck(worst=worst, certified=certified, lower_bound=lower)

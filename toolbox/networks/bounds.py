@@ -1,0 +1,177 @@
+"""Interval bound propagation (IBP) through the MLPs: bounds of a network's output over a box of inputs.
+
+:func:`mlp_interval` pushes a box through an ``nn.Sequential`` of ``Linear`` layers and elementwise
+activations (ReLU, tanh, SiLU) in centre–radius form: a linear layer maps the centre by ``W c + b`` and
+the radius by ``|W| r``; a monotone activation maps the ends; SiLU, which dips to its minimum
+≈ −0.2785 at x ≈ −1.2785, takes that minimum where the box holds it. :func:`network_interval` composes
+the feature Function's interval twin (:meth:`toolbox.symbolic.lowering.TorchFunction.interval`) with IBP,
+giving bounds of V(z) over a box of states.
+
+Bounds are sound in exact arithmetic; computed in floating point they can be off by rounding (the
+centre–radius sums are ordered differently from the point evaluation), so a decision that compares a
+bound with a threshold keeps a margin.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+__all__ = ["mlp_interval", "mlp_linear_bounds", "network_interval", "supports_interval"]
+
+_SILU_ARGMIN = -1.2784645427610738  # the minimiser of x · sigmoid(x): x = -1 - W(e^-1)
+_SILU_MIN = _SILU_ARGMIN * (1.0 / (1.0 + 2.718281828459045 ** (-_SILU_ARGMIN)))
+
+
+def _activation_interval(layer: nn.Module, lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    if isinstance(layer, (nn.ReLU, nn.Tanh, nn.Sigmoid)):
+        return layer(lo), layer(hi)
+    if isinstance(layer, nn.SiLU):
+        f_lo, f_hi = layer(lo), layer(hi)
+        holds_min = (lo <= _SILU_ARGMIN) & (hi >= _SILU_ARGMIN)
+        low = torch.where(holds_min, torch.full_like(lo, _SILU_MIN), torch.minimum(f_lo, f_hi))
+        return low, torch.maximum(f_lo, f_hi)
+    raise TypeError(f"no interval rule for layer {type(layer).__name__}; expected Linear, ReLU, Tanh, Sigmoid or SiLU")
+
+
+def mlp_interval(layers: nn.Module, lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Bounds of ``layers(x)`` over the boxes ``lo <= x <= hi``.
+
+    Args:
+        layers: an ``nn.Sequential`` (or a module with one, ``.layers``) of Linear layers and
+            elementwise activations.
+        lo: (..., d_in) lower corners, the layers' dtype.
+        hi: (..., d_in) upper corners.
+
+    Returns:
+        (lo, hi), each (..., d_out). NaN in a corner gives NaN bounds.
+
+    Raises:
+        ValueError: lo and hi differ in shape, or lo > hi somewhere.
+        TypeError: a layer without an interval rule.
+    """
+    if lo.shape != hi.shape:
+        raise ValueError(f"lo and hi must have one shape, got {tuple(lo.shape)} and {tuple(hi.shape)}")
+    if bool((lo > hi).any()):
+        raise ValueError("lo > hi somewhere; a box needs lo <= hi")
+    sequence = getattr(layers, "layers", layers)
+    modules = list(sequence) if isinstance(sequence, nn.Sequential) else [sequence]
+    for layer in modules:
+        if isinstance(layer, nn.Linear):
+            centre, radius = 0.5 * (lo + hi), 0.5 * (hi - lo)
+            centre = nn.functional.linear(centre, layer.weight, layer.bias)
+            radius = nn.functional.linear(radius, layer.weight.abs())
+            lo, hi = centre - radius, centre + radius
+        else:
+            lo, hi = _activation_interval(layer, lo, hi)
+    return lo, hi
+
+
+def _modules(layers: nn.Module) -> list[nn.Module]:
+    sequence = getattr(layers, "layers", layers)
+    return list(sequence) if isinstance(sequence, nn.Sequential) else [sequence]
+
+
+def mlp_linear_bounds(layers: nn.Module, lo: torch.Tensor, hi: torch.Tensor, *, lower_only: bool = False
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Bounds of a scalar-output ReLU MLP over boxes by linear relaxation (CROWN with IBP pre-activation bounds).
+
+    The pre-activation bounds of every hidden layer come from IBP; then, from the output back to the
+    input, each ReLU with bounds l < 0 < u is replaced by linear bounds (above: the chord
+    u (z − l) / (u − l); below: z or 0, whichever is closer to it, as CROWN), chosen per neuron by
+    the sign of its coefficient. The result is a linear function of the input, bounded exactly over the box.
+    For a scalar output the backward pass carries one coefficient vector per state: about the cost of
+    two forward passes. Intersected with IBP, so never looser than :func:`mlp_interval`.
+
+    Args:
+        layers: Linear / ReLU layers (a ``nn.Sequential`` or a module with ``.layers``), output size 1.
+        lo: (..., d_in) lower corners.
+        hi: (..., d_in) upper corners.
+        lower_only: skip the backward pass of the upper bound (then hi is IBP's).
+
+    Returns:
+        (lo, hi), each (..., 1).
+
+    Raises:
+        TypeError: a layer other than Linear or ReLU, or an output size other than 1.
+    """
+    modules = _modules(layers)
+    if not all(isinstance(m, (nn.Linear, nn.ReLU)) for m in modules) or not isinstance(modules[-1], nn.Linear):
+        raise TypeError("mlp_linear_bounds needs Linear and ReLU layers ending in a Linear layer")
+    if modules[-1].out_features != 1:
+        raise TypeError(f"mlp_linear_bounds needs a scalar output, got {modules[-1].out_features}")
+    if lo.shape != hi.shape or bool((lo > hi).any()):
+        raise ValueError("lo and hi must have one shape and lo <= hi")
+    # pre-activation bounds of every ReLU, by IBP (one pass, which also gives IBP's output bounds)
+    pre: list[tuple[torch.Tensor, torch.Tensor]] = []
+    ibp_lo, ibp_hi = lo, hi
+    for layer in modules:
+        if isinstance(layer, nn.ReLU):
+            pre.append((ibp_lo, ibp_hi))
+            ibp_lo, ibp_hi = layer(ibp_lo), layer(ibp_hi)
+        else:
+            centre = nn.functional.linear(0.5 * (ibp_lo + ibp_hi), layer.weight, layer.bias)
+            radius = nn.functional.linear(0.5 * (ibp_hi - ibp_lo), layer.weight.abs())
+            ibp_lo, ibp_hi = centre - radius, centre + radius
+    bounds = []
+    for sign in ((1.0,) if lower_only else (1.0, -1.0)):  # lower bound of sign · y
+        coefficient = sign * modules[-1].weight[0].expand(*lo.shape[:-1], -1)  # (..., width)
+        constant = sign * modules[-1].bias[0] * torch.ones(lo.shape[:-1], dtype=lo.dtype, device=lo.device)
+        relu_index = len(pre)
+        for layer in reversed(modules[:-1]):
+            if isinstance(layer, nn.ReLU):
+                relu_index -= 1
+                l, u = pre[relu_index]
+                # upper line h <= chord · z + intercept: the chord of [l, u] (slope 1 if l >= 0, 0 if u <= 0)
+                u_pos, l_neg = u.clamp(min=0), l.clamp(max=0)
+                chord = u_pos / (u_pos - l_neg).clamp(min=torch.finfo(l.dtype).tiny)
+                intercept = -chord * l_neg
+                # lower line h >= slope · z: 1 if active, 0 if inactive, CROWN's choice (u > -l) if unstable
+                lower_slope = (u + l > 0).to(l.dtype)
+                constant = constant + (coefficient.clamp(max=0) * intercept).sum(-1)
+                coefficient = coefficient * torch.where(coefficient >= 0, lower_slope, chord)
+            else:
+                constant = constant + coefficient @ layer.bias
+                coefficient = coefficient @ layer.weight
+        centre, radius = 0.5 * (lo + hi), 0.5 * (hi - lo)
+        bounds.append(constant + (coefficient * centre).sum(-1) - (coefficient.abs() * radius).sum(-1))
+    lower = torch.maximum(ibp_lo, bounds[0][..., None])
+    return lower, (ibp_hi if lower_only else torch.minimum(ibp_hi, -bounds[1][..., None]))
+
+
+def supports_interval(network) -> bool:
+    """Whether :func:`network_interval` can bound ``network``: a feature network (V, h_L) whose feature
+    Function has an interval twin."""
+    features = getattr(network, "_features", None)
+    return hasattr(network, "body") and callable(getattr(features, "interval", None))
+
+
+def network_interval(network, states_lo: torch.Tensor, states_hi: torch.Tensor, *, method: str = "ibp",
+                     lower_only: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """Bounds of a scalar feature network (a ValueNetwork or ScoreNetwork) over boxes of states.
+
+    Args:
+        network: a network with ``body`` (the MLP) and a feature function with ``interval``.
+        states_lo: (..., n) lower corners of the state boxes.
+        states_hi: (..., n) upper corners.
+        method: "ibp" (:func:`mlp_interval`) or "crown" (:func:`mlp_linear_bounds`, ReLU networks).
+        lower_only: with "crown", tighten only the lower bound (the upper one is IBP's).
+
+    Returns:
+        (lo, hi), each (...), in the states' dtype: the features' interval twin, then the MLP's bounds.
+
+    Raises:
+        TypeError: the network's features have no interval twin.
+        ValueError: an unknown ``method``.
+    """
+    if method not in ("ibp", "crown"):
+        raise ValueError(f"method must be 'ibp' or 'crown', got {method!r}")
+    if not supports_interval(network):
+        raise TypeError(f"{type(network).__name__} has no interval bounds: its features need an interval twin")
+    f_lo, f_hi = network._features.interval(states_lo, states_hi)
+    dtype = network.body.layers[0].weight.dtype
+    if method == "crown":
+        lo, hi = mlp_linear_bounds(network.body, f_lo.to(dtype), f_hi.to(dtype), lower_only=lower_only)
+    else:
+        lo, hi = mlp_interval(network.body, f_lo.to(dtype), f_hi.to(dtype))
+    return lo[..., 0].to(states_lo.dtype), hi[..., 0].to(states_lo.dtype)
