@@ -55,7 +55,8 @@ def _bound(sc, kind: str):
 
 def _filter(kind: str, sc, value, fallback, level: float, bound):
     if kind == "switch":
-        return SwitchFilter(sc, value, fallback, level=level, bound=bound)
+        # the batched full check (no early exit), whose value field is the enumerated min
+        return SwitchFilter(sc, value, fallback, level=level, bound=bound, early_exit=False)
     return QPFilter(sc, value, fallback, level=level, bound=bound, relinearisations=2 if kind == "qp-relin" else 0)
 
 
