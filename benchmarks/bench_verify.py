@@ -1,18 +1,22 @@
-"""DirectCP on the 18-D scenario with the switch filter: batched wall time vs the network floor vs a naive loop.
+"""DirectCP on the 18-D scenario with the shipped switch filter: wall time against two floors, with and
+without the certified early exit.
 
 Run: ``python benchmarks/bench_verify.py`` (N = 20000, T = 100), or ``--n 2000`` for a quick run.
 
-Three figures from one run:
+Printed from one run:
 
-* wall: `toolbox.conformal.verify` end to end (region sampling, N rollouts of T steps, certificate);
-* network floor: V evaluated on exactly as many (state, candidate) rows, in the same call sizes, as the
-  filter evaluated during those rollouts, plus π^shield on the rows it was called on: the time no
-  implementation of this filter with these networks can beat;
-* naive: the same closed loop one trajectory at a time (batch size 1) on a few trajectories, scaled to N.
+* wall: `toolbox.conformal.verify` end to end (region sampling, N rollouts of T steps, certificate), for
+  the switch filter with ``early_exit=False`` (every candidate of Û(z) enumerated) and ``early_exit=True``;
+* 2-pass floor: an 18-256-256-256-1 ReLU MLP on N states, 2T passes (V and π^shield once per step):
+  the time a filter needing one V and one π^shield evaluation per state and step cannot beat;
+* enumeration floor: V on exactly as many (state, candidate) rows, in the same call sizes, as the
+  enumerating filter evaluated during its rollouts, plus π^shield on the rows it was called on;
+* the ratios, and the fraction of filter calls' rows that exited early;
+* optionally (``--naive K``) the closed loop one trajectory at a time on K trajectories, scaled to N.
 
-Targets: wall / floor ≤ 2 and naive / batched ≥ 50. Uses the shipped networks; when they are not
-available yet, freshly initialised networks of the same architecture (3 × 128 ReLU MLPs on the belief
-features), which cost the same to evaluate, and says so.
+Target (issue 13): DirectCP at N = 20000, T = 100 with the shipped switch filter ≤ 4 × the 2-pass floor.
+Uses the shipped networks; when they are not available, freshly initialised networks of the shipped
+architecture, and says so.
 """
 
 import argparse
@@ -24,6 +28,7 @@ import torch
 from toolbox import scenarios
 from toolbox.conformal import verify
 from toolbox.filters import SwitchFilter
+from toolbox.filters import switch as switch_module
 from toolbox.networks import NetworkSpec, OpponentPolicyNetwork, PolicyNetwork, ValueNetwork
 from toolbox.rollout import rollout
 
@@ -42,6 +47,21 @@ class CountingFunction:
     def describe(self) -> str:
         describe = getattr(self.function, "describe", None)
         return describe() if callable(describe) else type(self.function).__name__
+
+
+class ExitCounter:
+    """Wraps the switch filter's early-exit check and counts the rows it certified."""
+
+    def __init__(self, check):
+        self.check = check
+        self.rows = 0
+        self.certified = 0
+
+    def __call__(self, *args, **kwargs):
+        result = self.check(*args, **kwargs)
+        self.rows += int(result.certified.numel())
+        self.certified += int(result.certified.sum())
+        return result
 
 
 def networks(scenario):
@@ -75,11 +95,26 @@ def replay_seconds(function, call_rows: list[int], pool: torch.Tensor) -> float:
     return time.perf_counter() - start
 
 
+@torch.no_grad()
+def two_pass_floor_seconds(n: int, horizon: int, dtype: torch.dtype, seed: int) -> float:
+    """2T passes of an 18-256-256-256-1 ReLU MLP on n states."""
+    torch.manual_seed(seed)
+    layers = [torch.nn.Linear(18, 256), torch.nn.ReLU(), torch.nn.Linear(256, 256), torch.nn.ReLU(),
+              torch.nn.Linear(256, 256), torch.nn.ReLU(), torch.nn.Linear(256, 1)]
+    mlp = torch.nn.Sequential(*layers).to(dtype).eval().requires_grad_(False)
+    x = torch.randn(n, 18, dtype=dtype)
+    mlp(x)  # warm-up
+    start = time.perf_counter()
+    for _ in range(2 * horizon):
+        mlp(x)
+    return time.perf_counter() - start
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=20_000, help="N, rollouts certified")
     parser.add_argument("--horizon", type=int, default=100, help="T, steps per rollout")
-    parser.add_argument("--naive", type=int, default=20, help="trajectories rolled out one at a time")
+    parser.add_argument("--naive", type=int, default=0, help="trajectories rolled out one at a time (0: skip)")
     parser.add_argument("--shard-size", type=int, default=2000)
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     parser.add_argument("--seed", type=int, default=0)
@@ -95,40 +130,61 @@ def main() -> None:
         probe = scenario.sample_initial_states(4096, np.random.default_rng(args.seed + 1)).states
         level = float(value(probe).median())
         level_note = f"δ = {level:.4g} (median of the fresh V on P_0)"
-    counted_value, counted_fallback = CountingFunction(value), CountingFunction(fallback)
-    safety_filter = SwitchFilter(scenario, counted_value, counted_fallback, level=level)
-
     print(f"scenario vehicle_pedestrian, DirectCP, switch filter, N = {args.n}, T = {args.horizon}, "
           f"{level_note}, torch threads = {torch.get_num_threads()}")
     print(f"networks: {note}")
-    certificate = verify(scenario, safety_filter, method="directcp", n=args.n, confidence=1e-5, seed=args.seed,
-                         value=value,  # the region sampler's V calls are not part of the filter's rows
-                         opponent=adversary, horizon=args.horizon, shard_size=args.shard_size, progress=False)
-    wall_s = certificate.wall_time_s
-    print(certificate)
+
+    def run(safety_filter):
+        return verify(scenario, safety_filter, method="directcp", n=args.n, confidence=1e-5, seed=args.seed,
+                      value=value,  # the region sampler's V calls are not part of the filter's rows
+                      opponent=adversary, horizon=args.horizon, shard_size=args.shard_size, progress=False)
+
+    # (1) the enumerating filter, with V and π^shield counted (a counted V has no interval twin: no early exit)
+    counted_value, counted_fallback = CountingFunction(value), CountingFunction(fallback)
+    full = run(SwitchFilter(scenario, counted_value, counted_fallback, level=level, early_exit=False))
+    # (2) the shipped filter with the certified early exit, its exits counted
+    counter = ExitCounter(switch_module.worst_value_with_early_exit)
+    switch_module.worst_value_with_early_exit = counter
+    try:
+        fast = run(SwitchFilter(scenario, value, fallback, level=level, early_exit=True))
+    finally:
+        switch_module.worst_value_with_early_exit = counter.check
+    same = (full.n_samples, full.n_failures, full.violation, full.n_inference_failures) == (
+        fast.n_samples, fast.n_failures, fast.violation, fast.n_inference_failures)
+    print(full)
+    print(f"same certificate with the early exit: {same}")
 
     pool = scenario.sample_initial_states(max(counted_value.rows + counted_fallback.rows + [1]),
                                           np.random.default_rng(args.seed + 2)).states
     floor_value_s = replay_seconds(value, counted_value.rows, pool)
     floor_fallback_s = replay_seconds(fallback, counted_fallback.rows, pool)
-    floor_s = floor_value_s + floor_fallback_s
-
-    naive_initial = scenario.sample_initial_states(args.naive, np.random.default_rng(args.seed + 3))
-    plain_filter = SwitchFilter(scenario, value, fallback, level=level)
-    start = time.perf_counter()
-    for i in range(args.naive):
-        rollout(scenario, plain_filter, adversary, naive_initial.subset(slice(i, i + 1)), horizon=args.horizon)
-    naive_s = (time.perf_counter() - start) * args.n / args.naive
+    enumeration_s = floor_value_s + floor_fallback_s
+    two_pass_s = two_pass_floor_seconds(args.n, args.horizon, scenario.dtype, args.seed)
 
     rows_value, rows_fallback = sum(counted_value.rows), sum(counted_fallback.rows)
-    print(f"wall time (verify, end to end)   {wall_s:10.2f} s")
-    print(f"network floor                    {floor_s:10.2f} s   (V on {rows_value:,} (state, candidate) rows in "
-          f"{len(counted_value.rows)} calls: {floor_value_s:.2f} s; π^shield on {rows_fallback:,} rows: "
+    print(f"wall, enumerating (early_exit=False)  {full.wall_time_s:9.2f} s")
+    print(f"wall, early exit (early_exit=True)    {fast.wall_time_s:9.2f} s   "
+          f"(early exits on {counter.certified / max(counter.rows, 1):.1%} of {counter.rows:,} filtered rows)")
+    print(f"2-pass floor                          {two_pass_s:9.2f} s   (18-256-256-256-1 MLP on {args.n} states, "
+          f"{2 * args.horizon} passes)")
+    print(f"enumeration floor                     {enumeration_s:9.2f} s   (V on {rows_value:,} (state, candidate) "
+          f"rows in {len(counted_value.rows)} calls: {floor_value_s:.2f} s; π^shield on {rows_fallback:,} rows: "
           f"{floor_fallback_s:.2f} s)")
-    print(f"naive loop (batch 1), scaled     {naive_s:10.2f} s   "
-          f"({args.naive} trajectories, × {args.n / args.naive:g})")
-    print(f"wall / floor   = {wall_s / floor_s:6.2f}   (target ≤ 2)")
-    print(f"naive / batched = {naive_s / wall_s:6.1f}   (target ≥ 50)")
+    print(f"enumeration floor / 2-pass floor      {enumeration_s / two_pass_s:9.2f}")
+    for name, wall in (("enumerating", full.wall_time_s), ("early exit ", fast.wall_time_s)):
+        print(f"{name}: wall / 2-pass floor = {wall / two_pass_s:6.2f} (target ≤ 4)   "
+              f"wall / enumeration floor = {wall / enumeration_s:6.2f}")
+    print(f"speed-up of the early exit            {full.wall_time_s / fast.wall_time_s:9.2f} ×")
+
+    if args.naive:
+        naive_initial = scenario.sample_initial_states(args.naive, np.random.default_rng(args.seed + 3))
+        plain_filter = SwitchFilter(scenario, value, fallback, level=level)
+        start = time.perf_counter()
+        for i in range(args.naive):
+            rollout(scenario, plain_filter, adversary, naive_initial.subset(slice(i, i + 1)), horizon=args.horizon)
+        naive_s = (time.perf_counter() - start) * args.n / args.naive
+        print(f"naive loop (batch 1), scaled          {naive_s:9.2f} s   ({args.naive} trajectories, "
+              f"× {args.n / args.naive:g}); naive / batched (early exit) = {naive_s / fast.wall_time_s:.1f}")
 
 
 if __name__ == "__main__":

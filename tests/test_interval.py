@@ -4,6 +4,7 @@ sampling inside random boxes, and bounds that shrink to the point value as the b
 from __future__ import annotations
 
 import math
+import re
 
 import casadi as ca
 import numpy as np
@@ -165,6 +166,47 @@ def test_bounds_shrink_to_the_point_value(name):
     both = defined & torch.isfinite(zero_width[0]).all(-1)
     torch.testing.assert_close(zero_width[0][both], value[both], rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(zero_width[1][both], value[both], rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", sorted(n for n in CASES if CASES[n][2] != (0, 0)))
+def test_each_binary_operation_is_sound_with_an_exact_operand(name):
+    """x declared exact (a point per box), y a box: mixed point/interval code paths."""
+    twin = lower(case_function(name))
+    rng = np.random.default_rng(abs(hash(name + "exact")) % 2**32)
+    _, x_range, y_range = CASES[name]
+    n, per_box = 300, 64
+    x = rng.uniform(*x_range, size=n)
+    y_lo, y_hi = random_boxes(n, y_range, rng)
+    ys = dense_points(y_lo, y_hi, per_box, rng)
+    t = lambda a: torch.from_numpy(np.ascontiguousarray(a))[..., None]  # noqa: E731
+    xs = t(np.repeat(x[:, None], per_box, axis=1))
+    assert_sound(twin, [t(x), (t(y_lo), t(y_hi))], [xs, t(ys)])
+    exact_boxes = [(t(x), t(x)), (t(y_lo), t(y_hi))]
+    lo, hi = twin.interval(*exact_boxes, exact={"x": [0]})
+    lo_box, hi_box = twin.interval(*exact_boxes)
+    both = torch.isfinite(lo_box) & torch.isfinite(lo)
+    torch.testing.assert_close(lo[both], lo_box[both], rtol=1e-12, atol=1e-12)  # a point is a degenerate box
+    torch.testing.assert_close(hi[both], hi_box[both], rtol=1e-12, atol=1e-12)
+
+
+def test_products_and_quotients_by_constants_and_exact_entries():
+    x = ca.SX.sym("x", 3)
+    f = ca.Function("scaled", [x], [ca.vertcat(-3 * x[0], x[0] * -0.5, x[1] / -2.5, x[1] / 4, 0 * x[0],
+                                                ca.sin(x[2]) * x[0], ca.sin(x[2]) > 0.5, ca.exp(x[2]) * x[1])])
+    twin = lower(f)
+    rng = np.random.default_rng(1)
+    centre = torch.from_numpy(rng.uniform(-2, 2, size=(200, 3)))
+    radius = torch.from_numpy(rng.uniform(0, 1, size=(200, 3)))
+    radius[:, 2] = 0.0
+    lo, hi = centre - radius, centre + radius
+    points = lo[:, None] + torch.from_numpy(rng.uniform(size=(200, 500, 3))) * (hi - lo)[:, None]
+    assert_sound(twin, [(lo, hi)], [points])
+    with_exact = twin.interval((lo, hi), exact={"i0": [2]})
+    values = twin(points)
+    assert ((values >= with_exact[0][:, None] - 1e-12) & (values <= with_exact[1][:, None] + 1e-12)).all()
+    assert re.search(r"\bp\d+ = ", twin._interval_program((frozenset({2}),)).source)  # the point path
+    with pytest.raises(ValueError, match="declared exact"):
+        twin.interval((lo, hi), exact={"i0": [0]})
 
 
 def test_a_composite_function_is_sound_and_nan_where_the_box_reaches_a_nan():

@@ -172,15 +172,22 @@ class BoxTypeHypotheses:
             offsets.append(log_prior - 0.5 * ca.sumsqr(mu) / var)
             slopes.append(mu / var)
 
+        known: dict[tuple[int, int], tuple[ca.SX, ca.SX]] = {}
+
         def affine_range(i: int, j: int) -> tuple[ca.SX, ca.SX]:
-            """min and max over the box of e_j(y) − e_i(y)."""
-            c = offsets[j] - offsets[i]
-            lo, hi = c, c
-            for k in range(self.control_dim):
-                a = slopes[j][k] - slopes[i][k]
-                lo = lo + ca.fmin(a * y_lo[k], a * y_hi[k])
-                hi = hi + ca.fmax(a * y_lo[k], a * y_hi[k])
-            return lo, hi
+            """min and max over the box of e_j(y) − e_i(y) (that of e_i − e_j, negated, if known)."""
+            if (j, i) in known:
+                lo, hi = known[(j, i)]
+                return -hi, -lo
+            if (i, j) not in known:
+                c = offsets[j] - offsets[i]
+                lo, hi = c, c
+                for k in range(self.control_dim):
+                    a = slopes[j][k] - slopes[i][k]
+                    lo = lo + ca.fmin(a * y_lo[k], a * y_hi[k])
+                    hi = hi + ca.fmax(a * y_lo[k], a * y_hi[k])
+                known[(i, j)] = (lo, hi)
+            return known[(i, j)]
 
         types = self.joint_types()
         lows, highs = [], []

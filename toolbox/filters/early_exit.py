@@ -39,7 +39,8 @@ def supports_early_exit(scenario: InteractionScenario, value) -> bool:
 
 
 def successor_value_lower_bound(scenario: InteractionScenario, value, bound: OpponentBound, states: torch.Tensor,
-                                ego_actions: torch.Tensor, *, method: str = "crown") -> torch.Tensor:
+                                ego_actions: torch.Tensor, *, method: str = "crown",
+                                refine_below: float | None = None) -> torch.Tensor:
     """(B,) lower bound of V(F(z, u_e, u_o)) over the bounding box of the bound's valid candidates; NaN
     where there is none (no valid candidate, or a NaN anywhere in the box).
 
@@ -50,10 +51,11 @@ def successor_value_lower_bound(scenario: InteractionScenario, value, bound: Opp
         states: (B, n).
         ego_actions: (B, m_e).
         method: the MLP bound, "crown" (linear relaxation; ReLU networks) or "ibp".
+        refine_below: with "crown", run the linear bounds only where IBP's lower bound is below this.
     """
     low, high, any_valid = bound.bounding_box(states)
     s_lo, s_hi = scenario.successor_box(states, ego_actions, low, high)
-    lower, _ = network_interval(value, s_lo, s_hi, method=method, lower_only=True)
+    lower, _ = network_interval(value, s_lo, s_hi, method=method, lower_only=True, refine_below=refine_below)
     return torch.where(any_valid, lower, torch.full_like(lower, float("nan")))
 
 
@@ -117,8 +119,10 @@ def worst_value_with_early_exit(
         raise ValueError(f"rtol must be >= 0, got {rtol!r}")
     if method is None:
         method = "crown" if _is_relu_mlp(value) else "ibp"
-    lower = successor_value_lower_bound(scenario, value, bound, states, ego_actions, method=method)
-    certified = lower >= level + rtol * (1.0 + abs(level))  # False where NaN
+    threshold = level + rtol * (1.0 + abs(level))
+    lower = successor_value_lower_bound(scenario, value, bound, states, ego_actions, method=method,
+                                        refine_below=threshold)
+    certified = lower >= threshold  # False where NaN
     worst = lower.clone()
     rest = (~certified).nonzero(as_tuple=True)[0]
     if rest.numel():

@@ -147,7 +147,8 @@ def supports_interval(network) -> bool:
 
 
 def network_interval(network, states_lo: torch.Tensor, states_hi: torch.Tensor, *, method: str = "ibp",
-                     lower_only: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+                     lower_only: bool = False, exact: bool = True, refine_below: float | None = None
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
     """Bounds of a scalar feature network (a ValueNetwork or ScoreNetwork) over boxes of states.
 
     Args:
@@ -156,6 +157,10 @@ def network_interval(network, states_lo: torch.Tensor, states_hi: torch.Tensor, 
         states_hi: (..., n) upper corners.
         method: "ibp" (:func:`mlp_interval`) or "crown" (:func:`mlp_linear_bounds`, ReLU networks).
         lower_only: with "crown", tighten only the lower bound (the upper one is IBP's).
+        exact: evaluate the features of the state entries that are points on every row (lo = hi) as
+            points (faster, and tighter).
+        refine_below: with "crown", run the linear bounds only on the rows whose IBP lower bound is below
+            this value (the others keep IBP's bounds, already above it): a cascade for threshold tests.
 
     Returns:
         (lo, hi), each (...), in the states' dtype: the features' interval twin, then the MLP's bounds.
@@ -168,10 +173,22 @@ def network_interval(network, states_lo: torch.Tensor, states_hi: torch.Tensor, 
         raise ValueError(f"method must be 'ibp' or 'crown', got {method!r}")
     if not supports_interval(network):
         raise TypeError(f"{type(network).__name__} has no interval bounds: its features need an interval twin")
-    f_lo, f_hi = network._features.interval(states_lo, states_hi)
-    dtype = network.body.layers[0].weight.dtype
-    if method == "crown":
-        lo, hi = mlp_linear_bounds(network.body, f_lo.to(dtype), f_hi.to(dtype), lower_only=lower_only)
+    if exact and states_lo.ndim >= 1 and states_lo.numel():
+        points = (states_lo == states_hi).reshape(-1, states_lo.shape[-1]).all(dim=0).nonzero()[:, 0].tolist()
+        f_lo, f_hi = network._features.interval(states_lo, states_hi, exact=points)
     else:
-        lo, hi = mlp_interval(network.body, f_lo.to(dtype), f_hi.to(dtype))
+        f_lo, f_hi = network._features.interval(states_lo, states_hi)
+    dtype = network.body.layers[0].weight.dtype
+    f_lo, f_hi = f_lo.to(dtype), f_hi.to(dtype)
+    if method == "crown" and refine_below is not None:
+        lo, hi = mlp_interval(network.body, f_lo, f_hi)
+        rows = (~(lo[..., 0] >= refine_below)).nonzero(as_tuple=True)  # NaN rows too
+        if rows[0].numel():
+            r_lo, r_hi = mlp_linear_bounds(network.body, f_lo[rows], f_hi[rows], lower_only=lower_only)
+            lo, hi = lo.clone(), hi.clone()
+            lo[rows], hi[rows] = r_lo, r_hi
+    elif method == "crown":
+        lo, hi = mlp_linear_bounds(network.body, f_lo, f_hi, lower_only=lower_only)
+    else:
+        lo, hi = mlp_interval(network.body, f_lo, f_hi)
     return lo[..., 0].to(states_lo.dtype), hi[..., 0].to(states_lo.dtype)

@@ -188,9 +188,10 @@ class _SingleOutput:
         out = self.twin(states)
         return out[0] if isinstance(out, (tuple, list)) else out
 
-    def interval(self, lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Bounds of the only output over the boxes [lo, hi] (the twin's interval mode)."""
-        out = self.twin.interval((lo, hi))
+    def interval(self, lo: torch.Tensor, hi: torch.Tensor, exact=()) -> tuple[torch.Tensor, torch.Tensor]:
+        """Bounds of the only output over the boxes [lo, hi] (the twin's interval mode); ``exact``: the
+        entries where lo = hi on every row."""
+        out = self.twin.interval((lo, hi), exact={self.twin.name_in[0]: exact})
         return out if isinstance(out[0], torch.Tensor) else out[0]
 
 

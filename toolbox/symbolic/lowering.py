@@ -308,17 +308,21 @@ class _SourceWriter:
 class _IntervalWriter:
     """Translates an SX Function's instruction list into the source of ``_interval_program``.
 
-    Work register ``r`` is the pair of Python locals ``l{r}``, ``h{r}`` (lower and upper bound); a
-    register holding a constant is the 0-d tensor ``_k{j}`` for both bounds. Each operation calls its
-    interval rule ``_rule_OP_*`` from :mod:`toolbox.symbolic.intervals`.
+    Work register ``r`` is the pair of Python locals ``l{r}``, ``h{r}`` (lower and upper bound), or, when
+    it depends only on inputs declared exact (points, lo = hi) and constants, the single local ``p{r}``
+    computed by the point program's own expression; a register holding a constant is the 0-d tensor
+    ``_k{j}``. Each other operation calls its interval rule ``_rule_OP_*``
+    (:mod:`toolbox.symbolic.intervals`), except a product or quotient by a constant, written inline.
     """
 
-    def __init__(self, function: ca.Function) -> None:
+    def __init__(self, function: ca.Function, exact: tuple[frozenset[int], ...]) -> None:
         self._function = function
+        self._exact_inputs = exact  # per input, the dense positions that are points
         self._lines: list[str] = []
         self._constants: list[float] = []
         self._constant_index: dict[str, int] = {}
-        self._literals: dict[int, str] = {}  # register → the constant tensor it holds
+        self._literals: dict[int, float] = {}  # register → the constant it holds
+        self._exact: set[int] = set()  # registers holding a point value p{r}
         self.rules: set[str] = set()
 
     def _constant_tensor(self, value: float) -> str:
@@ -328,10 +332,55 @@ class _IntervalWriter:
             self._constants.append(value)
         return f"_k{self._constant_index[key]}"
 
-    def _operand(self, register: int) -> tuple[str, str]:
-        if register in self._literals:
-            return self._literals[register], self._literals[register]
+    def _is_point(self, register: int) -> bool:
+        return register in self._literals or register in self._exact
+
+    def _point(self, register: int) -> str:
+        return self._constant_tensor(self._literals[register]) if register in self._literals else f"p{register}"
+
+    def _bounds(self, register: int) -> tuple[str, str]:
+        if self._is_point(register):
+            point = self._point(register)
+            return point, point
         return f"l{register}", f"h{register}"
+
+    def _set_bounds(self, register: int, lo: str, hi: str) -> None:
+        self._lines.append(f"l{register}, h{register} = {lo}, {hi}")
+        self._literals.pop(register, None)
+        self._exact.discard(register)
+
+    def _set_point(self, register: int, expression: str) -> None:
+        self._lines.append(f"p{register} = {expression}")
+        self._literals.pop(register, None)
+        self._exact.add(register)
+
+    def _operation(self, name: str, registers: list[int], output: int) -> None:
+        template = _OPERATION_TEMPLATES[name]
+        if all(self._is_point(r) for r in registers):  # the point program's expression, as a float
+            texts = [f"({self._point(r)} != 0)" if kind == "b" else self._point(r)
+                     for r, kind in zip(registers, template.operands)]
+            expression = template.expression.format(*texts)
+            self._set_point(output, f"({expression}).to(_dtype)" if template.returns_bool else expression)
+            return
+        if name in ("OP_MUL", "OP_DIV") and registers[-1] in self._literals and math.isfinite(
+                self._literals[registers[-1]]) and (name == "OP_MUL" or self._literals[registers[-1]] != 0):
+            k = self._constant_tensor(self._literals[registers[-1]])
+            lo, hi = self._bounds(registers[0])
+            op = "*" if name == "OP_MUL" else "/"
+            first, second = (lo, hi) if self._literals[registers[-1]] >= 0 else (hi, lo)
+            self._set_bounds(output, f"{first} {op} {k}", f"{second} {op} {k}")
+            return
+        if name == "OP_MUL" and registers[0] in self._literals and math.isfinite(self._literals[registers[0]]):
+            k = self._constant_tensor(self._literals[registers[0]])
+            lo, hi = self._bounds(registers[1])
+            first, second = (lo, hi) if self._literals[registers[0]] >= 0 else (hi, lo)
+            self._set_bounds(output, f"{k} * {first}", f"{k} * {second}")
+            return
+        self.rules.add(name)
+        operands = ", ".join(text for r in registers for text in self._bounds(r))
+        self._lines.append(f"l{output}, h{output} = _rule_{name}({operands})")
+        self._literals.pop(output, None)
+        self._exact.discard(output)
 
     def write(self) -> _Program:
         """Returns the generated program; raises NotImplementedError on an operation without a rule."""
@@ -345,32 +394,41 @@ class _IntervalWriter:
             if name == "OP_INPUT":
                 input_index, nonzero = f.instruction_input(k)
                 register, position = f.instruction_output(k)[0], dense_in[input_index][nonzero]
-                self._lines.append(f"l{register}, h{register} = xl{input_index}_{position}, xh{input_index}_{position}")
-                self._literals.pop(register, None)
+                if position in self._exact_inputs[input_index]:
+                    self._set_point(register, f"xl{input_index}_{position}")
+                else:
+                    self._set_bounds(register, f"xl{input_index}_{position}", f"xh{input_index}_{position}")
             elif name == "OP_OUTPUT":
                 output_index, nonzero = f.instruction_output(k)
                 position = dense_out[output_index][nonzero]
-                lo, hi = self._operand(f.instruction_input(k)[0])
-                if lo.startswith("l"):  # the register may be reused before the outputs are stacked
-                    self._lines.append(f"yl{output_index}_{position}, yh{output_index}_{position} = {lo}, {hi}")
-                    lo, hi = f"yl{output_index}_{position}", f"yh{output_index}_{position}"
-                elements[output_index][position] = (lo, hi)
+                register = f.instruction_input(k)[0]
+                if register in self._literals:
+                    point = self._point(register)
+                    elements[output_index][position] = (point, point)
+                    continue
+                target = f"y{output_index}_{position}"  # the register may be reused before the outputs are stacked
+                if register in self._exact:
+                    self._lines.append(f"{target} = p{register}")
+                    elements[output_index][position] = (target, target)
+                else:
+                    self._lines.append(f"l{target}, h{target} = l{register}, h{register}")
+                    elements[output_index][position] = (f"l{target}", f"h{target}")
             elif name == "OP_CONST":
-                self._literals[f.instruction_output(k)[0]] = self._constant_tensor(float(f.instruction_constant(k)))
+                register = f.instruction_output(k)[0]
+                self._literals[register] = float(f.instruction_constant(k))
+                self._exact.discard(register)
             elif name == "OP_ASSIGN":
                 source, register = f.instruction_input(k)[0], f.instruction_output(k)[0]
                 if source in self._literals:
                     self._literals[register] = self._literals[source]
+                    self._exact.discard(register)
+                elif source in self._exact:
+                    self._set_point(register, f"p{source}")
                 else:
-                    self._lines.append(f"l{register}, h{register} = l{source}, h{source}")
-                    self._literals.pop(register, None)
+                    self._set_bounds(register, f"l{source}", f"h{source}")
             elif name in _OPERATION_TEMPLATES and name in interval_operations():
                 n_operands = len(_OPERATION_TEMPLATES[name].operands)
-                operands = [text for r in f.instruction_input(k)[:n_operands] for text in self._operand(r)]
-                register = f.instruction_output(k)[0]
-                self.rules.add(name)
-                self._lines.append(f"l{register}, h{register} = _rule_{name}({', '.join(operands)})")
-                self._literals.pop(register, None)
+                self._operation(name, list(f.instruction_input(k)[:n_operands]), f.instruction_output(k)[0])
             else:
                 raise NotImplementedError(
                     f"no interval rule for CasADi operation {name} in function '{f.name()}' (instruction {k}); "
@@ -387,7 +445,7 @@ class _IntervalWriter:
             stacks = ["torch.stack((" + "".join(f"{e[j]}.expand(_batch_shape), " for e in entries) + "))"
                       for j in (0, 1)]
             returns.append(f"({stacks[0]}, {stacks[1]})")
-        lines = [f"def _interval_program(_k, _batch_shape, "
+        lines = [f"def _interval_program(_k, _dtype, _batch_shape, "
                  f"{''.join(f'xl{i}, xh{i}, ' for i in range(f.n_in()))}):"]
         lines.append(f'    """Interval bounds of CasADi Function {f.name()!r} ({f.n_instructions()} instructions)."""')
         if self._constants:
@@ -435,7 +493,7 @@ class TorchFunction:
         self._source = program.source
         self._constant_values = program.constants
         self._constants: dict[tuple[torch.dtype, torch.device], tuple[torch.Tensor, ...]] = {}
-        self._interval: _CompiledInterval | None = None  # built on the first call of interval()
+        self._interval: dict[tuple[frozenset[int], ...], _CompiledInterval] = {}  # by exact positions
 
     @property
     def function(self) -> ca.Function:
@@ -487,29 +545,34 @@ class TorchFunction:
 
     @property
     def interval_source(self) -> str:
-        """The generated Python source of the interval program, one interval rule per SX instruction."""
-        return self._interval_program().source
+        """The generated Python source of the interval program (no input declared exact)."""
+        return self._interval_program(tuple(frozenset() for _ in range(self.n_in))).source
 
-    def _interval_program(self) -> "_CompiledInterval":
-        if self._interval is None:
-            writer = _IntervalWriter(self._function)
+    def _interval_program(self, exact: tuple[frozenset[int], ...]) -> "_CompiledInterval":
+        if exact not in self._interval:
+            writer = _IntervalWriter(self._function, exact)
             program = writer.write()
             filename = f"<interval bounds of CasADi Function {self._function.name()!r} #{next(_PROGRAM_COUNTER)}>"
             linecache.cache[filename] = (len(program.source), None, program.source.splitlines(True), filename)
-            namespace: dict[str, Any] = {"torch": torch}
+            namespace: dict[str, Any] = {"torch": torch, "_remainder": _remainder, "_erfinv": _CasadiErfinv.apply}
             for name in writer.rules:
                 namespace[f"_rule_{name}"] = interval_rule(name, erfinv=_CasadiErfinv.apply)
             exec(compile(program.source, filename, "exec"), namespace)
-            self._interval = _CompiledInterval(namespace["_interval_program"], program.source, program.constants)
-        return self._interval
+            self._interval[exact] = _CompiledInterval(namespace["_interval_program"], program.source,
+                                                      program.constants)
+        return self._interval[exact]
 
-    def interval(self, *args: Any, as_dict: bool = False, **kwargs: Any) -> Any:
+    def interval(self, *args: Any, as_dict: bool = False, exact: Mapping[str, Any] | None = None,
+                 **kwargs: Any) -> Any:
         """Bounds of every output over boxes of inputs, batched: the interval twin.
 
         Args:
             *args: Inputs in CasADi order, each a pair ``(lo, hi)`` of tensors laid out as for
                 :meth:`__call__` (a box per batch element), or one tensor (a degenerate box, lo = hi).
             as_dict: Return ``{output name: (lo, hi)}``.
+            exact: ``{input name: entry indices}`` of box inputs whose entries are points (lo = hi there,
+                which is checked): expressions of points only are then evaluated as points, which is
+                faster and tighter. An input given as one tensor is exact everywhere.
             **kwargs: Inputs by CasADi input name.
 
         Returns:
@@ -531,15 +594,21 @@ class TorchFunction:
             if key in values:
                 raise TypeError(f"input {key!r} of '{self.name}' given twice")
             values[key] = value
-        lows, highs = {}, {}
+        lows, highs, exact_positions = {}, {}, {}
+        exact = dict(exact or {})
+        unknown = set(exact) - set(names)
+        if unknown:
+            raise TypeError(f"exact names unknown inputs {sorted(unknown)} of '{self.name}'; inputs are {list(names)}")
         for key, value in values.items():
             if isinstance(value, (tuple, list)):
                 if len(value) != 2:
                     raise ValueError(f"input {key!r} of '{self.name}' must be a tensor or a pair (lo, hi), "
                                      f"got a sequence of {len(value)}")
                 lows[key], highs[key] = value
+                exact_positions[key] = frozenset(int(i) for i in exact.get(key, ()))
             else:
                 lows[key] = highs[key] = value
+                exact_positions[key] = None  # every entry
         lo_inputs, hi_inputs = self._bind((), lows), self._bind((), highs)
         for name, lo, hi in zip(names, lo_inputs, hi_inputs):
             if lo.shape != hi.shape:
@@ -547,6 +616,15 @@ class TorchFunction:
                                  f"{tuple(hi.shape)}; give them one shape")
             if lo is not hi and bool((lo > hi).any()):
                 raise ValueError(f"input '{name}' of '{self.name}': lo > hi somewhere; a box needs lo <= hi")
+            positions = exact_positions[name]
+            if positions:
+                index = sorted(positions)
+                if index[0] < 0 or index[-1] >= lo.shape[-1]:
+                    raise ValueError(f"exact entries of input '{name}' of '{self.name}' must lie in "
+                                     f"[0, {lo.shape[-1]}), got {index}")
+                if not torch.equal(lo[..., index], hi[..., index]):
+                    raise ValueError(f"input '{name}' of '{self.name}': entries {index} are declared exact "
+                                     f"but lo != hi there")
         inputs = lo_inputs + hi_inputs
         dtype, device = (inputs[0].dtype, inputs[0].device) if inputs else (torch.float64, torch.device("cpu"))
         for name, hi in zip(names, hi_inputs):
@@ -557,12 +635,14 @@ class TorchFunction:
             batch_shape = torch.broadcast_shapes(*(x.shape[:-1] for x in inputs))
         except RuntimeError as error:
             raise ValueError(f"batch shapes of the inputs of '{self.name}' do not broadcast") from error
-        compiled = self._interval_program()
+        signature = tuple(frozenset(range(self._function.numel_in(i))) if exact_positions[n] is None
+                          else exact_positions[n] for i, n in enumerate(names))
+        compiled = self._interval_program(signature)
         key = (dtype, device)
         if key not in compiled.constants:
             compiled.constants[key] = tuple(torch.tensor(v, dtype=dtype, device=device) for v in compiled.values)
         pairs = [x for pair in zip(lo_inputs, hi_inputs) for x in pair]
-        stacked = compiled.program(compiled.constants[key], batch_shape, *pairs)
+        stacked = compiled.program(compiled.constants[key], dtype, batch_shape, *pairs)
         outputs = []
         for i, (lo, hi) in enumerate(stacked):
             if self._matrix_outputs:
