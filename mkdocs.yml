@@ -59,6 +59,7 @@ nav:
       - The information state: concepts/information-state.md
       - Safety filters: concepts/filters.md
       - Verification (DirectCP and JIST): concepts/verification.md
+      - Interval bounds and the certified early exit: concepts/interval-bounds.md
       - Synthesis of V, π^shield, the adversary and h_L: concepts/synthesis.md
   - How-to guides:
       - Script filter variants: howto/script-filter-variants.md
@@ -71,6 +72,7 @@ nav:
   - API reference:
       - Symbolic models:
           - toolbox.symbolic.lowering: api/symbolic-lowering.md
+          - toolbox.symbolic.intervals: api/symbolic-intervals.md
           - toolbox.symbolic.blocks: api/symbolic-blocks.md
       - Dynamics:
           - toolbox.dynamics.system: api/dynamics-system.md
@@ -86,6 +88,7 @@ nav:
       - Networks:
           - toolbox.networks.modules: api/networks-modules.md
           - toolbox.networks.artifacts: api/networks-artifacts.md
+          - toolbox.networks.bounds: api/networks-bounds.md
       - Filters:
           - toolbox.filters.protocol: api/filters-protocol.md
           - toolbox.filters.switch: api/filters-switch.md
@@ -93,6 +96,7 @@ nav:
           - toolbox.filters.qp_solvers: api/filters-qp_solvers.md
           - toolbox.filters.online: api/filters-online.md
           - toolbox.filters.verified: api/filters-verified.md
+          - toolbox.filters.early_exit: api/filters-early_exit.md
       - Rollouts:
           - toolbox.rollout.closed_loop: api/rollout-closed_loop.md
           - toolbox.rollout.opponents: api/rollout-opponents.md
