@@ -115,3 +115,13 @@ def test_bad_margin_is_rejected(sc, prior_batch):
     with pytest.raises(ValueError, match="rtol"):
         worst_value_with_early_exit(sc, sc.value, sc.inferred_bound(), initial.states[:4], task[:4], 0.1,
                                     enumerate_worst=worst_successor_value, rtol=-1.0)
+
+
+def test_the_bounding_box_is_the_box_of_the_candidates(sc, prior_batch):
+    from toolbox.scenarios.base import candidate_box
+
+    states = prior_batch[0].states[:2000]
+    for bound in (sc.inferred_bound(), sc.inferred_bound(class_threshold=0.45, goal_threshold=0.3), sc.full_bound()):
+        expected = candidate_box(*bound.candidates(states))
+        for got, want in zip(bound.bounding_box(states), expected):
+            assert torch.equal(got, want)

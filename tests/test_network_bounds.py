@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from toolbox.networks import MLP, mlp_interval, network_interval
-from toolbox.networks.bounds import mlp_linear_bounds
+from toolbox.networks.bounds import mlp_linear_bounds, mlp_lower_bound_cascade
 
 
 def sample_in(lo: torch.Tensor, hi: torch.Tensor, per_box: int, generator: torch.Generator) -> torch.Tensor:
@@ -45,6 +45,11 @@ def test_crown_is_sound_never_looser_than_ibp_and_often_tighter():
     assert float((c_hi - c_lo).sum()) < 0.8 * float((i_hi - i_lo).sum())
     only_lower = mlp_linear_bounds(net, lo, hi, lower_only=True)
     assert torch.equal(only_lower[0], c_lo) and torch.equal(only_lower[1], i_hi)
+    threshold = float(i_lo.median())
+    cascade_lo, cascade_hi = mlp_lower_bound_cascade(net, lo, hi, threshold)
+    refined = i_lo[:, 0] < threshold
+    torch.testing.assert_close(cascade_lo[refined], c_lo[refined], rtol=0, atol=1e-12)
+    assert torch.equal(cascade_lo[~refined], i_lo[~refined]) and torch.equal(cascade_hi, i_hi)
 
 
 def test_bounds_shrink_to_the_point_value():

@@ -17,7 +17,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-__all__ = ["mlp_interval", "mlp_linear_bounds", "network_interval", "supports_interval"]
+__all__ = ["mlp_interval", "mlp_linear_bounds", "mlp_lower_bound_cascade", "network_interval", "supports_interval"]
 
 _SILU_ARGMIN = -1.2784645427610738  # the minimiser of x · sigmoid(x): x = -1 - W(e^-1)
 _SILU_MIN = _SILU_ARGMIN * (1.0 / (1.0 + 2.718281828459045 ** (-_SILU_ARGMIN)))
@@ -95,48 +95,80 @@ def mlp_linear_bounds(layers: nn.Module, lo: torch.Tensor, hi: torch.Tensor, *, 
     Raises:
         TypeError: a layer other than Linear or ReLU, or an output size other than 1.
     """
+    modules = _relu_modules(layers)
+    if lo.shape != hi.shape or bool((lo > hi).any()):
+        raise ValueError("lo and hi must have one shape and lo <= hi")
+    ibp_lo, ibp_hi, pre = _ibp_with_preactivations(modules, lo, hi)
+    lower = torch.maximum(ibp_lo, _linear_lower(modules, lo, hi, pre, 1.0)[..., None])
+    if lower_only:
+        return lower, ibp_hi
+    return lower, torch.minimum(ibp_hi, -_linear_lower(modules, lo, hi, pre, -1.0)[..., None])
+
+
+def _relu_modules(layers: nn.Module) -> list[nn.Module]:
     modules = _modules(layers)
     if not all(isinstance(m, (nn.Linear, nn.ReLU)) for m in modules) or not isinstance(modules[-1], nn.Linear):
         raise TypeError("mlp_linear_bounds needs Linear and ReLU layers ending in a Linear layer")
     if modules[-1].out_features != 1:
         raise TypeError(f"mlp_linear_bounds needs a scalar output, got {modules[-1].out_features}")
-    if lo.shape != hi.shape or bool((lo > hi).any()):
-        raise ValueError("lo and hi must have one shape and lo <= hi")
-    # pre-activation bounds of every ReLU, by IBP (one pass, which also gives IBP's output bounds)
+    return modules
+
+
+def _ibp_with_preactivations(modules: list[nn.Module], lo: torch.Tensor, hi: torch.Tensor):
+    """IBP's output bounds and the pre-activation bounds of every ReLU, in one pass."""
     pre: list[tuple[torch.Tensor, torch.Tensor]] = []
-    ibp_lo, ibp_hi = lo, hi
     for layer in modules:
         if isinstance(layer, nn.ReLU):
-            pre.append((ibp_lo, ibp_hi))
-            ibp_lo, ibp_hi = layer(ibp_lo), layer(ibp_hi)
+            pre.append((lo, hi))
+            lo, hi = layer(lo), layer(hi)
         else:
-            centre = nn.functional.linear(0.5 * (ibp_lo + ibp_hi), layer.weight, layer.bias)
-            radius = nn.functional.linear(0.5 * (ibp_hi - ibp_lo), layer.weight.abs())
-            ibp_lo, ibp_hi = centre - radius, centre + radius
-    bounds = []
-    for sign in ((1.0,) if lower_only else (1.0, -1.0)):  # lower bound of sign · y
-        coefficient = sign * modules[-1].weight[0].expand(*lo.shape[:-1], -1)  # (..., width)
-        constant = sign * modules[-1].bias[0] * torch.ones(lo.shape[:-1], dtype=lo.dtype, device=lo.device)
-        relu_index = len(pre)
-        for layer in reversed(modules[:-1]):
-            if isinstance(layer, nn.ReLU):
-                relu_index -= 1
-                l, u = pre[relu_index]
-                # upper line h <= chord · z + intercept: the chord of [l, u] (slope 1 if l >= 0, 0 if u <= 0)
-                u_pos, l_neg = u.clamp(min=0), l.clamp(max=0)
-                chord = u_pos / (u_pos - l_neg).clamp(min=torch.finfo(l.dtype).tiny)
-                intercept = -chord * l_neg
-                # lower line h >= slope · z: 1 if active, 0 if inactive, CROWN's choice (u > -l) if unstable
-                lower_slope = (u + l > 0).to(l.dtype)
-                constant = constant + (coefficient.clamp(max=0) * intercept).sum(-1)
-                coefficient = coefficient * torch.where(coefficient >= 0, lower_slope, chord)
-            else:
-                constant = constant + coefficient @ layer.bias
-                coefficient = coefficient @ layer.weight
-        centre, radius = 0.5 * (lo + hi), 0.5 * (hi - lo)
-        bounds.append(constant + (coefficient * centre).sum(-1) - (coefficient.abs() * radius).sum(-1))
-    lower = torch.maximum(ibp_lo, bounds[0][..., None])
-    return lower, (ibp_hi if lower_only else torch.minimum(ibp_hi, -bounds[1][..., None]))
+            centre = nn.functional.linear(0.5 * (lo + hi), layer.weight, layer.bias)
+            radius = nn.functional.linear(0.5 * (hi - lo), layer.weight.abs())
+            lo, hi = centre - radius, centre + radius
+    return lo, hi, pre
+
+
+def _linear_lower(modules: list[nn.Module], lo: torch.Tensor, hi: torch.Tensor,
+                  pre: list[tuple[torch.Tensor, torch.Tensor]], sign: float) -> torch.Tensor:
+    """The backward pass: a lower bound (...,) of sign · y over the box, from linear ReLU relaxations."""
+    coefficient = sign * modules[-1].weight[0].expand(*lo.shape[:-1], -1)  # (..., width)
+    constant = sign * modules[-1].bias[0] * torch.ones(lo.shape[:-1], dtype=lo.dtype, device=lo.device)
+    relu_index = len(pre)
+    for layer in reversed(modules[:-1]):
+        if isinstance(layer, nn.ReLU):
+            relu_index -= 1
+            l, u = pre[relu_index]
+            # upper line h <= chord · z + intercept: the chord of [l, u] (slope 1 if l >= 0, 0 if u <= 0)
+            u_pos, l_neg = u.clamp(min=0), l.clamp(max=0)
+            chord = u_pos / (u_pos - l_neg).clamp(min=torch.finfo(l.dtype).tiny)
+            intercept = -chord * l_neg
+            # lower line h >= slope · z: 1 if active, 0 if inactive, CROWN's choice (u > -l) if unstable
+            lower_slope = (u + l > 0).to(l.dtype)
+            constant = constant + (coefficient.clamp(max=0) * intercept).sum(-1)
+            coefficient = coefficient * torch.where(coefficient >= 0, lower_slope, chord)
+        else:
+            constant = constant + coefficient @ layer.bias
+            coefficient = coefficient @ layer.weight
+    centre, radius = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    return constant + (coefficient * centre).sum(-1) - (coefficient.abs() * radius).sum(-1)
+
+
+def mlp_lower_bound_cascade(layers: nn.Module, lo: torch.Tensor, hi: torch.Tensor, threshold: float
+                            ) -> tuple[torch.Tensor, torch.Tensor]:
+    """IBP on every row, then the linear lower bound of :func:`mlp_linear_bounds` only on the rows whose IBP
+    lower bound is below ``threshold`` (or NaN), reusing IBP's pre-activation bounds. (lo, hi), (..., 1)
+    with hi from IBP; lo is sound everywhere and equals :func:`mlp_linear_bounds`' on the refined rows."""
+    modules = _relu_modules(layers)
+    if lo.shape != hi.shape or bool((lo > hi).any()):
+        raise ValueError("lo and hi must have one shape and lo <= hi")
+    flat_lo, flat_hi = lo.reshape(-1, lo.shape[-1]), hi.reshape(-1, hi.shape[-1])
+    out_lo, out_hi, pre = _ibp_with_preactivations(modules, flat_lo, flat_hi)
+    rows = (~(out_lo[:, 0] >= threshold)).nonzero(as_tuple=True)[0]
+    if rows.numel():
+        refined = _linear_lower(modules, flat_lo[rows], flat_hi[rows], [(l[rows], u[rows]) for l, u in pre], 1.0)
+        out_lo = out_lo.clone()
+        out_lo[rows, 0] = torch.maximum(out_lo[rows, 0], refined)
+    return out_lo.reshape(*lo.shape[:-1], 1), out_hi.reshape(*hi.shape[:-1], 1)
 
 
 def supports_interval(network) -> bool:
@@ -159,8 +191,8 @@ def network_interval(network, states_lo: torch.Tensor, states_hi: torch.Tensor, 
         lower_only: with "crown", tighten only the lower bound (the upper one is IBP's).
         exact: evaluate the features of the state entries that are points on every row (lo = hi) as
             points (faster, and tighter).
-        refine_below: with "crown", run the linear bounds only on the rows whose IBP lower bound is below
-            this value (the others keep IBP's bounds, already above it): a cascade for threshold tests.
+        refine_below: with "crown" and ``lower_only``, run the linear bounds only on the rows whose IBP
+            lower bound is below this value (:func:`mlp_lower_bound_cascade`), for threshold tests.
 
     Returns:
         (lo, hi), each (...), in the states' dtype: the features' interval twin, then the MLP's bounds.
@@ -180,13 +212,8 @@ def network_interval(network, states_lo: torch.Tensor, states_hi: torch.Tensor, 
         f_lo, f_hi = network._features.interval(states_lo, states_hi)
     dtype = network.body.layers[0].weight.dtype
     f_lo, f_hi = f_lo.to(dtype), f_hi.to(dtype)
-    if method == "crown" and refine_below is not None:
-        lo, hi = mlp_interval(network.body, f_lo, f_hi)
-        rows = (~(lo[..., 0] >= refine_below)).nonzero(as_tuple=True)  # NaN rows too
-        if rows[0].numel():
-            r_lo, r_hi = mlp_linear_bounds(network.body, f_lo[rows], f_hi[rows], lower_only=lower_only)
-            lo, hi = lo.clone(), hi.clone()
-            lo[rows], hi[rows] = r_lo, r_hi
+    if method == "crown" and refine_below is not None and lower_only:
+        lo, hi = mlp_lower_bound_cascade(network.body, f_lo, f_hi, refine_below)
     elif method == "crown":
         lo, hi = mlp_linear_bounds(network.body, f_lo, f_hi, lower_only=lower_only)
     else:

@@ -359,7 +359,13 @@ class InteractionScenario(abc.ABC):
         low, high = self.type_boxes(states)  # (B, n_types, m)
         nb, np_ = self.system.hypotheses.belief_dim, self.physical_dim
         (mask,) = _outputs(self._plausible(states[..., np_:np_ + nb], self._thresholds(thresholds)))
-        return candidate_box(torch.cat([low, high], dim=1), torch.cat([mask, mask], dim=-1) > 0.5)
+        plausible = mask > 0.5
+        big = torch.finfo(low.dtype).max
+        any_plausible = plausible.any(dim=1, keepdim=True)
+        box_low = torch.where(plausible[..., None], low, big).amin(dim=1)
+        box_high = torch.where(plausible[..., None], high, -big).amax(dim=1)
+        return (torch.where(any_plausible, box_low, 0.0), torch.where(any_plausible, box_high, 0.0),
+                any_plausible[:, 0])
 
     def in_inferred_bound(self, states: torch.Tensor, opponent_actions: torch.Tensor, thresholds=None,
                           *, check: bool = True) -> torch.Tensor:
