@@ -1,14 +1,15 @@
 """Certified early exit for the switch filter: keep π_task without enumerating Û(z) when a lower bound
 of V over the whole successor box already clears δ.
 
-For a state z and the task action u, every candidate u_o^k of the bound lies in the bounding box
-[u_lo, u_hi] of the valid candidates (:meth:`~toolbox.scenarios.base.OpponentBound.bounding_box`) (for Û(z): the bounding box of the plausible type boxes). The
-successors F(z, u, u_o) for u_o in that box lie in a box of states
-(:meth:`~toolbox.scenarios.base.InteractionScenario.successor_box`: the ego part is the point F_ego(z, u),
-the opponent part the interval twin of F_opponent, the belief part a bound of Bayes' rule). The features'
-interval twin and a linear relaxation of V's ReLU MLP (CROWN with IBP pre-activation bounds,
-:mod:`toolbox.networks.bounds`; IBP for other activations) bound V over that box below by ``lower``. If ``lower >= δ + margin``, then min_k V(F(z, u, u_o^k)) ≥ δ: the full
-check keeps u too, so the early exit decides exactly as the enumeration. The other states are enumerated.
+For a state z and the task action u, every candidate u_o^k of the bound lies in the bounding box of the
+valid candidates (:meth:`~toolbox.scenarios.base.OpponentBound.bounding_box`; for Û(z), the box of the
+plausible type boxes). The successors F(z, u, u_o) for u_o in that box lie in a box of states
+(:meth:`~toolbox.scenarios.base.InteractionScenario.successor_box`: the ego part is the point
+F_ego(z, u), the opponent part the interval twin of its step, the belief part a bound of Bayes' rule).
+The features' interval twin and V's MLP bounds (:mod:`toolbox.networks.bounds`: IBP, refined by
+CROWN-style linear bounds on a ReLU MLP where IBP does not decide) bound V over that box below by
+``lower``. If ``lower >= δ + margin``, then min_k V(F(z, u, u_o^k)) ≥ δ: the full check keeps u too,
+so the early exit decides exactly as the enumeration. The other states are enumerated.
 
 ``margin`` absorbs floating-point rounding between the interval program and the point program (both run
 in the scenario's dtype): a bound is exact in real arithmetic, the enumerated values carry rounding. It
@@ -29,12 +30,13 @@ __all__ = ["DEFAULT_RTOL", "EarlyExitCheck", "successor_value_lower_bound",
            "supports_early_exit", "worst_value_with_early_exit"]
 
 DEFAULT_RTOL = 1e-4
-"""Margin of the early exit relative to 1 + |δ|; float32 rounding of V is below 1e-5 of it."""
+"""Margin of the early exit relative to 1 + |δ|. On degenerate boxes of the shipped V (float32) the bound
+exceeds the point value by at most 4e-6 (``benchmarks/bench_early_exit.py``), 28× below the margin at δ = 0.1."""
 
 
 def supports_early_exit(scenario: InteractionScenario, value) -> bool:
     """Whether the early exit can bound ``value``: a feature network whose features have an interval
-    twin, on a scenario whose opponent step is lowered (every built-in scenario)."""
+    twin, on a scenario with :meth:`~toolbox.scenarios.base.InteractionScenario.successor_box`."""
     return supports_interval(value) and callable(getattr(scenario, "successor_box", None))
 
 

@@ -388,6 +388,7 @@ class _IntervalWriter:
         dense_in = [f.sparsity_in(i).find() for i in range(f.n_in())]
         dense_out = [f.sparsity_out(i).find() for i in range(f.n_out())]
         elements: list[dict[int, tuple[str, str]]] = [{} for _ in range(f.n_out())]
+        available = interval_operations()
         for k in range(f.n_instructions()):
             code = f.instruction_id(k)
             name = _OPERATION_NAMES.get(code, f"<operation code {code}>")
@@ -426,7 +427,7 @@ class _IntervalWriter:
                     self._set_point(register, f"p{source}")
                 else:
                     self._set_bounds(register, f"l{source}", f"h{source}")
-            elif name in _OPERATION_TEMPLATES and name in interval_operations():
+            elif name in _OPERATION_TEMPLATES and name in available:
                 n_operands = len(_OPERATION_TEMPLATES[name].operands)
                 self._operation(name, list(f.instruction_input(k)[:n_operands]), f.instruction_output(k)[0])
             else:
