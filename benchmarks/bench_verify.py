@@ -104,9 +104,10 @@ def two_pass_floor_seconds(n: int, horizon: int, dtype: torch.dtype, seed: int) 
     mlp = torch.nn.Sequential(*layers).to(dtype).eval().requires_grad_(False)
     x = torch.randn(n, 18, dtype=dtype)
     mlp(x)  # warm-up
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     for _ in range(2 * horizon):
         mlp(x)
+    two_pass_floor_seconds.cpu_s = time.process_time() - cpu  # CPU time of the process (1 thread: robust to load)
     return time.perf_counter() - start
 
 
@@ -118,6 +119,8 @@ def main() -> None:
     parser.add_argument("--shard-size", type=int, default=2000)
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--skip-enumeration", action="store_true",
+                        help="time only the early-exit filter and the 2-pass floor (before and after it)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -138,6 +141,29 @@ def main() -> None:
         return verify(scenario, safety_filter, method="directcp", n=args.n, confidence=1e-5, seed=args.seed,
                       value=value,  # the region sampler's V calls are not part of the filter's rows
                       opponent=adversary, horizon=args.horizon, shard_size=args.shard_size, progress=False)
+
+    if args.skip_enumeration:
+        floor_before = two_pass_floor_seconds(args.n, args.horizon, scenario.dtype, args.seed)
+        cpu_before = two_pass_floor_seconds.cpu_s
+        counter = ExitCounter(switch_module.worst_value_with_early_exit)
+        switch_module.worst_value_with_early_exit = counter
+        cpu = time.process_time()
+        try:
+            fast = run(SwitchFilter(scenario, value, fallback, level=level, early_exit=True))
+        finally:
+            switch_module.worst_value_with_early_exit = counter.check
+        cpu_verify = time.process_time() - cpu
+        floor_after = two_pass_floor_seconds(args.n, args.horizon, scenario.dtype, args.seed)
+        cpu_after = two_pass_floor_seconds.cpu_s
+        print(fast)
+        print(f"wall, early exit (early_exit=True)    {fast.wall_time_s:9.2f} s   "
+              f"(early exits on {counter.certified / max(counter.rows, 1):.1%} of {counter.rows:,} filtered rows)")
+        print(f"2-pass floor, before / after          {floor_before:9.2f} s / {floor_after:.2f} s")
+        print(f"early exit: wall / 2-pass floor = {fast.wall_time_s / floor_before:.2f} (floor before) / "
+              f"{fast.wall_time_s / floor_after:.2f} (floor after)   (target ≤ 4)")
+        print(f"CPU time (1 thread, insensitive to other jobs): verify {cpu_verify:.2f} s, 2-pass floor "
+              f"{cpu_before:.2f} s / {cpu_after:.2f} s: ratio {cpu_verify / cpu_before:.2f} / {cpu_verify / cpu_after:.2f}")
+        return
 
     # (1) the enumerating filter, with V and π^shield counted (a counted V has no interval twin: no early exit)
     counted_value, counted_fallback = CountingFunction(value), CountingFunction(fallback)
