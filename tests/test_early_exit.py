@@ -125,3 +125,24 @@ def test_the_bounding_box_is_the_box_of_the_candidates(sc, prior_batch):
         expected = candidate_box(*bound.candidates(states))
         for got, want in zip(bound.bounding_box(states), expected):
             assert torch.equal(got, want)
+
+
+def test_the_successor_box_holds_every_successor(sc, prior_batch):
+    """successor_box (point ego part, interval opponent step, Bayes-rule belief bounds) by dense sampling of
+    u_o inside Û(z)'s box and inside random boxes that reach beyond the control box (clipping)."""
+    initial, task = prior_batch
+    states, task = initial.states[:400], task[:400]
+    g = torch.Generator().manual_seed(0)
+    low, high, _ = sc.inferred_bounding_box(states)
+    centre = (torch.rand(400, 2, generator=g) - 0.5) * torch.tensor([3.0, 20.0])
+    radius = torch.rand(400, 2, generator=g) * torch.tensor([1.0, 6.0])
+    for lo, hi in ((low, high), (centre - radius, centre + radius)):
+        s_lo, s_hi = sc.successor_box(states, task, lo, hi)
+        u = torch.rand(400, 256, 2, generator=g)
+        u[:, 0], u[:, 1] = 0.0, 1.0
+        u[:, 2, 0], u[:, 2, 1], u[:, 3, 0], u[:, 3, 1] = 0.0, 1.0, 1.0, 0.0
+        samples = lo[:, None] + u * (hi - lo)[:, None]
+        successors = sc.successors(states, task, samples, check=False)
+        slack = 2e-6 * (1 + successors.abs())
+        assert (successors >= s_lo[:, None] - slack).all() and (successors <= s_hi[:, None] + slack).all()
+        assert torch.isfinite(s_lo).all() and torch.isfinite(s_hi).all()
