@@ -12,7 +12,7 @@ Printed from one run:
 * enumeration floor: V on exactly as many (state, candidate) rows, in the same call sizes, as the
   enumerating filter evaluated during its rollouts, plus π^shield on the rows it was called on;
 * the ratios, and the fraction of filter calls' rows that exited early;
-* optionally (``--naive K``) the closed loop one trajectory at a time on K trajectories, scaled to N.
+* the closed loop one trajectory at a time on ``--naive`` trajectories (default 20; 0 skips it), scaled to N.
 
 Target (issue 13): DirectCP at N = 20000, T = 100 with the shipped switch filter ≤ 4 × the 2-pass floor.
 Uses the shipped networks; when they are not available, freshly initialised networks of the shipped
@@ -115,7 +115,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=20_000, help="N, rollouts certified")
     parser.add_argument("--horizon", type=int, default=100, help="T, steps per rollout")
-    parser.add_argument("--naive", type=int, default=0, help="trajectories rolled out one at a time (0: skip)")
+    parser.add_argument("--naive", type=int, default=20, help="trajectories rolled out one at a time (0: skip)")
     parser.add_argument("--shard-size", type=int, default=2000)
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     parser.add_argument("--seed", type=int, default=0)
