@@ -59,6 +59,7 @@ nav:
       - The information state: concepts/information-state.md
       - Safety filters: concepts/filters.md
       - Verification (DirectCP and JIST): concepts/verification.md
+      - Interval bounds and the certified early exit: concepts/interval-bounds.md
       - Synthesis of V, π^shield, the adversary and h_L: concepts/synthesis.md
       - Opponents (league, search, best response): concepts/opponents.md
   - How-to guides:
@@ -74,6 +75,7 @@ nav:
   - API reference:
       - Symbolic models:
           - toolbox.symbolic.lowering: api/symbolic-lowering.md
+          - toolbox.symbolic.intervals: api/symbolic-intervals.md
           - toolbox.symbolic.blocks: api/symbolic-blocks.md
       - Dynamics:
           - toolbox.dynamics.system: api/dynamics-system.md
@@ -90,6 +92,7 @@ nav:
       - Networks:
           - toolbox.networks.modules: api/networks-modules.md
           - toolbox.networks.artifacts: api/networks-artifacts.md
+          - toolbox.networks.bounds: api/networks-bounds.md
       - Filters:
           - toolbox.filters.protocol: api/filters-protocol.md
           - toolbox.filters.switch: api/filters-switch.md
@@ -101,6 +104,7 @@ nav:
           - toolbox.filters.online: api/filters-online.md
           - toolbox.filters.refinement: api/filters-refinement.md
           - toolbox.filters.verified: api/filters-verified.md
+          - toolbox.filters.early_exit: api/filters-early_exit.md
       - Rollouts:
           - toolbox.rollout.closed_loop: api/rollout-closed_loop.md
           - toolbox.rollout.opponents: api/rollout-opponents.md

@@ -7,6 +7,7 @@ from typing import Callable
 
 import torch
 
+from toolbox.filters.early_exit import supports_early_exit, worst_value_with_early_exit
 from toolbox.filters.online import LazyOnlineEvaluator, OnlineEvaluator
 from toolbox.filters.protocol import FilterOutput, FilterStatus, SafetyFilter, check_filter_inputs, check_level
 from toolbox.filters.refinement import check_refine_steps, refine_worst
@@ -74,6 +75,11 @@ class SwitchFilter(SafetyFilter):
             projected-gradient steps on u_o in every plausible box, from its worst vertex, on the rows the
             vertex check keeps; 0 is the vertex-only check. Needs a bound with boxes and V differentiable
             by autograd; one-state calls then take the batched path.
+        early_exit: on the batched path, keep π_task without enumerating the candidates where a certified
+            lower bound of V over the successor box is ≥ δ (:mod:`toolbox.filters.early_exit`); the
+            decisions and actions are those of the full check. On those rows ``value`` is that lower
+            bound (≤ the enumerated min), not the min. Used only when V is a feature network whose
+            features have an interval twin; otherwise every row is enumerated.
 
     A single state (n,) gives an output of one row, squeezed. Inputs are checked by
     :func:`~toolbox.filters.protocol.check_filter_inputs` (the same on both paths); a batch of 0 states
@@ -84,7 +90,8 @@ class SwitchFilter(SafetyFilter):
     """
 
     def __init__(self, scenario: InteractionScenario, value, fallback, *, level: float = 0.0,
-                 bound: OpponentBound | None = None, online: bool = True, refine_steps: int = 0) -> None:
+                 bound: OpponentBound | None = None, online: bool = True, refine_steps: int = 0,
+                 early_exit: bool = True) -> None:
         self.scenario = scenario
         self.value = value
         self.fallback = fallback
@@ -92,11 +99,12 @@ class SwitchFilter(SafetyFilter):
         self.bound = bound if bound is not None else scenario.inferred_bound()
         self.online = bool(online)
         self.refine_steps = check_refine_steps(refine_steps)
+        self.early_exit = bool(early_exit)
         self._online_evaluator = LazyOnlineEvaluator()
 
     def with_level(self, level: float) -> "SwitchFilter":
         return SwitchFilter(self.scenario, self.value, self.fallback, level=level, bound=self.bound,
-                            online=self.online, refine_steps=self.refine_steps)
+                            online=self.online, refine_steps=self.refine_steps, early_exit=self.early_exit)
 
     def describe(self) -> str:
         name = getattr(self.value, "describe", lambda: type(self.value).__name__)()
@@ -127,10 +135,19 @@ class SwitchFilter(SafetyFilter):
                                             task_actions, enabled=self.online and not self.refine_steps)
         if online is not None:
             return self._filter_one(online, states, task_actions, clipped)
-        worst, nan, empty = _vertex_worst(self.scenario, self.value, self.bound, states, task_actions)
-        worst = torch.where(nan, float("nan"), worst)
-        if self.refine_steps:  # refinement can only lower the value: only rows the vertex check keeps
-            rows = ((worst >= self.level) & ~empty).nonzero(as_tuple=True)[0]
+        # ---- certified early exit (toolbox.filters.early_exit): same decisions, fewer enumerations ----
+        certified = torch.zeros(states.shape[0], dtype=torch.bool, device=states.device)
+        if self.early_exit and supports_early_exit(self.scenario, self.value):
+            check = worst_value_with_early_exit(self.scenario, self.value, self.bound, states, task_actions,
+                                                self.level, enumerate_worst=worst_successor_value)
+            worst, certified = check.worst, check.certified
+        else:
+            worst = worst_successor_value(self.scenario, self.value, self.bound, states, task_actions)
+        # ---- end of the early exit ----
+        empty = torch.isposinf(worst)  # no valid opponent candidate (the enumeration's min over nothing)
+        if self.refine_steps:  # refinement can only lower the value: only enumerated rows the vertex check keeps
+            # (a certified row's bound already holds over the whole box of Û(z))
+            rows = ((worst >= self.level) & ~empty & ~certified).nonzero(as_tuple=True)[0]
             if rows.numel():
                 refined = refine_worst(self.scenario, self.value, self.bound, states[rows], task_actions[rows],
                                        steps=self.refine_steps)
