@@ -20,7 +20,7 @@ def batch(sc):
     """States near the boundary of the one-step check (where the game matters), and some that fail it."""
     z = sc.sample_initial_states(3000, 21).states
     u = sc.task_policy(z)
-    worst = SwitchFilter(sc, sc.value, sc.fallback, online=False)(z, u).value
+    worst = SwitchFilter(sc, sc.value, sc.fallback, online=False, early_exit=False)(z, u).value  # the enumerated min
     near = ((worst >= 0) & (worst < 0.3)).nonzero()[:, 0]
     below = (worst < 0).nonzero()[:, 0]
     rows = torch.cat([near[:60], below[:20], (worst >= 0.3).nonzero()[:20, 0]])
@@ -28,7 +28,7 @@ def batch(sc):
 
 
 def _switch(sc, shield, level=0.0):
-    return SwitchFilter(sc, sc.value, shield, level=level, online=False)
+    return SwitchFilter(sc, sc.value, shield, level=level, online=False, early_exit=False)  # value = the min
 
 
 @pytest.mark.parametrize("settings", [GameplaySettings(horizon=3, gate_band=0.0),
