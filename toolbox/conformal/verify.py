@@ -321,7 +321,9 @@ def rollout_in_shards(scenario, safety_filter, opponent, initial: InitialStates,
     whatever S, the executor and the number of workers (module docstring).
 
     Args:
-        scenario, safety_filter, opponent: as for `verify`.
+        scenario: as for `verify`.
+        safety_filter: as for `verify`.
+        opponent: as for `verify`.
         initial: the initial states and true types.
         horizon: T.
         shard_size: S.

@@ -36,8 +36,12 @@ exceeds the point value by at most 4e-6 (``benchmarks/bench_early_exit.py``), 28
 
 def supports_early_exit(scenario: InteractionScenario, value) -> bool:
     """Whether the early exit can bound ``value``: a feature network whose features have an interval
-    twin, on a scenario with :meth:`~toolbox.scenarios.base.InteractionScenario.successor_box`."""
-    return supports_interval(value) and callable(getattr(scenario, "successor_box", None))
+    twin, on a scenario with :meth:`~toolbox.scenarios.base.InteractionScenario.successor_box` whose
+    system bounds its belief step (``belief_step_bounds``; a system without it, e.g. a sensed system with
+    a Kalman belief, is enumerated on every row)."""
+    system = getattr(scenario, "system", None)
+    return (supports_interval(value) and callable(getattr(scenario, "successor_box", None))
+            and callable(getattr(system, "belief_step_bounds", None)))
 
 
 def successor_value_lower_bound(scenario: InteractionScenario, value, bound: OpponentBound, states: torch.Tensor,

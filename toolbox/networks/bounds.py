@@ -178,6 +178,20 @@ def supports_interval(network) -> bool:
     return hasattr(network, "body") and callable(getattr(features, "interval", None))
 
 
+def _feature_interval(features, lo: torch.Tensor, hi: torch.Tensor, points) -> tuple[torch.Tensor, torch.Tensor]:
+    """Bounds of a feature function over the boxes [lo, hi]: a scenario's single-output wrapper
+    (``interval(lo, hi, exact=...)``) or a lowered one-input Function (a user's own features, whose
+    ``interval`` takes one ``(lo, hi)`` pair per input and returns one pair per output)."""
+    names = getattr(features, "name_in", None)
+    if names is None:
+        return features.interval(lo, hi, exact=points) if points else features.interval(lo, hi)
+    if len(names) != 1:
+        raise TypeError(f"feature Function {getattr(features, 'name', '?')!r} must take one input (the state), "
+                        f"got {list(names)}")
+    out = features.interval((lo, hi), exact={names[0]: list(points)} if points else None)
+    return out if isinstance(out[0], torch.Tensor) else out[0]
+
+
 def network_interval(network, states_lo: torch.Tensor, states_hi: torch.Tensor, *, method: str = "ibp",
                      lower_only: bool = False, exact: bool = True, refine_below: float | None = None
                      ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -205,11 +219,10 @@ def network_interval(network, states_lo: torch.Tensor, states_hi: torch.Tensor, 
         raise ValueError(f"method must be 'ibp' or 'crown', got {method!r}")
     if not supports_interval(network):
         raise TypeError(f"{type(network).__name__} has no interval bounds: its features need an interval twin")
+    points = ()
     if exact and states_lo.ndim >= 1 and states_lo.numel():
         points = (states_lo == states_hi).reshape(-1, states_lo.shape[-1]).all(dim=0).nonzero()[:, 0].tolist()
-        f_lo, f_hi = network._features.interval(states_lo, states_hi, exact=points)
-    else:
-        f_lo, f_hi = network._features.interval(states_lo, states_hi)
+    f_lo, f_hi = _feature_interval(network._features, states_lo, states_hi, points)
     dtype = network.body.layers[0].weight.dtype
     f_lo, f_hi = f_lo.to(dtype), f_hi.to(dtype)
     if method == "crown" and refine_below is not None and lower_only:
