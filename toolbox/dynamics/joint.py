@@ -9,11 +9,56 @@ import casadi as ca
 from toolbox.belief.hypotheses import BoxTypeHypotheses
 from toolbox.dynamics.system import DiscreteSystem
 
-__all__ = ["InteractionSystem"]
+__all__ = ["EgoOpponentSteps", "InteractionSystem"]
+
+
+class EgoOpponentSteps:
+    """The steps every ego–opponent system shares, on its ``ego`` and ``opponent`` (DiscreteSystems),
+    ``physical_dim``, ``state_dim`` and a ``_functions`` cache: dt, the physical step f and the ego part of F.
+    """
+
+    ego: DiscreteSystem
+    opponent: DiscreteSystem
+    _functions: dict
+
+    @property
+    def dt_s(self) -> float:
+        return self.ego.dt_s
+
+    def _cached(self, name: str, build):
+        if name not in self._functions:
+            self._functions[name] = build()
+        return self._functions[name]
+
+    def physical_step(self) -> ca.Function:
+        """f: (x, u_e, u_o) -> x' (u_o is the opponent's control as the game sees it)."""
+
+        def build() -> ca.Function:
+            ne = self.ego.state_dim
+            x = ca.SX.sym("x", self.physical_dim)
+            ue = ca.SX.sym("u_e", self.ego.control_dim)
+            uo = ca.SX.sym("u_o", self.opponent.control_dim)
+            (xe,) = self.ego.step.call([x[:ne], ue])
+            (xo,) = self.opponent.step.call([x[ne:], uo])
+            return ca.Function("f", [x, ue, uo], [ca.vertcat(xe, xo)], ["x", "u_e", "u_o"], ["x_next"])
+
+        return self._cached("f", build)
+
+    def ego_step(self) -> ca.Function:
+        """(z, u_e) -> x_e': the part of F that depends on u_e only."""
+
+        def build() -> ca.Function:
+            ne = self.ego.state_dim
+            z = ca.SX.sym("z", self.state_dim)
+            ue = ca.SX.sym("u_e", self.ego.control_dim)
+            (xe,) = self.ego.step.call([z[:ne], ue])
+            return ca.Function("F_ego", [z, ue], [xe], ["z", "u_e"], ["x_e_next"])
+
+        return self._cached("F_ego", build)
 
 
 @dataclass(frozen=True)
-class InteractionSystem:
+class InteractionSystem(EgoOpponentSteps):
     """An ego and an opponent with separate physical dynamics, plus the ego's belief over the opponent's type.
 
     The information state is z = (x_e, x_o, b); the observation is the opponent's control, y = u_o.
@@ -48,29 +93,6 @@ class InteractionSystem:
     def state_dim(self) -> int:
         return self.physical_dim + self.hypotheses.belief_dim
 
-    @property
-    def dt_s(self) -> float:
-        return self.ego.dt_s
-
-    def _cached(self, name: str, build) -> ca.Function:
-        if name not in self._functions:
-            self._functions[name] = build()
-        return self._functions[name]
-
-    def physical_step(self) -> ca.Function:
-        """f: (x, u_e, u_o) -> x'."""
-
-        def build() -> ca.Function:
-            ne = self.ego.state_dim
-            x = ca.SX.sym("x", self.physical_dim)
-            ue = ca.SX.sym("u_e", self.ego.control_dim)
-            uo = ca.SX.sym("u_o", self.opponent.control_dim)
-            (xe,) = self.ego.step.call([x[:ne], ue])
-            (xo,) = self.opponent.step.call([x[ne:], uo])
-            return ca.Function("f", [x, ue, uo], [ca.vertcat(xe, xo)], ["x", "u_e", "u_o"], ["x_next"])
-
-        return self._cached("f", build)
-
     def joint_step(self) -> ca.Function:
         """F: (z, u_e, u_o) -> z', the physical step plus the belief update with y = u_o (paper eq. 3)."""
 
@@ -87,18 +109,6 @@ class InteractionSystem:
             return ca.Function("F", [z, ue, uo], [ca.vertcat(x_next, b_next)], ["z", "u_e", "u_o"], ["z_next"])
 
         return self._cached("F", build)
-
-    def ego_step(self) -> ca.Function:
-        """(z, u_e) -> x_e': the part of F that depends on u_e only."""
-
-        def build() -> ca.Function:
-            ne = self.ego.state_dim
-            z = ca.SX.sym("z", self.state_dim)
-            ue = ca.SX.sym("u_e", self.ego.control_dim)
-            (xe,) = self.ego.step.call([z[:ne], ue])
-            return ca.Function("F_ego", [z, ue], [xe], ["z", "u_e"], ["x_e_next"])
-
-        return self._cached("F_ego", build)
 
     def opponent_step(self) -> ca.Function:
         """(z, u_o) -> (x_o', b'): the part of F that depends on u_o only."""

@@ -16,13 +16,14 @@ import casadi as ca
 
 from toolbox.belief.hybrid import HybridTypeBelief
 from toolbox.belief.hypotheses import BoxTypeHypotheses
+from toolbox.dynamics.joint import EgoOpponentSteps
 from toolbox.dynamics.system import DiscreteSystem
 
 __all__ = ["SensedInteractionSystem"]
 
 
 @dataclass(frozen=True)
-class SensedInteractionSystem:
+class SensedInteractionSystem(EgoOpponentSteps):
     """An ego and an opponent, with the ego's hybrid belief fed by a noisy sensor of the opponent.
 
     Attributes:
@@ -100,10 +101,6 @@ class SensedInteractionSystem:
     def state_dim(self) -> int:
         return self.physical_dim + self.belief.state_dim
 
-    @property
-    def dt_s(self) -> float:
-        return self.ego.dt_s
-
     def layout(self) -> dict[str, slice]:
         """Where each part of z sits."""
         ne, np_ = self.ego.state_dim, self.physical_dim
@@ -115,26 +112,7 @@ class SensedInteractionSystem:
                 "tracker_cholesky": slice(np_ + nb + nm, np_ + nb + ns),
                 "confidence": slice(np_ + nb + ns, self.state_dim)}
 
-    def _cached(self, name: str, build):
-        if name not in self._functions:
-            self._functions[name] = build()
-        return self._functions[name]
-
     # ---- symbolic steps -------------------------------------------------------------------------
-    def physical_step(self) -> ca.Function:
-        """f: (x, u_e, (u_o, w)) -> x'."""
-
-        def build() -> ca.Function:
-            ne = self.ego.state_dim
-            x = ca.SX.sym("x", self.physical_dim)
-            ue = ca.SX.sym("u_e", self.ego.control_dim)
-            uo = ca.SX.sym("u_o", self.opponent.control_dim)
-            (xe,) = self.ego.step.call([x[:ne], ue])
-            (xo,) = self.opponent.step.call([x[ne:], uo])
-            return ca.Function("f", [x, ue, uo], [ca.vertcat(xe, xo)], ["x", "u_e", "u_o"], ["x_next"])
-
-        return self._cached("f", build)
-
     def _opponent_and_belief(self, z: ca.SX, uo: ca.SX) -> ca.SX:
         """(x_o', b', s', c') from z and the opponent's action (u_o, w)."""
         ne, np_ = self.ego.state_dim, self.physical_dim
@@ -160,18 +138,6 @@ class SensedInteractionSystem:
                                ["z", "u_e", "u_o"], ["z_next"])
 
         return self._cached("F", build)
-
-    def ego_step(self) -> ca.Function:
-        """(z, u_e) -> x_e'."""
-
-        def build() -> ca.Function:
-            ne = self.ego.state_dim
-            z = ca.SX.sym("z", self.state_dim)
-            ue = ca.SX.sym("u_e", self.ego.control_dim)
-            (xe,) = self.ego.step.call([z[:ne], ue])
-            return ca.Function("F_ego", [z, ue], [xe], ["z", "u_e"], ["x_e_next"])
-
-        return self._cached("F_ego", build)
 
     def opponent_step(self) -> ca.Function:
         """(z, (u_o, w)) -> (x_o', b', s', c')."""

@@ -28,7 +28,7 @@ import torch
 
 from toolbox.filters.fallback import MaxMinFallback
 from toolbox.filters.protocol import FilterOutput, FilterStatus, SafetyFilter, check_filter_inputs, check_level
-from toolbox.filters.switch import worst_successor_value
+from toolbox.filters.switch import successor_value_table, worst_successor_value
 from toolbox.scenarios.base import InteractionScenario, OpponentBound
 
 __all__ = ["GameplaySettings", "GameplayFilter", "greedy_opponent"]
@@ -69,19 +69,10 @@ def greedy_opponent(scenario: InteractionScenario, value: Callable[[torch.Tensor
         states: (B, n).
         ego_actions: (B, m_e).
     """
-    candidates, mask = bound.candidates(states)
-    B, K = mask.shape
-    rows, cols = mask.nonzero(as_tuple=True)
-    successors = scenario.successors(states[rows], ego_actions[rows], candidates[rows, cols][:, None, :],
-                                     check=False)[:, 0]
-    v = value(successors)
-    table = torch.full((B, K), float("inf"), dtype=v.dtype, device=v.device)
-    table[rows, cols] = v
+    table, candidates, mask, has_nan = successor_value_table(scenario, value, bound, states, ego_actions)
     k = table.argmin(dim=1)
-    chosen = candidates[torch.arange(B, device=states.device), k].to(states.dtype).clone()
-    bad = ~mask.any(dim=1)
-    bad[rows[torch.isnan(v)]] = True
-    chosen[bad] = float("nan")
+    chosen = candidates[torch.arange(states.shape[0], device=states.device), k].to(states.dtype).clone()
+    chosen[has_nan | ~mask.any(dim=1)] = float("nan")
     return chosen
 
 

@@ -13,7 +13,7 @@ from toolbox.filters.protocol import FilterOutput, FilterStatus, SafetyFilter, c
 from toolbox.filters.refinement import check_refine_steps, refine_worst
 from toolbox.scenarios.base import InteractionScenario, OpponentBound
 
-__all__ = ["SwitchFilter", "worst_successor_value"]
+__all__ = ["SwitchFilter", "successor_value_table", "worst_successor_value"]
 
 
 def worst_successor_value(
@@ -40,8 +40,14 @@ def worst_successor_value(
     return torch.where(has_nan, torch.full_like(worst, float("nan")), worst)
 
 
-def _vertex_worst(scenario, value, bound, states, ego_actions):
-    """min over the bound's valid candidates (B,), the NaN rows (B,) and the rows with no valid candidate (B,)."""
+def successor_value_table(scenario, value, bound, states, ego_actions
+                          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """V(F(z, u_e, u_o^k)) for the bound's valid candidates, evaluated as one flat batch of the valid pairs.
+
+    Returns:
+        (table (B, K) with +inf where candidate k is invalid, candidates (B, K, m_o), mask (B, K),
+        has_nan (B,): some valid candidate's V is NaN).
+    """
     candidates, mask = bound.candidates(states)
     B, K = mask.shape
     rows, cols = mask.nonzero(as_tuple=True)
@@ -52,6 +58,12 @@ def _vertex_worst(scenario, value, bound, states, ego_actions):
     table[rows, cols] = v
     has_nan = torch.zeros(B, dtype=torch.bool, device=v.device)
     has_nan[rows[torch.isnan(v)]] = True
+    return table, candidates, mask, has_nan
+
+
+def _vertex_worst(scenario, value, bound, states, ego_actions):
+    """min over the bound's valid candidates (B,), the NaN rows (B,) and the rows with no valid candidate (B,)."""
+    table, _, mask, has_nan = successor_value_table(scenario, value, bound, states, ego_actions)
     return table.amin(dim=1), has_nan, ~mask.any(dim=1)
 
 

@@ -221,15 +221,18 @@ def run_study(settings: StudySettings, out_dir: str | Path, *, progress: bool = 
                 store.save_certificate(certificates[(method, level)], method)
             log(f"δ = {level:g}: DirectCP {certificates[('directcp', level)]}")
             log(f"δ = {level:g}: JIST     {certificates[('jist', level)]}  ({len(union)} rollouts, {elapsed:.0f} s)")
+        methods = ("directcp", "jist")
+        levels = tuple(sorted(settings.levels))
+        sweep = LevelSweep(levels=levels, methods=methods,
+                           certificates=tuple(certificates[(m, d)] for m in methods for d in levels),
+                           confidence=settings.confidence)
+        rej = rejection_rates(sc, V, h_L, levels, n=settings.rejection_samples, seed=settings.seed)
+        # the bisection's extra DirectCP certificates run on the same worker pool as the grid's
+        certify_directcp = _directcp_certifier(sc, settings, progress, log, checkpoints, executor)
+        baseline, extra = locate_baselines(sweep, rej, settings, certify_directcp)
     finally:
         if executor is not None:
             executor.shutdown()
-    methods = ("directcp", "jist")
-    levels = tuple(sorted(settings.levels))
-    sweep = LevelSweep(levels=levels, methods=methods,
-                       certificates=tuple(certificates[(m, d)] for m in methods for d in levels),
-                       confidence=settings.confidence)
-    rej = rejection_rates(sc, V, h_L, levels, n=settings.rejection_samples, seed=settings.seed)
     rows = []
     for m in methods:
         for d in levels:
@@ -239,8 +242,6 @@ def run_study(settings: StudySettings, out_dir: str | Path, *, progress: bool = 
                          "failures_with_inference_failure": c.n_failures_with_inference_failure,
                          "acceptance_rate": c.acceptance_rate, "rejection_rate": rej.rate(m, d),
                          "solver_failures": c.n_solver_failures})
-    certify_directcp = _directcp_certifier(sc, settings, progress, log, checkpoints)
-    baseline, extra = locate_baselines(sweep, rej, settings, certify_directcp)
     result = StudyResult(settings=settings, sweep=sweep, rows=rows, baseline=baseline, rejection=rej.to_dict(),
                          wall_time_s=0.0, extra_certificates=extra)
     result.figures = _figures(sc, V, h_L, adversary, settings, result, out)
@@ -292,8 +293,11 @@ def _check_baseline_settings(settings: StudySettings) -> None:
         raise ValueError(f"baseline_max_steps must be a non-negative integer, got {settings.baseline_max_steps!r}")
 
 
-def _directcp_certifier(sc, settings: StudySettings, progress: bool, log, checkpoints: Path | None = None):
+def _directcp_certifier(sc, settings: StudySettings, progress: bool, log, checkpoints: Path | None = None,
+                        executor=None):
     """δ' -> the DirectCP certificate of the shipped filter at δ' (N, β and seed of the study), cached by δ'.
+
+    Rollouts run on ``executor`` (the study's pool; None: in this process).
 
     With ``checkpoints``, each certificate (and its finished shards) is checkpointed like the grid's, so a
     killed study does not redo a finished bisection step.
@@ -317,15 +321,9 @@ def _directcp_certifier(sc, settings: StudySettings, progress: bool, log, checkp
                 cache[level] = restored
                 return restored
         sample = sample_region(sc, SafeSetRegion(sc.value, level), settings.n, settings.seed, progress=progress)
-        executor = ProcessPoolExecutor(settings.workers, mp_context=multiprocessing.get_context("spawn"),
-                                       initializer=_worker_init) if settings.workers > 1 else None
-        try:
-            rollouts = rollout_in_shards(sc, flt, sc.adversary, sample.initial, horizon=sc.horizon,
-                                         shard_size=settings.shard_size, executor=executor, progress=progress,
-                                         checkpoint=store)
-        finally:
-            if executor is not None:
-                executor.shutdown()
+        rollouts = rollout_in_shards(sc, flt, sc.adversary, sample.initial, horizon=sc.horizon,
+                                     shard_size=settings.shard_size, executor=executor, progress=progress,
+                                     checkpoint=store)
         check_safety_scores(rollouts)
         unsafe, inf_failed = rollouts.unsafe, rollouts.inference_failed
         cache[level] = certify(
