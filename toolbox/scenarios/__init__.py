@@ -48,6 +48,16 @@ def _vehicle_pedestrian(**options) -> InteractionScenario:
 register("vehicle_pedestrian", _vehicle_pedestrian)
 
 
+def _vehicle_pedestrian_narrow(**options) -> InteractionScenario:
+    from toolbox.scenarios.vehicle_pedestrian import NARROW_PARAMETERS, VehiclePedestrian
+
+    options.setdefault("parameters", NARROW_PARAMETERS)
+    return VehiclePedestrian(name="vehicle_pedestrian_narrow", **options)
+
+
+register("vehicle_pedestrian_narrow", _vehicle_pedestrian_narrow)
+
+
 def _corridor(**options) -> InteractionScenario:
     from toolbox.scenarios.corridor import CorridorScenario
 

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import dataclasses
 
 import numpy as np
 import torch
 
 from toolbox.scenarios.base import InteractionScenario
 from toolbox.scenarios.vehicle_pedestrian_model import (
+    NARROW_PARAMETERS,
+    PriorBox,
     VehiclePedestrianParameters,
     build_margin,
     build_system,
@@ -17,7 +19,7 @@ from toolbox.scenarios.vehicle_pedestrian_model import (
 )
 from toolbox.symbolic.lowering import lower
 
-__all__ = ["VehiclePedestrian", "STATE_LAYOUT", "PriorBox"]
+__all__ = ["VehiclePedestrian", "STATE_LAYOUT", "PriorBox", "VehiclePedestrianParameters", "NARROW_PARAMETERS"]
 
 STATE_LAYOUT: dict[str, slice] = {
     "ego": slice(0, 5),          # x, y, v, ψ, δ
@@ -31,20 +33,6 @@ STATE_LAYOUT: dict[str, slice] = {
 
 
 
-@dataclass(frozen=True)
-class PriorBox:
-    """Uniform ranges of P_0 before rejection on g (spec §6); logits ~ U[0, logit_max]."""
-
-    x_m: tuple[float, float] = (0.0, 100.0)
-    y_m: tuple[float, float] = (0.0, 10.0)
-    v_mps: tuple[float, float] = (13.0, 18.0)
-    psi_rad: tuple[float, float] = (-0.5, 0.5)
-    delta_rad: tuple[float, float] = (-0.35, 0.35)
-    x_h_m: tuple[float, float] = (75.0, 95.0)
-    y_h_m: tuple[float, float] = (0.0, 22.5)
-    logit_max: float = 5.0
-
-
 class VehiclePedestrian(InteractionScenario):
     """The 18-D vehicle–pedestrian scenario of the paper's running example.
 
@@ -56,9 +44,23 @@ class VehiclePedestrian(InteractionScenario):
     layout = STATE_LAYOUT
 
     def __init__(self, parameters: VehiclePedestrianParameters | None = None, *, prior: PriorBox | None = None,
-                 dtype: torch.dtype = torch.float32, device: str | torch.device = "cpu") -> None:
-        self.parameters = parameters or VehiclePedestrianParameters()
-        self.prior = prior or PriorBox()
+                 name: str | None = None, dtype: torch.dtype = torch.float32,
+                 device: str | torch.device = "cpu") -> None:
+        """Args:
+            parameters: the frozen settings (defaults: the paper's, spec §2–§6).
+            prior: overrides ``parameters.prior``.
+            name: the name the shipped networks are looked up under (defaults to ``vehicle_pedestrian``;
+                a registered variant passes its own).
+        """
+        parameters = parameters or VehiclePedestrianParameters()
+        if not isinstance(parameters, VehiclePedestrianParameters):
+            raise TypeError(f"parameters must be VehiclePedestrianParameters, got {type(parameters).__name__}")
+        if prior is not None:
+            parameters = dataclasses.replace(parameters, prior=prior)
+        self.parameters = parameters
+        self.prior = parameters.prior
+        if name is not None:
+            self.name = str(name)
         p = self.parameters
         super().__init__(build_system(p), build_margin(p), build_task_policy(p), horizon=p.horizon_steps,
                          dtype=dtype, device=device)
@@ -87,9 +89,10 @@ class VehiclePedestrian(InteractionScenario):
 
         Beliefs mix the P_0 law with sharper ones (logits up to 12), so that pruned hypotheses are seen.
         """
-        cols = [rng.uniform(lo, hi, size=n) for lo, hi in ((-10.0, 115.0), (-1.0, 23.0), (0.0, 20.0),
+        w = self.parameters.road_width_max_m
+        cols = [rng.uniform(lo, hi, size=n) for lo, hi in ((-10.0, 115.0), (-1.0, w + 0.5), (0.0, 20.0),
                                                           (-1.2, 1.2), (-0.35, 0.35), (55.0, 110.0),
-                                                          (-3.0, 25.0))]
+                                                          (-3.0, w + 2.5))]
         n_class, n_goal = self.system.hypotheses.family_sizes
         scale = rng.choice([5.0, 8.0, 12.0], size=(n, 1))
         b_class = _softmax(rng.uniform(0.0, 1.0, size=(n, n_class)) * scale)

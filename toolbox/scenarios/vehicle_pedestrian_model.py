@@ -17,16 +17,45 @@ from toolbox.dynamics.joint import InteractionSystem
 from toolbox.dynamics.particle import velocity_particle
 from toolbox.symbolic.blocks import clip
 
-__all__ = ["VehiclePedestrianParameters", "build_system", "build_margin", "build_task_policy", "build_value_features",
-           "left_road_edge", "GOALS_M"]
+__all__ = ["VehiclePedestrianParameters", "PriorBox", "NARROW_PARAMETERS", "build_system", "build_margin",
+           "build_task_policy", "build_value_features", "left_road_edge", "GOALS_M"]
 
 GOALS_M = ((65.0, 0.0), (75.0, 0.0), (85.0, 0.0), (95.0, 0.0), (105.0, 0.0),
            (60.0, 11.5), (75.0, 17.0), (90.0, 22.5), (105.0, 22.5))
 
 
 @dataclass(frozen=True)
+class PriorBox:
+    """Uniform ranges of P_0 before rejection on g (spec §6); logits ~ U[0, logit_max]."""
+
+    x_m: tuple[float, float] = (0.0, 100.0)
+    y_m: tuple[float, float] = (0.0, 10.0)
+    v_mps: tuple[float, float] = (13.0, 18.0)
+    psi_rad: tuple[float, float] = (-0.5, 0.5)
+    delta_rad: tuple[float, float] = (-0.35, 0.35)
+    x_h_m: tuple[float, float] = (75.0, 95.0)
+    y_h_m: tuple[float, float] = (0.0, 22.5)
+    logit_max: float = 5.0
+
+    def __post_init__(self) -> None:
+        for name in ("x_m", "y_m", "v_mps", "psi_rad", "delta_rad", "x_h_m", "y_h_m"):
+            lo, hi = getattr(self, name)
+            if not lo <= hi:
+                raise ValueError(f"PriorBox.{name} must be an interval (low <= high), got {(lo, hi)}")
+        if not self.logit_max >= 0.0:
+            raise ValueError(f"PriorBox.logit_max must be >= 0, got {self.logit_max}")
+
+
+@dataclass(frozen=True)
 class VehiclePedestrianParameters:
-    """Parameters of the running example, with units (spec §2–§6)."""
+    """Everything that defines a vehicle–pedestrian scenario, with units (spec §2–§6): the physical set D,
+    the class boxes, goals and likelihood, the margin and road geometry, the task and its completion
+    rule, and the prior box P_0. Frozen: a variant is ``dataclasses.replace(base, ...)``.
+
+    The road is straight on the right (y = 0); its left edge is ``road_width_start_m`` up to
+    ``road_widening_x_m[0]`` and widens linearly to ``road_width_end_m`` at ``road_widening_x_m[1]``
+    (equal widths: a straight road). Completion: x ≥ ``goal_x_m`` within ``horizon_steps`` steps.
+    """
 
     dt_s: float = 0.1
     wheelbase_m: float = 2.9
@@ -50,6 +79,46 @@ class VehiclePedestrianParameters:
     speed_ref_mps: float = 15.0
     goal_x_m: float = 110.0
     horizon_steps: int = 100
+    road_width_start_m: float = 11.5
+    road_width_end_m: float = 22.5
+    road_widening_x_m: tuple[float, float] = (60.0, 90.0)
+    prior: PriorBox = PriorBox()
+
+    def __post_init__(self) -> None:
+        for name in ("opponent_velocity_low_mps", "opponent_velocity_high_mps", "goal_gain_per_s",
+                     "type_box_half_width_mps", "road_widening_x_m"):
+            if len(getattr(self, name)) != 2:
+                raise ValueError(f"{name} must have 2 entries, got {getattr(self, name)!r}")
+        lo_d, hi_d = self.opponent_velocity_low_mps, self.opponent_velocity_high_mps
+        if not all(lo_d[j] <= hi_d[j] for j in range(2)):
+            raise ValueError(f"the physical set D must be a box, got low {lo_d} and high {hi_d}")
+        if not (len(self.class_names) == len(self.class_velocity_low_mps) == len(self.class_velocity_high_mps)):
+            raise ValueError("class_names, class_velocity_low_mps and class_velocity_high_mps must have one entry "
+                             "per class")
+        for name, lo, hi in zip(self.class_names, self.class_velocity_low_mps, self.class_velocity_high_mps):
+            if not all(lo_d[j] <= lo[j] <= hi[j] <= hi_d[j] for j in range(2)):
+                raise ValueError(f"class box {name!r} [{lo}, {hi}] must be a box inside D [{lo_d}, {hi_d}]")
+        if not 0.0 < self.road_width_start_m and 0.0 < self.road_width_end_m:
+            raise ValueError(f"road widths must be positive, got {self.road_width_start_m}, {self.road_width_end_m}")
+        if not self.road_widening_x_m[0] < self.road_widening_x_m[1]:
+            raise ValueError(f"road_widening_x_m must be increasing, got {self.road_widening_x_m}")
+        if self.horizon_steps <= 0 or self.dt_s <= 0:
+            raise ValueError(f"horizon_steps and dt_s must be positive, got {self.horizon_steps}, {self.dt_s}")
+
+    @property
+    def road_width_max_m(self) -> float:
+        return max(self.road_width_start_m, self.road_width_end_m)
+
+
+# The discriminating variant (docs/results.md, "Where belief-space reasoning pays"): a Segway class that is
+# fast in both lateral directions, D its union with the pedestrian box, and a straight 11.5 m road with the
+# humans starting on it. A worst-case physical filter can then neither pass above nor below the human.
+NARROW_PARAMETERS = VehiclePedestrianParameters(
+    opponent_velocity_low_mps=(-0.75, -8.0), opponent_velocity_high_mps=(0.75, 8.0),
+    class_velocity_low_mps=((-0.75, -2.0), (-0.75, -8.0)), class_velocity_high_mps=((0.75, 2.0), (0.75, 8.0)),
+    road_width_start_m=11.5, road_width_end_m=11.5,
+    prior=PriorBox(y_h_m=(0.0, 11.5)),
+)
 
 
 def _type_box_function(p: VehiclePedestrianParameters) -> ca.Function:
@@ -84,9 +153,19 @@ def build_system(p: VehiclePedestrianParameters) -> InteractionSystem:
     return InteractionSystem(ego=ego, opponent=opponent, hypotheses=hypotheses)
 
 
-def left_road_edge(x_m: ca.SX) -> ca.SX:
-    """y_left(x) = 5 + clip(6.5 + 11 (x − 60)/30, 6.5, 17.5): 11.5 m up to x = 60, 22.5 m from x = 90."""
-    return 5.0 + clip(6.5 + 11.0 * (x_m - 60.0) / 30.0, 6.5, 17.5)
+def left_road_edge(x_m: ca.SX, p: VehiclePedestrianParameters | None = None) -> ca.SX:
+    """The left road edge y_left(x): ``road_width_start_m`` up to ``road_widening_x_m[0]``, linear to
+    ``road_width_end_m`` at ``road_widening_x_m[1]``. The paper's parameters give
+    5 + clip(6.5 + 11 (x − 60)/30, 6.5, 17.5): 11.5 m up to x = 60, 22.5 m from x = 90."""
+    p = p or VehiclePedestrianParameters()
+    w0, w1 = p.road_width_start_m, p.road_width_end_m
+    if w0 == w1:
+        return ca.DM(w0) + 0.0 * x_m
+    x0, x1 = p.road_widening_x_m
+    # written as 5 + clip(…) so that the paper's road is evaluated exactly as before, bit for bit
+    offset = 5.0
+    return offset + clip((w0 - offset) + (w1 - w0) * (x_m - x0) / (x1 - x0), min(w0, w1) - offset,
+                         max(w0, w1) - offset)
 
 
 def build_margin(p: VehiclePedestrianParameters) -> ca.Function:
@@ -98,7 +177,7 @@ def build_margin(p: VehiclePedestrianParameters) -> ca.Function:
     for bx in (0.0, p.footprint_length_m):
         for by in (-p.footprint_half_width_m, p.footprint_half_width_m):
             corners.append((x + bx * c - by * s, y + bx * s + by * c))
-    g_road = ca.mmin(ca.vertcat(*[ca.fmin(cy, left_road_edge(cx) - cy) for cx, cy in corners]))
+    g_road = ca.mmin(ca.vertcat(*[ca.fmin(cy, left_road_edge(cx, p) - cy) for cx, cy in corners]))
     half = 0.5 * p.footprint_length_m
     centre_x, centre_y = x + half * c, y + half * s
     g_col = ca.sqrt((centre_x - z[5]) ** 2 + (centre_y - z[6]) ** 2) - p.collision_radius_m
@@ -134,7 +213,7 @@ def build_value_features(p: VehiclePedestrianParameters, *, physical_only: bool 
     dx, dy = xh - x, yh - y
     rel_x, rel_y = c * dx + s * dy, -s * dx + c * dy
     dist = ca.sqrt(dx**2 + dy**2)
-    y_left = left_road_edge(x)
+    y_left = left_road_edge(x, p)
     feats = [
         (x - 55.0) / 30.0, (y - 5.0) / 4.0, (v - 12.0) / 5.0, psi * 2.0, delta * 4.0,
         (xh - 85.0) / 10.0, (yh - 11.0) / 7.0,
