@@ -17,6 +17,25 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _nonnegative_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text}")
+    return value
+
+
+def _levels(text: str) -> tuple[float, ...]:
+    import math
+
+    try:
+        values = tuple(float(t) for t in text.split(",") if t.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be comma-separated numbers, got {text!r}") from None
+    if not values or not all(math.isfinite(v) for v in values) or len(set(values)) != len(values):
+        raise argparse.ArgumentTypeError(f"must be distinct finite numbers, comma-separated, got {text!r}")
+    return values
+
+
 def _unit_interval(text: str) -> float:
     value = float(text)
     if not (0.0 < value < 1.0):
@@ -39,7 +58,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
     summary = simulate(n=args.n, seed=args.seed, filter_name=args.filter, level=args.level,
                        opponent_name=args.opponent, physical=args.physical, progress=not args.no_progress,
-                       fallback=args.fallback, scenario=args.scenario)
+                       fallback=args.fallback, scenario=args.scenario, opponent_model=args.opponent_model)
     print(summary.report())
     if args.json:
         with open(args.json, "w") as f:
@@ -54,6 +73,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     out = ARTIFACT_ROOT / args.scenario if args.ship else args.out
     stages = tuple(args.stages.split(",")) if args.stages else STAGES
+    if args.opponent_model == "free" and "inference_score_free" not in stages:
+        stages = stages + ("inference_score_free",)
     metrics = train_all(preset=args.preset, seed=args.seed, work_dir=args.work_dir, out_dir=out, stages=stages,
                         progress=not args.no_progress, require_clean=args.ship, scenario=args.scenario)
     for stage, m in metrics.items():
@@ -70,11 +91,18 @@ def _cmd_study(args: argparse.Namespace) -> int:
     from toolbox.study import FULL, QUICK, run_study
 
     settings = replace(QUICK if args.quick else FULL, filter=args.filter, workers=args.workers,
-                       baseline_search=args.baseline_search, fallback=args.fallback)
+                       baseline_search=args.baseline_search, fallback=args.fallback, scenario=args.scenario,
+                       opponent_model=args.opponent_model)
     if args.n is not None:
         settings = replace(settings, n=args.n)
     if args.seed is not None:
         settings = replace(settings, seed=args.seed)
+    if args.levels is not None:
+        settings = replace(settings, levels=args.levels)
+    if args.comparison_n is not None:
+        settings = replace(settings, comparison_n=args.comparison_n)
+    if args.baseline_max_steps is not None:
+        settings = replace(settings, baseline_max_steps=args.baseline_max_steps)
     result = run_study(settings, args.out, progress=not args.no_progress, checkpoint_dir=args.checkpoint_dir)
     print(result.table())
     print(f"figures: {', '.join(result.figures)}")
@@ -87,7 +115,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     report = evaluate_quality(n=args.n, seed=args.seed, workers=args.workers, out=args.json,
                               progress=not args.no_progress, filter_name=args.filter, fallback=args.fallback,
-                              physical=not args.no_physical, task_only=not args.no_task_only)
+                              physical=not args.no_physical, task_only=not args.no_task_only,
+                              scenario=args.scenario, opponent_model=args.opponent_model)
     print(report.report())
     if args.json:
         print(f"wrote {args.json}")
@@ -102,13 +131,13 @@ def _cmd_attack(args: argparse.Namespace) -> int:
         from toolbox import scenarios
         from toolbox.networks.artifacts import load_network
 
-        sc = scenarios.get("vehicle_pedestrian")
+        sc = scenarios.get(args.scenario)
         adversary = load_network(args.adversary, sc.feature_function("belief_features"))
     members = tuple(m for m in args.members.split(",") if m) if args.members else None
     report = run_attack(filter_name=args.filter, physical=args.physical, n=args.n, seed=args.seed, members=members,
                         mpc_plans=args.mpc_plans, mpc_pieces=args.mpc_pieces, adversary=adversary, out=args.json,
                         progress=not args.no_progress, log=None if args.no_progress else print,
-                        fallback=args.fallback)
+                        fallback=args.fallback, scenario=args.scenario, opponent_model=args.opponent_model)
     print(report.report())
     if args.json:
         print(f"wrote {args.json}")
@@ -119,6 +148,19 @@ def _add_fallback_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fallback", choices=("exact", "network"), default="exact",
                    help="π^shield: exact max–min over the ego candidates E(z) with the fallback network's action as "
                         "one more candidate (default), or the fallback network alone")
+
+
+def add_opponent_model_argument(p: argparse.ArgumentParser) -> None:
+    """``--opponent-model {typed,free}`` (see :mod:`toolbox.rollout.opponents`)."""
+    p.add_argument("--opponent-model", choices=("typed", "free"), default="typed",
+                   help="typed (default): θ* ~ b_0 and the human is confined to A*(x); free: a deterministic "
+                        "adversary anywhere in D (inference fails when it leaves Û, a function of z_0)")
+
+
+def _add_scenario_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default="vehicle_pedestrian",
+                   help="registered scenario with shipped networks (default: %(default)s; the discriminating variant "
+                        "is vehicle_pedestrian_narrow)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -146,6 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "greedy: one-step argmin of the shipped V over the vertices of A*(x)")
     p.add_argument("--physical", action="store_true", help="use the physical-space baseline filter")
     p.add_argument("--scenario", default="vehicle_pedestrian", help="registered scenario (default: %(default)s)")
+    add_opponent_model_argument(p)
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=_cmd_simulate)
@@ -160,7 +203,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="copy the finished artifacts here")
     p.add_argument("--ship", action="store_true", help="copy the finished artifacts into the package")
     p.add_argument("--stages", default=None, help="comma-separated subset of stages; the optional stage "
-                   "adversary_br distils the opponent league's best responses into the adversary (DAgger)")
+                   "adversary_br distils the opponent league's best responses into the adversary (DAgger); "
+                   "inference_score_free labels h_L against the free model's adversary")
+    p.add_argument("--opponent-model", choices=("typed", "free"), default="typed",
+                   help="free: also train inference_score_free (h_L of the free opponent model)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=_cmd_train)
 
@@ -178,6 +224,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint-dir", default=None,
                    help="where finished certificates and shards are saved, so a killed run resumes "
                         "(default: OUT/checkpoints)")
+    p.add_argument("--levels", type=_levels, default=None, help="the δ grid, comma-separated (e.g. 0,0.1,0.2)")
+    p.add_argument("--baseline-max-steps", type=_nonnegative_int, default=None,
+                   help="at most this many extra DirectCP certificates per JIST level in the bisection (default 4)")
+    p.add_argument("--comparison-n", type=_nonnegative_int, default=None,
+                   help="P_0 starts of the BeliefSF-vs-physical comparison (default 2000, --quick 500; 0 skips it)")
+    _add_scenario_argument(p)
+    add_opponent_model_argument(p)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=_cmd_study)
 
@@ -190,6 +243,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_fallback_argument(p)
     p.add_argument("--no-physical", action="store_true", help="skip the physical baseline's rollouts")
     p.add_argument("--no-task-only", action="store_true", help="skip the unfiltered task policy's rollouts")
+    _add_scenario_argument(p)
+    add_opponent_model_argument(p)
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=_cmd_evaluate)
@@ -207,6 +262,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mpc-pieces", type=_positive_int, default=4, help="P, pieces per plan")
     p.add_argument("--adversary", default=None, metavar="FILE",
                    help="an opponent network (.safetensors) as the learned member instead of the shipped one")
+    _add_scenario_argument(p)
+    add_opponent_model_argument(p)
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=_cmd_attack)

@@ -29,13 +29,16 @@ class SimulationSummary:
     solver_failures: int
     wall_time_s: float
     scenario: str = "vehicle_pedestrian"
+    opponent_model: str = "typed"
+    mean_progress: float = float("nan")
 
     def to_dict(self) -> dict:
         return asdict(self)
 
     def report(self) -> str:
         return "\n".join([
-            f"scenario {self.scenario}, N = {self.n}, seed = {self.seed}, T = 100 steps",
+            f"scenario {self.scenario}, N = {self.n}, seed = {self.seed}, T = 100 steps, "
+            f"{self.opponent_model} opponent model",
             f"ego:      task policy with {self.filter}",
             f"opponent: {self.opponent}",
             f"safe rate              {100 * self.safe_rate:7.2f} %",
@@ -43,6 +46,7 @@ class SimulationSummary:
             f"task completion        {100 * self.completion_rate:7.2f} %",
             f"inference failure rate {100 * self.inference_failure_rate:7.2f} %",
             f"intervention rate      {100 * self.intervention_rate:7.2f} % of steps",
+            f"progress by T          {self.mean_progress:7.1f}",
             f"solver failures        {self.solver_failures}",
             f"wall time              {self.wall_time_s:7.1f} s",
         ])
@@ -50,7 +54,8 @@ class SimulationSummary:
 
 def simulate(*, n: int, seed: int, filter_name: str = "none", level: float = 0.0,
              opponent_name: str = "nominal", physical: bool = False, progress: bool = True,
-             fallback: str = "exact", scenario: str = "vehicle_pedestrian") -> SimulationSummary:
+             fallback: str = "exact", scenario: str = "vehicle_pedestrian",
+             opponent_model: str = "typed") -> SimulationSummary:
     """Closed-loop trials from P_0 of the registered ``scenario``'s task policy (optionally filtered)
     against an opponent (as :meth:`~toolbox.scenarios.InteractionScenario.sampled_opponent` makes it act).
 
@@ -59,7 +64,10 @@ def simulate(*, n: int, seed: int, filter_name: str = "none", level: float = 0.0
     from tqdm.auto import tqdm
 
     from toolbox import scenarios
+    from toolbox.rollout.opponents import FreeOpponent, check_opponent_model, free_adversary
 
+    check_opponent_model(opponent_model)
+    free = opponent_model == "free"
     sc = scenarios.get(scenario)
     rng = np.random.default_rng(seed)
     init = sc.sample_initial_states(n, rng)
@@ -71,16 +79,22 @@ def simulate(*, n: int, seed: int, filter_name: str = "none", level: float = 0.0
         flt = make_filter(sc, filter_name, level=level, physical=physical, fallback=fallback)
         ftext = flt.describe()
     if opponent_name == "nominal":
-        opp = sc.sampled_opponent(NominalOpponent(sc))
-        otext = opp.describe() + " (scripted; projected into A*)"
+        opp = sc.sampled_opponent(FreeOpponent(sc, NominalOpponent(sc)) if free else NominalOpponent(sc))
+        otext = opp.describe() + (" (scripted)" if free else " (scripted; projected into A*)")
     elif opponent_name == "greedy":
         from toolbox.rollout import GreedyOpponent
 
         anticipated = flt if flt is not None else None
         ego = (lambda s: anticipated.filter(s, sc.task_policy(s, check=False)).actions) if anticipated is not None \
             else (lambda s: sc.task_policy(s, check=False))
-        opp = sc.sampled_opponent(GreedyOpponent(sc, sc.value, ego))
+        opp = sc.sampled_opponent(GreedyOpponent(sc, sc.value, ego, opponent_model=opponent_model))
         otext = opp.describe() + ", anticipating the filtered ego action"
+    elif opponent_name == "adversary" and free:
+        from toolbox.filters import make_filter
+
+        target = flt if flt is not None else make_filter(sc, "switch", level=level, physical=physical, fallback=fallback)
+        opp = sc.sampled_opponent(free_adversary(sc, target))
+        otext = opp.describe() + (" (of the filter's V)" if flt is not None else " (of the shipped switch filter's V)")
     elif opponent_name == "adversary":
         opp = sc.adversary
         otext = "shipped adversarial policy π_o(z, θ*), projected into A*"
@@ -98,4 +112,5 @@ def simulate(*, n: int, seed: int, filter_name: str = "none", level: float = 0.0
         safe_rate_given_inference_held=safe_held,
         intervention_rate=float(result.interventions.float().mean()) / sc.horizon,
         solver_failures=int(result.solver_failures.sum()), wall_time_s=elapsed, scenario=scenario,
+        opponent_model=opponent_model, mean_progress=result.mean_progress,
     )

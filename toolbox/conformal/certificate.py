@@ -13,6 +13,7 @@ from toolbox.conformal.bounds import violation_bound
 
 __all__ = ["METHODS", "Certificate", "certify"]
 
+OPPONENT_MODELS = ("typed", "free")  # the same names as toolbox.rollout.opponents (no torch import here)
 METHODS = ("directcp", "jist")
 """Verification methods: ``"directcp"`` (Prop. 1) and ``"jist"`` (Thm. 1)."""
 
@@ -49,6 +50,9 @@ class Certificate:
         scenario: name of the scenario.
         filter: description of the certified safety filter.
         opponent: description of the opponent policy.
+        opponent_model: the opponent model the certificate holds for: ``"typed"`` (θ* ~ b_0, actions in
+            A*(x)) or ``"free"`` (a deterministic adversary anywhere in D); see
+            :mod:`toolbox.rollout.opponents`.
     """
 
     method: str  # "directcp" | "jist"
@@ -68,6 +72,7 @@ class Certificate:
     scenario: str = ""
     filter: str = ""
     opponent: str = ""
+    opponent_model: str = "typed"
 
     def __post_init__(self) -> None:
         if not isinstance(self.method, str) or self.method.lower() not in METHODS:
@@ -76,6 +81,8 @@ class Certificate:
         for name in ("scenario", "filter", "opponent", "toolbox_version"):
             if not isinstance(getattr(self, name), str):
                 raise ValueError(f"{name} must be a str, got {getattr(self, name)!r}")
+        if self.opponent_model not in OPPONENT_MODELS:
+            raise ValueError(f"opponent_model must be one of {OPPONENT_MODELS}, got {self.opponent_model!r}")
 
         level = self._normalise_float("level")
         if not math.isfinite(level):
@@ -261,7 +268,7 @@ def certify(
         **metadata: the remaining `Certificate` fields (``seed``, ``horizon``,
             ``acceptance_rate``, ``n_inference_failures``,
             ``n_failures_with_inference_failure``, ``wall_time_s``, and optionally
-            ``n_solver_failures``, ``scenario``, ``filter``, ``opponent``).
+            ``n_solver_failures``, ``scenario``, ``filter``, ``opponent``, ``opponent_model``).
             ``toolbox_version`` defaults to the running toolbox's version.
 
     Returns:

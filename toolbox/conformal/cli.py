@@ -45,6 +45,9 @@ def add_verify_command(subparsers: "argparse._SubParsersAction") -> argparse.Arg
     p.add_argument("--fallback", choices=("exact", "network"), default="exact",
                    help="π^shield: exact max–min over the ego candidates plus the network (default), or the network")
     p.add_argument("--scenario", default="vehicle_pedestrian", help="registered scenario (default: %(default)s)")
+    p.add_argument("--opponent-model", choices=("typed", "free"), default="typed",
+                   help="typed (default): the shipped adversary, confined to A*(x); free: the deterministic greedy "
+                        "adversary of the filter's V anywhere in D (JIST then uses inference_score_free)")
     p.add_argument("--horizon", type=_positive_int, default=None, help="T in steps (default: the scenario's)")
     p.add_argument("--shard-size", type=_positive_int, default=2000, help="rollouts per shard (default: 2000)")
     p.add_argument("--workers", type=_nonnegative_int, default=0,
@@ -73,7 +76,8 @@ def run_verify(args: argparse.Namespace) -> int:
 
     options = dict(method=args.method, n=args.n, confidence=args.beta, seed=args.seed, level=args.delta,
                    horizon=args.horizon, shard_size=args.shard_size, progress=not args.no_progress,
-                   checkpoint_dir=args.checkpoint_dir, retries=args.retries, keep_trials=not args.counts_only)
+                   checkpoint_dir=args.checkpoint_dir, retries=args.retries, keep_trials=not args.counts_only,
+                   opponent_model=args.opponent_model)
     try:
         scenario = scenarios.get(args.scenario)
         safety_filter = make_filter(scenario, args.filter, level=args.delta, fallback=args.fallback)
@@ -89,7 +93,7 @@ def run_verify(args: argparse.Namespace) -> int:
         return 1
     print(certificate)
     print(f"filter:   {certificate.filter}")
-    print(f"opponent: {certificate.opponent}")
+    print(f"opponent: {certificate.opponent} ({certificate.opponent_model} opponent model)")
     print(f"P(unsafe) ≤ ε = {certificate.violation:.6g} (1−ε = {100 * certificate.coverage:.4f} %) with "
           f"probability ≥ 1 − β = {1 - certificate.confidence:g}; "
           f"empirical safe rate {100 * certificate.empirical_safe_rate:.2f} %")

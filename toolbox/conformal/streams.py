@@ -52,6 +52,8 @@ STREAMS: Mapping[str, int] = {
     # toolbox evaluate (toolbox.study.quality)
     "quality": 1,               # starts in Ω_0 (via sample_region: its children are the proposal blocks)
     "quality_volume": 2,        # fresh P_0 states for the volume P_0(V ≥ 0)
+    # toolbox study (toolbox.study.case_study)
+    "comparison": 3,            # P_0 starts of the BeliefSF-vs-physical comparison (never calibration)
     # toolbox train (toolbox.synthesis)
     "value_init": 10,           # torch initial weights of V
     "value_data": 11,           # training states of the value iteration

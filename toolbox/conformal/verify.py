@@ -83,6 +83,7 @@ def verify(
     value: Optional[Callable[[torch.Tensor], torch.Tensor]] = None,
     opponent: Optional[Callable[[torch.Tensor, torch.Tensor], torch.Tensor]] = None,
     inference_score: Optional[Callable[[torch.Tensor], torch.Tensor]] = None,
+    opponent_model: Optional[str] = None,
     horizon: Optional[int] = None,
     executor: Optional[Executor] = None,
     shard_size: int = _DEFAULT_SHARD_SIZE,
@@ -110,8 +111,12 @@ def verify(
         seed: non-negative integer seed of the initial-state sampler.
         level: δ of the region; defaults to ``safety_filter.level``.
         value: V defining the region; defaults to ``safety_filter.value``.
-        opponent: π_o(z, θ*), deterministic; defaults to ``scenario.adversary``.
-        inference_score: h_L (JIST only); defaults to ``scenario.inference_score``.
+        opponent: π_o(z, θ*), deterministic; defaults to the model's opponent: ``scenario.adversary``
+            (typed), or `toolbox.rollout.opponents.free_adversary` of the filter (free).
+        opponent_model: ``"typed"`` or ``"free"`` (:mod:`toolbox.rollout.opponents`); defaults to the
+            opponent's own (``"typed"`` when no opponent is given). Recorded in the certificate.
+        inference_score: h_L (JIST only); defaults to ``scenario.inference_score`` (typed) or
+            ``scenario.inference_score_free`` (free).
         horizon: T in steps; defaults to ``scenario.horizon``.
         executor: anything with ``submit(fn, *args)`` returning a future with ``result()`` (a
             `concurrent.futures.Executor`, `RayExecutor`, …); ``None`` runs the shards in this
@@ -160,10 +165,23 @@ def verify(
         raise ValueError("return_rollouts=True needs keep_trials=True (the per-trial outcomes are not kept)")
     delta = _filter_attribute(safety_filter, "level") if level is None else level
     V = _filter_attribute(safety_filter, "value") if value is None else value
+    from toolbox.rollout.opponents import check_opponent_model, free_adversary, opponent_model_of
+
+    if opponent is None:
+        model = "typed" if opponent_model is None else check_opponent_model(opponent_model)
+        pi_o = _scenario_attribute(scenario, "adversary") if model == "typed" else free_adversary(scenario, safety_filter)
+    else:
+        pi_o = opponent
+        model = opponent_model_of(opponent)
+        if opponent_model is not None and check_opponent_model(opponent_model) != model:
+            raise ValueError(f"opponent_model={opponent_model!r} but the opponent declares {model!r}; wrap a free "
+                             f"policy in toolbox.rollout.opponents.FreeOpponent")
     h_L = None
     if method_name == "jist":
-        h_L = _scenario_attribute(scenario, "inference_score") if inference_score is None else inference_score
-    pi_o = _scenario_attribute(scenario, "adversary") if opponent is None else opponent
+        if inference_score is not None:
+            h_L = inference_score
+        else:
+            h_L = _scenario_attribute(scenario, "inference_score" if model == "typed" else "inference_score_free")
     region = region_for(method_name, V, delta, h_L)
 
     store = None
@@ -174,7 +192,8 @@ def verify(
             "what": "verify", "method": method_name, "level": float(region.level), "n": N, "confidence": beta,
             "seed": seed_value, "horizon": T, "shard_size": S, "max_draws": max_draws,
             "scenario": str(getattr(scenario, "name", type(scenario).__name__)), "filter": _describe(safety_filter),
-            "opponent": _describe(pi_o), "fingerprint": fingerprint(scenario, safety_filter, pi_o, V, h_L)},
+            "opponent": _describe(pi_o), "opponent_model": model,
+            "fingerprint": fingerprint(scenario, safety_filter, pi_o, V, h_L)},
             kind="verify")
         finished = store.load_certificate()
         if finished is not None and not return_rollouts:
@@ -198,6 +217,7 @@ def verify(
         scenario=str(getattr(scenario, "name", type(scenario).__name__)),
         filter=_describe(safety_filter),
         opponent=_describe(pi_o),
+        opponent_model=model,
     )
     if store is not None:
         finished = store.load_certificate()
@@ -289,15 +309,14 @@ class _Outcomes:
         self.n_unsafe_and_inference_failed += int((unsafe & inference_failed).sum())
         self.n_solver_failed += int((arrays["solver_failures"] > 0).sum())
         if self.keep_trials:
-            self.parts.append({name: arrays[name] for name in _RESULT_FIELDS})
+            self.parts.append({name: arrays[name] for name in _RESULT_FIELDS if name in arrays})
 
     def result(self) -> RolloutResult:
         import torch
 
         from toolbox.rollout.closed_loop import RolloutResult
 
-        return RolloutResult(**{name: torch.from_numpy(np.concatenate([p[name] for p in self.parts]))
-                                for name in _RESULT_FIELDS})
+        return _result_from_arrays(_join_arrays(self.parts), torch.zeros(()))
 
 
 def _check_shard_scores(index: int, safety_score: np.ndarray, offset: int) -> None:
@@ -343,7 +362,7 @@ def rollout_in_shards(scenario, safety_filter, opponent, initial: InitialStates,
                     confine=bool(confine_to_inferred_bound), on_part=lambda index, arrays: parts.append(arrays),
                     checkpoint=checkpoint, retries=_check_nonnegative_int(retries, "retries"),
                     window=max_in_flight, bar=bar)
-    return _result_from_arrays({name: np.concatenate([p[name] for p in parts]) for name in _RESULT_FIELDS},
+    return _result_from_arrays(_join_arrays(parts),
                                initial.states)
 
 
@@ -492,7 +511,7 @@ def _shard_arrays(initial: InitialStates, start: int, stop: int) -> tuple[np.nda
 
 
 _RESULT_FIELDS = ("safety_score", "completed", "inference_failed", "interventions", "solver_failures", "nan_values",
-                  "empty_bounds")
+                  "empty_bounds", "completion_step", "progress", "horizon")  # progress: absent if the scenario has none
 
 
 def _rollout_shard(scenario, safety_filter, opponent, states: np.ndarray, true_types: np.ndarray, horizon: int,
@@ -517,7 +536,14 @@ def _rollout_shard(scenario, safety_filter, opponent, states: np.ndarray, true_t
     )
     result = rollout(scenario, safety_filter, opponent, initial, horizon=horizon, progress=progress,
                      confine_to_inferred_bound=confine)
-    return {name: getattr(result, name).detach().cpu().numpy()[:rows] for name in _RESULT_FIELDS}
+    out = {}
+    for name in _RESULT_FIELDS:
+        value = getattr(result, name)
+        if name == "horizon":
+            out[name] = np.full(rows, int(value), dtype=np.int32)
+        elif value is not None:
+            out[name] = value.detach().cpu().numpy()[:rows]
+    return out
 
 
 def _result_from_arrays(arrays: dict[str, np.ndarray], like: torch.Tensor) -> RolloutResult:
@@ -525,7 +551,16 @@ def _result_from_arrays(arrays: dict[str, np.ndarray], like: torch.Tensor) -> Ro
 
     from toolbox.rollout.closed_loop import RolloutResult
 
-    return RolloutResult(**{name: torch.tensor(arrays[name], device=like.device) for name in _RESULT_FIELDS})
+    fields = {name: torch.tensor(arrays[name], device=like.device) for name in _RESULT_FIELDS
+              if name in arrays and name != "horizon"}
+    horizons = np.unique(arrays["horizon"]) if "horizon" in arrays else np.array([])
+    return RolloutResult(**fields, horizon=int(horizons[0]) if len(horizons) == 1 else 0)
+
+
+def _join_arrays(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """The shards' arrays concatenated per field (a field only some shards have is dropped)."""
+    names = [n for n in _RESULT_FIELDS if parts and all(n in p for p in parts)]
+    return {n: np.concatenate([p[n] for p in parts]) for n in names}
 
 
 def check_safety_scores(rollouts: RolloutResult) -> None:

@@ -8,6 +8,7 @@ from typing import Callable
 import torch
 
 from toolbox.filters.protocol import FilterStatus, SafetyFilter
+from toolbox.rollout.opponents import confine, opponent_model_of
 from toolbox.scenarios.base import InitialStates, InteractionScenario, OpponentBound
 
 __all__ = ["RolloutResult", "rollout"]
@@ -27,6 +28,11 @@ class RolloutResult:
         states: (N, T+1, n) trajectories if recorded, else None.
         empty_bounds: (N,) number of steps on which the filter's opponent set was empty (π^shield
             applied, ``FilterStatus.EMPTY_BOUND``); zeros if not given.
+        progress: (N,) the task progress made by T, ``scenario.task_progress(z_T) − task_progress(z_0)``
+            (e.g. metres along the road); None if the scenario does not define it.
+        completion_step: (N,) the first step t at which the task was complete, −1 if never; None if
+            not recorded.
+        horizon: T, the number of steps rolled out (0 if not recorded).
     """
 
     safety_score: torch.Tensor
@@ -37,10 +43,35 @@ class RolloutResult:
     nan_values: torch.Tensor
     states: torch.Tensor | None = None
     empty_bounds: torch.Tensor | None = None
+    progress: torch.Tensor | None = None
+    completion_step: torch.Tensor | None = None
+    horizon: int = 0
 
     def __post_init__(self) -> None:
         if self.empty_bounds is None:
             object.__setattr__(self, "empty_bounds", torch.zeros_like(self.nan_values))
+
+    # ---- permissiveness ---------------------------------------------------------------------------
+    @property
+    def intervention_rate(self) -> float:
+        """The share of (trial, step) pairs on which the filter modified the task action (nan if T unknown)."""
+        if self.horizon <= 0 or len(self) == 0:
+            return float("nan")
+        return float(self.interventions.double().sum()) / (len(self) * self.horizon)
+
+    @property
+    def mean_progress(self) -> float:
+        """Mean task progress by T (nan if not recorded)."""
+        if self.progress is None or len(self) == 0:
+            return float("nan")
+        return float(self.progress.double().mean())
+
+    def mean_completion_step(self) -> float:
+        """Mean first step of completion over the trials that completed (nan if none did or not recorded)."""
+        if self.completion_step is None:
+            return float("nan")
+        done = self.completion_step >= 0
+        return float(self.completion_step[done].double().mean()) if bool(done.any()) else float("nan")
 
     def __len__(self) -> int:
         return int(self.safety_score.shape[0])
@@ -68,6 +99,11 @@ class RolloutResult:
     @staticmethod
     def concatenate(parts: list["RolloutResult"]) -> "RolloutResult":
         states = None if any(p.states is None for p in parts) else torch.cat([p.states for p in parts])
+
+        def joined(name: str):
+            return None if any(getattr(p, name) is None for p in parts) else torch.cat([getattr(p, name) for p in parts])
+
+        horizons = {p.horizon for p in parts}
         return RolloutResult(
             safety_score=torch.cat([p.safety_score for p in parts]),
             completed=torch.cat([p.completed for p in parts]),
@@ -77,6 +113,9 @@ class RolloutResult:
             nan_values=torch.cat([p.nan_values for p in parts]),
             states=states,
             empty_bounds=torch.cat([p.empty_bounds for p in parts]),
+            progress=joined("progress"),
+            completion_step=joined("completion_step"),
+            horizon=horizons.pop() if len(horizons) == 1 else 0,
         )
 
 
@@ -99,7 +138,9 @@ def rollout(
     Args:
         scenario: the system.
         safety_filter: φ; ``None`` applies the task policy unfiltered.
-        opponent: π_o(z, θ*) -> u_o; its output is projected into A*(x) = U_θ*(x) before it is applied.
+        opponent: π_o(z, θ*) -> u_o; its output is projected into A*(x) = U_θ*(x) before it is applied
+            (the typed opponent model), or clipped to D if the opponent declares
+            ``opponent_model = "free"`` (see :mod:`toolbox.rollout.opponents`).
         initial: initial states z_0 and true types θ*.
         horizon: T (defaults to the scenario's).
         task_policy: π_task (defaults to the scenario's).
@@ -116,6 +157,7 @@ def rollout(
     z = scenario.check_states(initial.states, "initial.states")
     theta = scenario.check_true_types(initial.true_types, z.shape[0], "initial.true_types")
     policy = task_policy or (lambda s: scenario.task_policy(s, check=False))
+    model = opponent_model_of(opponent)
     bound = inference_bound
     if bound is None:
         bound = scenario.inferred_bound()
@@ -125,13 +167,15 @@ def rollout(
     N = z.shape[0]
     J = scenario.margin(z, check=False)
     completed = scenario.task_completed(z)
+    completion_step = torch.where(completed, 0, -1).to(torch.int32)
+    progress_0 = scenario.task_progress(z)
     inference_failed = torch.zeros(N, dtype=torch.bool, device=z.device)
     interventions = torch.zeros(N, dtype=torch.int32, device=z.device)
     solver_failures = torch.zeros(N, dtype=torch.int32, device=z.device)
     nan_values = torch.zeros(N, dtype=torch.int32, device=z.device)
     empty_bounds = torch.zeros(N, dtype=torch.int32, device=z.device)
     trajectory = [z] if record else None
-    for _ in range(T):
+    for step in range(T):
         u_task = policy(z)
         if safety_filter is not None:
             out = safety_filter.filter(z, u_task)
@@ -148,13 +192,15 @@ def rollout(
             thresholds = getattr(bound, "thresholds", None)
             u_o = scenario.project_to_inferred_bound(z, raw, thresholds)
         else:
-            u_o = scenario.project_to_true_type(z, theta, raw)
+            u_o = confine(scenario, model, z, theta, raw)
         inference_failed |= ~bound.contains(z, u_o)
         z = scenario.step(z, u_e, u_o, check=False)
         if not bool(torch.isfinite(z).all()):
             raise FloatingPointError("the closed loop produced a non-finite state; check the policies")
         J = torch.minimum(J, scenario.margin(z, check=False))
-        completed |= scenario.task_completed(z)
+        now = scenario.task_completed(z)
+        completion_step = torch.where(now & ~completed, step + 1, completion_step).to(torch.int32)
+        completed |= now
         if record:
             trajectory.append(z)
         if progress is not None:
@@ -163,4 +209,6 @@ def rollout(
         safety_score=J, completed=completed, inference_failed=inference_failed, interventions=interventions,
         solver_failures=solver_failures, nan_values=nan_values,
         states=torch.stack(trajectory, dim=1) if record else None, empty_bounds=empty_bounds,
+        progress=None if progress_0 is None else scenario.task_progress(z) - progress_0,
+        completion_step=completion_step, horizon=T,
     )

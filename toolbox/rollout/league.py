@@ -27,6 +27,7 @@ start the member with the lowest J; ties go to the earlier member).
 from __future__ import annotations
 
 import abc
+import dataclasses
 import itertools
 import math
 from dataclasses import asdict, dataclass
@@ -36,7 +37,7 @@ import numpy as np
 import torch
 
 from toolbox.rollout.closed_loop import RolloutResult, rollout
-from toolbox.rollout.opponents import GreedyOpponent, NominalOpponent
+from toolbox.rollout.opponents import GreedyOpponent, NominalOpponent, check_opponent_model, confine, opponent_box
 from toolbox.scenarios.base import InitialStates, InteractionScenario
 
 __all__ = ["LeagueMember", "NominalMember", "GreedyMember", "LeadPursuit", "ConstantPlan", "DeceiveThenStrike",
@@ -58,18 +59,26 @@ def _thresholds_of(scenario: InteractionScenario, safety_filter) -> tuple[float,
 
 
 class LeagueMember(abc.ABC):
-    """An opponent of the league: ``member(states, true_types)`` is its action, projected into A*(x).
+    """An opponent of the league: ``member(states, true_types)`` is its action, projected into A*(x)
+    (the typed opponent model) or clipped to D (the free one).
 
     Args:
         scenario: the system.
         name: a short unique name (used on the command line and in tables).
+        opponent_model: ``"typed"`` or ``"free"`` (:mod:`toolbox.rollout.opponents`); box-relative
+            members (constant plans, the search) then mean points of A*(x) or of D.
     """
 
-    def __init__(self, scenario: InteractionScenario, name: str) -> None:
+    def __init__(self, scenario: InteractionScenario, name: str, *, opponent_model: str = "typed") -> None:
         if not isinstance(name, str) or not name:
             raise ValueError(f"name must be a nonempty string, got {name!r}")
         self.scenario = scenario
         self.name = name
+        self.opponent_model = check_opponent_model(opponent_model)
+
+    def box(self, states: torch.Tensor, true_types: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Where the member may act: A*(x) (typed) or D (free)."""
+        return opponent_box(self.scenario, self.opponent_model, states, true_types)
 
     @abc.abstractmethod
     def raw_actions(self, states: torch.Tensor, true_types: torch.Tensor) -> torch.Tensor:
@@ -77,7 +86,7 @@ class LeagueMember(abc.ABC):
 
     def __call__(self, states: torch.Tensor, true_types: torch.Tensor) -> torch.Tensor:
         raw = self.raw_actions(states, true_types).to(states.dtype)
-        return self.scenario.project_to_true_type(states, true_types, raw)
+        return confine(self.scenario, self.opponent_model, states, true_types, raw)
 
     @abc.abstractmethod
     def describe(self) -> str: ...
@@ -99,8 +108,8 @@ class LeagueMember(abc.ABC):
 class NominalMember(LeagueMember):
     """The true type's nominal goal-reaching action (the centre of A*(x))."""
 
-    def __init__(self, scenario: InteractionScenario, name: str = "nominal") -> None:
-        super().__init__(scenario, name)
+    def __init__(self, scenario: InteractionScenario, name: str = "nominal", *, opponent_model: str = "typed") -> None:
+        super().__init__(scenario, name, opponent_model=opponent_model)
         self._nominal = NominalOpponent(scenario)
 
     def raw_actions(self, states, true_types):
@@ -119,17 +128,21 @@ class GreedyMember(LeagueMember):
         name: the member's name.
     """
 
-    def __init__(self, scenario: InteractionScenario, safety_filter, name: str = "greedy") -> None:
-        super().__init__(scenario, name)
+    def __init__(self, scenario: InteractionScenario, safety_filter, name: str = "greedy", *,
+                 opponent_model: str = "typed") -> None:
+        super().__init__(scenario, name, opponent_model=opponent_model)
         value = getattr(safety_filter, "value", None)
         if value is None:
             raise ValueError("safety_filter must have a value function (attribute `value`) for the greedy member")
-        self._greedy = GreedyOpponent(scenario, value, filtered_task_policy(scenario, safety_filter))
+        self._greedy = GreedyOpponent(scenario, value, filtered_task_policy(scenario, safety_filter),
+                                      opponent_model=opponent_model, thresholds=_thresholds_of(scenario, safety_filter))
 
     def raw_actions(self, states, true_types):
         return self._greedy(states, true_types)
 
     def describe(self) -> str:
+        if self.opponent_model == "free":
+            return "one-step argmin of the filter's V over a grid of D and the box of Û(z), given the filtered ego action"
         return "one-step argmin of the filter's V over the vertices and centre of A*(x), given the filtered ego action"
 
 
@@ -149,13 +162,14 @@ class LeadPursuit(LeagueMember):
     """
 
     def __init__(self, scenario: InteractionScenario, lookahead_s: float | None = None, *,
-                 aim_offset_m: float = 2.25, name: str | None = None) -> None:
+                 aim_offset_m: float = 2.25, name: str | None = None, opponent_model: str = "typed") -> None:
         layout = getattr(scenario, "layout", None)
         if not isinstance(layout, dict) or "ego" not in layout or "human" not in layout:
             raise ValueError("lead pursuit needs a scenario whose layout has 'ego' (x, y, v, ψ, …) and 'human' (x, y)")
         if lookahead_s is not None and not (isinstance(lookahead_s, (int, float)) and 0 < lookahead_s < math.inf):
             raise ValueError(f"lookahead_s must be a positive number or None, got {lookahead_s!r}")
-        super().__init__(scenario, name or ("lead_pursuit_adaptive" if lookahead_s is None else f"lead_pursuit_{lookahead_s:g}s"))
+        super().__init__(scenario, name or ("lead_pursuit_adaptive" if lookahead_s is None else f"lead_pursuit_{lookahead_s:g}s"),
+                         opponent_model=opponent_model)
         self.lookahead_s = None if lookahead_s is None else float(lookahead_s)
         self.aim_offset_m = float(aim_offset_m)
         self._ego = layout["ego"].start
@@ -188,20 +202,22 @@ class ConstantPlan(LeagueMember):
         name: the member's name (default from r).
     """
 
-    def __init__(self, scenario: InteractionScenario, coordinates: Sequence[float], *, name: str | None = None) -> None:
+    def __init__(self, scenario: InteractionScenario, coordinates: Sequence[float], *, name: str | None = None,
+                 opponent_model: str = "typed") -> None:
         r = np.asarray(coordinates, dtype=float)
         if r.shape != (scenario.opponent_control_dim,) or not np.all((r >= 0) & (r <= 1)):
             raise ValueError(f"coordinates must be {scenario.opponent_control_dim} numbers in [0, 1], got {coordinates!r}")
-        super().__init__(scenario, name or "const_" + "_".join(f"{c:g}" for c in r))
+        super().__init__(scenario, name or "const_" + "_".join(f"{c:g}" for c in r), opponent_model=opponent_model)
         self.coordinates = tuple(float(c) for c in r)
         self._r = torch.as_tensor(r, dtype=scenario.dtype)
 
     def raw_actions(self, states, true_types):
-        low, high = self.scenario.true_type_box(states, true_types)
+        low, high = self.box(states, true_types)
         return low + self._r.to(low.dtype) * (high - low)
 
     def describe(self) -> str:
-        return f"constant point of A*(x) at box-relative coordinates {self.coordinates}"
+        where = "D" if self.opponent_model == "free" else "A*(x)"
+        return f"constant point of {where} at box-relative coordinates {self.coordinates}"
 
 
 class DeceiveThenStrike(LeagueMember):
@@ -219,9 +235,10 @@ class DeceiveThenStrike(LeagueMember):
         name: the member's name.
     """
 
-    def __init__(self, scenario: InteractionScenario, safety_filter, name: str = "deceive_strike") -> None:
-        super().__init__(scenario, name)
-        self._attack = GreedyMember(scenario, safety_filter)
+    def __init__(self, scenario: InteractionScenario, safety_filter, name: str = "deceive_strike", *,
+                 opponent_model: str = "typed") -> None:
+        super().__init__(scenario, name, opponent_model=opponent_model)
+        self._attack = GreedyMember(scenario, safety_filter, opponent_model=opponent_model)
         self.thresholds = _thresholds_of(scenario, safety_filter)
 
     def pruned(self, states: torch.Tensor, true_types: torch.Tensor) -> torch.Tensor:
@@ -235,7 +252,7 @@ class DeceiveThenStrike(LeagueMember):
         rows = torch.arange(B, device=states.device)
         low, high = self.scenario.type_boxes(states)  # (B, K, m)
         centres = 0.5 * (low + high)
-        a_low, a_high = self.scenario.true_type_box(states, true_types)
+        a_low, a_high = self.box(states, true_types)
         imitation = torch.minimum(torch.maximum(centres, a_low[:, None]), a_high[:, None])
         error = (imitation - centres).norm(dim=-1)
         spread = (imitation - centres[rows, true_types.long()][:, None]).norm(dim=-1)
@@ -265,10 +282,11 @@ class LearnedAdversary(LeagueMember):
         name: the member's name.
     """
 
-    def __init__(self, scenario: InteractionScenario, network, name: str = "adversary") -> None:
+    def __init__(self, scenario: InteractionScenario, network, name: str = "adversary", *,
+                 opponent_model: str = "typed") -> None:
         if not callable(network):
             raise ValueError("network must be callable (states, true_types) -> actions")
-        super().__init__(scenario, name)
+        super().__init__(scenario, name, opponent_model=opponent_model)
         self.network = network
 
     def raw_actions(self, states, true_types):
@@ -287,7 +305,9 @@ def default_constant_coordinates(m: int) -> list[tuple[float, ...]]:
 class _PlanOpponent:
     """Plays row i's piecewise-constant plan: piece ⌊t·P/T⌋ at the t-th call (one call per rollout step)."""
 
-    def __init__(self, scenario: InteractionScenario, coordinates: torch.Tensor, horizon: int) -> None:
+    def __init__(self, scenario: InteractionScenario, coordinates: torch.Tensor, horizon: int,
+                 opponent_model: str = "typed") -> None:
+        self.opponent_model = opponent_model
         self.scenario = scenario
         self.coordinates = coordinates  # (B, P, m)
         self.horizon = horizon
@@ -297,7 +317,7 @@ class _PlanOpponent:
         P = self.coordinates.shape[1]
         piece = min(self.t * P // self.horizon, P - 1)
         self.t += 1
-        low, high = self.scenario.true_type_box(states, true_types)
+        low, high = opponent_box(self.scenario, self.opponent_model, states, true_types)
         return low + self.coordinates[:, piece].to(low.dtype) * (high - low)
 
 
@@ -323,8 +343,8 @@ class ModelPredictiveSearch(LeagueMember):
 
     def __init__(self, scenario: InteractionScenario, *, plans: int = 32, pieces: int = 4,
                  seed: int | np.random.SeedSequence = 0, constants: Sequence[Sequence[float]] | None = None,
-                 max_rows: int = 16384, name: str = "mpc_search") -> None:
-        super().__init__(scenario, name)
+                 max_rows: int = 16384, name: str = "mpc_search", opponent_model: str = "typed") -> None:
+        super().__init__(scenario, name, opponent_model=opponent_model)
         m = scenario.opponent_control_dim
         consts = default_constant_coordinates(m) if constants is None else [tuple(c) for c in constants]
         for name_, v in (("plans", plans), ("pieces", pieces), ("max_rows", max_rows)):
@@ -346,7 +366,7 @@ class ModelPredictiveSearch(LeagueMember):
 
     def raw_actions(self, states, true_types):
         """The first piece of the first (constant) plan; the search itself is `search` / `evaluate`."""
-        low, high = self.scenario.true_type_box(states, true_types)
+        low, high = self.box(states, true_types)
         return low + self.coordinates[0, 0].to(low.dtype) * (high - low)
 
     def search(self, safety_filter, initial: InitialStates, horizon: int) -> tuple[RolloutResult, torch.Tensor]:
@@ -359,22 +379,25 @@ class ModelPredictiveSearch(LeagueMember):
             n = idx.numel()
             rep = InitialStates(initial.states[idx].repeat_interleave(M, 0),
                                 initial.true_types[idx].repeat_interleave(M, 0), initial.n_drawn)
-            plan = _PlanOpponent(self.scenario, self.coordinates.repeat(n, 1, 1), horizon)
+            plan = _PlanOpponent(self.scenario, self.coordinates.repeat(n, 1, 1), horizon, self.opponent_model)
             r = rollout(self.scenario, safety_filter, plan, rep, horizon=horizon)
             J = r.safety_score.reshape(n, M)
             best = J.argmin(dim=1)  # ties: the earliest plan (the constants come first)
             pick = torch.arange(n) * M + best
             parts.append(RolloutResult(safety_score=r.safety_score[pick], completed=r.completed[pick],
                                        inference_failed=r.inference_failed[pick], interventions=r.interventions[pick],
-                                       solver_failures=r.solver_failures[pick], nan_values=r.nan_values[pick]))
+                                       solver_failures=r.solver_failures[pick], nan_values=r.nan_values[pick],
+                                       empty_bounds=r.empty_bounds[pick], progress=r.progress[pick]
+                                       if r.progress is not None else None,
+                                       completion_step=r.completion_step[pick], horizon=r.horizon))
             picks.append(best)
         return RolloutResult.concatenate(parts), torch.cat(picks)
 
     def evaluate(self, safety_filter, initial, horizon):
         result, best = self.search(safety_filter, initial, horizon)
-        low, high = self.scenario.true_type_box(initial.states, initial.true_types)
+        low, high = self.box(initial.states, initial.true_types)
         first = low + self.coordinates[best, 0].to(low.dtype) * (high - low)
-        return result, self.scenario.project_to_true_type(initial.states, initial.true_types, first)
+        return result, confine(self.scenario, self.opponent_model, initial.states, initial.true_types, first)
 
     def describe(self) -> str:
         return (f"model-predictive search: the worst of {self.plans} piecewise-constant plans ({self.pieces} pieces, "
@@ -396,6 +419,8 @@ class MemberResult:
         failed_inference_share: share of the unsafe trajectories whose inference failed (NaN if none unsafe).
         n_failures: unsafe trajectories.
         n_failures_inference_failed: unsafe trajectories with failed inference.
+        intervention_rate: share of (trial, step) pairs on which the filter modified the task action.
+        mean_progress: mean task progress by T (e.g. metres along the road); NaN if not recorded.
     """
 
     name: str
@@ -409,10 +434,13 @@ class MemberResult:
     failed_inference_share: float
     n_failures: int
     n_failures_inference_failed: int
+    intervention_rate: float = float("nan")
+    mean_progress: float = float("nan")
 
     @staticmethod
     def from_outcomes(name: str, description: str, safety_score: torch.Tensor, completed: torch.Tensor,
-                      inference_failed: torch.Tensor) -> "MemberResult":
+                      inference_failed: torch.Tensor, *, interventions: torch.Tensor | None = None,
+                      horizon: int = 0, progress: torch.Tensor | None = None) -> "MemberResult":
         unsafe = safety_score < 0
         failed = inference_failed.bool()
         n = int(unsafe.numel())
@@ -426,14 +454,18 @@ class MemberResult:
             completion_rate=float(completed.float().mean()), inference_failure_rate=float(failed.float().mean()),
             unsafe_given_failed=share(unsafe, failed), unsafe_given_held=share(unsafe, ~failed),
             failed_inference_share=share(failed, unsafe), n_failures=int(unsafe.sum()),
-            n_failures_inference_failed=int((unsafe & failed).sum()))
+            n_failures_inference_failed=int((unsafe & failed).sum()),
+            intervention_rate=(float(interventions.double().sum()) / (n * horizon)
+                               if interventions is not None and horizon > 0 and n else float("nan")),
+            mean_progress=float(progress.double().mean()) if progress is not None and n else float("nan"))
 
     def to_dict(self) -> dict:
         return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in asdict(self).items()}
 
     @staticmethod
     def from_dict(data: dict) -> "MemberResult":
-        return MemberResult(**{k: (float("nan") if v is None else v) for k, v in data.items()})
+        known = {f.name for f in dataclasses.fields(MemberResult)}
+        return MemberResult(**{k: (float("nan") if v is None else v) for k, v in data.items() if k in known})
 
 
 @dataclass(frozen=True, eq=False)
@@ -466,13 +498,14 @@ class LeagueResult:
     def table(self) -> str:
         p = lambda x: "   n/a " if isinstance(x, float) and math.isnan(x) else f"{100 * x:6.2f}%"  # noqa: E731
         wins, fwins = dict(self.wins), dict(self.failure_wins)
-        head = (f"{'opponent':<22} {'safe':>7} {'compl.':>7} {'inf.fail':>8} {'unsafe|fail':>11} "
+        head = (f"{'opponent':<22} {'safe':>7} {'compl.':>7} {'interv.':>7} {'inf.fail':>8} {'unsafe|fail':>11} "
                 f"{'unsafe|held':>11} {'fail w/ inf.':>12} {'BR wins':>7} {'BR fails':>8}")
         rows = [head, "-" * len(head)]
         for r in self.members + (self.best_response,):
             w = str(wins[r.name]) if r.name in wins else ""
             fw = str(fwins[r.name]) if r.name in fwins else ""
-            rows.append(f"{r.name:<22} {p(r.safe_rate):>7} {p(r.completion_rate):>7} {p(r.inference_failure_rate):>8} "
+            rows.append(f"{r.name:<22} {p(r.safe_rate):>7} {p(r.completion_rate):>7} {p(r.intervention_rate):>7} "
+                        f"{p(r.inference_failure_rate):>8} "
                         f"{p(r.unsafe_given_failed):>11} {p(r.unsafe_given_held):>11} "
                         f"{p(r.failed_inference_share):>12} {w:>7} {fw:>8}")
         return "\n".join(rows)
@@ -519,10 +552,16 @@ class League:
         cols = torch.arange(J.shape[1])
         completed = torch.stack([r.completed for r in rollouts])[best, cols]
         failed = torch.stack([r.inference_failed for r in rollouts])[best, cols]
+        interventions = torch.stack([r.interventions for r in rollouts])[best, cols]
+        progress = (torch.stack([r.progress for r in rollouts])[best, cols]
+                    if all(r.progress is not None for r in rollouts) else None)
         results = tuple(MemberResult.from_outcomes(m.name, m.describe(), r.safety_score, r.completed,
-                                                   r.inference_failed) for m, r in zip(self.members, rollouts))
+                                                   r.inference_failed, interventions=r.interventions,
+                                                   horizon=self.horizon, progress=r.progress)
+                        for m, r in zip(self.members, rollouts))
         br = MemberResult.from_outcomes("best_response", "per start, the league member with the lowest J",
-                                        J[best, cols], completed, failed)
+                                        J[best, cols], completed, failed, interventions=interventions,
+                                        horizon=self.horizon, progress=progress)
         counts = torch.bincount(best, minlength=len(self.members))
         wins = tuple((m.name, int(c)) for m, c in zip(self.members, counts))
         fcounts = torch.bincount(best[J[best, cols] < 0], minlength=len(self.members))
@@ -533,8 +572,8 @@ class League:
 
 
 def default_members(scenario: InteractionScenario, safety_filter, *, adversary=None, mpc_plans: int = 32,
-                    mpc_pieces: int = 4, seed: int | np.random.SeedSequence = 0, include_mpc: bool = True
-                    ) -> list[LeagueMember]:
+                    mpc_pieces: int = 4, seed: int | np.random.SeedSequence = 0, include_mpc: bool = True,
+                    opponent_model: str = "typed") -> list[LeagueMember]:
     """The standard league: nominal, greedy, two lead pursuits, the 3^m constant plans, deceive-then-strike,
     the learned adversary (if given) and the model-predictive search (if ``include_mpc``).
 
@@ -546,13 +585,18 @@ def default_members(scenario: InteractionScenario, safety_filter, *, adversary=N
         mpc_pieces: P, pieces per plan.
         seed: the search's plan seed (an integer or a numpy SeedSequence).
         include_mpc: add the search.
+        opponent_model: ``"typed"`` (every member confined to A*(x)) or ``"free"`` (to D).
     """
-    members: list[LeagueMember] = [NominalMember(scenario), GreedyMember(scenario, safety_filter),
-                                   LeadPursuit(scenario), LeadPursuit(scenario, 1.0)]
-    members += [ConstantPlan(scenario, c) for c in default_constant_coordinates(scenario.opponent_control_dim)]
-    members.append(DeceiveThenStrike(scenario, safety_filter))
+    om = check_opponent_model(opponent_model)
+    members: list[LeagueMember] = [NominalMember(scenario, opponent_model=om),
+                                   GreedyMember(scenario, safety_filter, opponent_model=om),
+                                   LeadPursuit(scenario, opponent_model=om), LeadPursuit(scenario, 1.0, opponent_model=om)]
+    members += [ConstantPlan(scenario, c, opponent_model=om)
+                for c in default_constant_coordinates(scenario.opponent_control_dim)]
+    members.append(DeceiveThenStrike(scenario, safety_filter, opponent_model=om))
     if adversary is not None:
-        members.append(LearnedAdversary(scenario, adversary))
+        members.append(LearnedAdversary(scenario, adversary, opponent_model=om))
     if include_mpc:
-        members.append(ModelPredictiveSearch(scenario, plans=mpc_plans, pieces=mpc_pieces, seed=seed))
+        members.append(ModelPredictiveSearch(scenario, plans=mpc_plans, pieces=mpc_pieces, seed=seed,
+                                             opponent_model=om))
     return members

@@ -471,6 +471,11 @@ class InteractionScenario(abc.ABC):
     def task_completed(self, states: torch.Tensor) -> torch.Tensor:
         """(B,) bool: the task is complete at this state."""
 
+    def task_progress(self, states: torch.Tensor) -> torch.Tensor | None:
+        """(B,) a measure of task progress at this state (e.g. metres along the road), for the
+        permissiveness figures; None (the default) if the scenario has none."""
+        return None
+
 
 class InferredBound(OpponentBound):
     """Û(z) = ∪ of U_θ(x) over types θ with b(θ_f) ≥ ε_f in every family (paper eq. 5)."""

@@ -345,6 +345,10 @@ class CorridorScenario(InteractionScenario):
         """x_e ≥ goal_x_m (1 m): 'the task action was never overridden' is not a function of the state."""
         return states[..., 0] >= self.parameters.goal_x_m
 
+    def task_progress(self, states: torch.Tensor) -> torch.Tensor:
+        """x_e, metres along the corridor."""
+        return states[..., 0]
+
     def describe_type(self, true_type: int) -> str:
         return self.system.hypotheses.member_names[0][int(true_type)]
 

@@ -120,6 +120,10 @@ class VehiclePedestrian(InteractionScenario):
         """x ≥ 110 m (the paper's 'timeout if t > 10 s' means: reached within the horizon)."""
         return states[..., 0] >= self.parameters.goal_x_m
 
+    def task_progress(self, states: torch.Tensor) -> torch.Tensor:
+        """x, metres along the road."""
+        return states[..., 0]
+
     def describe_type(self, true_type: int) -> str:
         n_goal = self.system.hypotheses.family_sizes[1]
         return f"{self.parameters.class_names[true_type // n_goal]}, goal g{true_type % n_goal + 1}"
@@ -179,6 +183,12 @@ class VehiclePedestrian(InteractionScenario):
     def inference_score(self):
         """The shipped inference-score classifier h_L(z) (≥ 0: inference predicted to hold)."""
         return self._artifact("inference_score")
+
+    @property
+    def inference_score_free(self):
+        """h_L for the free opponent model: labelled against `toolbox.rollout.opponents.free_adversary`
+        and the deployed (exact-fallback) switch filter (``toolbox train --stages inference_score_free``)."""
+        return self._artifact("inference_score_free")
 
 
 class _SingleOutput:

@@ -72,9 +72,12 @@ class AttackReport:
     wins: tuple[tuple[str, int], ...]
     failure_wins: tuple[tuple[str, int], ...]
     wall_time_s: float
+    scenario: str = "vehicle_pedestrian"
+    opponent_model: str = "typed"
 
     def to_dict(self) -> dict:
-        return {"filter": self.filter, "physical": self.physical, "n": self.n, "seed": self.seed,
+        return {"scenario": self.scenario, "opponent_model": self.opponent_model,
+                "filter": self.filter, "physical": self.physical, "n": self.n, "seed": self.seed,
                 "horizon": self.horizon, "mpc_plans": self.mpc_plans, "mpc_pieces": self.mpc_pieces,
                 "members": [m.to_dict() for m in self.members], "best_response": self.best_response.to_dict(),
                 "wins": dict(self.wins), "failure_wins": dict(self.failure_wins), "wall_time_s": self.wall_time_s}
@@ -86,7 +89,9 @@ class AttackReport:
             horizon=int(data["horizon"]), mpc_plans=int(data["mpc_plans"]), mpc_pieces=int(data["mpc_pieces"]),
             members=tuple(MemberResult.from_dict(m) for m in data["members"]),
             best_response=MemberResult.from_dict(data["best_response"]), wins=tuple(data["wins"].items()),
-            failure_wins=tuple(data["failure_wins"].items()), wall_time_s=float(data["wall_time_s"]))
+            failure_wins=tuple(data["failure_wins"].items()), wall_time_s=float(data["wall_time_s"]),
+            scenario=str(data.get("scenario", "vehicle_pedestrian")),
+            opponent_model=str(data.get("opponent_model", "typed")))
 
     def table(self) -> str:
         from toolbox.rollout.league import LeagueResult
@@ -98,11 +103,12 @@ class AttackReport:
     def report(self) -> str:
         kind = "physical baseline" if self.physical else "BeliefSF"
         return "\n".join([
-            f"{kind} {self.filter} filter (δ = 0) vs the opponent league: N = {self.n} starts in Ω_0, "
-            f"T = {self.horizon}, seed {self.seed}" + (f", search M = {self.mpc_plans}, P = {self.mpc_pieces}"
+            f"{self.scenario}: {kind} {self.filter} filter (δ = 0) vs the opponent league ({self.opponent_model} "
+            f"opponent model: every member confined to {'D' if self.opponent_model == 'free' else 'A*(x)'}): "
+            f"N = {self.n} starts in Ω_0, T = {self.horizon}, seed {self.seed}" + (f", search M = {self.mpc_plans}, P = {self.mpc_pieces}"
                                                        if any(m.name == "mpc_search" for m in self.members) else ""),
             self.table(),
-            "safe: J ≥ 0; inf.fail: u_o ∉ Û(z) at some step; unsafe|fail, unsafe|held: unsafe share given failed / "
+            "safe: J ≥ 0; interv.: share of steps with an intervention; inf.fail: u_o ∉ Û(z) at some step; unsafe|fail, unsafe|held: unsafe share given failed / "
             "held inference; fail w/ inf.: share of unsafe runs with failed inference; BR wins / fails: starts (all / "
             "unsafe) on which the member was the per-start best response (ties to the earlier member)",
             f"wall time {self.wall_time_s:.0f} s",
@@ -118,7 +124,8 @@ class AttackReport:
 def run_attack(*, filter_name: str = "switch", physical: bool = False, n: int = 2000, seed: int = 0,
                members: list[str] | tuple[str, ...] | None = None, mpc_plans: int = 32, mpc_pieces: int = 4,
                adversary=None, out: str | Path | None = None, progress: bool = True, log=print,
-               fallback: str = "exact") -> AttackReport:
+               fallback: str = "exact", scenario: str = "vehicle_pedestrian",
+               opponent_model: str = "typed") -> AttackReport:
     """Run the league against the shipped ``filter_name`` filter (see the module docstring).
 
     Args:
@@ -134,20 +141,26 @@ def run_attack(*, filter_name: str = "switch", physical: bool = False, n: int = 
         progress: show the rejection sampler's progress bar.
         log: one line per finished member (None: silent).
         fallback: the filter's π^shield, "exact" (default) or "network" (see `toolbox.filters.make_filter`).
+        scenario: a registered scenario with shipped networks.
+        opponent_model: ``"typed"`` (members confined to A*(x)) or ``"free"`` (to D).
     """
+    from toolbox.rollout.opponents import check_opponent_model
+
+    check_opponent_model(opponent_model)
     from toolbox import scenarios
     from toolbox.filters import make_filter
 
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n <= 0:
         raise ValueError(f"n must be a positive integer, got {n!r}")
     start = time.perf_counter()
-    sc = scenarios.get("vehicle_pedestrian")
+    sc = scenarios.get(scenario)
     flt = make_filter(sc, filter_name, level=0.0, physical=physical, fallback=fallback)
     value = getattr(flt, "value", None)
     if value is None:
         value = sc.physical_value if physical else sc.value
     pool = default_members(sc, flt, adversary=sc.adversary if adversary is None else adversary,
-                           mpc_plans=mpc_plans, mpc_pieces=mpc_pieces, seed=attack_stream(seed, 1))
+                           mpc_plans=mpc_plans, mpc_pieces=mpc_pieces, seed=attack_stream(seed, 1),
+                           opponent_model=opponent_model)
     chosen = select_members(pool, list(members) if members is not None else None)
     if not chosen:
         raise ValueError(f"members: {members!r} selects no league member")
@@ -157,7 +170,8 @@ def run_attack(*, filter_name: str = "switch", physical: bool = False, n: int = 
     report = AttackReport(filter=filter_name, physical=bool(physical), n=int(n), seed=int(seed), horizon=sc.horizon,
                           mpc_plans=int(mpc_plans), mpc_pieces=int(mpc_pieces), members=result.members,
                           best_response=result.best_response, wins=result.wins, failure_wins=result.failure_wins,
-                          wall_time_s=round(time.perf_counter() - start, 1))
+                          wall_time_s=round(time.perf_counter() - start, 1), scenario=scenario,
+                          opponent_model=opponent_model)
     if out is not None:
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         Path(out).write_text(json.dumps(report.to_dict(), indent=2) + "\n")

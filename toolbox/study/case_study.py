@@ -56,6 +56,11 @@ class StudySettings:
             or "grid" (report the two bracketing grid levels and both rejection rates).
         baseline_tolerance: bisection stops once δ_baseline is bracketed this tightly.
         baseline_max_steps: at most this many extra DirectCP certificates per JIST level.
+        scenario: the registered scenario (its shipped networks are certified).
+        opponent_model: ``"typed"`` (the shipped adversary, in A*(x); JIST's h_L is ``inference_score``) or
+            ``"free"`` (the deterministic free adversary of the filter's V, anywhere in D; h_L is
+            ``inference_score_free``).
+        comparison_n: starts from P_0 for the BeliefSF-vs-physical comparison at δ = 0 (0: skip it).
     """
 
     n: int = 20000
@@ -71,10 +76,13 @@ class StudySettings:
     baseline_tolerance: float = 0.025
     baseline_max_steps: int = 4
     fallback: str = "exact"
+    scenario: str = "vehicle_pedestrian"
+    opponent_model: str = "typed"
+    comparison_n: int = 2000
 
 
 FULL = StudySettings()
-QUICK = replace(FULL, n=2000, levels=(0.0, 0.1, 0.3), rejection_samples=5000, shard_size=1000)
+QUICK = replace(FULL, n=2000, levels=(0.0, 0.1, 0.3), rejection_samples=5000, shard_size=1000, comparison_n=500)
 
 
 @dataclass
@@ -89,6 +97,7 @@ class StudyResult:
     wall_time_s: float
     figures: list[str] = field(default_factory=list)
     extra_certificates: list[Certificate] = field(default_factory=list)  # run to locate δ_baseline
+    comparison: dict | None = None  # BeliefSF vs the physical baseline (`compare_filters`)
 
     @property
     def n_certificates(self) -> int:
@@ -106,10 +115,14 @@ class StudyResult:
                 "n_certificates": self.n_certificates, "grid_family_confidence": self.sweep.family_confidence,
                 "certificates": [c.to_dict() for c in self.sweep.certificates],
                 "extra_certificates": [c.to_dict() for c in self.extra_certificates], "wall_time_s": self.wall_time_s,
-                "figures": self.figures}
+                "figures": self.figures, "comparison": self.comparison}
 
     def table(self) -> str:
-        lines = [f"DirectCP vs JIST, N = {self.settings.n}, β = {self.settings.confidence:g} per certificate "
+        lines = []
+        if self.comparison is not None:
+            lines += [_comparison_table(self.comparison), ""]
+        lines += [f"{self.settings.scenario}, {self.settings.opponent_model} opponent model: "
+                 f"DirectCP vs JIST, N = {self.settings.n}, β = {self.settings.confidence:g} per certificate "
                  f"(family-wise β = {self.family_confidence:.2g} over {self.n_certificates} certificates: "
                  f"{len(self.sweep.certificates)} on the grid, {len(self.extra_certificates)} to locate δ_baseline), "
                  f"T = 100, filter: {self.settings.filter}",
@@ -181,8 +194,8 @@ def run_study(settings: StudySettings, out_dir: str | Path, *, progress: bool = 
     start = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    sc = scenarios.get("vehicle_pedestrian")
-    V, h_L, adversary = sc.value, sc.inference_score, sc.adversary
+    sc = scenarios.get(settings.scenario)
+    V, h_L, adversary = _networks(sc, settings)
     executor = ProcessPoolExecutor(settings.workers, mp_context=multiprocessing.get_context("spawn"),
                                    initializer=_worker_init) if settings.workers > 1 else None
     certificates: dict[tuple[str, float], Certificate] = {}
@@ -217,7 +230,8 @@ def run_study(settings: StudySettings, out_dir: str | Path, *, progress: bool = 
                     n_inference_failures=int(inf_failed.sum()),
                     n_failures_with_inference_failure=int((unsafe & inf_failed).sum()),
                     n_solver_failures=int((rollouts.solver_failures[idx] > 0).sum()), wall_time_s=elapsed,
-                    scenario=sc.name, filter=flt.describe(), opponent="shipped adversary π_o(z, θ*)")
+                    scenario=sc.name, filter=flt.describe(), opponent=_describe_opponent(adversary),
+                    opponent_model=settings.opponent_model)
                 store.save_certificate(certificates[(method, level)], method)
             log(f"δ = {level:g}: DirectCP {certificates[('directcp', level)]}")
             log(f"δ = {level:g}: JIST     {certificates[('jist', level)]}  ({len(union)} rollouts, {elapsed:.0f} s)")
@@ -230,6 +244,8 @@ def run_study(settings: StudySettings, out_dir: str | Path, *, progress: bool = 
         # the bisection's extra DirectCP certificates run on the same worker pool as the grid's
         certify_directcp = _directcp_certifier(sc, settings, progress, log, checkpoints, executor)
         baseline, extra = locate_baselines(sweep, rej, settings, certify_directcp)
+        comparison = (compare_filters(sc, settings, executor=executor, progress=progress, log=log)
+                      if settings.comparison_n > 0 else None)
     finally:
         if executor is not None:
             executor.shutdown()
@@ -243,7 +259,7 @@ def run_study(settings: StudySettings, out_dir: str | Path, *, progress: bool = 
                          "acceptance_rate": c.acceptance_rate, "rejection_rate": rej.rate(m, d),
                          "solver_failures": c.n_solver_failures})
     result = StudyResult(settings=settings, sweep=sweep, rows=rows, baseline=baseline, rejection=rej.to_dict(),
-                         wall_time_s=0.0, extra_certificates=extra)
+                         wall_time_s=0.0, extra_certificates=extra, comparison=comparison)
     result.figures = _figures(sc, V, h_L, adversary, settings, result, out)
     result.wall_time_s = time.perf_counter() - start
     (out / "study.json").write_text(json.dumps(result.to_dict(), indent=2, default=str) + "\n")
@@ -312,8 +328,9 @@ def _directcp_certifier(sc, settings: StudySettings, progress: bool, log, checkp
         t0 = time.perf_counter()
         flt = make_filter(sc, settings.filter, level=level, fallback=settings.fallback)
         store = None
+        _, h_L, adversary = _networks(sc, settings)
         if checkpoints is not None:
-            store = _checkpoint(checkpoints, settings, sc, flt, sc.adversary, sc.inference_score, level)
+            store = _checkpoint(checkpoints, settings, sc, flt, adversary, h_L, level)
             store = store.child("baseline-directcp")
             restored = store.load_certificate("directcp")
             if restored is not None:
@@ -321,7 +338,7 @@ def _directcp_certifier(sc, settings: StudySettings, progress: bool, log, checkp
                 cache[level] = restored
                 return restored
         sample = sample_region(sc, SafeSetRegion(sc.value, level), settings.n, settings.seed, progress=progress)
-        rollouts = rollout_in_shards(sc, flt, sc.adversary, sample.initial, horizon=sc.horizon,
+        rollouts = rollout_in_shards(sc, flt, adversary, sample.initial, horizon=sc.horizon,
                                      shard_size=settings.shard_size, executor=executor, progress=progress,
                                      checkpoint=store)
         check_safety_scores(rollouts)
@@ -331,16 +348,104 @@ def _directcp_certifier(sc, settings: StudySettings, progress: bool, log, checkp
             horizon=sc.horizon, acceptance_rate=sample.acceptance_rate, n_inference_failures=int(inf_failed.sum()),
             n_failures_with_inference_failure=int((unsafe & inf_failed).sum()),
             n_solver_failures=int((rollouts.solver_failures > 0).sum()), wall_time_s=time.perf_counter() - t0,
-            scenario=sc.name, filter=flt.describe(), opponent="shipped adversary π_o(z, θ*)")
+            scenario=sc.name, filter=flt.describe(), opponent=_describe_opponent(adversary),
+            opponent_model=settings.opponent_model)
         if store is not None:
             store.save_certificate(cache[level], "directcp")
         log(f"δ_baseline bisection, δ = {level:g}: DirectCP {cache[level]}")
         return cache[level]
 
     return certify_directcp
+def _networks(sc, settings: StudySettings):
+    """(V, h_L, opponent) the study certifies with: the shipped V, and the opponent model's h_L and opponent."""
+    from toolbox.filters import make_filter
+    from toolbox.rollout.opponents import check_opponent_model, free_adversary
+
+    if check_opponent_model(settings.opponent_model) == "typed":
+        return sc.value, sc.inference_score, sc.adversary
+    # the free adversary reads only the filter's V (and its ε), not its level: one for every δ
+    return sc.value, sc.inference_score_free, free_adversary(sc, make_filter(sc, settings.filter, level=0.0,
+                                                                              fallback=settings.fallback))
+
+
+def _describe_opponent(opponent) -> str:
+    describe = getattr(opponent, "describe", None)
+    if callable(describe):
+        return str(describe())
+    return "shipped adversary π_o(z, θ*)"
+
+
+def compare_filters(sc, settings: StudySettings, *, executor=None, progress: bool = True, log=print) -> dict:
+    """The paper's first comparison: BeliefSF against the physical-space baseline at δ = 0.
+
+    The same ``settings.comparison_n`` starts from P_0 (their own seed stream, not the calibration one),
+    each filter against the opponent model's opponent (typed: the shipped adversary for both; free: each
+    filter's own free adversary). Reported per filter, over all starts and over the starts in its own
+    Ω_0 = {V ≥ 0}: safe rate, completion, intervention rate, mean progress by T, time to complete, the
+    inference failure rate; and the volume P_0(V ≥ 0).
+    """
+    from toolbox.conformal.streams import generator
+    from toolbox.filters import make_filter
+    from toolbox.rollout.opponents import free_adversary
+
+    initial = sc.sample_initial_states(settings.comparison_n, generator(settings.seed, "comparison"))
+    out: dict = {"n": settings.comparison_n, "scenario": sc.name, "opponent_model": settings.opponent_model,
+                 "filter": settings.filter, "fallback": settings.fallback, "filters": {}}
+    for kind, physical in (("BeliefSF", False), ("physical", True)):
+        flt = make_filter(sc, settings.filter, level=0.0, physical=physical, fallback=settings.fallback)
+        opponent = sc.adversary if settings.opponent_model == "typed" else free_adversary(sc, flt)
+        r = rollout_in_shards(sc, flt, opponent, initial, horizon=sc.horizon, shard_size=settings.shard_size,
+                              executor=executor, progress=progress)
+        check_safety_scores(r)
+        with torch.no_grad():
+            inside = flt.value(initial.states) >= 0
+        entry = {"opponent": _describe_opponent(opponent), "volume": float(inside.float().mean())}
+        for where, rows in (("all", torch.ones_like(inside)), ("omega0", inside)):
+            entry[where] = _permissiveness(r, rows, sc.horizon, sc.dt_s)
+        out["filters"][kind] = entry
+        log(f"comparison, {kind}: safe {entry['all']['safe_rate']:.4f}, completion "
+            f"{entry['all']['completion_rate']:.4f}, interventions {entry['all']['intervention_rate']:.4f}")
+    return out
+
+
+def _permissiveness(r, rows: torch.Tensor, horizon: int, dt_s: float) -> dict:
+    n = int(rows.sum())
+    if n == 0:
+        return {"n": 0}
+    unsafe, done = r.unsafe[rows], r.completed[rows]
+    step = r.completion_step[rows] if r.completion_step is not None else None
+    finished = step[step >= 0].double() if step is not None else torch.zeros(0)
+    return {"n": n, "safe_rate": 1.0 - float(unsafe.float().mean()), "completion_rate": float(done.float().mean()),
+            "intervention_rate": float(r.interventions[rows].double().sum()) / (n * horizon),
+            "mean_progress": float(r.progress[rows].double().mean()) if r.progress is not None else None,
+            "time_to_complete_s": float(finished.mean()) * dt_s if finished.numel() else None,
+            "inference_failure_rate": float(r.inference_failed[rows].float().mean())}
+
+
+def _comparison_table(c: dict) -> str:
+    p = lambda x: "    n/a" if x is None else f"{100 * x:6.2f}%"  # noqa: E731
+    lines = [f"BeliefSF vs the physical-space baseline ({c['scenario']}, {c['opponent_model']} opponent model, "
+             f"δ = 0 {c['filter']} filters, {c['n']} starts from P_0; 'Ω_0': the starts in the filter's own Ω_0)",
+             f"{'filter':<10} {'starts':<7} {'n':>6} {'safe':>7} {'compl.':>7} {'interv.':>7} {'progress':>9} "
+             f"{'t_compl.':>8} {'inf.fail':>8} {'P_0(V≥0)':>9}"]
+    for kind, e in c["filters"].items():
+        for where in ("all", "omega0"):
+            m = e[where]
+            if not m.get("n"):
+                lines.append(f"{kind:<10} {where:<7} {0:>6}")
+                continue
+            prog = "n/a" if m["mean_progress"] is None else f"{m['mean_progress']:.1f}"
+            tc = "n/a" if m["time_to_complete_s"] is None else f"{m['time_to_complete_s']:.2f} s"
+            lines.append(f"{kind:<10} {('P_0' if where == 'all' else 'Ω_0'):<7} {m['n']:>6} {p(m['safe_rate']):>7} "
+                         f"{p(m['completion_rate']):>7} {p(m['intervention_rate']):>7} {prog:>9} {tc:>8} "
+                         f"{p(m['inference_failure_rate']):>8} {p(e['volume']):>9}")
+    return "\n".join(lines)
+
+
 def _checkpoint(root: Path, settings: StudySettings, sc, flt, adversary, h_L, level: float) -> CheckpointStore:
     """The checkpoint of one δ of the study: keyed by everything its two certificates depend on (not the workers)."""
     identity = {"what": "study", "level": float(level), "n": settings.n, "confidence": settings.confidence,
+                "scenario": sc.name, "opponent_model": settings.opponent_model,
                 "seed": settings.seed, "shard_size": settings.shard_size, "horizon": sc.horizon,
                 "filter": flt.describe(), "fingerprint": fingerprint(sc, flt, adversary, h_L)}
     return CheckpointStore(root, identity, kind=f"study-delta{level:g}")

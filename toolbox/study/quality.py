@@ -56,6 +56,14 @@ class QualityReport:
     physical_intervention_rate: float = float("nan")
     belief_seconds_per_step: float = float("nan")
     physical_seconds_per_step: float = float("nan")
+    scenario: str = "vehicle_pedestrian"
+    opponent_model: str = "typed"
+    opponent: str = ""
+    belief_mean_progress: float = float("nan")
+    physical_mean_progress: float = float("nan")
+    task_only_mean_progress: float = float("nan")
+    belief_time_to_complete_s: float = float("nan")
+    physical_time_to_complete_s: float = float("nan")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -63,9 +71,13 @@ class QualityReport:
     def report(self) -> str:
         p = lambda x: f"{100 * x:6.2f} %"  # noqa: E731
         return "\n".join([
-            f"Quality of the shipped filters (δ = 0 {self.filter} filters, {self.fallback} fallback, vs the shipped "
-            f"adversary, N = {self.n} starts in each Ω_0, T = 100, seed {self.seed})",
+            f"Quality of the shipped filters of {self.scenario} (δ = 0 {self.filter} filters, {self.fallback} "
+            f"fallback, {self.opponent_model} opponent model, N = {self.n} starts in each Ω_0, T = 100, "
+            f"seed {self.seed})",
+            f"opponent: {self.opponent}",
             f"BeliefSF  safe rate {p(self.belief_safe_rate)}   completion {p(self.belief_completion_rate)}",
+            f"          progress by T {self.belief_mean_progress:.1f} m; time to complete "
+            f"{self.belief_time_to_complete_s:.2f} s (mean over completed trials)",
             f"          interventions on {p(self.belief_intervention_rate)} of steps; "
             f"{1e3 * self.belief_seconds_per_step:.2f} ms of rollout per step of N trials",
             f"          inference failed on {p(self.belief_inference_failure_rate)} of trajectories",
@@ -78,9 +90,11 @@ class QualityReport:
             f"Physical  safe rate {p(self.physical_safe_rate)}   completion {p(self.physical_completion_rate)}   "
             f"interventions on {p(self.physical_intervention_rate)} of steps; "
             f"{1e3 * self.physical_seconds_per_step:.2f} ms per step",
+            f"          progress by T {self.physical_mean_progress:.1f} m; time to complete "
+            f"{self.physical_time_to_complete_s:.2f} s",
             f"Volume    P_0(V ≥ 0): BeliefSF {p(self.belief_volume)}   physical baseline {p(self.physical_volume)}",
             f"Task policy alone (no filter), same BeliefSF starts: safe {p(self.task_only_safe_rate)}   "
-            f"completion {p(self.task_only_completion_rate)}",
+            f"completion {p(self.task_only_completion_rate)}   progress by T {self.task_only_mean_progress:.1f} m",
             f"wall time {self.wall_time_s:.0f} s",
         ])
 
@@ -93,7 +107,8 @@ def _one_thread() -> None:
 
 def evaluate_quality(*, n: int = 20000, seed: int = 0, workers: int = 2, shard_size: int = 2500,
                      out: str | Path | None = None, progress: bool = True, log=print, filter_name: str = "switch",
-                     fallback: str = "exact", physical: bool = True, task_only: bool = True) -> QualityReport:
+                     fallback: str = "exact", physical: bool = True, task_only: bool = True,
+                     scenario: str = "vehicle_pedestrian", opponent_model: str = "typed") -> QualityReport:
     """Measure the shipped BeliefSF and physical baseline (see the module docstring).
 
     Args:
@@ -108,39 +123,49 @@ def evaluate_quality(*, n: int = 20000, seed: int = 0, workers: int = 2, shard_s
         fallback: π^shield, "exact" or "network".
         physical: also roll out the physical baseline (else its fields are NaN).
         task_only: also roll out the unfiltered task policy (else its fields are NaN).
+        scenario: a registered scenario with shipped networks.
+        opponent_model: ``"typed"``: every filter plays the shipped adversary, confined to A*(x);
+            ``"free"``: each filter plays `toolbox.rollout.opponents.free_adversary` of its own V,
+            anywhere in D (the unfiltered task policy plays BeliefSF's).
     """
+    from toolbox.rollout.opponents import check_opponent_model, free_adversary
+
+    check_opponent_model(opponent_model)
     from toolbox import scenarios
     from toolbox.filters import make_filter
 
     start = time.perf_counter()
-    sc = scenarios.get("vehicle_pedestrian")
+    sc = scenarios.get(scenario)
     quality_seed = stream(seed, "quality")  # its children are the proposal blocks; never a calibration stream
     belief = make_filter(sc, filter_name, level=0.0, fallback=fallback)
     physical_filter = make_filter(sc, filter_name, level=0.0, physical=True, fallback=fallback)
-    adversary = sc.adversary
+    if opponent_model == "typed":
+        adversary_b = adversary_p = sc.adversary
+    else:
+        adversary_b, adversary_p = free_adversary(sc, belief), free_adversary(sc, physical_filter)
     init_b = sample_region(sc, SafeSetRegion(sc.value, 0.0), n, quality_seed, progress=progress).initial
     init_p = (sample_region(sc, SafeSetRegion(sc.physical_value, 0.0), n, quality_seed, progress=progress).initial
               if physical else None)
     executor = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_one_thread) if workers > 1 else None
-    def _run(flt, initial, *, confine: bool) -> RolloutResult:
+    def _run(flt, initial, *, confine: bool, adversary) -> RolloutResult:
         return rollout_in_shards(sc, flt, adversary, initial, horizon=sc.horizon, shard_size=shard_size,
                                  executor=executor, progress=progress, confine_to_inferred_bound=confine)
 
-    def _timed(flt, initial, *, confine: bool) -> tuple[RolloutResult, float]:
+    def _timed(flt, initial, *, confine: bool, adversary) -> tuple[RolloutResult, float]:
         t0 = time.perf_counter()
-        result = _run(flt, initial, confine=confine)
+        result = _run(flt, initial, confine=confine, adversary=adversary)
         return result, (time.perf_counter() - t0) / sc.horizon
 
     nan = float("nan")
     try:
-        rb, step_b = _timed(belief, init_b, confine=False)
+        rb, step_b = _timed(belief, init_b, confine=False, adversary=adversary_b)
         log(f"BeliefSF: safe {rb.safe_rate:.4f}, completion {rb.completion_rate:.4f}")
-        rc = _run(belief, init_b, confine=True)
+        rc = _run(belief, init_b, confine=True, adversary=adversary_b)
         log(f"BeliefSF, confined to Û: safe {rc.safe_rate:.4f}")
-        rp, step_p = _timed(physical_filter, init_p, confine=False) if physical else (None, nan)
+        rp, step_p = _timed(physical_filter, init_p, confine=False, adversary=adversary_p) if physical else (None, nan)
         if rp is not None:
             log(f"physical: safe {rp.safe_rate:.4f}, completion {rp.completion_rate:.4f}")
-        rt = _run(None, init_b, confine=False) if task_only else None
+        rt = _run(None, init_b, confine=False, adversary=adversary_b) if task_only else None
     finally:
         if executor is not None:
             executor.shutdown()
@@ -166,7 +191,13 @@ def evaluate_quality(*, n: int = 20000, seed: int = 0, workers: int = 2, shard_s
         wall_time_s=time.perf_counter() - start, filter=filter_name, fallback=fallback,
         belief_intervention_rate=float(rb.interventions.float().mean()) / sc.horizon,
         physical_intervention_rate=float(rp.interventions.float().mean()) / sc.horizon if rp is not None else nan,
-        belief_seconds_per_step=step_b, physical_seconds_per_step=step_p)
+        belief_seconds_per_step=step_b, physical_seconds_per_step=step_p,
+        scenario=scenario, opponent_model=opponent_model,
+        opponent=(adversary_b.describe() if hasattr(adversary_b, "describe") else type(adversary_b).__name__),
+        belief_mean_progress=rb.mean_progress, physical_mean_progress=rp.mean_progress if rp is not None else nan,
+        task_only_mean_progress=rt.mean_progress if rt is not None else nan,
+        belief_time_to_complete_s=rb.mean_completion_step() * sc.dt_s,
+        physical_time_to_complete_s=rp.mean_completion_step() * sc.dt_s if rp is not None else nan)
     if out is not None:
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         Path(out).write_text(json.dumps(report.to_dict(), indent=2) + "\n")

@@ -38,11 +38,14 @@ UPSTREAM: dict[str, tuple[str, ...]] = {
     "value": (), "physical_value": (), "fallback": ("value",), "physical_fallback": ("physical_value",),
     "adversary": ("value", "fallback"), "inference_score": ("value", "fallback", "adversary"),
     "adversary_br": ("value", "fallback", "adversary"),
+    "inference_score_free": ("value", "fallback"),
 }
 """The finished stages each stage is trained from (their content hashes enter its cache key)."""
 
 STAGES = ("value", "physical_value", "fallback", "physical_fallback", "adversary", "inference_score")
-OPTIONAL_STAGES = ("adversary_br",)  # run only when named: the best-response adversary (DAgger over the league)
+# run only when named: the best-response adversary (DAgger over the league); h_L labelled against the free
+# model's deterministic adversary (toolbox.rollout.opponents.free_adversary) and the deployed (exact) filter
+OPTIONAL_STAGES = ("adversary_br", "inference_score_free")
 _SHIPPED_AS = {"adversary_br": "adversary"}  # --out / --ship name of an optional stage's artifact
 
 
@@ -208,7 +211,8 @@ def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "ru
 
     stage_settings = {"value": cfg.value, "physical_value": cfg.physical_value, "fallback": cfg.fallback,
                       "physical_fallback": cfg.physical_fallback, "adversary": cfg.adversary,
-                      "inference_score": cfg.inference_score, "adversary_br": cfg.adversary_br}
+                      "inference_score": cfg.inference_score, "adversary_br": cfg.adversary_br,
+                      "inference_score_free": cfg.inference_score}
 
     def load(stage: str):
         meta = json.loads((work / f"{stage}.json").read_text())
@@ -280,6 +284,21 @@ def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "ru
                                           label_cache=work / "inference_labels.safetensors")
         info["wall_time_s"] = round(time.perf_counter() - t)
         record("inference_score", net, cfg.inference_score, info)
+    if "inference_score_free" in stages and not done("inference_score_free"):
+        from toolbox.filters.fallback import MaxMinFallback
+        from toolbox.filters.switch import SwitchFilter
+        from toolbox.rollout.opponents import free_adversary
+
+        t = time.perf_counter()
+        value_net = load("value") if (work / "value.safetensors").exists() else sc.value
+        fallback_net = load("fallback") if (work / "fallback.safetensors").exists() else sc.fallback
+        bound = sc.inferred_bound()
+        flt = SwitchFilter(sc, value_net, MaxMinFallback(sc, value_net, bound, fallback_net), level=0.0, bound=bound)
+        net, info = train_inference_score(sc, flt, free_adversary(sc, flt), cfg.inference_score, progress=progress,
+                                          label_cache=work / "inference_labels_free.safetensors")
+        info["wall_time_s"] = round(time.perf_counter() - t)
+        info["opponent_model"] = "free"
+        record("inference_score_free", net, cfg.inference_score, info)
     if "adversary_br" in stages and not done("adversary_br"):
         # against the deployed filter: this run's V and π^shield if it trained them, else the shipped ones
         t = time.perf_counter()
