@@ -62,6 +62,7 @@ nav:
       - Interval bounds and the certified early exit: concepts/interval-bounds.md
       - Synthesis of V, π^shield, the adversary and h_L: concepts/synthesis.md
       - Opponents (league, search, best response): concepts/opponents.md
+      - Scenario variants and opponent models: concepts/regimes.md
   - How-to guides:
       - Script filter variants: howto/script-filter-variants.md
       - Verify your own system: howto/verify-your-own-system.md

@@ -170,3 +170,63 @@ def test_permissiveness_measures(sc, flt, initial):
     assert torch.equal(r.completed, r.completion_step >= 0)
     joined = type(r).concatenate([r, r])
     assert joined.horizon == r.horizon and joined.mean_progress == pytest.approx(r.mean_progress)
+
+
+# ---- the comparisons per regime ------------------------------------------------------------------------------
+def test_parse_regimes():
+    from toolbox.study.regimes import REGIMES, parse_regimes
+
+    assert parse_regimes("all") == REGIMES
+    assert parse_regimes("vehicle_pedestrian:free, corridor:typed") == (("vehicle_pedestrian", "free"),
+                                                                        ("corridor", "typed"))
+    for bad in ("vehicle_pedestrian", "vehicle_pedestrian:mixed", "a:free,a:free", ""):
+        with pytest.raises(ValueError):
+            parse_regimes(bad)
+
+
+def test_regimes_run_the_study_and_both_comparisons(tmp_path):
+    from toolbox.study.case_study import StudySettings
+    from toolbox.study.regimes import run_regimes
+
+    settings = StudySettings(n=16, confidence=0.1, levels=(0.0, 0.1), rejection_samples=200, workers=1,
+                             shard_size=16, comparison_n=12, baseline_search="grid")
+    result = run_regimes(settings, tmp_path, regimes=(("vehicle_pedestrian", "typed"),), progress=False,
+                         log=lambda line: None)
+    (row,) = result.rows
+    assert row["scenario"] == "vehicle_pedestrian" and row["opponent_model"] == "typed"
+    belief, physical = row["comparison"]["BeliefSF"], row["comparison"]["physical"]
+    for m in (belief, physical):
+        assert m["n"] == 12 and 0.0 <= m["safe_rate"] <= 1.0 and 0.0 <= m["intervention_rate"] <= 1.0
+        assert m["mean_progress"] > 0 and 0.0 < m["volume"] <= 1.0
+    study = result.studies["vehicle_pedestrian-typed"]
+    assert all(c.opponent_model == "typed" for c in study.sweep.certificates)
+    j = row["jist_vs_directcp"]
+    assert j["directcp_coverage"] == study.sweep.certificate("directcp", 0.1).coverage
+    table = (tmp_path / "regimes.md").read_text()
+    assert "vehicle_pedestrian / typed" in table and "physical" in table and "JIST 1−ε" in table
+    assert (tmp_path / "vehicle_pedestrian-typed" / "study.json").exists()
+    with pytest.raises(ValueError, match="reference_level"):
+        run_regimes(settings, tmp_path, reference_level=0.3)
+
+
+def test_cli_passes_scenario_and_opponent_model(monkeypatch, tmp_path):
+    import toolbox.study as study
+    from toolbox.cli import main
+
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def fake_run_study(settings, out, progress, checkpoint_dir=None):
+        seen.append(settings)
+        raise Stop
+
+    monkeypatch.setattr(study, "run_study", fake_run_study)
+    with pytest.raises(Stop):
+        main(["study", "--quick", "--out", str(tmp_path), "--scenario", "vehicle_pedestrian_narrow",
+              "--opponent-model", "free", "--levels", "0,0.2", "--comparison-n", "0"])
+    assert (seen[-1].scenario, seen[-1].opponent_model, seen[-1].levels, seen[-1].comparison_n) == (
+        "vehicle_pedestrian_narrow", "free", (0.0, 0.2), 0)
+    with pytest.raises(SystemExit):
+        main(["study", "--out", str(tmp_path), "--opponent-model", "adaptive"])

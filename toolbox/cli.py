@@ -110,6 +110,24 @@ def _cmd_study(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_regimes(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from toolbox.study.case_study import QUICK
+    from toolbox.study.regimes import DEMO, parse_regimes, run_regimes
+
+    settings = replace(QUICK if args.quick else DEMO, filter=args.filter, workers=args.workers,
+                       baseline_search=args.baseline_search, fallback=args.fallback)
+    for name in ("n", "seed", "levels", "comparison_n", "baseline_max_steps"):
+        if getattr(args, name) is not None:
+            settings = replace(settings, **{name: getattr(args, name)})
+    result = run_regimes(settings, args.out, regimes=parse_regimes(args.regimes), reference_level=args.reference_level,
+                         progress=not args.no_progress)
+    print(result.table())
+    print(f"summary: {args.out}/regimes.md, {args.out}/regimes.json; per regime: {args.out}/SCENARIO-MODEL/")
+    return 0
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from toolbox.study.quality import evaluate_quality
 
@@ -233,6 +251,27 @@ def build_parser() -> argparse.ArgumentParser:
     add_opponent_model_argument(p)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=_cmd_study)
+
+    p = sub.add_parser("regimes", help="the paper's two comparisons in every regime: scenario variant × opponent model "
+                       "(make demo)")
+    p.add_argument("--out", required=True, help="directory for regimes.md, regimes.json and one study per regime")
+    p.add_argument("--regimes", default="all",
+                   help="comma-separated SCENARIO:MODEL pairs (default all: vehicle_pedestrian and "
+                        "vehicle_pedestrian_narrow, each typed and free)")
+    p.add_argument("--quick", action="store_true", help="N = 2000 and a short δ grid (minutes)")
+    p.add_argument("--filter", choices=("switch", "qp", "gameplay"), default="switch")
+    _add_fallback_argument(p)
+    p.add_argument("--n", type=_positive_int, default=None, help="override N")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--levels", type=_levels, default=None, help="the δ grid (default 0,0.1,0.2)")
+    p.add_argument("--reference-level", type=float, default=0.1, help="δ of the JIST-vs-DirectCP row (default 0.1)")
+    p.add_argument("--baseline-search", choices=("bisection", "grid"), default="bisection")
+    p.add_argument("--baseline-max-steps", type=_nonnegative_int, default=None,
+                   help="extra DirectCP certificates per JIST level (default 1)")
+    p.add_argument("--comparison-n", type=_nonnegative_int, default=None, help="P_0 starts of the filter comparison")
+    p.add_argument("--workers", type=_positive_int, default=2)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(run=_cmd_regimes)
 
     p = sub.add_parser("evaluate", help="quality of the shipped filters: safe rate, completion, volume")
     p.add_argument("--n", type=_positive_int, default=20000)

@@ -60,7 +60,8 @@ class StudySettings:
         opponent_model: ``"typed"`` (the shipped adversary, in A*(x); JIST's h_L is ``inference_score``) or
             ``"free"`` (the deterministic free adversary of the filter's V, anywhere in D; h_L is
             ``inference_score_free``).
-        comparison_n: starts from P_0 for the BeliefSF-vs-physical comparison at δ = 0 (0: skip it).
+        comparison_n: starts from P_0 for the BeliefSF-vs-physical comparison at δ = 0 (0, the dataclass
+            default: skip it; `FULL` uses 2000, `QUICK` 500).
     """
 
     n: int = 20000
@@ -78,10 +79,10 @@ class StudySettings:
     fallback: str = "exact"
     scenario: str = "vehicle_pedestrian"
     opponent_model: str = "typed"
-    comparison_n: int = 2000
+    comparison_n: int = 0
 
 
-FULL = StudySettings()
+FULL = StudySettings(comparison_n=2000)
 QUICK = replace(FULL, n=2000, levels=(0.0, 0.1, 0.3), rejection_samples=5000, shard_size=1000, comparison_n=500)
 
 
