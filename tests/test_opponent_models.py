@@ -100,28 +100,27 @@ def test_free_rollout_clips_to_d_and_ignores_the_true_type(sc, flt, initial):
 
 def test_free_greedy_is_the_brute_force_argmin(sc, flt, initial):
     z, theta = initial.states[:8], initial.true_types[:8]
+    low_t, high_t = sc.type_boxes(z)
+    plausible = sc.plausible_types(z)
+    b_low, b_high, _ = sc.inferred_bounding_box(z)
+    levels = (0.0, 0.5, 1.0)
+    low, high = sc.opponent_control_low, sc.opponent_control_high
+    grid = [torch.stack([low[0] + a * (high[0] - low[0]), low[1] + b * (high[1] - low[1])]) for a in levels
+            for b in levels]
+    u_task = sc.task_policy(z)
     for margin in (0.0, 0.3):
         g = GreedyOpponent(sc, flt.value, TaskActionPolicy(sc), opponent_model="free", strike_margin=margin)
         chosen = g(z, theta)
-        cands, mask = sc.opponent_candidates(z)
-        levels = (0.0, 0.5, 1.0)
-        low, high = sc.opponent_control_low, sc.opponent_control_high
-        grid = torch.tensor([[low[0] + a * (high[0] - low[0]), low[1] + b * (high[1] - low[1])]
-                             for a in levels for b in levels])
-        u_task = sc.task_policy(z)
         for i in range(z.shape[0]):
-            best, best_u = math.inf, None
-            options = [(cands[i, k], 0.0) for k in range(cands.shape[1]) if mask[i, k]]
-            for u in grid:
+            def score(u):
                 inside = bool(sc.in_inferred_bound(z[i:i + 1], u[None])[0])
-                options.append((u, 0.0 if inside else margin))
-            for u, pen in options:
-                v = float(flt.value(sc.step(z[i:i + 1], u_task[i:i + 1], u[None]))) + pen
-                if v < best - 1e-6:
-                    best, best_u = v, u
-            got = float(flt.value(sc.step(z[i:i + 1], u_task[i:i + 1], chosen[i:i + 1])))
-            got += 0.0 if bool(sc.in_inferred_bound(z[i:i + 1], chosen[i:i + 1])[0]) else margin
-            assert got == pytest.approx(best, abs=1e-5)
+                return float(flt.value(sc.step(z[i:i + 1], u_task[i:i + 1], u[None]))) + (0.0 if inside else margin)
+
+            options = [0.5 * (low_t[i, k] + high_t[i, k]) for k in range(sc.n_types) if plausible[i, k]]
+            corners = [torch.stack([b_low[i, 0] if a == 0 else b_high[i, 0], b_low[i, 1] if b == 0 else b_high[i, 1]])
+                       for a in (0, 1) for b in (0, 1)]
+            best = min(score(u) for u in options + corners + grid)
+            assert score(chosen[i]) == pytest.approx(best, abs=1e-5)
 
 
 def test_a_large_strike_margin_keeps_the_free_adversary_inside_u_hat(sc, flt, initial):

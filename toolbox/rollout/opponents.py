@@ -17,7 +17,7 @@ from typing import Callable, Protocol
 
 import torch
 
-from toolbox.scenarios.base import InteractionScenario, box_vertices_and_centre
+from toolbox.scenarios.base import InteractionScenario, box_vertices_and_centre, compact_candidates
 
 __all__ = ["OpponentPolicy", "NominalOpponent", "GreedyOpponent", "RandomVertexOpponent", "FreeOpponent",
            "OPPONENT_MODELS", "opponent_model_of", "check_opponent_model", "confine", "opponent_box",
@@ -110,8 +110,8 @@ class NominalOpponent:
 class GreedyOpponent:
     """One-step greedy adversary: the candidate action that minimises V(F(z, u_e, u_o)).
 
-    Typed: the candidates are the vertices and centre of A*(x). Free: the vertices and centres of the
-    plausible type boxes (actions inside Û(z)) and a 3×3 grid over D; an action outside Û(z) is chosen
+    Typed: the candidates are the vertices and centre of A*(x). Free: the centres of the plausible type
+    boxes (inside Û(z)), the vertices of Û's bounding box and a 3×3 grid over D; an action outside Û(z) is chosen
     only if it lowers V by more than ``strike_margin`` below the best action inside (it hides inside the
     inferred bound until a strike pays: deceive, then strike). Under the free model it does not read θ*,
     so it is a deterministic function of z.
@@ -148,17 +148,21 @@ class GreedyOpponent:
         levels = torch.tensor([0.0, 0.5, 1.0], dtype=states.dtype, device=states.device)
         grid = torch.cartesian_prod(*([levels] * m)).reshape(-1, m)  # (3^m, m)
         d_grid = low[:, None] + grid[None] * (high - low)[:, None]
-        inside, mask = self.scenario.opponent_candidates(states, self.thresholds)
-        # an empty Û (no plausible type) leaves only the grid; masked slots repeat the centre of D
-        centre = d_grid[:, grid.shape[0] // 2][:, None]
-        inside = torch.where(mask[..., None], inside, centre)
+        # inside Û: the centres of the plausible type boxes (duplicates dropped); an empty Û leaves the rest
+        t_low, t_high = self.scenario.type_boxes(states)
+        centres, mask = compact_candidates(0.5 * (t_low + t_high), self.scenario.plausible_types(states, self.thresholds))
+        centres = torch.where(mask[..., None], centres, d_grid[:, grid.shape[0] // 2][:, None])
         big = torch.finfo(states.dtype).max / 4
-        inside_penalty = torch.where(mask, 0.0, big).to(states.dtype)
-        B, G = states.shape[0], d_grid.shape[1]
-        grid_inside = self.scenario.in_inferred_bound(
-            states.repeat_interleave(G, 0), d_grid.reshape(B * G, m), self.thresholds, check=False).reshape(B, G)
-        grid_penalty = torch.where(grid_inside, 0.0, self.strike_margin).to(states.dtype)
-        return torch.cat([inside, d_grid], dim=1), torch.cat([inside_penalty, grid_penalty], dim=1)
+        centre_penalty = torch.where(mask, 0.0, big).to(states.dtype)
+        # the vertices of Û's bounding box and the grid of D: penalised where they leave Û
+        b_low, b_high, _ = self.scenario.inferred_bounding_box(states, self.thresholds)
+        corners = box_vertices_and_centre(b_low, b_high)[:, :-1]
+        probes = torch.cat([corners, d_grid], dim=1)
+        B, G = probes.shape[:2]
+        inside = self.scenario.in_inferred_bound(states.repeat_interleave(G, 0), probes.reshape(B * G, m),
+                                                 self.thresholds, check=False).reshape(B, G)
+        probe_penalty = torch.where(inside, 0.0, self.strike_margin).to(states.dtype)
+        return torch.cat([centres, probes], dim=1), torch.cat([centre_penalty, probe_penalty], dim=1)
 
     def __call__(self, states: torch.Tensor, true_types: torch.Tensor) -> torch.Tensor:
         cands, penalty = self.candidates(states, true_types)
@@ -169,7 +173,8 @@ class GreedyOpponent:
 
     def describe(self) -> str:
         if self.opponent_model == "free":
-            return (f"greedy opponent: one-step argmin of V over Û(z)'s box vertices and a grid of D, leaving Û "
+            return (f"greedy opponent: one-step argmin of V over Û(z)'s type-box centres, its bounding box and a grid "
+                    f"of D, leaving Û "
                     f"only for a V gain > {self.strike_margin:g} [free]")
         return "greedy opponent: one-step argmin of V over the vertices of A*(x)"
 
@@ -209,7 +214,8 @@ def free_adversary(scenario: InteractionScenario, safety_filter, *, strike_margi
     """The free model's default opponent: a deterministic deceive-then-strike greedy adversary in D.
 
     At each step it takes the action that minimises the filter's own V(F(z, π_task(z), u_o)) among the
-    vertices and centres of the plausible type boxes (inside Û(z)) and a 3×3 grid of D, where an action
+    centres of the plausible type boxes (inside Û(z)), the vertices of Û's bounding box and a 3×3 grid of
+    D, where an action
     outside Û(z) must beat the best inside action by ``strike_margin`` (`GreedyOpponent`). It
     anticipates the task action (not the filtered one), costs one V evaluation per candidate and step,
     and never reads θ*: inference failure is a function of z_0.
