@@ -18,7 +18,7 @@ $(STAMP): setup.cfg pyproject.toml constraints.txt
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/toolbox study --out results
+	$(BIN)/toolbox regimes --out results
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 --dist loadfile tests examples

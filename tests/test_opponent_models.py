@@ -229,3 +229,25 @@ def test_cli_passes_scenario_and_opponent_model(monkeypatch, tmp_path):
         "vehicle_pedestrian_narrow", "free", (0.0, 0.2), 0)
     with pytest.raises(SystemExit):
         main(["study", "--out", str(tmp_path), "--opponent-model", "adaptive"])
+
+
+def test_artifacts_load_onto_their_own_scenario_only(tmp_path, monkeypatch):
+    import json
+    import shutil
+
+    from toolbox.networks.artifacts import ARTIFACT_ROOT, load_artifact, parameters_hash
+    from toolbox.scenarios.vehicle_pedestrian import VehiclePedestrian
+
+    shutil.copy(ARTIFACT_ROOT / "vehicle_pedestrian" / "value.safetensors", tmp_path / "value.safetensors")
+    meta = json.loads((ARTIFACT_ROOT / "vehicle_pedestrian" / "value.json").read_text())
+    custom = VehiclePedestrian(dataclasses.replace(VehiclePedestrianParameters(), goal_x_m=120.0))
+    monkeypatch.setenv("TOOLBOX_ARTIFACT_DIR", str(tmp_path))
+    for recorded, match in ((dict(meta, parameters_hash=parameters_hash(VehiclePedestrian())), "other parameters"),
+                            (dict(meta, scenario="vehicle_pedestrian_narrow"), "trained on scenario")):
+        (tmp_path / "value.json").write_text(json.dumps(recorded))
+        with pytest.raises(ValueError, match=match):
+            load_artifact(custom, "value")
+    (tmp_path / "value.json").write_text(json.dumps(dict(meta, parameters_hash=parameters_hash(custom))))
+    net = load_artifact(custom, "value")  # wired to the custom scenario's own features, not the registered one's
+    z = custom.sample_initial_states(4, 0).states
+    assert torch.isfinite(net(z)).all()

@@ -17,7 +17,7 @@ from safetensors.torch import load_file, save_file
 
 from toolbox.networks.modules import NetworkSpec, build_network
 
-__all__ = ["ARTIFACT_ROOT", "save_network", "load_network", "load_artifact", "artifact_metadata",
+__all__ = ["ARTIFACT_ROOT", "save_network", "load_network", "load_artifact", "artifact_metadata", "parameters_hash",
            "git_commit", "network_hash"]
 
 ARTIFACT_ROOT = Path(__file__).resolve().parent.parent / "artifacts"
@@ -99,22 +99,48 @@ def artifact_metadata(scenario: str, name: str) -> dict:
     return json.loads((ARTIFACT_ROOT / scenario / f"{name}.json").read_text())
 
 
-def load_artifact(scenario: str, name: str, *, dtype: torch.dtype = torch.float32,
+def load_artifact(scenario, name: str, *, dtype: torch.dtype = torch.float32,
                   device: str | torch.device = "cpu") -> torch.nn.Module:
-    """Load shipped artifact ``name`` of ``scenario``, wired to that scenario's feature Functions.
+    """Load shipped artifact ``name`` of ``scenario``, wired to that scenario's own feature Functions.
 
-    ``TOOLBOX_ARTIFACT_DIR`` (a directory of ``<name>.safetensors`` + ``<name>.json``) overrides the
-    shipped ones, e.g. to use networks from ``toolbox train --out DIR``.
+    Args:
+        scenario: the scenario object (preferred: its own features are used, so a scenario built with
+            custom parameters gets networks wired to them), or a registered scenario name.
+        name: the artifact's name (``value``, ``fallback``, …).
+        dtype, device: where the network lives.
+
+    The artifacts are looked up under the scenario's name. ``TOOLBOX_ARTIFACT_DIR`` (a directory of
+    ``<name>.safetensors`` + ``<name>.json``) overrides the shipped ones, e.g. to use networks from
+    ``toolbox train --out DIR``. An artifact whose metadata records another scenario name, or a hash of
+    other scenario parameters (`parameters_hash`), is refused with a ValueError.
     """
-    from toolbox import scenarios
-
     import os
 
-    sc = scenarios.get(scenario)
-    root = Path(os.environ["TOOLBOX_ARTIFACT_DIR"]) if os.environ.get("TOOLBOX_ARTIFACT_DIR") else ARTIFACT_ROOT / scenario
+    if isinstance(scenario, str):
+        from toolbox import scenarios
+
+        sc = scenarios.get(scenario)
+    else:
+        sc = scenario
+    scenario_name = str(getattr(sc, "name", scenario))
+    root = Path(os.environ["TOOLBOX_ARTIFACT_DIR"]) if os.environ.get("TOOLBOX_ARTIFACT_DIR") else ARTIFACT_ROOT / scenario_name
     path = root / f"{name}.safetensors"
     meta = json.loads((path.with_suffix(".json")).read_text()) if path.with_suffix(".json").exists() else None
     if meta is None:
-        raise FileNotFoundError(f"no artifact {name!r} for scenario {scenario!r} under {root}")
+        raise FileNotFoundError(f"no artifact {name!r} for scenario {scenario_name!r} under {root}")
+    recorded = meta.get("scenario")
+    if recorded is not None and recorded != scenario_name:
+        raise ValueError(f"artifact {path} was trained on scenario {recorded!r}, not {scenario_name!r}")
+    recorded_hash = meta.get("parameters_hash")
+    if recorded_hash is not None and recorded_hash != parameters_hash(sc):
+        raise ValueError(f"artifact {path} was trained on other parameters of {scenario_name!r} than this "
+                         f"scenario's (parameters hash {recorded_hash[:12]}… vs {parameters_hash(sc)[:12]}…)")
     features = sc.feature_function(meta["spec"]["features"])
     return load_network(path, features, dtype=dtype, device=device)
+
+
+def parameters_hash(scenario) -> str:
+    """SHA-256 of ``repr(scenario.parameters)`` (the frozen settings; ``None`` if it has none)."""
+    import hashlib
+
+    return hashlib.sha256(repr(getattr(scenario, "parameters", None)).encode()).hexdigest()

@@ -151,7 +151,7 @@ class VehiclePedestrian(InteractionScenario):
         if name not in self._artifacts:
             from toolbox.networks.artifacts import load_artifact
 
-            self._artifacts[name] = load_artifact(self.name, name, dtype=self.dtype, device=self.device)
+            self._artifacts[name] = load_artifact(self, name, dtype=self.dtype, device=self.device)
         return self._artifacts[name]
 
     @property

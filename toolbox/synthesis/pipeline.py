@@ -149,10 +149,11 @@ def stage_key(stage: str, preset: str, settings, seed: int, scenario, inputs: di
 
 
 def _metadata(stage: str, preset: TrainingPreset, settings, seed: int, command: str, metrics: dict,
-              scenario: str = "vehicle_pedestrian") -> dict:
+              scenario: str = "vehicle_pedestrian", parameters: str | None = None) -> dict:
     return {
         "artifact": stage,
         "scenario": scenario,
+        **({} if parameters is None else {"parameters_hash": parameters}),
         "command": command,
         "seed": seed,
         "commit": git_commit(),
@@ -244,7 +245,9 @@ def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "ru
         sidecar.write_text(key(stage) + "\n")
 
     def record(stage, net, settings, m):
-        meta = _metadata(_SHIPPED_AS.get(stage, stage), cfg, settings, seed, command, m, scenario)
+        from toolbox.networks.artifacts import parameters_hash
+
+        meta = _metadata(_SHIPPED_AS.get(stage, stage), cfg, settings, seed, command, m, scenario, parameters_hash(sc))
         meta["inputs"] = inputs(stage)
         meta["cache_key"] = key(stage)
         save_network(net, work / f"{stage}.safetensors", meta)
