@@ -251,3 +251,16 @@ def test_artifacts_load_onto_their_own_scenario_only(tmp_path, monkeypatch):
     net = load_artifact(custom, "value")  # wired to the custom scenario's own features, not the registered one's
     z = custom.sample_initial_states(4, 0).states
     assert torch.isfinite(net(z)).all()
+
+
+def test_reregistering_a_scenario_replaces_the_cached_instance():
+    from toolbox.scenarios.vehicle_pedestrian import VehiclePedestrian
+
+    scenarios.register("test_variant", lambda **kw: VehiclePedestrian(name="test_variant", **kw))
+    first = scenarios.get("test_variant")
+    assert scenarios.get("test_variant") is first
+    longer = dataclasses.replace(VehiclePedestrianParameters(), goal_x_m=130.0)
+    scenarios.register("test_variant", lambda **kw: VehiclePedestrian(longer, name="test_variant", **kw))
+    assert scenarios.get("test_variant").parameters.goal_x_m == 130.0
+    with pytest.raises(ValueError, match="factory must be callable"):
+        scenarios.register("test_variant", None)

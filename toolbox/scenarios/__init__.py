@@ -18,10 +18,17 @@ _CACHE: dict[tuple, InteractionScenario] = {}
 
 
 def register(name: str, factory: Callable[..., InteractionScenario]) -> None:
-    """Register a scenario factory under ``name`` (keyword arguments pass through :func:`get`)."""
+    """Register a scenario factory under ``name`` (keyword arguments pass through :func:`get`).
+
+    Re-registering a name replaces its factory and drops the instances :func:`get` cached for it.
+    """
     if not name or not isinstance(name, str):
         raise ValueError(f"name must be a nonempty string, got {name!r}")
+    if not callable(factory):
+        raise ValueError(f"factory must be callable (**options) -> InteractionScenario, got {factory!r}")
     _REGISTRY[name] = factory
+    for key in [k for k in _CACHE if k[0] == name]:
+        del _CACHE[key]
 
 
 def names() -> list[str]:
