@@ -31,8 +31,8 @@ REGIMES: tuple[tuple[str, str], ...] = (
 )
 """The shipped regimes: the paper's parameters and the discriminating variant, each with both opponent models."""
 
-DEMO = replace(FULL, n=10000, levels=(0.1, 0.3), baseline_max_steps=1, rejection_samples=10000, comparison_n=2000)
-"""`make demo`'s per-regime settings: N = 10 000 and β = 1e-5 per certificate, the δ grid {0.1, 0.3} and at most
+DEMO = replace(FULL, n=5000, levels=(0.1, 0.3), baseline_max_steps=1, rejection_samples=10000, comparison_n=2000)
+"""`make demo`'s per-regime settings: N = 5000 and β = 1e-5 per certificate, the δ grid {0.1, 0.3} and at most
 one bisection step per JIST level, so that four studies fit the time budget. ``toolbox study --scenario NAME
 --opponent-model MODEL`` runs one regime at the paper's N = 20 000 over the full grid."""
 
