@@ -107,7 +107,8 @@ def load_artifact(scenario, name: str, *, dtype: torch.dtype = torch.float32,
         scenario: the scenario object (preferred: its own features are used, so a scenario built with
             custom parameters gets networks wired to them), or a registered scenario name.
         name: the artifact's name (``value``, ``fallback``, …).
-        dtype, device: where the network lives.
+        dtype: the network's dtype.
+        device: the network's device.
 
     The artifacts are looked up under the scenario's name. ``TOOLBOX_ARTIFACT_DIR`` (a directory of
     ``<name>.safetensors`` + ``<name>.json``) overrides the shipped ones, e.g. to use networks from
