@@ -65,6 +65,9 @@ def test_settings_are_frozen_and_checked():
         p.goal_x_m = 1.0  # type: ignore[misc]
     with pytest.raises(ValueError, match="class box 'seg'"):
         dataclasses.replace(p, class_velocity_high_mps=((0.75, 2.0), (0.75, 8.0)))  # outside D
+    for widths in ((11.5, 0.0), (0.0, 22.5)):
+        with pytest.raises(ValueError, match="road widths must be positive"):
+            dataclasses.replace(p, road_width_start_m=widths[0], road_width_end_m=widths[1])
     with pytest.raises(ValueError, match="road_widening_x_m"):
         dataclasses.replace(p, road_widening_x_m=(90.0, 60.0))
     with pytest.raises(ValueError, match="PriorBox.y_h_m"):

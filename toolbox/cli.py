@@ -7,6 +7,8 @@ import json
 import sys
 import time
 
+from toolbox.conformal.cli import _nonnegative_int
+
 __all__ = ["main"]
 
 
@@ -14,13 +16,6 @@ def _positive_int(text: str) -> int:
     value = int(text)
     if value <= 0:
         raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
-    return value
-
-
-def _nonnegative_int(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text}")
     return value
 
 

@@ -200,7 +200,7 @@ def verify(
             return finished
 
     sampler = _StreamingSampler(scenario, region, N, seed_value, S, max_draws)
-    outcomes = _Outcomes(keep_trials)
+    outcomes = _Outcomes(keep_trials, T)
     with _rollout_bar(progress, N) as bar:
         _run_shards(scenario, safety_filter, pi_o, sampler, horizon=T, executor=executor, confine=False,
                     on_part=outcomes.add, checkpoint=store, retries=retry_count, window=window, bar=bar)
@@ -293,8 +293,9 @@ class _StreamingSampler:
 class _Outcomes:
     """The shards' outcomes, gathered in order: per-trial arrays (``keep_trials``) or only the counts."""
 
-    def __init__(self, keep_trials: bool) -> None:
+    def __init__(self, keep_trials: bool, horizon: int) -> None:
         self.keep_trials = bool(keep_trials)
+        self.horizon = int(horizon)
         self.parts: list[dict[str, np.ndarray]] = []
         self.n_trials = self.n_unsafe = self.n_inference_failed = 0
         self.n_unsafe_and_inference_failed = self.n_solver_failed = 0
@@ -314,9 +315,7 @@ class _Outcomes:
     def result(self) -> RolloutResult:
         import torch
 
-        from toolbox.rollout.closed_loop import RolloutResult
-
-        return _result_from_arrays(_join_arrays(self.parts), torch.zeros(()))
+        return _result_from_arrays(_join_arrays(self.parts), torch.zeros(()), self.horizon)
 
 
 def _check_shard_scores(index: int, safety_score: np.ndarray, offset: int) -> None:
@@ -362,8 +361,7 @@ def rollout_in_shards(scenario, safety_filter, opponent, initial: InitialStates,
                     confine=bool(confine_to_inferred_bound), on_part=lambda index, arrays: parts.append(arrays),
                     checkpoint=checkpoint, retries=_check_nonnegative_int(retries, "retries"),
                     window=max_in_flight, bar=bar)
-    return _result_from_arrays(_join_arrays(parts),
-                               initial.states)
+    return _result_from_arrays(_join_arrays(parts), initial.states, horizon)
 
 
 def _rollout_bar(progress: bool, total: int):
@@ -511,7 +509,7 @@ def _shard_arrays(initial: InitialStates, start: int, stop: int) -> tuple[np.nda
 
 
 _RESULT_FIELDS = ("safety_score", "completed", "inference_failed", "interventions", "solver_failures", "nan_values",
-                  "empty_bounds", "completion_step", "progress", "horizon")  # progress: absent if the scenario has none
+                  "empty_bounds", "completion_step", "progress")  # progress: absent if the scenario has none
 
 
 def _rollout_shard(scenario, safety_filter, opponent, states: np.ndarray, true_types: np.ndarray, horizon: int,
@@ -536,25 +534,17 @@ def _rollout_shard(scenario, safety_filter, opponent, states: np.ndarray, true_t
     )
     result = rollout(scenario, safety_filter, opponent, initial, horizon=horizon, progress=progress,
                      confine_to_inferred_bound=confine)
-    out = {}
-    for name in _RESULT_FIELDS:
-        value = getattr(result, name)
-        if name == "horizon":
-            out[name] = np.full(rows, int(value), dtype=np.int32)
-        elif value is not None:
-            out[name] = value.detach().cpu().numpy()[:rows]
-    return out
+    return {name: value.detach().cpu().numpy()[:rows] for name in _RESULT_FIELDS
+            if (value := getattr(result, name)) is not None}
 
 
-def _result_from_arrays(arrays: dict[str, np.ndarray], like: torch.Tensor) -> RolloutResult:
+def _result_from_arrays(arrays: dict[str, np.ndarray], like: torch.Tensor, horizon: int) -> RolloutResult:
     import torch
 
     from toolbox.rollout.closed_loop import RolloutResult
 
-    fields = {name: torch.tensor(arrays[name], device=like.device) for name in _RESULT_FIELDS
-              if name in arrays and name != "horizon"}
-    horizons = np.unique(arrays["horizon"]) if "horizon" in arrays else np.array([])
-    return RolloutResult(**fields, horizon=int(horizons[0]) if len(horizons) == 1 else 0)
+    return RolloutResult(**{name: torch.tensor(arrays[name], device=like.device) for name in _RESULT_FIELDS
+                            if name in arrays}, horizon=horizon)
 
 
 def _join_arrays(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:

@@ -51,6 +51,18 @@ class RolloutResult:
         if self.empty_bounds is None:
             object.__setattr__(self, "empty_bounds", torch.zeros_like(self.nan_values))
 
+    def select(self, index: torch.Tensor) -> "RolloutResult":
+        """The trials at ``index`` (a bool mask or integer indices), in that order."""
+        def pick(value):
+            return None if value is None else value[index]
+
+        return RolloutResult(
+            safety_score=self.safety_score[index], completed=self.completed[index],
+            inference_failed=self.inference_failed[index], interventions=self.interventions[index],
+            solver_failures=self.solver_failures[index], nan_values=self.nan_values[index],
+            states=pick(self.states), empty_bounds=self.empty_bounds[index], progress=pick(self.progress),
+            completion_step=pick(self.completion_step), horizon=self.horizon)
+
     # ---- permissiveness ---------------------------------------------------------------------------
     @property
     def intervention_rate(self) -> float:

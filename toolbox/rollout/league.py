@@ -384,12 +384,7 @@ class ModelPredictiveSearch(LeagueMember):
             J = r.safety_score.reshape(n, M)
             best = J.argmin(dim=1)  # ties: the earliest plan (the constants come first)
             pick = torch.arange(n) * M + best
-            parts.append(RolloutResult(safety_score=r.safety_score[pick], completed=r.completed[pick],
-                                       inference_failed=r.inference_failed[pick], interventions=r.interventions[pick],
-                                       solver_failures=r.solver_failures[pick], nan_values=r.nan_values[pick],
-                                       empty_bounds=r.empty_bounds[pick], progress=r.progress[pick]
-                                       if r.progress is not None else None,
-                                       completion_step=r.completion_step[pick], horizon=r.horizon))
+            parts.append(r.select(pick))
             picks.append(best)
         return RolloutResult.concatenate(parts), torch.cat(picks)
 

@@ -98,7 +98,7 @@ class VehiclePedestrianParameters:
         for name, lo, hi in zip(self.class_names, self.class_velocity_low_mps, self.class_velocity_high_mps):
             if not all(lo_d[j] <= lo[j] <= hi[j] <= hi_d[j] for j in range(2)):
                 raise ValueError(f"class box {name!r} [{lo}, {hi}] must be a box inside D [{lo_d}, {hi_d}]")
-        if not 0.0 < self.road_width_start_m and 0.0 < self.road_width_end_m:
+        if not (self.road_width_start_m > 0.0 and self.road_width_end_m > 0.0):
             raise ValueError(f"road widths must be positive, got {self.road_width_start_m}, {self.road_width_end_m}")
         if not self.road_widening_x_m[0] < self.road_widening_x_m[1]:
             raise ValueError(f"road_widening_x_m must be increasing, got {self.road_widening_x_m}")

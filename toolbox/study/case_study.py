@@ -19,6 +19,7 @@ from __future__ import annotations
 import multiprocessing
 
 import json
+import math
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
@@ -31,7 +32,7 @@ from toolbox.conformal.certificate import Certificate, certify
 from toolbox.conformal.checkpoint import CheckpointStore, fingerprint
 from toolbox.conformal.regions import SafeSetRegion, TrustedInferenceRegion, sample_region
 from toolbox.conformal.studies import LevelSweep, locate_baseline_level, rejection_rates
-from toolbox.conformal.verify import check_safety_scores, rollout_in_shards
+from toolbox.conformal.verify import _describe, check_safety_scores, rollout_in_shards
 from toolbox.scenarios.base import InitialStates
 
 __all__ = ["StudySettings", "StudyResult", "run_study", "QUICK", "FULL"]
@@ -231,7 +232,7 @@ def run_study(settings: StudySettings, out_dir: str | Path, *, progress: bool = 
                     n_inference_failures=int(inf_failed.sum()),
                     n_failures_with_inference_failure=int((unsafe & inf_failed).sum()),
                     n_solver_failures=int((rollouts.solver_failures[idx] > 0).sum()), wall_time_s=elapsed,
-                    scenario=sc.name, filter=flt.describe(), opponent=_describe_opponent(adversary),
+                    scenario=sc.name, filter=flt.describe(), opponent=_describe(adversary),
                     opponent_model=settings.opponent_model)
                 store.save_certificate(certificates[(method, level)], method)
             log(f"δ = {level:g}: DirectCP {certificates[('directcp', level)]}")
@@ -322,6 +323,7 @@ def _directcp_certifier(sc, settings: StudySettings, progress: bool, log, checkp
     from toolbox.filters import make_filter
 
     cache: dict[float, Certificate] = {}
+    _, h_L, adversary = _networks(sc, settings)
 
     def certify_directcp(level: float) -> Certificate:
         if level in cache:
@@ -329,7 +331,6 @@ def _directcp_certifier(sc, settings: StudySettings, progress: bool, log, checkp
         t0 = time.perf_counter()
         flt = make_filter(sc, settings.filter, level=level, fallback=settings.fallback)
         store = None
-        _, h_L, adversary = _networks(sc, settings)
         if checkpoints is not None:
             store = _checkpoint(checkpoints, settings, sc, flt, adversary, h_L, level)
             store = store.child("baseline-directcp")
@@ -349,7 +350,7 @@ def _directcp_certifier(sc, settings: StudySettings, progress: bool, log, checkp
             horizon=sc.horizon, acceptance_rate=sample.acceptance_rate, n_inference_failures=int(inf_failed.sum()),
             n_failures_with_inference_failure=int((unsafe & inf_failed).sum()),
             n_solver_failures=int((rollouts.solver_failures > 0).sum()), wall_time_s=time.perf_counter() - t0,
-            scenario=sc.name, filter=flt.describe(), opponent=_describe_opponent(adversary),
+            scenario=sc.name, filter=flt.describe(), opponent=_describe(adversary),
             opponent_model=settings.opponent_model)
         if store is not None:
             store.save_certificate(cache[level], "directcp")
@@ -367,13 +368,6 @@ def _networks(sc, settings: StudySettings):
     # the free adversary reads only the filter's V (and its ε), not its level: one for every δ
     return sc.value, sc.inference_score_free, free_adversary(sc, make_filter(sc, settings.filter, level=0.0,
                                                                               fallback=settings.fallback))
-
-
-def _describe_opponent(opponent) -> str:
-    describe = getattr(opponent, "describe", None)
-    if callable(describe):
-        return str(describe())
-    return "shipped adversary π_o(z, θ*)"
 
 
 def compare_filters(sc, settings: StudySettings, *, executor=None, progress: bool = True, log=print) -> dict:
@@ -400,27 +394,28 @@ def compare_filters(sc, settings: StudySettings, *, executor=None, progress: boo
         check_safety_scores(r)
         with torch.no_grad():
             inside = flt.value(initial.states) >= 0
-        entry = {"opponent": _describe_opponent(opponent), "volume": float(inside.float().mean())}
+        entry = {"opponent": _describe(opponent), "volume": float(inside.float().mean())}
         for where, rows in (("all", torch.ones_like(inside)), ("omega0", inside)):
-            entry[where] = _permissiveness(r, rows, sc.horizon, sc.dt_s)
+            entry[where] = _permissiveness(r, rows, sc.dt_s)
         out["filters"][kind] = entry
         log(f"comparison, {kind}: safe {entry['all']['safe_rate']:.4f}, completion "
             f"{entry['all']['completion_rate']:.4f}, interventions {entry['all']['intervention_rate']:.4f}")
     return out
 
 
-def _permissiveness(r, rows: torch.Tensor, horizon: int, dt_s: float) -> dict:
-    n = int(rows.sum())
-    if n == 0:
+def _permissiveness(r, rows: torch.Tensor, dt_s: float) -> dict:
+    """The comparison's figures over the trials ``rows`` (a bool mask) of ``r``."""
+    part = r.select(rows)
+    if len(part) == 0:
         return {"n": 0}
-    unsafe, done = r.unsafe[rows], r.completed[rows]
-    step = r.completion_step[rows] if r.completion_step is not None else None
-    finished = step[step >= 0].double() if step is not None else torch.zeros(0)
-    return {"n": n, "safe_rate": 1.0 - float(unsafe.float().mean()), "completion_rate": float(done.float().mean()),
-            "intervention_rate": float(r.interventions[rows].double().sum()) / (n * horizon),
-            "mean_progress": float(r.progress[rows].double().mean()) if r.progress is not None else None,
-            "time_to_complete_s": float(finished.mean()) * dt_s if finished.numel() else None,
-            "inference_failure_rate": float(r.inference_failed[rows].float().mean())}
+
+    def number(x: float):
+        return None if math.isnan(x) else x
+
+    return {"n": len(part), "safe_rate": part.safe_rate, "completion_rate": part.completion_rate,
+            "intervention_rate": part.intervention_rate, "mean_progress": number(part.mean_progress),
+            "time_to_complete_s": number(part.mean_completion_step() * dt_s),
+            "inference_failure_rate": part.inference_failure_rate}
 
 
 def _comparison_table(c: dict) -> str:

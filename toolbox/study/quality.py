@@ -22,7 +22,7 @@ import torch
 
 from toolbox.conformal.regions import SafeSetRegion, sample_region
 from toolbox.conformal.streams import generator, stream
-from toolbox.conformal.verify import rollout_in_shards
+from toolbox.conformal.verify import _describe, rollout_in_shards
 from toolbox.rollout.closed_loop import RolloutResult
 
 __all__ = ["QualityReport", "evaluate_quality"]
@@ -193,7 +193,7 @@ def evaluate_quality(*, n: int = 20000, seed: int = 0, workers: int = 2, shard_s
         physical_intervention_rate=float(rp.interventions.float().mean()) / sc.horizon if rp is not None else nan,
         belief_seconds_per_step=step_b, physical_seconds_per_step=step_p,
         scenario=scenario, opponent_model=opponent_model,
-        opponent=(adversary_b.describe() if hasattr(adversary_b, "describe") else type(adversary_b).__name__),
+        opponent=_describe(adversary_b),
         belief_mean_progress=rb.mean_progress, physical_mean_progress=rp.mean_progress if rp is not None else nan,
         task_only_mean_progress=rt.mean_progress if rt is not None else nan,
         belief_time_to_complete_s=rb.mean_completion_step() * sc.dt_s,

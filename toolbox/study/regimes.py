@@ -104,7 +104,7 @@ class RegimesResult:
         return "\n".join(lines)
 
 
-def _summary(key: str, study: StudyResult, reference_level: float) -> dict:
+def _summary(scenario: str, model: str, study: StudyResult, reference_level: float) -> dict:
     rows = {(r["method"], r["level"]): r for r in study.rows}
     d_row, j_row = rows.get(("directcp", reference_level)), rows.get(("jist", reference_level))
     base = next((b for b in study.baseline if b["jist_level"] == reference_level), None)
@@ -123,7 +123,6 @@ def _summary(key: str, study: StudyResult, reference_level: float) -> dict:
         j["directcp_rejection_at_equal_coverage"] = base["directcp_rejection_rate"]
         if base["baseline_level"] is None:
             j["baseline_bracket"], j["bracket_rejection"] = base["lower_level"], base["lower_rejection_rate"]
-    scenario, _, model = key.rpartition("-")
     return {"regime": f"{scenario} / {model}", "scenario": scenario, "opponent_model": model,
             "comparison": comparison, "jist_vs_directcp": j}
 
@@ -153,7 +152,8 @@ def run_regimes(settings: StudySettings, out_dir: str | Path, *, regimes: tuple[
         studies[key] = run_study(replace(settings, scenario=scenario, opponent_model=model), out / key,
                                  progress=progress, log=log)
     result = RegimesResult(settings=settings, reference_level=reference_level, studies=studies)
-    result.rows = [_summary(k, s, reference_level) for k, s in studies.items()]
+    result.rows = [_summary(scenario, model, studies[f"{scenario}-{model}"], reference_level)
+                   for scenario, model in regimes]
     result.wall_time_s = time.perf_counter() - start
     (out / "regimes.json").write_text(json.dumps(result.to_dict(), indent=2, default=str) + "\n")
     (out / "regimes.md").write_text("```\n" + result.table() + "\n```\n")
