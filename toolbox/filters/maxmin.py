@@ -83,6 +83,7 @@ def minimax_grid(
     ego_candidates: torch.Tensor,
     *,
     chunk_rows: int = 32768,
+    separable=None,
 ) -> MinimaxGrid:
     """Evaluate V on F(z, u_e^i, u_o^k) for all valid pairs; the opponent candidates come from ``bound``.
 
@@ -96,6 +97,11 @@ def minimax_grid(
         states: (B, n).
         ego_candidates: (B, I, m_e).
         chunk_rows: at most this many network rows per V call.
+        separable: optional :class:`~toolbox.symbolic.separable.SeparableFeatures` of V's features (``value``
+            must then have ``head_from_parts``, e.g. a :class:`~toolbox.networks.modules.ValueNetwork`): the features
+            that read only the opponent/belief part are computed once per opponent candidate instead of
+            once per pair, and so is their share of V's first layer. Equal to the plain path up to float
+            rounding; value iteration uses it, the certified filters do not.
     """
     B, I = ego_candidates.shape[:2]
     cands, mask = bound.candidates(states)
@@ -108,11 +114,21 @@ def minimax_grid(
     P = rows.shape[0]
     values = torch.empty(P, I, dtype=states.dtype, device=states.device)
     step = max(1, chunk_rows // max(I, 1))
+    if separable is not None:
+        if separable.ego_dim != ego_next.shape[-1]:
+            raise ValueError(f"separable features split z after {separable.ego_dim} entries, but the ego part of "
+                             f"the state has {ego_next.shape[-1]}")
+        opp_features = separable.opponent(opp_next)  # (P, d_o): once per opponent candidate
     for start in range(0, P, step):
         r = rows[start:start + step]
         e = ego_next[r]  # (p, I, ne)
         o = opp_next[start:start + step, None, :].expand(-1, I, -1)
-        values[start:start + step] = value(torch.cat([e, o], dim=-1).reshape(-1, states.shape[1])).reshape(-1, I)
+        if separable is None:
+            values[start:start + step] = value(torch.cat([e, o], dim=-1).reshape(-1, states.shape[1])).reshape(-1, I)
+        else:
+            pair = separable.pair(torch.cat([e, o], dim=-1))  # (p, I, d_p)
+            values[start:start + step] = value.head_from_parts(pair, opp_features[start:start + step],
+                                                               separable).to(states.dtype)
     table = torch.full((B, K, I), float("inf"), dtype=states.dtype, device=states.device)
     table[rows, cols] = values
     return MinimaxGrid(table=table.transpose(1, 2), ego_candidates=ego_candidates, opponent_candidates=cands,

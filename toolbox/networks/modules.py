@@ -143,7 +143,32 @@ class ValueNetwork(_FeatureNetwork):
     """V(z): (…, n) -> (…). V ≥ δ is the learned safe set Ω_δ."""
 
     def forward(self, states: torch.Tensor) -> torch.Tensor:
-        return self.body(self._features(states).to(self.body.layers[0].weight.dtype))[..., 0].to(states.dtype)
+        return self.head(self._features(states)).to(states.dtype)
+
+    def head(self, features: torch.Tensor) -> torch.Tensor:
+        """V from precomputed features φ(z): (…, input_dim) -> (…), in the network's dtype (value iteration
+        assembles φ from parts, :mod:`toolbox.symbolic.separable`)."""
+        return self.body(features.to(self.body.layers[0].weight.dtype))[..., 0]
+
+    def head_from_parts(self, pair: torch.Tensor, opponent: torch.Tensor, separable) -> torch.Tensor:
+        """V from φ given in the two parts of ``separable`` (:class:`~toolbox.symbolic.separable.SeparableFeatures`):
+        ``pair`` (P, I, d_p) per (opponent candidate, ego candidate) and ``opponent`` (P, d_o) once per
+        opponent candidate. Returns (P, I) in the network's dtype.
+
+        The parts are concatenated as they come and the first layer's columns are permuted to match, so φ is
+        never reordered; the rows run through the layers in blocks of ``body.block_rows``. Equal to
+        :meth:`head` on the assembled φ up to float rounding (the first layer sums in another order), so
+        value iteration uses it and the certified filters do not.
+        """
+        first = self.body.layers[0]
+        dtype = first.weight.dtype
+        P, I = pair.shape[:2]
+        x = torch.cat([pair.to(dtype), opponent.to(dtype)[:, None, :].expand(-1, I, -1)], dim=-1).reshape(P * I, -1)
+        weight = first.weight.index_select(1, separable.order.to(first.weight.device))
+        rows = self.body.block_rows or max(P * I, 1)
+        rest = self.body.layers[1:]
+        out = [rest(torch.nn.functional.linear(x[i:i + rows], weight, first.bias)) for i in range(0, P * I, rows)]
+        return (torch.cat(out) if out else x.new_zeros(0, 1))[..., 0].reshape(P, I)
 
 
 class ScoreNetwork(_FeatureNetwork):

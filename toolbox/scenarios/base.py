@@ -467,6 +467,12 @@ class InteractionScenario(abc.ABC):
     def draw_prior(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """n raw draws (z_0, θ*) from P_0 before its rejection on g: (n, state_dim) and (n,) numpy arrays."""
 
+    def separable_features(self, name: str):
+        """The feature set ``name`` split for value iteration
+        (:class:`~toolbox.symbolic.separable.SeparableFeatures`), or ``None`` (the default) where the scenario
+        does not declare one; value iteration then evaluates the whole feature map per pair."""
+        return None
+
     @abc.abstractmethod
     def task_completed(self, states: torch.Tensor) -> torch.Tensor:
         """(B,) bool: the task is complete at this state."""

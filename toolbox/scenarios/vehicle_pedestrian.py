@@ -146,6 +146,21 @@ class VehiclePedestrian(InteractionScenario):
             self._artifacts[key] = _SingleOutput(twin)
         return self._artifacts[key]
 
+    def separable_features(self, name: str):
+        """The feature set ``name`` split into the entries that read the car's state and those that read
+        only the rest (:class:`~toolbox.symbolic.separable.SeparableFeatures`): value iteration evaluates
+        the second part once per opponent candidate instead of once per (ego, opponent) pair."""
+        if name not in self.FEATURES:
+            raise ValueError(f"unknown feature set {name!r}; expected one of {self.FEATURES}")
+        key = "separable:" + name
+        if key not in self._artifacts:
+            from toolbox.symbolic.separable import SeparableFeatures, separate
+
+            function = build_value_features(self.parameters, physical_only=(name == "physical_features"),
+                                            inference=(name == "inference_features"))
+            self._artifacts[key] = SeparableFeatures(separate(function, self.layout["ego"].stop))
+        return self._artifacts[key]
+
     # ---- shipped artifacts ----------------------------------------------------------------------
     def _artifact(self, name: str):
         if name not in self._artifacts:

@@ -218,6 +218,10 @@ class VehiclePedestrianNoisy(VehiclePedestrian):
         return torch.as_tensor(np.column_stack([z, tracker]), dtype=self.dtype, device=self.device)
 
     # ---- network inputs -------------------------------------------------------------------------
+    def separable_features(self, name: str):
+        """Not split: the noisy features read the position estimate, not the simulator's state."""
+        return None
+
     def feature_function(self, name: str):
         if name not in self.FEATURES:
             raise ValueError(f"unknown feature set {name!r}; expected one of {self.FEATURES}")

@@ -60,7 +60,6 @@ class TrainingPreset:
     physical_fallback: FallbackSettings
     adversary: AdversarySettings
     inference_score: InferenceScoreSettings
-    threads: int = 1
     description: str = field(default="")
     adversary_br: BestResponseSettings = field(default=BestResponseSettings())
 
@@ -77,10 +76,10 @@ PRESETS: dict[str, TrainingPreset] = {
         name="full",
         value=ValueIterationSettings(features="belief_features", bound="inferred", width=128, depth=3,
                                      time_budget_s=2400, fit_steps=40, batch_size=2048, evaluate_every=30,
-                                     evaluation_trials=384),
+                                     evaluation_trials=2000),
         physical_value=ValueIterationSettings(features="physical_features", bound="full", width=128, depth=2,
                                               time_budget_s=900, fit_steps=40, batch_size=2048, evaluate_every=30,
-                                              evaluation_trials=384),
+                                              evaluation_trials=2000),
         fallback=FallbackSettings(steps=2500, imitation_steps=500, time_budget_s=420),
         physical_fallback=FallbackSettings(steps=2000, imitation_steps=500, time_budget_s=300),
         # BPTT fine-tuning (steps > 0) made the opponent weaker than the greedy minimiser it starts
@@ -202,8 +201,7 @@ def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "ru
     unknown = set(stages) - set(STAGES) - set(OPTIONAL_STAGES)
     if unknown:
         raise ValueError(f"unknown stages {sorted(unknown)}; stages are {STAGES + OPTIONAL_STAGES}")
-    cfg = PRESETS[preset].with_seed(seed)
-    torch.set_num_threads(cfg.threads)
+    cfg = PRESETS[preset].with_seed(seed)  # torch's thread count is the caller's (`toolbox --threads`)
     command = command or " ".join(["toolbox"] + sys.argv[1:])
     work = Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)
@@ -270,33 +268,34 @@ def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "ru
             actor, info = train_fallback(sc, load(vstage), bound, feats, settings, progress=progress)
             info["wall_time_s"] = round(time.perf_counter() - t)
             record(stage, actor, settings, info)
-    if "adversary" in stages and not done("adversary"):
+    def deployed(value_net, fallback_net):
+        # the filter as make_filter deploys it: δ = 0 switch filter with the exact max–min fallback
+        from toolbox.filters.fallback import MaxMinFallback
         from toolbox.filters.switch import SwitchFilter
 
+        bound = sc.inferred_bound()
+        return SwitchFilter(sc, value_net, MaxMinFallback(sc, value_net, bound, fallback_net), level=0.0, bound=bound)
+
+    if "adversary" in stages and not done("adversary"):
         t = time.perf_counter()
-        flt = SwitchFilter(sc, load("value"), load("fallback"), level=0.0)
+        flt = deployed(load("value"), load("fallback"))
         adversary, info = train_adversary(sc, flt, cfg.adversary, progress=progress)
         info["wall_time_s"] = round(time.perf_counter() - t)
         record("adversary", adversary, cfg.adversary, info)
     if "inference_score" in stages and not done("inference_score"):
-        from toolbox.filters.switch import SwitchFilter
-
         t = time.perf_counter()
-        flt = SwitchFilter(sc, load("value"), load("fallback"), level=0.0)
+        flt = deployed(load("value"), load("fallback"))
         net, info = train_inference_score(sc, flt, sc.sampled_opponent(load("adversary")), cfg.inference_score, progress=progress,
                                           label_cache=work / "inference_labels.safetensors")
         info["wall_time_s"] = round(time.perf_counter() - t)
         record("inference_score", net, cfg.inference_score, info)
     if "inference_score_free" in stages and not done("inference_score_free"):
-        from toolbox.filters.fallback import MaxMinFallback
-        from toolbox.filters.switch import SwitchFilter
         from toolbox.rollout.opponents import free_adversary
 
         t = time.perf_counter()
         value_net = load("value") if (work / "value.safetensors").exists() else sc.value
         fallback_net = load("fallback") if (work / "fallback.safetensors").exists() else sc.fallback
-        bound = sc.inferred_bound()
-        flt = SwitchFilter(sc, value_net, MaxMinFallback(sc, value_net, bound, fallback_net), level=0.0, bound=bound)
+        flt = deployed(value_net, fallback_net)
         net, info = train_inference_score(sc, flt, free_adversary(sc, flt), cfg.inference_score, progress=progress,
                                           label_cache=work / "inference_labels_free.safetensors")
         info["wall_time_s"] = round(time.perf_counter() - t)
@@ -306,9 +305,7 @@ def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "ru
         # against the deployed filter: this run's V and π^shield if it trained them, else the shipped ones
         t = time.perf_counter()
         if done("value") and done("fallback"):
-            from toolbox.filters.switch import SwitchFilter
-
-            flt = SwitchFilter(sc, load("value"), load("fallback"), level=0.0)
+            flt = deployed(load("value"), load("fallback"))
         else:
             from toolbox.filters import make_filter
 

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from toolbox.conformal.streams import generator, torch_seed
-from toolbox.networks.modules import NetworkSpec, OpponentPolicyNetwork, PolicyNetwork
+from toolbox.networks.modules import NetworkSpec, OpponentPolicyNetwork, PolicyNetwork, ValueNetwork
 from toolbox.scenarios.base import InteractionScenario, OpponentBound
 from toolbox.synthesis.minimax import minimax_grid, shaped_margin
 
@@ -79,6 +79,7 @@ def train_fallback(scenario: InteractionScenario, value, bound: OpponentBound, f
     opt = torch.optim.Adam(actor.parameters(), lr=settings.learning_rate)
     pool = _state_pool(scenario, value, 8192, rng)
     value = value.requires_grad_(False)
+    separable = scenario.separable_features(value.spec.features) if isinstance(value, ValueNetwork) else None
     start = time.perf_counter()
     bar = tqdm(total=settings.steps, desc=f"fallback ({features})", disable=not progress)
     history = []
@@ -91,7 +92,7 @@ def train_fallback(scenario: InteractionScenario, value, bound: OpponentBound, f
         z = pool[idx]
         if step < settings.imitation_steps:
             with torch.no_grad():
-                grid = minimax_grid(scenario, value, bound, z, _ego_candidates(scenario, z))
+                grid = minimax_grid(scenario, value, bound, z, _ego_candidates(scenario, z), separable=separable)
                 target = grid.best_ego_action
             span = (scenario.ego_control_high - scenario.ego_control_low).to(z.dtype)
             loss = (((actor(z) - target) / span) ** 2).mean()

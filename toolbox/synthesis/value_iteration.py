@@ -27,7 +27,7 @@ from toolbox.networks.modules import NetworkSpec, ValueNetwork
 from toolbox.scenarios.base import InteractionScenario, OpponentBound, box_vertices_and_centre
 from toolbox.synthesis.minimax import minimax_grid, shaped_margin
 
-__all__ = ["ValueIterationSettings", "ValueIterationResult", "train_value"]
+__all__ = ["ValueIterationSettings", "ValueIterationResult", "train_value", "bellman_targets", "evaluate_deployed"]
 
 
 @dataclass(frozen=True)
@@ -59,7 +59,17 @@ class ValueIterationSettings:
         seed: seeds every generator.
         checkpoint_every_s: seconds between checkpoints.
         evaluate_every: iterations between held-out evaluations (for checkpoint selection).
-        evaluation_trials: held-out trials per evaluation.
+        evaluation_trials: held-out P_0 starts per evaluation of the deployed filter.
+        separable_features: evaluate the features that read only the opponent/belief part once per
+            opponent candidate (``scenario.separable_features``; ignored where the scenario has none).
+        live_rows_only: collected rollouts compute Bellman targets and step only the trajectories still
+            alive (not deep in the failure set and not complete); ``False`` is the old behaviour, kept
+            for the benchmark.
+        league_fraction: share of collected trajectories whose opponent is a scripted league member
+            (lead pursuit, constant plans at A*(x)'s corners) instead of the greedy/nominal/random mix.
+        boundary_oversampling: replay states are drawn as this many times ``replay_states`` candidates,
+            and those with |V_target| < ``boundary_band`` are kept first (1: uniform replay).
+        boundary_band: the band around V = 0 that counts as the boundary.
     """
 
     features: str = "belief_features"
@@ -88,6 +98,11 @@ class ValueIterationSettings:
     checkpoint_every_s: float = 120.0
     evaluate_every: int = 25
     evaluation_trials: int = 512
+    separable_features: bool = True
+    live_rows_only: bool = True
+    league_fraction: float = 0.2
+    boundary_oversampling: float = 2.0
+    boundary_band: float = 0.25
 
     def __post_init__(self) -> None:
         if self.bound not in ("inferred", "full"):
@@ -96,6 +111,12 @@ class ValueIterationSettings:
             raise ValueError("need 0 < gamma_start <= gamma_mid <= gamma_end < 1")
         if self.time_budget_s <= 0:
             raise ValueError(f"time_budget_s must be positive, got {self.time_budget_s}")
+        if not 0.0 <= self.league_fraction <= 1.0:
+            raise ValueError(f"league_fraction must be in [0, 1], got {self.league_fraction}")
+        if not self.boundary_oversampling >= 1.0:
+            raise ValueError(f"boundary_oversampling must be ≥ 1, got {self.boundary_oversampling}")
+        if not self.boundary_band > 0:
+            raise ValueError(f"boundary_band must be positive, got {self.boundary_band}")
 
     def gamma(self, fraction: float) -> float:
         """γ after ``fraction`` of the budget."""
@@ -128,22 +149,42 @@ def _task_index(scenario, n_candidates: int) -> int:
     return task_candidate_index(scenario, n_candidates)
 
 
-def bellman_targets(scenario, value_target, bound, states, gamma: float, chunk_rows: int):
-    """y = (1 − γ) g_s + γ min{g_s, max min V_target(F)}, and the grid (for the fallback action)."""
+def _separable(scenario, settings: ValueIterationSettings):
+    return scenario.separable_features(settings.features) if settings.separable_features else None
+
+
+def bellman_targets(scenario, value_target, bound, states, gamma: float, chunk_rows: int, separable=None):
+    """y = (1 − γ) g_s + γ min{g_s, max min V_target(F)}, and the grid (for the fallback action).
+
+    ``separable``: the split features of V (:meth:`InteractionScenario.separable_features`), or None."""
     grid = minimax_grid(scenario, value_target, bound, states, _ego_candidates(scenario, states),
-                        chunk_rows=chunk_rows)
+                        chunk_rows=chunk_rows, separable=separable)
     g_s = shaped_margin(scenario.margin(states, check=False))
     y = (1.0 - gamma) * g_s + gamma * torch.minimum(g_s, grid.maxmin)
     return y, grid
 
 
+def _league_opponents(scenario) -> list:
+    """Scripted state-feedback members of the league for the collected data (those that need no filter)."""
+    from toolbox.rollout.league import ConstantPlan, LeadPursuit, default_constant_coordinates
+
+    members = []
+    layout = getattr(scenario, "layout", None)
+    if isinstance(layout, dict) and "ego" in layout and "human" in layout:
+        members.append(LeadPursuit(scenario))
+    members += [ConstantPlan(scenario, r) for r in default_constant_coordinates(scenario.opponent_control_dim)]
+    return members
+
+
 @torch.no_grad()
 def _collect_rollouts(scenario, value_target, bound, settings, rng: np.random.Generator, gamma: float,
-                      torch_gen: torch.Generator):
+                      torch_gen: torch.Generator, separable=None):
     """Closed-loop states of the current switch filter (δ = 0, greedy minimax fallback) and variants.
 
     Ego modes per trajectory: filter 50 %, fallback only 25 %, task with random grid actions 25 %.
-    Opponents: greedy on Û (then projected into A*), greedy on A*, nominal, random vertex.
+    Opponents: a scripted league member (share ``league_fraction``: lead pursuit or a constant plan),
+    else greedy on Û (then projected into A*), greedy on A*, nominal, random vertex.
+    With ``live_rows_only``, only trajectories still alive are stepped and get Bellman targets.
     Returns the visited states and their Bellman targets (the grid is computed anyway).
     """
     n = settings.rollouts
@@ -151,79 +192,114 @@ def _collect_rollouts(scenario, value_target, bound, settings, rng: np.random.Ge
     z, theta = init.states, init.true_types
     ego_mode = torch.as_tensor(rng.choice(3, size=n, p=[0.5, 0.25, 0.25]), device=z.device)
     opp_mode = torch.as_tensor(rng.choice(4, size=n, p=[0.35, 0.35, 0.15, 0.15]), device=z.device)
+    members = _league_opponents(scenario) if settings.league_fraction > 0 else []
+    league = torch.as_tensor(rng.random(n) < settings.league_fraction, device=z.device) if members else \
+        torch.zeros(n, dtype=torch.bool, device=z.device)
+    member_of = torch.as_tensor(rng.integers(0, max(len(members), 1), size=n), device=z.device)
     visited, targets = [], []
     alive = torch.ones(n, dtype=torch.bool, device=z.device)
     for t in range(settings.rollout_horizon):
-        y, grid = bellman_targets(scenario, value_target, bound, z, gamma, settings.chunk_rows)
-        visited.append(z[alive])
-        targets.append(y[alive])
-        worst = grid.worst_case  # (B, I)
+        live = alive.nonzero(as_tuple=True)[0] if settings.live_rows_only else torch.arange(n, device=z.device)
+        zl, tl = z[live], theta[live]
+        m = live.shape[0]
+        y, grid = bellman_targets(scenario, value_target, bound, zl, gamma, settings.chunk_rows, separable)
+        keep = alive[live]
+        visited.append(zl[keep])
+        targets.append(y[keep])
+        worst = grid.worst_case  # (m, I)
         I = worst.shape[1]
         task_index = _task_index(scenario, I)  # the task action's column in the candidate list
         best = worst.argmax(dim=1)
         keep_task = worst[:, task_index] >= 0
         filt = torch.where(keep_task, torch.full_like(best, task_index), best)
-        rand = torch.randint(0, I, (n,), generator=torch_gen, device=z.device)
-        ego_index = torch.where(ego_mode == 0, filt, torch.where(ego_mode == 1, best, rand))
-        rows = torch.arange(n, device=z.device)
+        rand = torch.randint(0, I, (n,), generator=torch_gen, device=z.device)[live]
+        mode = ego_mode[live]
+        ego_index = torch.where(mode == 0, filt, torch.where(mode == 1, best, rand))
+        rows = torch.arange(m, device=z.device)
         u_e = grid.ego_candidates[rows, ego_index]
         # opponents
         greedy_u = grid.opponent_candidates[rows, grid.table[rows, ego_index].argmin(dim=1)]
-        low, high = scenario.true_type_box(z, theta)
+        low, high = scenario.true_type_box(zl, tl)
         corners = box_vertices_and_centre(low, high)
-        succ = scenario.successors(z, u_e, corners, check=False)
-        v_star = value_target(succ.reshape(-1, z.shape[1])).reshape(n, -1)
+        succ = scenario.successors(zl, u_e, corners, check=False)
+        v_star = value_target(succ.reshape(-1, z.shape[1])).reshape(m, -1)
         greedy_star = corners[rows, v_star.argmin(dim=1)]
-        pick = torch.rand(low.shape, generator=torch_gen, dtype=low.dtype, device=low.device) < 0.5
+        pick = torch.rand((n,) + tuple(low.shape[1:]), generator=torch_gen, dtype=low.dtype,
+                          device=low.device)[live] < 0.5
         random_vertex = torch.where(pick, high, low)
-        u_o = torch.where((opp_mode == 0)[:, None], greedy_u,
-                          torch.where((opp_mode == 1)[:, None], greedy_star,
-                                      torch.where((opp_mode == 2)[:, None], corners[:, -1], random_vertex)))
-        u_o = scenario.project_to_true_type(z, theta, u_o)
-        z = scenario.step(z, u_e, u_o, check=False)
-        alive &= scenario.margin(z, check=False) >= -1.0  # stop collecting deep inside the failure set
-        alive &= ~scenario.task_completed(z)
+        om = opp_mode[live]
+        u_o = torch.where((om == 0)[:, None], greedy_u,
+                          torch.where((om == 1)[:, None], greedy_star,
+                                      torch.where((om == 2)[:, None], corners[:, -1], random_vertex)))
+        for j, member in enumerate(members):
+            use = (league[live] & (member_of[live] == j)).nonzero(as_tuple=True)[0]
+            if use.numel():
+                u_o[use] = member(zl[use], tl[use]).to(u_o.dtype)
+        u_o = scenario.project_to_true_type(zl, tl, u_o)
+        z = z.clone()
+        z[live] = scenario.step(zl, u_e, u_o, check=False)
+        alive[live] &= scenario.margin(z[live], check=False) >= -1.0  # stop collecting deep inside the failure set
+        alive[live] &= ~scenario.task_completed(z[live])
         if not bool(alive.any()):
             break
     return torch.cat(visited), torch.cat(targets)
 
 
 @torch.no_grad()
-def evaluate_switch(scenario, value, bound, initial, *, chunk_rows: int = 32768) -> dict:
-    """Held-out score: the δ = 0 switch filter with the greedy minimax fallback of V, against the
-    one-step greedy opponent in A*(x), from the held-out starts with V(z_0) ≥ 0."""
-    z, theta = initial.states, initial.true_types
-    inside = value(z) >= 0
-    z, theta = z[inside], theta[inside]
-    n = z.shape[0]
-    J = scenario.margin(z, check=False)
-    done = scenario.task_completed(z)
-    inference_failed = torch.zeros(n, dtype=torch.bool)
-    rows = torch.arange(n)
-    for _ in range(scenario.horizon):
-        grid = minimax_grid(scenario, value, bound, z, _ego_candidates(scenario, z), chunk_rows=chunk_rows)
-        worst = grid.worst_case
-        task_index = _task_index(scenario, worst.shape[1])
-        idx = torch.where(worst[:, task_index] >= 0, torch.full_like(rows, task_index), worst.argmax(1))
-        u_e = grid.ego_candidates[rows, idx]
-        low, high = scenario.true_type_box(z, theta)
-        corners = box_vertices_and_centre(low, high)
-        v = value(scenario.successors(z, u_e, corners, check=False).reshape(-1, z.shape[1])).reshape(n, -1)
-        u_o = corners[rows, v.argmin(1)]
-        inference_failed |= ~scenario.in_inferred_bound(z, u_o, check=False)
-        z = scenario.step(z, u_e, u_o, check=False)
-        J = torch.minimum(J, scenario.margin(z, check=False))
-        done |= scenario.task_completed(z)
-    safe = J >= 0
+def evaluate_deployed(scenario, value, bound, initial) -> dict:
+    """Held-out score of V as it is deployed: the δ = 0 switch filter (:class:`~toolbox.filters.switch.SwitchFilter`,
+    early exit on) with the exact max–min fallback (:class:`~toolbox.filters.fallback.MaxMinFallback`) over
+    ``bound``, against the league's one-step greedy member, from the held-out starts with V(z_0) ≥ 0.
+    The rates are over those starts (in Ω_0); ``score`` = safe rate + 0.1 × completion rate.
+
+    The fallback network is trained after V, so its extra candidate is the task action here (already in E(z)).
+    """
+    from toolbox.filters.fallback import MaxMinFallback
+    from toolbox.filters.switch import SwitchFilter
+    from toolbox.rollout.closed_loop import rollout
+    from toolbox.rollout.league import GreedyMember
+    from toolbox.rollout.opponents import TaskActionPolicy
+
+    was_training = value.training
+    value.eval()
+    try:
+        inside = value(initial.states) >= 0
+        starts = initial.subset(inside.nonzero(as_tuple=True)[0])
+        flt = SwitchFilter(scenario, value, MaxMinFallback(scenario, value, bound, TaskActionPolicy(scenario)),
+                           level=0.0, bound=bound)
+        result = rollout(scenario, flt, GreedyMember(scenario, flt), starts, horizon=scenario.horizon)
+    finally:
+        value.train(was_training)
+    safe = result.safety_score >= 0
+    held = ~result.inference_failed
+    if not safe.numel():
+        return {"coverage_of_p0": 0.0, "safe_rate": float("nan"), "completion_rate": float("nan"),
+                "inference_failure_rate": float("nan"), "safe_rate_inference_held": float("nan"),
+                "score": -math.inf, "trials": 0}
+    safe_rate, completion = float(safe.float().mean()), float(result.completed.float().mean())
     return {
         "coverage_of_p0": float(inside.float().mean()),
-        "safe_rate": float(safe.float().mean()),
-        "completion_rate": float(done.float().mean()),
-        "inference_failure_rate": float(inference_failed.float().mean()),
-        "safe_rate_inference_held": float(safe[~inference_failed].float().mean()) if bool((~inference_failed).any())
-        else float("nan"),
-        "score": float(safe.float().mean()) + 0.1 * float(done.float().mean()),
+        "safe_rate": safe_rate,
+        "completion_rate": completion,
+        "inference_failure_rate": float(result.inference_failed.float().mean()),
+        "safe_rate_inference_held": float(safe[held].float().mean()) if bool(held.any()) else float("nan"),
+        "score": safe_rate + 0.1 * completion,
+        "trials": int(safe.numel()),
     }
+
+
+def _replay_sample(replay: torch.Tensor, target, settings: ValueIterationSettings,
+                   rng: np.random.Generator) -> torch.Tensor:
+    """``replay_states`` rows of the buffer, boundary first: draw ``boundary_oversampling`` × as many
+    candidates uniformly, keep those with |V_target| < ``boundary_band`` (in draw order), fill up with the rest."""
+    n = settings.replay_states
+    draws = int(math.ceil(n * settings.boundary_oversampling))
+    pick = torch.as_tensor(rng.integers(0, replay.shape[0], draws))
+    if draws == n:
+        return replay[pick]
+    near = target(replay[pick]).abs() < settings.boundary_band
+    order = torch.cat([near.nonzero(as_tuple=True)[0], (~near).nonzero(as_tuple=True)[0]])[:n]
+    return replay[pick[order]]
 
 
 def _save_checkpoint(path: Path, state: dict) -> None:
@@ -256,6 +332,7 @@ def train_value(
     target = copy.deepcopy(value).requires_grad_(False)
     opt = torch.optim.Adam(value.parameters(), lr=settings.learning_rate)
     bound = _bound(scenario, settings)
+    separable = _separable(scenario, settings)
     data_rng = generator(settings.seed, "value_data")
     torch_gen = torch.Generator().manual_seed(torch_seed(settings.seed, "value_torch"))
     held_out = scenario.sample_initial_states(settings.evaluation_trials, generator(settings.seed, "value_heldout"))
@@ -304,13 +381,13 @@ def train_value(
             break
         gamma = settings.gamma(elapsed / settings.time_budget_s)
         with torch.no_grad():
-            roll_z, roll_y = _collect_rollouts(scenario, target, bound, settings, data_rng, gamma, torch_gen)
+            roll_z, roll_y = _collect_rollouts(scenario, target, bound, settings, data_rng, gamma, torch_gen,
+                                               separable)
             fresh = torch.cat([scenario.sample_initial_states(settings.fresh_states, data_rng).states,
                                scenario.draw_training_states(settings.broad_states, data_rng)])
             if replay.shape[0]:
-                pick = torch.as_tensor(data_rng.integers(0, replay.shape[0], settings.replay_states))
-                fresh = torch.cat([fresh, replay[pick]])
-            fresh_y, _ = bellman_targets(scenario, target, bound, fresh, gamma, settings.chunk_rows)
+                fresh = torch.cat([fresh, _replay_sample(replay, target, settings, data_rng)])
+            fresh_y, _ = bellman_targets(scenario, target, bound, fresh, gamma, settings.chunk_rows, separable)
         states = torch.cat([roll_z, fresh])
         y = torch.cat([roll_y, fresh_y])
         replay = torch.cat([replay, roll_z])[-settings.replay_capacity:]
@@ -323,7 +400,7 @@ def train_value(
         bar.set_postfix(it=state["iteration"], loss=f"{loss:.4f}", gamma=f"{gamma:.3f}", refresh=False)
         bar.refresh()
         if state["iteration"] % settings.evaluate_every == 0:
-            metrics = evaluate_switch(scenario, value, bound, held_out, chunk_rows=settings.chunk_rows)
+            metrics = evaluate_deployed(scenario, value, bound, held_out)
             metrics.update(iteration=state["iteration"], elapsed_s=round(state["elapsed_s"], 1), gamma=gamma,
                            loss=loss)
             state["history"].append(metrics)
@@ -337,7 +414,7 @@ def train_value(
                                     "state_json": json.dumps(state)})
             last_ckpt = now
     bar.close()
-    metrics = evaluate_switch(scenario, value, bound, held_out, chunk_rows=settings.chunk_rows)
+    metrics = evaluate_deployed(scenario, value, bound, held_out)
     metrics.update(iteration=state["iteration"], elapsed_s=round(state["elapsed_s"], 1), final=True)
     state["history"].append(metrics)
     log(json.dumps(metrics))
