@@ -3,7 +3,6 @@ P_0 (10^5 in benchmarks/bench_early_exit.py) and along closed-loop rollouts."""
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import torch
 

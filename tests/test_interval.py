@@ -3,7 +3,6 @@ sampling inside random boxes, and bounds that shrink to the point value as the b
 
 from __future__ import annotations
 
-import math
 import re
 
 import casadi as ca

@@ -12,7 +12,6 @@ from toolbox.filters import make_filter
 from toolbox.rollout.closed_loop import rollout
 from toolbox.rollout.league import (ConstantPlan, DeceiveThenStrike, League, LeadPursuit, ModelPredictiveSearch,
                                     default_constant_coordinates, default_members)
-from toolbox.scenarios.base import InitialStates
 from toolbox.study.attack import AttackReport, attack_stream, select_members
 
 

@@ -1,7 +1,6 @@
 """Scenario settings and variants, the typed and free opponent models, and the permissiveness measures."""
 
 import dataclasses
-import math
 
 import casadi as ca
 import numpy as np

@@ -6,7 +6,6 @@ import time
 from dataclasses import asdict, dataclass
 
 import numpy as np
-import torch
 
 from toolbox.rollout import NominalOpponent, rollout
 

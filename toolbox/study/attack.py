@@ -11,7 +11,6 @@ inference, and the share of failures with failed inference.
 from __future__ import annotations
 
 import json
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path

@@ -190,7 +190,7 @@ def run_study(settings: StudySettings, out_dir: str | Path, *, progress: bool = 
     """
     from toolbox import scenarios
     from toolbox.filters import make_filter
-    from toolbox.study import figures
+    from toolbox.study import figures  # noqa: F401  (fail fast on a missing matplotlib, before the rollouts)
 
     _check_baseline_settings(settings)  # before any rollout
     start = time.perf_counter()
