@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export MPLBACKEND := Agg
 
-.PHONY: demo test install docs bench clean
+.PHONY: demo test lint install docs bench clean
 
 $(STAMP): setup.cfg pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -20,7 +20,13 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/toolbox regimes --out results
 
-test: $(STAMP)
+# The CI gates, run first by `make test`: lint (ruff), types (mypy) and the layer contract (import-linter).
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/mypy toolbox
+	$(BIN)/lint-imports
+
+test: lint
 	$(BIN)/python -m pytest -n 2 --dist loadfile tests examples
 	TOOLBOX_NOTEBOOK_QUICK=1 $(BIN)/python -m pytest --nbmake notebooks
 	$(BIN)/mkdocs build --strict --site-dir /tmp/toolbox-site
