@@ -63,6 +63,7 @@ nav:
       - Synthesis of V, π^shield, the adversary and h_L: concepts/synthesis.md
       - Opponents (league, search, best response): concepts/opponents.md
       - Scenario variants and opponent models: concepts/regimes.md
+      - Layers and the CI gates: concepts/layers.md
   - How-to guides:
       - Script filter variants: howto/script-filter-variants.md
       - Verify your own system: howto/verify-your-own-system.md
