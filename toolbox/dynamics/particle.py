@@ -13,8 +13,8 @@ __all__ = ["velocity_particle"]
 def velocity_particle(
     *,
     dt_s: float = 0.1,
-    velocity_low_mps: tuple[float, float] = (-0.75, -8.0),
-    velocity_high_mps: tuple[float, float] = (0.75, 2.0),
+    velocity_low_mps: tuple[float, ...] = (-0.75, -8.0),
+    velocity_high_mps: tuple[float, ...] = (0.75, 2.0),
     dimension: int = 2,
 ) -> DiscreteSystem:
     """State p ∈ R^d, control v ∈ R^d clipped to [velocity_low, velocity_high]; exact for constant v."""

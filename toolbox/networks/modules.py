@@ -125,6 +125,9 @@ class MLP(nn.Module):
 
 
 class _FeatureNetwork(nn.Module):
+    body: "MLP"
+    _features: Callable[[torch.Tensor], torch.Tensor]
+
     def __init__(self, spec: NetworkSpec, features: Callable[[torch.Tensor], torch.Tensor]):
         super().__init__()
         self.spec = spec
@@ -180,6 +183,9 @@ class ScoreNetwork(_FeatureNetwork):
 
 class PolicyNetwork(_FeatureNetwork):
     """π(z): actions squashed into the box [action_low, action_high]."""
+
+    low: torch.Tensor  # buffers (register_buffer), declared for type checkers
+    high: torch.Tensor
 
     def __init__(self, spec: NetworkSpec, features):
         super().__init__(spec, features)

@@ -163,7 +163,8 @@ def _union(a: InitialStates, b: InitialStates) -> tuple[InitialStates, torch.Ten
     where: dict[bytes, int] = {}
     for i in range(len(a)):
         where.setdefault(key(a.states[i], a.true_types[i]), i)
-    extra, index_b = [], []
+    extra: list[int] = []
+    index_b: list[int] = []
     for i in range(len(b)):
         k = key(b.states[i], b.true_types[i])
         if k not in where:
@@ -281,7 +282,8 @@ def locate_baselines(sweep: LevelSweep, rates, settings: StudySettings, certify_
     """
     _check_baseline_settings(settings)
     certifier = certify_directcp if settings.baseline_search == "bisection" else None
-    rows, located_all, extra = [], [], {}
+    rows, located_all = [], []
+    extra: dict[float, Certificate] = {}
     for d in sweep.levels:
         located = locate_baseline_level(sweep, reference_level=d, certify_directcp=certifier,
                                         tolerance=settings.baseline_tolerance, max_steps=settings.baseline_max_steps)

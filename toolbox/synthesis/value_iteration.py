@@ -16,7 +16,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -337,7 +337,7 @@ def train_value(
     torch_gen = torch.Generator().manual_seed(torch_seed(settings.seed, "value_torch"))
     held_out = scenario.sample_initial_states(settings.evaluation_trials, generator(settings.seed, "value_heldout"))
     replay = torch.empty(0, scenario.state_dim, dtype=scenario.dtype)
-    state = {"iteration": 0, "elapsed_s": 0.0, "adam_steps": 0, "targets": 0, "best_score": -math.inf,
+    state: dict[str, Any] = {"iteration": 0, "elapsed_s": 0.0, "adam_steps": 0, "targets": 0, "best_score": -math.inf,
              "history": []}
     best_weights = None
     ckpt = Path(checkpoint) if checkpoint else None
