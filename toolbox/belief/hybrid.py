@@ -19,6 +19,8 @@ the types (large when no type explains the measurement) and the log evidence log
 
 from __future__ import annotations
 
+from typing import Any
+
 import casadi as ca
 import numpy as np
 
@@ -98,7 +100,8 @@ class HybridTypeBelief:
         u = ca.SX.sym("u", f.control_dim)
         G_of = ca.Function("G", [s, u], [ca.jacobian(f.step_function.call([mean, u])[0], u)])
         Q = ca.DM(np.asarray(f.process_noise))
-        log_joint, updates = [], []
+        log_joint: Any = []  # the list, then its vertcat
+        updates = []
         for i, log_prior in enumerate(h._log_prior(b)):
             nominal = 0.5 * (low[i, :] + high[i, :]).T  # n_θ, the centre of U_θ(x̂)
             spread = (high[i, :] - low[i, :]).T

@@ -18,6 +18,7 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -130,7 +131,7 @@ class BoxTypeHypotheses:
         x = ca.SX.sym("x", self.physical_dim)
         y = ca.SX.sym("y", self.control_dim)
         _, _, mean = self._type_means(x)
-        log_joint = []
+        log_joint: Any = []  # the list, then its vertcat
         for i, log_prior in enumerate(self._log_prior(b)):
             d = y - mean[i, :].T
             log_joint.append(log_prior - 0.5 * ca.sumsqr(d) / self.likelihood_sigma**2)

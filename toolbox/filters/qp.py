@@ -23,6 +23,7 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -185,7 +186,7 @@ def solve_projection_small(u_ref, a, c, lo, hi, *, residual_tol: float | None = 
     tol = 64.0 * torch.finfo(u_ref.dtype).eps if residual_tol is None else float(residual_tol)
     r_rows, a_rows, c_rows = u_ref.detach().tolist(), a.detach().tolist(), c.detach().tolist()
     results = [_project_one(r_rows[b], a_rows[b], c_rows[b], lo_list, hi_list, tol) for b in range(B)]
-    like = dict(dtype=u_ref.dtype, device=u_ref.device)
+    like: dict[str, Any] = dict(dtype=u_ref.dtype, device=u_ref.device)
     u = torch.tensor([res[0] for res in results], **like).reshape(B, m)
     return QPSolution(
         u=u,

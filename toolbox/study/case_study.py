@@ -24,6 +24,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -396,7 +397,7 @@ def compare_filters(sc, settings: StudySettings, *, executor=None, progress: boo
         check_safety_scores(r)
         with torch.no_grad():
             inside = flt.value(initial.states) >= 0
-        entry = {"opponent": _describe(opponent), "volume": float(inside.float().mean())}
+        entry: dict[str, Any] = {"opponent": _describe(opponent), "volume": float(inside.float().mean())}
         for where, rows in (("all", torch.ones_like(inside)), ("omega0", inside)):
             entry[where] = _permissiveness(r, rows, sc.dt_s)
         out["filters"][kind] = entry

@@ -7,7 +7,7 @@ Everything here returns CasADi SX expressions; numeric forms are derived by
 from __future__ import annotations
 
 import math
-from typing import Callable
+from typing import Any, Callable
 
 import casadi as ca
 
@@ -46,7 +46,7 @@ def rk4_step(
 
 def box_contains(u: ca.SX, low: ca.SX, high: ca.SX, tolerance: float = 1e-9) -> ca.SX:
     """1 if ``low - tol <= u <= high + tol`` in every coordinate, else 0 (u, low, high: column vectors)."""
-    inside = 1
+    inside: Any = 1  # an SX once a coordinate is tested
     for i in range(u.shape[0]):
         inside = ca.logic_and(inside, ca.logic_and(u[i] >= low[i] - tolerance, u[i] <= high[i] + tolerance))
     return inside

@@ -168,7 +168,7 @@ def _league_opponents(scenario) -> list:
     """Scripted state-feedback members of the league for the collected data (those that need no filter)."""
     from toolbox.rollout.league import ConstantPlan, LeadPursuit, default_constant_coordinates
 
-    members = []
+    members: list[Any] = []
     layout = getattr(scenario, "layout", None)
     if isinstance(layout, dict) and "ego" in layout and "human" in layout:
         members.append(LeadPursuit(scenario))
