@@ -144,7 +144,7 @@ def _cmd_attack(args: argparse.Namespace) -> int:
         from toolbox.networks.artifacts import load_network
 
         sc = scenarios.get(args.scenario)
-        adversary = load_network(args.adversary, sc.feature_function("belief_features"))
+        adversary = load_network(args.adversary, sc.feature_function("belief_features"))  # type: ignore[attr-defined]
     members = tuple(m for m in args.members.split(",") if m) if args.members else None
     report = run_attack(filter_name=args.filter, physical=args.physical, n=args.n, seed=args.seed, members=members,
                         mpc_plans=args.mpc_plans, mpc_pieces=args.mpc_pieces, adversary=adversary, out=args.json,

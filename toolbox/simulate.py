@@ -86,7 +86,7 @@ def simulate(*, n: int, seed: int, filter_name: str = "none", level: float = 0.0
         anticipated = flt if flt is not None else None
         ego = (lambda s: anticipated.filter(s, sc.task_policy(s, check=False)).actions) if anticipated is not None \
             else (lambda s: sc.task_policy(s, check=False))
-        opp = sc.sampled_opponent(GreedyOpponent(sc, sc.value, ego, opponent_model=opponent_model))
+        opp = sc.sampled_opponent(GreedyOpponent(sc, sc.value, ego, opponent_model=opponent_model))  # type: ignore[attr-defined]
         otext = opp.describe() + ", anticipating the filtered ego action"
     elif opponent_name == "adversary" and free:
         from toolbox.filters import make_filter
@@ -95,7 +95,7 @@ def simulate(*, n: int, seed: int, filter_name: str = "none", level: float = 0.0
         opp = sc.sampled_opponent(free_adversary(sc, target))
         otext = opp.describe() + (" (of the filter's V)" if flt is not None else " (of the shipped switch filter's V)")
     elif opponent_name == "adversary":
-        opp = sc.adversary
+        opp = sc.adversary  # type: ignore[attr-defined]
         otext = "shipped adversarial policy π_o(z, θ*), projected into A*"
     else:
         raise ValueError(f"opponent_name must be nominal, adversary or greedy, got {opponent_name!r}")

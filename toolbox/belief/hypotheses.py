@@ -117,7 +117,7 @@ class BoxTypeHypotheses:
         """log b(θ) = Σ_f log b_f(θ_f) for each joint type θ (factored prior)."""
         slices = self.family_slices()
         return [
-            sum(ca.log(b[slices[f].start + m]) for f, m in enumerate(members))
+            sum(ca.log(b[slices[f].start + m]) for f, m in enumerate(members))  # type: ignore[misc]
             for members in self.joint_types()
         ]
 
@@ -200,8 +200,8 @@ class BoxTypeHypotheses:
                 ratio_lo, ratio_hi = 0, 0  # bounds of Σ_{θ ∉ S} w_θ / Σ_{θ' ∈ S} w_θ'
                 for i in outside:
                     ranges = [affine_range(i, j) for j in inside]
-                    ratio_lo = ratio_lo + 1 / sum(ca.exp(hi) for _, hi in ranges)
-                    ratio_hi = ratio_hi + 1 / sum(ca.exp(lo) for lo, _ in ranges)
+                    ratio_lo = ratio_lo + 1 / sum(ca.exp(hi) for _, hi in ranges)  # type: ignore[assignment]
+                    ratio_hi = ratio_hi + 1 / sum(ca.exp(lo) for lo, _ in ranges)  # type: ignore[assignment]
                 m_lo.append(1 / (1 + ratio_hi))
                 m_hi.append(1 / (1 + ratio_lo))
             floor = self.belief_floor
@@ -224,7 +224,7 @@ class BoxTypeHypotheses:
         for members in self.joint_types():
             ok = 1
             for f, m in enumerate(members):
-                ok = ca.logic_and(ok, b[slices[f].start + m] >= eps[f])
+                ok = ca.logic_and(ok, b[slices[f].start + m] >= eps[f])  # type: ignore[assignment]
             mask.append(ok)
         return ca.Function(
             "plausible", [b, eps], [ca.vertcat(*mask)], ["b", "thresholds"], ["mask"]
@@ -273,7 +273,7 @@ class BoxTypeHypotheses:
         (mask,) = self.plausible().call([b, eps])
         inside = 0
         for i in range(self.n_types):
-            inside = ca.logic_or(inside, ca.logic_and(mask[i], box_contains(u, low[i, :].T, high[i, :].T)))
+            inside = ca.logic_or(inside, ca.logic_and(mask[i], box_contains(u, low[i, :].T, high[i, :].T)))  # type: ignore[assignment]
         return ca.Function(
             "inferred_bound_contains", [b, x, u, eps], [inside], ["b", "x", "u", "thresholds"], ["inside"]
         )

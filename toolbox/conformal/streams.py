@@ -77,7 +77,7 @@ if len(set(STREAMS.values())) != len(STREAMS):  # pragma: no cover - a guard on 
 
 def check_seed(seed: object, name: str = "seed") -> int:
     """A seed as a Python int in [0, 2**64), else a ValueError naming ``name``."""
-    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, numbers.Integral) or not 0 <= seed < SEED_LIMIT:
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, numbers.Integral) or not 0 <= seed < SEED_LIMIT:  # type: ignore[operator]
         raise ValueError(f"{name} must be an integer in [0, 2**64), got {seed!r}")
     return int(seed)
 

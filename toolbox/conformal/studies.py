@@ -253,7 +253,7 @@ def sweep_levels(
             safety_filter = make_filter(level)
             certificates.append(verify(scenario, safety_filter, method=method, n=n, confidence=beta, seed=seed,
                                        level=level, **verify_options))
-    return LevelSweep(levels=grid, methods=names, certificates=tuple(certificates), confidence=beta)
+    return LevelSweep(levels=grid, methods=names, certificates=tuple(certificates), confidence=beta)  # type: ignore[arg-type]
 
 
 def baseline_level(sweep: LevelSweep, *, reference_level: Optional[float] = None) -> Optional[float]:
@@ -398,9 +398,9 @@ def locate_baseline_level(
                              and lower is not None) else "grid"
     extra: list[Certificate] = []
     if search == "bisection":
-        while round(upper - lower, 9) > tolerance and len(extra) < max_steps:
-            middle = round(0.5 * (lower + upper), 9)  # readable levels; tolerance ≥ 1e-6 keeps it inside
-            certificate = certify_directcp(middle)
+        while round(upper - lower, 9) > tolerance and len(extra) < max_steps:  # type: ignore[operator]
+            middle = round(0.5 * (lower + upper), 9)  # type: ignore[operator]  # readable levels; tolerance ≥ 1e-6 keeps it inside
+            certificate = certify_directcp(middle)  # type: ignore[misc]
             _check_extra_certificate(certificate, middle, sweep.confidence)
             extra.append(certificate)
             if certificate.coverage >= target:
@@ -454,7 +454,7 @@ def directcp_certifier(scenario, make_filter: Callable[[float], Any], *, n: int,
 
     def certify_directcp(level: float) -> Certificate:
         if level not in cache:
-            cache[level] = verify(scenario, make_filter(level), method="directcp", n=n, confidence=confidence,
+            cache[level] = verify(scenario, make_filter(level), method="directcp", n=n, confidence=confidence,  # type: ignore[assignment]
                                   seed=seed, level=level, **verify_options)
         return cache[level]
 
@@ -505,8 +505,8 @@ class RejectionRates:
     n_samples: int
     seed: int
     n_nan: int
-    _value: np.ndarray = field(default=None, repr=False, compare=False)  # V(z_0), NaN kept
-    _score: np.ndarray = field(default=None, repr=False, compare=False)  # h_L(z_0), NaN kept
+    _value: np.ndarray = field(default=None, repr=False, compare=False)  # type: ignore[arg-type]  # V(z_0), NaN kept
+    _score: np.ndarray = field(default=None, repr=False, compare=False)  # type: ignore[arg-type]  # h_L(z_0), NaN kept
 
     def rate(self, method: str, level: float) -> float:
         """The rejection rate of ``method`` at any δ, from the stored V and h_L of the fresh states."""

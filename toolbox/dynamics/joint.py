@@ -35,7 +35,7 @@ class EgoOpponentSteps:
 
         def build() -> ca.Function:
             ne = self.ego.state_dim
-            x = ca.SX.sym("x", self.physical_dim)
+            x = ca.SX.sym("x", self.physical_dim)  # type: ignore[attr-defined]
             ue = ca.SX.sym("u_e", self.ego.control_dim)
             uo = ca.SX.sym("u_o", self.opponent.control_dim)
             (xe,) = self.ego.step.call([x[:ne], ue])
@@ -49,7 +49,7 @@ class EgoOpponentSteps:
 
         def build() -> ca.Function:
             ne = self.ego.state_dim
-            z = ca.SX.sym("z", self.state_dim)
+            z = ca.SX.sym("z", self.state_dim)  # type: ignore[attr-defined]
             ue = ca.SX.sym("u_e", self.ego.control_dim)
             (xe,) = self.ego.step.call([z[:ne], ue])
             return ca.Function("F_ego", [z, ue], [xe], ["z", "u_e"], ["x_e_next"])

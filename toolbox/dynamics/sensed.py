@@ -58,7 +58,7 @@ class SensedInteractionSystem(EgoOpponentSteps):
 
     # ---- the game's view: the opponent's action is (u_o, w) ---------------------------------------
     @property
-    def opponent(self) -> DiscreteSystem:
+    def opponent(self) -> DiscreteSystem:  # type: ignore[override]
         """The opponent as the game sees it: control (u_o, w), the sensor error w ignored by the physics."""
 
         def build() -> DiscreteSystem:

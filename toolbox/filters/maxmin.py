@@ -34,7 +34,7 @@ def task_candidate_index(scenario: InteractionScenario, n_candidates: int) -> in
     """Column of the task action in :func:`ego_candidates`: the scenario's ``task_candidate_index`` when it
     declares ``ego_action_candidates``, else the last column (the default grid appends it)."""
     if hasattr(scenario, "ego_action_candidates"):
-        return int(scenario.task_candidate_index)
+        return int(scenario.task_candidate_index)  # type: ignore[attr-defined]
     return n_candidates - 1
 
 
@@ -115,19 +115,19 @@ def minimax_grid(
     values = torch.empty(P, I, dtype=states.dtype, device=states.device)
     step = max(1, chunk_rows // max(I, 1))
     if separable is not None:
-        if separable.ego_dim != ego_next.shape[-1]:
+        if separable.ego_dim != ego_next.shape[-1]:  # type: ignore[union-attr]
             raise ValueError(f"separable features split z after {separable.ego_dim} entries, but the ego part of "
-                             f"the state has {ego_next.shape[-1]}")
+                             f"the state has {ego_next.shape[-1]}")  # type: ignore[union-attr]
         opp_features = separable.opponent(opp_next)  # (P, d_o): once per opponent candidate
     for start in range(0, P, step):
         r = rows[start:start + step]
-        e = ego_next[r]  # (p, I, ne)
-        o = opp_next[start:start + step, None, :].expand(-1, I, -1)
+        e = ego_next[r]  # type: ignore[index]  # (p, I, ne)
+        o = opp_next[start:start + step, None, :].expand(-1, I, -1)  # type: ignore[index]
         if separable is None:
             values[start:start + step] = value(torch.cat([e, o], dim=-1).reshape(-1, states.shape[1])).reshape(-1, I)
         else:
             pair = separable.pair(torch.cat([e, o], dim=-1))  # (p, I, d_p)
-            values[start:start + step] = value.head_from_parts(pair, opp_features[start:start + step],
+            values[start:start + step] = value.head_from_parts(pair, opp_features[start:start + step],  # type: ignore[attr-defined]
                                                                separable).to(states.dtype)
     table = torch.full((B, K, I), float("inf"), dtype=states.dtype, device=states.device)
     table[rows, cols] = values

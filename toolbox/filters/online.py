@@ -148,9 +148,9 @@ class _NumericFunction:
         self._inputs = [np.zeros(function.nnz_in(i)) for i in range(function.n_in())]
         self._outputs = [np.zeros(function.nnz_out(i)) for i in range(function.n_out())]
         for i, array in enumerate(self._inputs):
-            self._buffer.set_arg(i, memoryview(array))
+            self._buffer.set_arg(i, memoryview(array))  # type: ignore[arg-type, call-arg]
         for i, array in enumerate(self._outputs):
-            self._buffer.set_res(i, memoryview(array))
+            self._buffer.set_res(i, memoryview(array))  # type: ignore[arg-type, call-arg]
         self._lock = threading.Lock()
 
     def __call__(self, *inputs) -> list[np.ndarray]:
@@ -190,7 +190,7 @@ def _functional_layers(body: torch.nn.Module) -> list | None:
         if type(layer) is torch.nn.Linear:
             layers.append(layer)
         elif type(layer) in _ACTIVATION_FUNCTIONS:
-            layers.append(_ACTIVATION_FUNCTIONS[type(layer)])
+            layers.append(_ACTIVATION_FUNCTIONS[type(layer)])  # type: ignore[arg-type]
         else:
             return None
     return layers
@@ -283,7 +283,7 @@ class OnlineEvaluator:
             raise ValueError(f"no online evaluator: {reason}")
         self.scenario, self.value, self.bound = scenario, value, bound
         features = _feature_function(value)
-        self.functions = successor_functions(scenario, features, full_box=isinstance(bound, FullBound))
+        self.functions = successor_functions(scenario, features, full_box=isinstance(bound, FullBound))  # type: ignore[arg-type]
         self._candidates = _NumericFunction(self.functions.candidates)
         self._jacobian = _NumericFunction(self.functions.feature_jacobian)
         self._mapped: dict[int, tuple[_NumericFunction, _NumericFunction]] = {}
@@ -311,14 +311,14 @@ class OnlineEvaluator:
         """The opponent and ego parts mapped over k candidates (built on first use of each k)."""
         if k not in self._mapped:
             with self._mapped_lock:
-                self._mapped[k] = tuple(_NumericFunction(f) for f in self.functions.mapped(k))
+                self._mapped[k] = tuple(_NumericFunction(f) for f in self.functions.mapped(k))  # type: ignore[assignment]
         return self._mapped[k]
 
     def _mlp(self, phi: np.ndarray, *, requires_grad: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """(input, output) of V's MLP on feature rows (P, d) -> (P,), cast to its dtype as ValueNetwork does."""
         dtype = self.value.body.layers[0].weight.dtype
-        numpy_dtype = _NUMPY_DTYPES.get(dtype)
-        x = torch.from_numpy(phi).to(dtype) if numpy_dtype is None else torch.from_numpy(phi.astype(numpy_dtype))
+        numpy_dtype = _NUMPY_DTYPES.get(dtype)  # type: ignore[arg-type]
+        x = torch.from_numpy(phi).to(dtype) if numpy_dtype is None else torch.from_numpy(phi.astype(numpy_dtype))  # type: ignore[arg-type]
         x.requires_grad_(requires_grad)
         return x, _run_mlp(self.value.body, self._layers, x)[:, 0]
 

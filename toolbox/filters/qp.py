@@ -429,7 +429,7 @@ class QPFilter(SafetyFilter):
         u_o = candidates[index, worst.argmin[index]]
         refined = worst.refined[index]
         if bool(refined.any()):
-            low, high, _ = self.bound.boxes(states[index])
+            low, high, _ = self.bound.boxes(states[index])  # type: ignore[misc]
             arange = torch.arange(index.numel(), device=index.device)
             lo, hi = low[arange, worst.box[index]], high[arange, worst.box[index]]
             u_o = torch.where(refined[:, None], lo + worst.fraction[index] * (hi - lo), u_o)
@@ -582,7 +582,7 @@ class QPFilter(SafetyFilter):
                 c = (shift - u_task.dtype.type(v)) + (a * u_lin).sum()  # a·u ≥ c, as in _linearise
                 qp_status, u_star = self._solve_one(u_task, a, c, lo, hi)
                 if qp_status in _UNSOLVED_STATUS:
-                    status = _UNSOLVED_STATUS[qp_status]
+                    status = _UNSOLVED_STATUS[qp_status]  # type: ignore[index]
                     break
                 u_bar = u_star
                 value, k = successors.worst_case(u_star)  # the true constraint at u*

@@ -58,7 +58,7 @@ def network_hash(module: torch.nn.Module) -> str:
         digest.update(json.dumps(spec.to_dict(), sort_keys=True).encode())
     state = module.state_dict()
     if not state and hasattr(module, "describe"):
-        digest.update(str(module.describe()).encode())
+        digest.update(str(module.describe()).encode())  # type: ignore[operator]
     for name in sorted(state):
         tensor = state[name].detach().to(device="cpu", dtype=torch.float32).contiguous()
         digest.update(f"{name}|{tuple(tensor.shape)}|".encode())
@@ -71,7 +71,7 @@ def save_network(module: torch.nn.Module, path: str | Path, metadata: dict) -> P
     path = Path(path).with_suffix(".safetensors")
     path.parent.mkdir(parents=True, exist_ok=True)
     meta = dict(metadata)
-    meta["spec"] = module.spec.to_dict()
+    meta["spec"] = module.spec.to_dict()  # type: ignore[operator, union-attr]
     tensors = {k: v.detach().to(torch.float32).contiguous().cpu() for k, v in module.state_dict().items()}
     save_file(tensors, str(path), metadata={"toolbox": json.dumps(meta, sort_keys=True)})
     path.with_suffix(".json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
@@ -136,7 +136,7 @@ def load_artifact(scenario, name: str, *, dtype: torch.dtype = torch.float32,
     if recorded_hash is not None and recorded_hash != parameters_hash(sc):
         raise ValueError(f"artifact {path} was trained on other parameters of {scenario_name!r} than this "
                          f"scenario's (parameters hash {recorded_hash[:12]}… vs {parameters_hash(sc)[:12]}…)")
-    features = sc.feature_function(meta["spec"]["features"])
+    features = sc.feature_function(meta["spec"]["features"])  # type: ignore[attr-defined]
     return load_network(path, features, dtype=dtype, device=device)
 
 

@@ -122,8 +122,8 @@ def _ibp_with_preactivations(modules: list[nn.Module], lo: torch.Tensor, hi: tor
             pre.append((lo, hi))
             lo, hi = layer(lo), layer(hi)
         else:
-            centre = nn.functional.linear(0.5 * (lo + hi), layer.weight, layer.bias)
-            radius = nn.functional.linear(0.5 * (hi - lo), layer.weight.abs())
+            centre = nn.functional.linear(0.5 * (lo + hi), layer.weight, layer.bias)  # type: ignore[arg-type]
+            radius = nn.functional.linear(0.5 * (hi - lo), layer.weight.abs())  # type: ignore[operator]
             lo, hi = centre - radius, centre + radius
     return lo, hi, pre
 
@@ -131,8 +131,8 @@ def _ibp_with_preactivations(modules: list[nn.Module], lo: torch.Tensor, hi: tor
 def _linear_lower(modules: list[nn.Module], lo: torch.Tensor, hi: torch.Tensor,
                   pre: list[tuple[torch.Tensor, torch.Tensor]], sign: float) -> torch.Tensor:
     """The backward pass: a lower bound (...,) of sign · y over the box, from linear ReLU relaxations."""
-    coefficient = sign * modules[-1].weight[0].expand(*lo.shape[:-1], -1)  # (..., width)
-    constant = sign * modules[-1].bias[0] * torch.ones(lo.shape[:-1], dtype=lo.dtype, device=lo.device)
+    coefficient = sign * modules[-1].weight[0].expand(*lo.shape[:-1], -1)  # type: ignore[index]  # (..., width)
+    constant = sign * modules[-1].bias[0] * torch.ones(lo.shape[:-1], dtype=lo.dtype, device=lo.device)  # type: ignore[index]
     relu_index = len(pre)
     for layer in reversed(modules[:-1]):
         if isinstance(layer, nn.ReLU):
@@ -147,8 +147,8 @@ def _linear_lower(modules: list[nn.Module], lo: torch.Tensor, hi: torch.Tensor,
             constant = constant + (coefficient.clamp(max=0) * intercept).sum(-1)
             coefficient = coefficient * torch.where(coefficient >= 0, lower_slope, chord)
         else:
-            constant = constant + coefficient @ layer.bias
-            coefficient = coefficient @ layer.weight
+            constant = constant + coefficient @ layer.bias  # type: ignore[operator]
+            coefficient = coefficient @ layer.weight  # type: ignore[operator]
     centre, radius = 0.5 * (lo + hi), 0.5 * (hi - lo)
     return constant + (coefficient * centre).sum(-1) - (coefficient.abs() * radius).sum(-1)
 
@@ -221,7 +221,7 @@ def network_interval(network, states_lo: torch.Tensor, states_hi: torch.Tensor, 
         raise TypeError(f"{type(network).__name__} has no interval bounds: its features need an interval twin")
     points = ()
     if exact and states_lo.ndim >= 1 and states_lo.numel():
-        points = (states_lo == states_hi).reshape(-1, states_lo.shape[-1]).all(dim=0).nonzero()[:, 0].tolist()
+        points = (states_lo == states_hi).reshape(-1, states_lo.shape[-1]).all(dim=0).nonzero()[:, 0].tolist()  # type: ignore[assignment]
     f_lo, f_hi = _feature_interval(network._features, states_lo, states_hi, points)
     dtype = network.body.layers[0].weight.dtype
     f_lo, f_hi = f_lo.to(dtype), f_hi.to(dtype)

@@ -151,7 +151,7 @@ class ValueNetwork(_FeatureNetwork):
     def head(self, features: torch.Tensor) -> torch.Tensor:
         """V from precomputed features φ(z): (…, input_dim) -> (…), in the network's dtype (value iteration
         assembles φ from parts, :mod:`toolbox.symbolic.separable`)."""
-        return self.body(features.to(self.body.layers[0].weight.dtype))[..., 0]
+        return self.body(features.to(self.body.layers[0].weight.dtype))[..., 0]  # type: ignore[arg-type]
 
     def head_from_parts(self, pair: torch.Tensor, opponent: torch.Tensor, separable) -> torch.Tensor:
         """V from φ given in the two parts of ``separable`` (:class:`~toolbox.symbolic.separable.SeparableFeatures`):
@@ -166,11 +166,11 @@ class ValueNetwork(_FeatureNetwork):
         first = self.body.layers[0]
         dtype = first.weight.dtype
         P, I = pair.shape[:2]
-        x = torch.cat([pair.to(dtype), opponent.to(dtype)[:, None, :].expand(-1, I, -1)], dim=-1).reshape(P * I, -1)
-        weight = first.weight.index_select(1, separable.order.to(first.weight.device))
+        x = torch.cat([pair.to(dtype), opponent.to(dtype)[:, None, :].expand(-1, I, -1)], dim=-1).reshape(P * I, -1)  # type: ignore[arg-type]
+        weight = first.weight.index_select(1, separable.order.to(first.weight.device))  # type: ignore[operator]
         rows = self.body.block_rows or max(P * I, 1)
         rest = self.body.layers[1:]
-        out = [rest(torch.nn.functional.linear(x[i:i + rows], weight, first.bias)) for i in range(0, P * I, rows)]
+        out = [rest(torch.nn.functional.linear(x[i:i + rows], weight, first.bias)) for i in range(0, P * I, rows)]  # type: ignore[arg-type]
         return (torch.cat(out) if out else x.new_zeros(0, 1))[..., 0].reshape(P, I)
 
 
@@ -178,7 +178,7 @@ class ScoreNetwork(_FeatureNetwork):
     """h_L(z): a logit, ≥ 0 where inference is predicted to hold (paper Sec. 4.2)."""
 
     def forward(self, states: torch.Tensor) -> torch.Tensor:
-        return self.body(self._features(states).to(self.body.layers[0].weight.dtype))[..., 0].to(states.dtype)
+        return self.body(self._features(states).to(self.body.layers[0].weight.dtype))[..., 0].to(states.dtype)  # type: ignore[arg-type]
 
 
 class PolicyNetwork(_FeatureNetwork):

@@ -60,7 +60,7 @@ class RolloutResult:
             safety_score=self.safety_score[index], completed=self.completed[index],
             inference_failed=self.inference_failed[index], interventions=self.interventions[index],
             solver_failures=self.solver_failures[index], nan_values=self.nan_values[index],
-            states=pick(self.states), empty_bounds=self.empty_bounds[index], progress=pick(self.progress),
+            states=pick(self.states), empty_bounds=self.empty_bounds[index], progress=pick(self.progress),  # type: ignore[index]
             completion_step=pick(self.completion_step), horizon=self.horizon)
 
     # ---- permissiveness ---------------------------------------------------------------------------
@@ -110,7 +110,7 @@ class RolloutResult:
 
     @staticmethod
     def concatenate(parts: list["RolloutResult"]) -> "RolloutResult":
-        states = None if any(p.states is None for p in parts) else torch.cat([p.states for p in parts])
+        states = None if any(p.states is None for p in parts) else torch.cat([p.states for p in parts])  # type: ignore[misc]
 
         def joined(name: str):
             return None if any(getattr(p, name) is None for p in parts) else torch.cat([getattr(p, name) for p in parts])
@@ -124,7 +124,7 @@ class RolloutResult:
             solver_failures=torch.cat([p.solver_failures for p in parts]),
             nan_values=torch.cat([p.nan_values for p in parts]),
             states=states,
-            empty_bounds=torch.cat([p.empty_bounds for p in parts]),
+            empty_bounds=torch.cat([p.empty_bounds for p in parts]),  # type: ignore[misc]
             progress=joined("progress"),
             completion_step=joined("completion_step"),
             horizon=horizons.pop() if len(horizons) == 1 else 0,
@@ -214,13 +214,13 @@ def rollout(
         completion_step = torch.where(now & ~completed, step + 1, completion_step).to(torch.int32)
         completed |= now
         if record:
-            trajectory.append(z)
+            trajectory.append(z)  # type: ignore[union-attr]
         if progress is not None:
             progress(1)
     return RolloutResult(
         safety_score=J, completed=completed, inference_failed=inference_failed, interventions=interventions,
         solver_failures=solver_failures, nan_values=nan_values,
-        states=torch.stack(trajectory, dim=1) if record else None, empty_bounds=empty_bounds,
-        progress=None if progress_0 is None else scenario.task_progress(z) - progress_0,
+        states=torch.stack(trajectory, dim=1) if record else None, empty_bounds=empty_bounds,  # type: ignore[arg-type]
+        progress=None if progress_0 is None else scenario.task_progress(z) - progress_0,  # type: ignore[operator]
         completion_step=completion_step, horizon=T,
     )

@@ -156,8 +156,8 @@ def run_attack(*, filter_name: str = "switch", physical: bool = False, n: int = 
     flt = make_filter(sc, filter_name, level=0.0, physical=physical, fallback=fallback)
     value = getattr(flt, "value", None)
     if value is None:
-        value = sc.physical_value if physical else sc.value
-    pool = default_members(sc, flt, adversary=sc.adversary if adversary is None else adversary,
+        value = sc.physical_value if physical else sc.value  # type: ignore[attr-defined]
+    pool = default_members(sc, flt, adversary=sc.adversary if adversary is None else adversary,  # type: ignore[attr-defined]
                            mpc_plans=mpc_plans, mpc_pieces=mpc_pieces, seed=attack_stream(seed, 1),
                            opponent_model=opponent_model)
     chosen = select_members(pool, list(members) if members is not None else None)

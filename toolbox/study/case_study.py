@@ -396,7 +396,7 @@ def compare_filters(sc, settings: StudySettings, *, executor=None, progress: boo
                               executor=executor, progress=progress)
         check_safety_scores(r)
         with torch.no_grad():
-            inside = flt.value(initial.states) >= 0
+            inside = flt.value(initial.states) >= 0  # type: ignore[attr-defined]
         entry: dict[str, Any] = {"opponent": _describe(opponent), "volume": float(inside.float().mean())}
         for where, rows in (("all", torch.ones_like(inside)), ("omega0", inside)):
             entry[where] = _permissiveness(r, rows, sc.dt_s)
@@ -471,10 +471,10 @@ def _figures(sc, V, h_L, adversary, settings, result: StudyResult, out: Path) ->
     flt = make_filter(sc, settings.filter, level=levels[0], fallback=settings.fallback)
     traj = rollout(sc, flt, adversary, init, record=True)
     # show the trajectory whose class belief stayed closest to uniform the longest (the deceptive kind)
-    b_ped = traj.states[:, :, 7]
+    b_ped = traj.states[:, :, 7]  # type: ignore[index]
     i = int((b_ped - 0.5).abs().mean(dim=1).argmin())
     paths.append(figures.plot_belief_trajectory(
-        traj.states[i].numpy(), sc.dt_s, sc.parameters.class_threshold, out / "belief_trajectory.png",
+        traj.states[i].numpy(), sc.dt_s, sc.parameters.class_threshold, out / "belief_trajectory.png",  # type: ignore[index]
         title=f"b(ped) vs the adversary (true type: {sc.describe_type(int(init.true_types[i]))}, "
               f"J = {float(traj.safety_score[i]):.2f})"))
     return [str(p) for p in paths]

@@ -140,11 +140,11 @@ def evaluate_quality(*, n: int = 20000, seed: int = 0, workers: int = 2, shard_s
     belief = make_filter(sc, filter_name, level=0.0, fallback=fallback)
     physical_filter = make_filter(sc, filter_name, level=0.0, physical=True, fallback=fallback)
     if opponent_model == "typed":
-        adversary_b = adversary_p = sc.adversary
+        adversary_b = adversary_p = sc.adversary  # type: ignore[attr-defined]
     else:
         adversary_b, adversary_p = free_adversary(sc, belief), free_adversary(sc, physical_filter)
-    init_b = sample_region(sc, SafeSetRegion(sc.value, 0.0), n, quality_seed, progress=progress).initial
-    init_p = (sample_region(sc, SafeSetRegion(sc.physical_value, 0.0), n, quality_seed, progress=progress).initial
+    init_b = sample_region(sc, SafeSetRegion(sc.value, 0.0), n, quality_seed, progress=progress).initial  # type: ignore[attr-defined]
+    init_p = (sample_region(sc, SafeSetRegion(sc.physical_value, 0.0), n, quality_seed, progress=progress).initial  # type: ignore[attr-defined]
               if physical else None)
     executor = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_one_thread) if workers > 1 else None
     def _run(flt, initial, *, confine: bool, adversary) -> RolloutResult:
@@ -171,8 +171,8 @@ def evaluate_quality(*, n: int = 20000, seed: int = 0, workers: int = 2, shard_s
             executor.shutdown()
     fresh = sc.sample_initial_states(n, generator(seed, "quality_volume"))
     with torch.no_grad():
-        vol_b = float((sc.value(fresh.states) >= 0).float().mean())
-        vol_p = float((sc.physical_value(fresh.states) >= 0).float().mean())
+        vol_b = float((sc.value(fresh.states) >= 0).float().mean())  # type: ignore[attr-defined]
+        vol_p = float((sc.physical_value(fresh.states) >= 0).float().mean())  # type: ignore[attr-defined]
     held = ~rb.inference_failed
     unsafe = rb.unsafe
     report = QualityReport(

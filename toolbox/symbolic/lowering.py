@@ -609,7 +609,7 @@ class TorchFunction:
                 exact_positions[key] = frozenset(int(i) for i in exact.get(key, ()))
             else:
                 lows[key] = highs[key] = value
-                exact_positions[key] = None  # every entry
+                exact_positions[key] = None  # type: ignore[assignment]  # every entry
         lo_inputs, hi_inputs = self._bind((), lows), self._bind((), highs)
         for name, lo, hi in zip(names, lo_inputs, hi_inputs):
             if lo.shape != hi.shape:
@@ -639,7 +639,7 @@ class TorchFunction:
         signature = tuple(frozenset(range(self._function.numel_in(i))) if exact_positions[n] is None
                           else exact_positions[n] for i, n in enumerate(names))
         compiled = self._interval_program(signature)
-        key = (dtype, device)
+        key = (dtype, device)  # type: ignore[assignment]
         if key not in compiled.constants:
             compiled.constants[key] = tuple(torch.tensor(v, dtype=dtype, device=device) for v in compiled.values)
         pairs = [x for pair in zip(lo_inputs, hi_inputs) for x in pair]

@@ -106,12 +106,12 @@ class SeparableFeatures:
     def pair(self, states: torch.Tensor) -> torch.Tensor:
         """(…, n) -> (…, d_p): the entries that read the ego block."""
         out = self._pair(states)
-        return out[0] if isinstance(out, (tuple, list)) else out
+        return out[0] if isinstance(out, (tuple, list)) else out  # type: ignore[return-value]
 
     def opponent(self, rest: torch.Tensor) -> torch.Tensor:
         """(…, n − ego_dim) -> (…, d_o): the entries that read only the rest of z."""
         out = self._opponent(rest)
-        return out[0] if isinstance(out, (tuple, list)) else out
+        return out[0] if isinstance(out, (tuple, list)) else out  # type: ignore[return-value]
 
     def assemble(self, pair: torch.Tensor, opponent: torch.Tensor) -> torch.Tensor:
         """φ in its original order from the two parts (leading dimensions broadcast)."""

@@ -76,7 +76,7 @@ def label_inference(scenario: InteractionScenario, safety_filter, opponent, init
     labels = []
     with tqdm(total=len(initial), desc="labelling h_L data", unit="traj", disable=not progress) as bar:
         for start in range(0, len(initial), shard_size):
-            part = initial.subset(slice(start, start + shard_size))
+            part = initial.subset(slice(start, start + shard_size))  # type: ignore[arg-type]
             result = rollout(scenario, safety_filter, opponent, part)
             labels.append(~result.inference_failed)
             bar.update(len(part))
@@ -172,7 +172,7 @@ def train_inference_score(scenario: InteractionScenario, safety_filter, opponent
             _save_labels(label_cache, y_train, y_test, scenario, safety_filter, opponent, settings)
     else:
         y_train, y_test = y_train_test
-    feat = scenario.feature_function(settings.features)
+    feat = scenario.feature_function(settings.features)  # type: ignore[attr-defined]
     in_dim = int(feat(torch.zeros(1, scenario.state_dim, dtype=scenario.dtype)).shape[-1])
     spec = NetworkSpec(kind="score", features=settings.features, input_dim=in_dim, output_dim=1,
                        width=settings.width, depth=settings.depth)
@@ -204,7 +204,7 @@ def train_inference_score(scenario: InteractionScenario, safety_filter, opponent
         fail_rate = float((~y_val).float().mean()) if n_val else 0.0
         reject = min(0.5, settings.rejection_per_failure * fail_rate)
         tau = float(torch.quantile(logits_val, reject)) if n_val and reject > 0 else 0.0
-        net.body.layers[-1].bias -= tau
+        net.body.layers[-1].bias -= tau  # type: ignore[assignment, operator]
         report = {"test": classification_report(net(test.states), y_test),
                   "validation": classification_report(net(train.states[n_fit:]), y_val),
                   "fit": classification_report(net(train.states[:n_fit]), y_fit),

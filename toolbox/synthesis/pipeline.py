@@ -215,7 +215,7 @@ def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "ru
 
     def load(stage: str):
         meta = json.loads((work / f"{stage}.json").read_text())
-        return load_network(work / f"{stage}.safetensors", sc.feature_function(meta["spec"]["features"]))
+        return load_network(work / f"{stage}.safetensors", sc.feature_function(meta["spec"]["features"]))  # type: ignore[attr-defined]
 
     def inputs(stage: str) -> dict[str, str]:
         # an upstream stage this run did not train is the shipped network (only the optional stages allow it)
@@ -260,12 +260,12 @@ def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "ru
                                               "best_score": r.best_score, "iterations": r.iterations,
                                               "bellman_targets": r.targets,
                                               "history": r.history, "wall_time_s": round(time.perf_counter() - t)})
-    for stage, vstage, settings, bound, feats in (
+    for stage, vstage, settings, bound, feats in (  # type: ignore[assignment]
             ("fallback", "value", cfg.fallback, sc.inferred_bound(), "belief_features"),
             ("physical_fallback", "physical_value", cfg.physical_fallback, sc.full_bound(), "physical_features")):
         if stage in stages and not done(stage):
             t = time.perf_counter()
-            actor, info = train_fallback(sc, load(vstage), bound, feats, settings, progress=progress)
+            actor, info = train_fallback(sc, load(vstage), bound, feats, settings, progress=progress)  # type: ignore[arg-type]
             info["wall_time_s"] = round(time.perf_counter() - t)
             record(stage, actor, settings, info)
     def deployed(value_net, fallback_net):
@@ -293,8 +293,8 @@ def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "ru
         from toolbox.rollout.opponents import free_adversary
 
         t = time.perf_counter()
-        value_net = load("value") if (work / "value.safetensors").exists() else sc.value
-        fallback_net = load("fallback") if (work / "fallback.safetensors").exists() else sc.fallback
+        value_net = load("value") if (work / "value.safetensors").exists() else sc.value  # type: ignore[attr-defined]
+        fallback_net = load("fallback") if (work / "fallback.safetensors").exists() else sc.fallback  # type: ignore[attr-defined]
         flt = deployed(value_net, fallback_net)
         net, info = train_inference_score(sc, flt, free_adversary(sc, flt), cfg.inference_score, progress=progress,
                                           label_cache=work / "inference_labels_free.safetensors")
@@ -310,8 +310,8 @@ def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "ru
             from toolbox.filters import make_filter
 
             flt = make_filter(sc, "switch", level=0.0)
-        warm = load("adversary") if done("adversary") else sc.adversary
-        adversary, info = train_best_response(sc, flt, warm, cfg.adversary_br, progress=progress)
+        warm = load("adversary") if done("adversary") else sc.adversary  # type: ignore[attr-defined]
+        adversary, info = train_best_response(sc, flt, warm, cfg.adversary_br, progress=progress)  # type: ignore[assignment]
         info["wall_time_s"] = round(time.perf_counter() - t)
         info["filter"] = flt.describe()
         record("adversary_br", adversary, cfg.adversary_br, info)

@@ -68,7 +68,7 @@ def train_fallback(scenario: InteractionScenario, value, bound: OpponentBound, f
 
     torch.manual_seed(torch_seed(settings.seed, "fallback_init"))
     rng = generator(settings.seed, "fallback_data")
-    feat = scenario.feature_function(features)
+    feat = scenario.feature_function(features)  # type: ignore[attr-defined]
     in_dim = int(feat(torch.zeros(1, scenario.state_dim, dtype=scenario.dtype)).shape[-1])
     spec = NetworkSpec(kind="policy", features=features, input_dim=in_dim, output_dim=scenario.ego_control_dim,
                        width=settings.width, depth=settings.depth,
@@ -171,7 +171,7 @@ def _greedy_dataset(scenario, safety_filter, n: int, rng: np.random.Generator) -
     for _ in range(scenario.horizon):
         u_e = safety_filter.filter(z, scenario.task_policy(z, check=False)).actions
         u_o = greedy(z, theta)
-        states.append(z), types.append(theta), actions.append(u_o)
+        states.append(z), types.append(theta), actions.append(u_o)  # type: ignore[func-returns-value]
         z = scenario.step(z, u_e, scenario.project_to_true_type(z, theta, u_o), check=False)
     return torch.cat(states), torch.cat(types), torch.cat(actions)
 
@@ -189,7 +189,7 @@ def train_adversary(scenario: InteractionScenario, safety_filter, settings: Adve
 
     torch.manual_seed(torch_seed(settings.seed, "adversary_init"))
     rng = generator(settings.seed, "adversary_data")
-    feat = scenario.feature_function("belief_features")
+    feat = scenario.feature_function("belief_features")  # type: ignore[attr-defined]
     in_dim = int(feat(torch.zeros(1, scenario.state_dim, dtype=scenario.dtype)).shape[-1]) + scenario.n_types
     spec = NetworkSpec(kind="opponent_policy", features="belief_features", input_dim=in_dim,
                        output_dim=scenario.opponent_control_dim, width=settings.width, depth=settings.depth,
