@@ -7,13 +7,13 @@ import json
 import subprocess
 import sys
 
-HEAVY = ("torch", "casadi", "toolbox.scenarios", "toolbox.filters", "toolbox.rollout", "toolbox.networks",
+HEAVY = ("torch", "casadi", "scipy.stats", "toolbox.scenarios", "toolbox.filters", "toolbox.rollout", "toolbox.networks",
          "toolbox.conformal.regions", "toolbox.conformal.studies")
 
 
 def test_pytest_plugin_imports_nothing_heavy():
     # pytest loads the plugin (entry point pytest11) in every session of every project installed next to
-    # toolbox; it must not pay for torch or CasADi until a fixture or option of it is used.
+    # toolbox; it must not pay for torch, CasADi or scipy.stats until a fixture or option of it is used.
     code = ("import json, sys; import toolbox.conformal.pytest_plugin; "
             f"print(json.dumps([m for m in {list(HEAVY)!r} if m in sys.modules]))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

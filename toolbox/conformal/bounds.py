@@ -12,15 +12,14 @@ in which case, with probability at least ``1 − β``, P(unsafe) ≤ ε. The lef
 * `confidence_for`: β from (N, k, ε);
 * `samples_needed`: N from (ε, β, k).
 
-This module is a leaf: it imports only the standard library, numpy and scipy.
+This module is a leaf: it imports only the standard library, numpy and scipy. scipy.stats, which takes
+a second to import, is imported on first use: the pytest plugin imports this module in every session.
 """
 
 import math
 import numbers
 
 import numpy as np
-from scipy.stats import beta as beta_distribution
-from scipy.stats import binom
 
 __all__ = ["confidence_for", "samples_needed", "violation_bound"]
 
@@ -53,6 +52,8 @@ def violation_bound(n_samples: int, n_failures: int, confidence: float) -> float
     beta = _check_open_unit(confidence, "confidence")
     if k == N:
         return 1.0
+    from scipy.stats import beta as beta_distribution
+
     # Σ_{i≤k} C(N,i) ε^i (1−ε)^(N−i) = β  ⇔  ε = Beta(k+1, N−k).isf(β)   (Prop. 1)
     epsilon = float(beta_distribution.isf(beta, k + 1, N - k))
     return _smallest_passing_violation(N, k, beta, epsilon)
@@ -75,6 +76,8 @@ def confidence_for(n_samples: int, n_failures: int, violation: float) -> float:
     N = _check_n_samples(n_samples)
     k = _check_n_failures(n_failures, N)
     epsilon = _check_open_unit(violation, "violation")
+    from scipy.stats import binom
+
     return float(binom.cdf(k, N, epsilon))  # β = Σ_{i≤k} C(N,i) ε^i (1−ε)^(N−i)   (Prop. 1)
 
 
@@ -128,6 +131,8 @@ def samples_needed(violation: float, confidence: float, n_failures: int = 0) -> 
 
 def _smallest_passing_violation(N: int, k: int, beta: float, epsilon: float) -> float:
     """Return ``epsilon`` or the smallest float above it with ``binom.cdf(k, N, ·) ≤ β``."""
+    from scipy.stats import binom
+
     if binom.cdf(k, N, epsilon) <= beta:
         return epsilon
     failing = epsilon
