@@ -21,7 +21,6 @@ import casadi as ca
 import numpy as np
 import torch
 
-from toolbox.scenarios.base import compile_twin
 from toolbox.scenarios.vehicle_pedestrian import VehiclePedestrian
 from toolbox.symbolic.lowering import lower
 
@@ -102,8 +101,7 @@ def main():
         f"(c) per-sample casadi loop, {n_loop} scaled to N": (loop, n_loop),
     }
     if args.compile:
-        compiled = lower(step_all)
-        compile_twin(compiled)
+        compiled = lower(step_all, compile=True)
         start = time.perf_counter()
         for got, want in zip(compiled(*tensors64), expected):
             np.testing.assert_allclose(got.numpy(), want, rtol=1e-12, atol=1e-14)

@@ -14,6 +14,7 @@ from typing import Callable
 import torch
 
 from toolbox.scenarios.base import InteractionScenario, OpponentBound
+from toolbox.scenarios.capabilities import CustomEgoCandidates, supports
 
 __all__ = ["MinimaxGrid", "minimax_grid", "ego_candidates", "task_candidate_index"]
 
@@ -21,7 +22,7 @@ __all__ = ["MinimaxGrid", "minimax_grid", "ego_candidates", "task_candidate_inde
 def ego_candidates(scenario: InteractionScenario, states: torch.Tensor) -> torch.Tensor:
     """E(z), (B, I, m_e): the scenario's ``ego_action_candidates`` if it declares them, else a 3^m_e grid
     over the ego control box with the task action appended."""
-    if hasattr(scenario, "ego_action_candidates"):
+    if supports(scenario, CustomEgoCandidates):
         return scenario.ego_action_candidates(states)
     low, high = scenario.ego_control_low, scenario.ego_control_high
     grid = torch.stack(torch.meshgrid(*[torch.linspace(float(a), float(b), 3) for a, b in zip(low, high)],
@@ -33,7 +34,7 @@ def ego_candidates(scenario: InteractionScenario, states: torch.Tensor) -> torch
 def task_candidate_index(scenario: InteractionScenario, n_candidates: int) -> int:
     """Column of the task action in :func:`ego_candidates`: the scenario's ``task_candidate_index`` when it
     declares ``ego_action_candidates``, else the last column (the default grid appends it)."""
-    if hasattr(scenario, "ego_action_candidates"):
+    if supports(scenario, CustomEgoCandidates):
         return int(scenario.task_candidate_index)
     return n_candidates - 1
 

@@ -24,12 +24,8 @@ infinite ``u_ref``, ``a`` or ``c``, gets status ``NAN_INPUT`` and NaN ``u``, mul
 
 from __future__ import annotations
 
-import contextlib
-import ctypes
 import enum
 import math
-import os
-import sys
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -105,6 +101,7 @@ class QPSolverSettings:
             Clarabel gap and feasibility tolerances). Unused by "exact".
         max_iter: iteration cap of the iterative backends (ADMM or interior-point iterations).
         polish: OSQP solution polishing.
+        verbose: the iterative backends' own output (OSQP, Clarabel); see :func:`solve_projection_osqp`.
         residual_tol: largest accepted violation, relative to
             1 + max(|c|, Σ|a_i u_i|, Σ|a_i u_ref_i|, ‖u‖∞),
             before an optimal status is downgraded to INACCURATE; None means 64 machine epsilons
@@ -115,6 +112,7 @@ class QPSolverSettings:
     tolerance: float = 1e-10
     max_iter: int = 100_000
     polish: bool = True
+    verbose: bool = False
     residual_tol: float | None = None
 
     def __post_init__(self):
@@ -413,26 +411,6 @@ def _empty_results(x: _Inputs):
     return u, lam, status, solvable, infeasible_u.to("cpu", torch.float64).numpy()
 
 
-@contextlib.contextmanager
-def _c_stdout_silenced():
-    """Points file descriptor 1 at /dev/null: OSQP 1.x prints "Polishing not needed" despite verbose=False."""
-    try:
-        libc = ctypes.CDLL(None)
-        sys.stdout.flush()
-        saved, devnull = os.dup(1), os.open(os.devnull, os.O_WRONLY)
-    except (OSError, ValueError, AttributeError):
-        yield  # no usable fd 1 (or no libc): leave output alone
-        return
-    try:
-        os.dup2(devnull, 1)
-        yield
-    finally:
-        libc.fflush(None)  # drop C-buffered output while fd 1 is still /dev/null
-        os.dup2(saved, 1)
-        os.close(saved)
-        os.close(devnull)
-
-
 def solve_projection_osqp(
     u_ref,
     a,
@@ -444,13 +422,14 @@ def solve_projection_osqp(
     eps_rel: float = 1e-10,
     max_iter: int = 100_000,
     polish: bool = True,
+    verbose: bool = False,
     residual_tol: float = ITERATIVE_RESIDUAL_TOL,
 ) -> QPSolution:
     """Solves each instance with OSQP 1.x, reusing one setup (updates of q, l, u and A's values).
 
     The problem is min ½uᵀIu − u_refᵀu s.t. [c/‖a‖; lo] ≤ [aᵀ/‖a‖; I] u ≤ [∞; hi]; λ = −y₀/‖a‖.
-    Settings are pinned for reproducibility: the given eps_abs / eps_rel / max_iter / polish,
-    verbose off, no warm start between instances, and a fixed adaptive-rho interval (OSQP's
+    Settings are pinned for reproducibility: the given eps_abs / eps_rel / max_iter / polish /
+    verbose, no warm start between instances, and a fixed adaptive-rho interval (OSQP's
     default interval depends on wall-clock setup time). Statuses: solved → OPTIMAL, solved
     inaccurate → INACCURATE, primal infeasible → INFEASIBLE (u = the box maximiser, see the
     module docstring), anything else → SOLVER_ERROR (u NaN); ``n_failures`` counts them.
@@ -465,6 +444,10 @@ def solve_projection_osqp(
         eps_rel: OSQP relative tolerance.
         max_iter: OSQP ADMM iteration cap.
         polish: OSQP solution polishing.
+        verbose: OSQP's own progress output. With it off, OSQP 1.x's C library still prints "Polishing
+            not needed" (to the process's stdout) where polishing finds no active set; the toolbox does
+            not redirect the process-wide file descriptor 1 around the solve (unsafe beside other
+            threads): pass ``polish=False`` for a silent solve.
         residual_tol: relative residual above which OPTIMAL becomes INACCURATE.
 
     Returns:
@@ -486,40 +469,39 @@ def solve_projection_osqp(
         eps_rel=eps_rel,
         max_iter=max_iter,
         polishing=polish,
-        verbose=False,
+        verbose=bool(verbose),
         warm_starting=False,
         adaptive_rho_interval=25,
     )
     solver = None
-    with _c_stdout_silenced():
-        for b in np.flatnonzero(solvable):
-            norm = float(np.linalg.norm(a_np[b])) or 1.0  # unit-norm halfspace row: better OSQP scaling
-            a_values[0::2] = a_np[b] / norm
-            lower = np.concatenate([c_np[b : b + 1] / norm, lo_np[b]])
-            upper = np.concatenate([[np.inf], hi_np[b]])
-            try:
-                if solver is None:
-                    A = sparse.csc_matrix((a_values.copy(), indices, indptr), shape=(m + 1, m))
-                    solver = osqp.OSQP()
-                    solver.setup(P, -r_np[b], A, lower, upper, **settings)
-                else:
-                    solver.update(q=-r_np[b], l=lower, u=upper, Ax=a_values.copy())
-                result = solver.solve(raise_error=False)
-            except osqp.OSQPException:
-                solver = None  # set up afresh for the next instance
-                status[b] = QPStatus.SOLVER_ERROR
-                continue
-            code = result.info.status_val
-            if code in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE):
-                u[b] = result.x
-                lam[b] = -result.y[0] / norm
-                solved = code == osqp.SolverStatus.OSQP_SOLVED
-                status[b] = QPStatus.OPTIMAL if solved else QPStatus.INACCURATE
-            elif code == osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE:
-                u[b] = infeasible_u[b]
-                status[b] = QPStatus.INFEASIBLE
+    for b in np.flatnonzero(solvable):
+        norm = float(np.linalg.norm(a_np[b])) or 1.0  # unit-norm halfspace row: better OSQP scaling
+        a_values[0::2] = a_np[b] / norm
+        lower = np.concatenate([c_np[b : b + 1] / norm, lo_np[b]])
+        upper = np.concatenate([[np.inf], hi_np[b]])
+        try:
+            if solver is None:
+                A = sparse.csc_matrix((a_values.copy(), indices, indptr), shape=(m + 1, m))
+                solver = osqp.OSQP()
+                solver.setup(P, -r_np[b], A, lower, upper, **settings)
             else:
-                status[b] = QPStatus.SOLVER_ERROR
+                solver.update(q=-r_np[b], l=lower, u=upper, Ax=a_values.copy())
+            result = solver.solve(raise_error=False)
+        except osqp.OSQPException:
+            solver = None  # set up afresh for the next instance
+            status[b] = QPStatus.SOLVER_ERROR
+            continue
+        code = result.info.status_val
+        if code in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE):
+            u[b] = result.x
+            lam[b] = -result.y[0] / norm
+            solved = code == osqp.SolverStatus.OSQP_SOLVED
+            status[b] = QPStatus.OPTIMAL if solved else QPStatus.INACCURATE
+        elif code == osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE:
+            u[b] = infeasible_u[b]
+            status[b] = QPStatus.INFEASIBLE
+        else:
+            status[b] = QPStatus.SOLVER_ERROR
     return _assemble(x, u, lam, status, "osqp", residual_tol)
 
 
@@ -532,6 +514,7 @@ def solve_projection_cvxpy(
     *,
     tolerance: float = 1e-10,
     max_iter: int = 200,
+    verbose: bool = False,
     residual_tol: float = ITERATIVE_RESIDUAL_TOL,
 ) -> QPSolution:
     """Reference solve of each instance with cvxpy and the Clarabel interior-point solver.
@@ -549,6 +532,7 @@ def solve_projection_cvxpy(
         hi: (m,) or (B, m) upper corners of the box.
         tolerance: Clarabel tol_gap_abs, tol_gap_rel, tol_feas, tol_infeas_abs, tol_infeas_rel.
         max_iter: Clarabel iteration cap.
+        verbose: Clarabel's own output.
         residual_tol: relative residual above which OPTIMAL becomes INACCURATE.
 
     Returns:
@@ -567,7 +551,7 @@ def solve_projection_cvxpy(
         tol_infeas_abs=tolerance,
         tol_infeas_rel=tolerance,
         max_iter=max_iter,
-        verbose=False,
+        verbose=bool(verbose),
     )
     problems = {}
     for b in np.flatnonzero(solvable):
@@ -636,8 +620,10 @@ def solve_projection(u_ref, a, c, lo, hi, settings: QPSolverSettings | None = No
             eps_rel=settings.tolerance,
             max_iter=settings.max_iter,
             polish=settings.polish,
+            verbose=settings.verbose,
             residual_tol=tol,
         )
     return solve_projection_cvxpy(
-        u_ref, a, c, lo, hi, tolerance=settings.tolerance, max_iter=settings.max_iter, residual_tol=tol
+        u_ref, a, c, lo, hi, tolerance=settings.tolerance, max_iter=settings.max_iter, verbose=settings.verbose,
+        residual_tol=tol
     )

@@ -16,6 +16,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from toolbox.networks.modules import NetworkSpec, build_network
+from toolbox.scenarios.capabilities import Trainable, require
 
 __all__ = ["ARTIFACT_ROOT", "save_network", "load_network", "load_artifact", "artifact_metadata", "parameters_hash",
            "git_commit", "network_hash"]
@@ -136,7 +137,7 @@ def load_artifact(scenario, name: str, *, dtype: torch.dtype = torch.float32,
     if recorded_hash is not None and recorded_hash != parameters_hash(sc):
         raise ValueError(f"artifact {path} was trained on other parameters of {scenario_name!r} than this "
                          f"scenario's (parameters hash {recorded_hash[:12]}… vs {parameters_hash(sc)[:12]}…)")
-    features = sc.feature_function(meta["spec"]["features"])
+    features = require(sc, Trainable, purpose=f"loading artifact {name!r}").feature_function(meta["spec"]["features"])
     return load_network(path, features, dtype=dtype, device=device)
 
 

@@ -7,8 +7,8 @@ nothing is re-typed by hand.
 from __future__ import annotations
 
 import abc
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -16,28 +16,25 @@ import torch
 
 from toolbox.dynamics.joint import InteractionSystem
 from toolbox.scenarios.validation import check_batch, check_beliefs
+from toolbox.symbolic.adapters import outputs as _outputs
+from toolbox.symbolic.boxes import box_vertices_and_centre
 from toolbox.symbolic.lowering import lower
 
-__all__ = ["InteractionScenario", "InitialStates", "OpponentBound", "InferredBound", "FullBound", "candidate_box"]
+__all__ = ["InteractionScenario", "InitialStates", "OpponentBound", "InferredBound", "FullBound", "candidate_box",
+           "box_vertices_and_centre", "compact_candidates", "compile_default"]
 
 
-def _compile_requested() -> bool:
+COMPILE_ENVIRONMENT_VARIABLE = "TOOLBOX_COMPILE"
+
+
+def compile_default() -> bool:
+    """The default of a scenario's ``compile`` option: ``TOOLBOX_COMPILE`` set (and not 0/false/no).
+
+    Read once, when a scenario is constructed with ``compile=None``; nothing else reads it.
+    """
     import os
 
-    return os.environ.get("TOOLBOX_COMPILE", "0") not in ("", "0", "false", "no")
-
-
-def compile_twin(twin) -> None:
-    """Fuse a lowered Function's generated program with ``torch.compile`` (CPU: C++ via inductor).
-
-    Opt-in (``TOOLBOX_COMPILE=1``): the first call per function takes tens of seconds; later calls on
-    large batches are about 10–25× faster. Values agree with the eager program to float rounding.
-    """
-    twin._program = torch.compile(twin._program, dynamic=True)
-
-
-def _outputs(result: Any) -> tuple[torch.Tensor, ...]:
-    return tuple(result) if isinstance(result, (tuple, list)) else (result,)
+    return os.environ.get(COMPILE_ENVIRONMENT_VARIABLE, "0").strip().lower() not in ("", "0", "false", "no")
 
 
 @dataclass(frozen=True)
@@ -99,16 +96,6 @@ def candidate_box(candidates: torch.Tensor, mask: torch.Tensor) -> tuple[torch.T
     return torch.where(keep, low, 0.0), torch.where(keep, high, 0.0), any_valid
 
 
-def box_vertices_and_centre(low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
-    """(B, 2^m + 1, m): the vertices of each box [low, high] (in itertools.product order) and its centre."""
-    import itertools
-
-    m = low.shape[-1]
-    corners = [torch.where(torch.tensor(c, dtype=torch.bool, device=low.device), high, low)
-               for c in itertools.product((False, True), repeat=m)]
-    return torch.stack(corners + [0.5 * (low + high)], dim=-2)
-
-
 def compact_candidates(candidates: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Drop invalid and duplicate candidates; keep the first K_max columns (K_max = most valid in a row).
 
@@ -139,9 +126,21 @@ class InteractionScenario(abc.ABC):
     """Batched numerics for an :class:`~toolbox.dynamics.joint.InteractionSystem`.
 
     Subclasses declare the margin, task policy and initial-state distribution; this base class
-    lowers them all to torch once and validates every public input.
+    lowers them all to torch once and validates every public input. What some scenarios add (networks,
+    training, a physical baseline, their own ego candidates) is declared by the capability protocols
+    of :mod:`toolbox.scenarios.capabilities`.
 
     States are (B, state_dim) tensors of ``dtype`` on ``device``; actions (B, m).
+
+    Args:
+        system: the joint system.
+        margin: g(z).
+        task_policy: π_task(z).
+        horizon: T, steps.
+        dtype: of states and numerics.
+        device: of states and numerics.
+        compile: fuse the lowered programs with ``torch.compile`` (:func:`~toolbox.symbolic.lowering.lower`);
+            ``None`` (default) reads ``TOOLBOX_COMPILE`` once, here (:func:`compile_default`).
     """
 
     name: str = "scenario"
@@ -155,6 +154,7 @@ class InteractionScenario(abc.ABC):
         horizon: int,
         dtype: torch.dtype = torch.float32,
         device: str | torch.device = "cpu",
+        compile: bool | None = None,
     ) -> None:
         if horizon <= 0:
             raise ValueError(f"horizon must be positive, got {horizon}")
@@ -165,24 +165,28 @@ class InteractionScenario(abc.ABC):
         self.margin_function = margin
         self.task_policy_function = task_policy
         h = system.hypotheses
-        self.compiled = _compile_requested()
-        self._joint_step = lower(system.joint_step())
-        self._ego_step = lower(system.ego_step())
-        self._opponent_step = lower(system.opponent_step())
-        self._margin = lower(margin)
-        self._task = lower(task_policy)
-        self._candidates = lower(h.inferred_bound())
-        self._contains = lower(h.inferred_bound_contains())
-        self._project = lower(h.project_to_true_type())
+        if compile is not None and not isinstance(compile, bool):
+            raise ValueError(f"compile must be True, False or None (the TOOLBOX_COMPILE default), got {compile!r}")
+        self.compiled = compile_default() if compile is None else compile
+        self._joint_step = self.lower(system.joint_step())
+        self._ego_step = self.lower(system.ego_step())
+        self._opponent_step = self.lower(system.opponent_step())
+        self._margin = self.lower(margin)
+        self._task = self.lower(task_policy)
+        self._candidates = self.lower(h.inferred_bound())
+        self._contains = self.lower(h.inferred_bound_contains())
+        self._project = self.lower(h.project_to_true_type())
         self._true_box = lower(h.true_type_box())
         self._type_box = lower(h.type_box)
         self._belief_update = lower(h.belief_update())
         self._plausible = lower(h.plausible())
         self.default_thresholds = tuple(h.thresholds)
-        if self.compiled:
-            for twin in (self._joint_step, self._ego_step, self._opponent_step, self._margin, self._task,
-                         self._candidates, self._contains, self._project):
-                compile_twin(twin)
+        self._box_twins = None  # successor_box's twins, lowered on first use
+
+    def lower(self, function: ca.Function):
+        """``function`` lowered to torch, fused with ``torch.compile`` if the scenario was built with
+        ``compile=True``: for the scenario's own Functions (dynamics, margin, features, …)."""
+        return lower(function, compile=self.compiled)
 
     # ---- sizes ----------------------------------------------------------------------------------
     @property
@@ -242,13 +246,36 @@ class InteractionScenario(abc.ABC):
             check_beliefs(name, states, slices)
         return states
 
-    def _thresholds(self, thresholds) -> torch.Tensor:
-        t = self.default_thresholds if thresholds is None else tuple(float(v) for v in thresholds)
+    def resolve_thresholds(self, thresholds=None) -> tuple[float, ...]:
+        """The plausibility thresholds ε_f, one per hypothesis family, validated.
+
+        Args:
+            thresholds: None (the scenario's defaults), a sequence with one value per family (in family
+                order), or a mapping from family name to value (e.g. ``{"class": 0.1, "goal": 0.2}``;
+                families left out keep their defaults).
+
+        Raises:
+            ValueError: a wrong count, an unknown family name, or a value outside [0, 1).
+        """
+        families = tuple(self.system.hypotheses.family_names)
+        if thresholds is None:
+            t = self.default_thresholds
+        elif isinstance(thresholds, Mapping):
+            unknown = [k for k in thresholds if k not in families]
+            if unknown:
+                raise ValueError(f"thresholds name unknown hypothesis families {unknown}; the families are {families}")
+            t = tuple(float(thresholds.get(f, d)) for f, d in zip(families, self.default_thresholds))
+        else:
+            t = tuple(float(v) for v in thresholds)
         if len(t) != len(self.default_thresholds) or any(not (0.0 <= v < 1.0) for v in t):
             raise ValueError(
-                f"thresholds must be {len(self.default_thresholds)} values in [0, 1), got {thresholds}"
+                f"thresholds must be {len(self.default_thresholds)} values in [0, 1) (families {families}), "
+                f"got {thresholds}"
             )
-        return self._tensor(t)
+        return t
+
+    def _thresholds(self, thresholds) -> torch.Tensor:
+        return self._tensor(self.resolve_thresholds(thresholds))
 
     # ---- dynamics -------------------------------------------------------------------------------
     def step(self, states: torch.Tensor, ego_actions: torch.Tensor, opponent_actions: torch.Tensor,
@@ -288,7 +315,7 @@ class InteractionScenario(abc.ABC):
         :meth:`~toolbox.dynamics.joint.InteractionSystem.belief_step_bounds` (much tighter than the
         natural interval extension of Bayes' rule). Where a box reaches a NaN, its bounds are NaN.
         """
-        if getattr(self, "_box_twins", None) is None:
+        if self._box_twins is None:
             self._box_twins = (lower(self.system.opponent.step), lower(self.system.belief_step_bounds()))
         opponent_step, belief_bounds = self._box_twins
         ne, np_ = self.system.ego.state_dim, self.physical_dim
@@ -331,8 +358,11 @@ class InteractionScenario(abc.ABC):
     # ---- the inferred bound ---------------------------------------------------------------------
     def inferred_bound(self, thresholds=None, *, class_threshold: float | None = None,
                        goal_threshold: float | None = None) -> "InferredBound":
-        """Û(z) with plausibility thresholds ε_θ (paper eq. 5); defaults from the scenario."""
-        t = list(self.default_thresholds if thresholds is None else thresholds)
+        """Û(z) with plausibility thresholds ε_θ (paper eq. 5); defaults from the scenario.
+
+        ``thresholds``: one value per family, or a mapping from family name to value (see
+        :meth:`resolve_thresholds`)."""
+        t = list(self.resolve_thresholds(thresholds))
         if class_threshold is not None:
             t[0] = class_threshold
         if goal_threshold is not None:
@@ -487,9 +517,8 @@ class InferredBound(OpponentBound):
     """Û(z) = ∪ of U_θ(x) over types θ with b(θ_f) ≥ ε_f in every family (paper eq. 5)."""
 
     def __init__(self, scenario: InteractionScenario, thresholds: tuple[float, ...]) -> None:
-        scenario._thresholds(thresholds)  # validates
         self.scenario = scenario
-        self.thresholds = tuple(float(t) for t in thresholds)
+        self.thresholds = scenario.resolve_thresholds(thresholds)  # validated; a mapping by family name too
 
     def candidates(self, states):
         return self.scenario.opponent_candidates(states, self.thresholds)
@@ -518,13 +547,9 @@ class FullBound(OpponentBound):
 
     def __init__(self, scenario: InteractionScenario) -> None:
         self.scenario = scenario
-        low = np.asarray(scenario.system.opponent.control_low)
-        high = np.asarray(scenario.system.opponent.control_high)
-        import itertools
-
-        pts = [np.where(c, high, low) for c in itertools.product((False, True), repeat=low.size)]
-        pts.append(0.5 * (low + high))
-        self._points = scenario._tensor(np.stack(pts))
+        low, high = (torch.as_tensor(np.asarray(b, dtype=np.float64)) for b in
+                     (scenario.system.opponent.control_low, scenario.system.opponent.control_high))
+        self._points = box_vertices_and_centre(low, high).to(dtype=scenario.dtype, device=scenario.device)
 
     def candidates(self, states):
         B = states.shape[0]

@@ -38,7 +38,7 @@ from toolbox.dynamics.joint import InteractionSystem
 from toolbox.dynamics.particle import velocity_particle
 from toolbox.scenarios.base import InteractionScenario
 from toolbox.scenarios.validation import check_batch
-from toolbox.symbolic.lowering import lower
+from toolbox.symbolic.adapters import LoweredModule
 
 __all__ = ["CorridorParameters", "CorridorScenario", "CorridorValue", "CorridorFallback", "CorridorPusher",
            "CorridorInferenceScore", "STATE_LAYOUT", "CALM", "ROGUE", "build_system", "build_margin",
@@ -249,21 +249,12 @@ def inference_failure_probability(level: float, *, region: str = "directcp", thr
 
 
 # ---- closed-form "networks" -----------------------------------------------------------------------
-class _LoweredModule(nn.Module):
+class _LoweredModule(LoweredModule):
     """A lowered CasADi Function of z (…, 4) as a parameter-free, autograd-differentiable module."""
-
-    def __init__(self, function: ca.Function, description: str) -> None:
-        super().__init__()
-        self.function = function
-        self._twin = lower(function)
-        self._description = description
 
     def _evaluate(self, states: torch.Tensor) -> torch.Tensor:
         check_batch("states", states, 4, finite=False)  # NaN passes through, as with a network
-        return self._twin(states)
-
-    def describe(self) -> str:
-        return self._description
+        return super()._evaluate(states)
 
 
 class CorridorValue(_LoweredModule):
@@ -323,11 +314,11 @@ class CorridorScenario(InteractionScenario):
     layout = STATE_LAYOUT
 
     def __init__(self, parameters: CorridorParameters | None = None, *, dtype: torch.dtype = torch.float32,
-                 device: str | torch.device = "cpu") -> None:
+                 device: str | torch.device = "cpu", compile: bool | None = None) -> None:
         self.parameters = parameters or CorridorParameters()
         p = self.parameters
         super().__init__(build_system(p), build_margin(p), build_task_policy(p), horizon=p.horizon_steps,
-                         dtype=dtype, device=device)
+                         dtype=dtype, device=device, compile=compile)
         self._closed_forms: dict[str, nn.Module] = {}
 
     # ---- P_0 and θ* -----------------------------------------------------------------------------

@@ -17,7 +17,7 @@ from toolbox.scenarios.vehicle_pedestrian_model import (
     build_task_policy,
     build_value_features,
 )
-from toolbox.symbolic.lowering import lower
+from toolbox.symbolic.adapters import SingleOutput
 
 __all__ = ["VehiclePedestrian", "STATE_LAYOUT", "PriorBox", "VehiclePedestrianParameters", "NARROW_PARAMETERS"]
 
@@ -45,12 +45,15 @@ class VehiclePedestrian(InteractionScenario):
 
     def __init__(self, parameters: VehiclePedestrianParameters | None = None, *, prior: PriorBox | None = None,
                  name: str | None = None, dtype: torch.dtype = torch.float32,
-                 device: str | torch.device = "cpu") -> None:
+                 device: str | torch.device = "cpu", compile: bool | None = None) -> None:
         """Args:
             parameters: the frozen settings (defaults: the paper's, spec §2–§6).
             prior: overrides ``parameters.prior``.
             name: the name the shipped networks are looked up under (defaults to ``vehicle_pedestrian``;
                 a registered variant passes its own).
+            dtype: of states and numerics.
+            device: of states and numerics.
+            compile: fuse the lowered programs with ``torch.compile`` (None: ``TOOLBOX_COMPILE``, read once).
         """
         parameters = parameters or VehiclePedestrianParameters()
         if not isinstance(parameters, VehiclePedestrianParameters):
@@ -63,7 +66,7 @@ class VehiclePedestrian(InteractionScenario):
             self.name = str(name)
         p = self.parameters
         super().__init__(build_system(p), build_margin(p), build_task_policy(p), horizon=p.horizon_steps,
-                         dtype=dtype, device=device)
+                         dtype=dtype, device=device, compile=compile)
         self._artifacts: dict = {}
 
     # ---- P_0 and θ* -----------------------------------------------------------------------------
@@ -137,13 +140,9 @@ class VehiclePedestrian(InteractionScenario):
             raise ValueError(f"unknown feature set {name!r}; expected one of {self.FEATURES}")
         key = "features:" + name
         if key not in self._artifacts:
-            twin = lower(build_value_features(self.parameters, physical_only=(name == "physical_features"),
-                                              inference=(name == "inference_features")))
-            if self.compiled:
-                from toolbox.scenarios.base import compile_twin
-
-                compile_twin(twin)
-            self._artifacts[key] = _SingleOutput(twin)
+            twin = self.lower(build_value_features(self.parameters, physical_only=(name == "physical_features"),
+                                                   inference=(name == "inference_features")))
+            self._artifacts[key] = SingleOutput(twin)
         return self._artifacts[key]
 
     def separable_features(self, name: str):
@@ -204,23 +203,6 @@ class VehiclePedestrian(InteractionScenario):
         """h_L for the free opponent model: labelled against `toolbox.rollout.opponents.free_adversary`
         and the deployed (exact-fallback) switch filter (``toolbox train --stages inference_score_free``)."""
         return self._artifact("inference_score_free")
-
-
-class _SingleOutput:
-    """Calls a lowered Function and returns its only output."""
-
-    def __init__(self, twin):
-        self.twin = twin
-
-    def __call__(self, states: torch.Tensor) -> torch.Tensor:
-        out = self.twin(states)
-        return out[0] if isinstance(out, (tuple, list)) else out
-
-    def interval(self, lo: torch.Tensor, hi: torch.Tensor, exact=()) -> tuple[torch.Tensor, torch.Tensor]:
-        """Bounds of the only output over the boxes [lo, hi] (the twin's interval mode); ``exact``: the
-        entries where lo = hi on every row."""
-        out = self.twin.interval((lo, hi), exact={self.twin.name_in[0]: exact})
-        return out if isinstance(out[0], torch.Tensor) else out[0]
 
 
 def _softmax(logits: np.ndarray) -> np.ndarray:

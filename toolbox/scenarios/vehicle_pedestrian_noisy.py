@@ -29,9 +29,10 @@ import torch
 from toolbox.belief.hybrid import HybridTypeBelief
 from toolbox.belief.kalman import ExtendedKalmanFilter
 from toolbox.dynamics.sensed import SensedInteractionSystem
-from toolbox.scenarios.vehicle_pedestrian import VehiclePedestrian, _SingleOutput
+from toolbox.scenarios.vehicle_pedestrian import VehiclePedestrian
 from toolbox.scenarios.vehicle_pedestrian_model import VehiclePedestrianParameters, build_margin, build_system, \
     build_task_policy, build_value_features
+from toolbox.symbolic.adapters import SingleOutput
 from toolbox.symbolic.lowering import lower
 
 __all__ = ["NoisySensorParameters", "VehiclePedestrianNoisy", "GaussianSensorOpponent", "build_tracker",
@@ -145,7 +146,8 @@ class VehiclePedestrianNoisy(VehiclePedestrian):
     layout = NOISY_STATE_LAYOUT
 
     def __init__(self, parameters: VehiclePedestrianParameters | None = None, *, sensor=None, prior=None,
-                 dtype: torch.dtype = torch.float32, device: str | torch.device = "cpu") -> None:
+                 dtype: torch.dtype = torch.float32, device: str | torch.device = "cpu",
+                 compile: bool | None = None) -> None:
         from toolbox.scenarios.base import InteractionScenario
         from toolbox.scenarios.vehicle_pedestrian import PriorBox
 
@@ -156,7 +158,7 @@ class VehiclePedestrianNoisy(VehiclePedestrian):
         InteractionScenario.__init__(
             self, build_sensed_system(p, self.sensor), _on_exact_state(build_margin(p), "margin"),
             _on_exact_state(build_task_policy(p), "task_policy"), horizon=p.horizon_steps, dtype=dtype,
-            device=device)
+            device=device, compile=compile)
         self._artifacts: dict = {}
 
     # ---- P_0 ------------------------------------------------------------------------------------
@@ -229,7 +231,7 @@ class VehiclePedestrianNoisy(VehiclePedestrian):
         if key not in self._artifacts:
             features = build_noisy_features(self.parameters, physical_only=(name == "physical_features"),
                                             inference=(name == "inference_features"))
-            self._artifacts[key] = _SingleOutput(lower(features))
+            self._artifacts[key] = SingleOutput(self.lower(features))
         return self._artifacts[key]
 
     # ---- what the ego can compute: everything below reads only the information part of z ----------

@@ -40,6 +40,7 @@ On a few shared cores, ``torch.set_num_threads(1)`` avoids stalls in torch's int
 
 from __future__ import annotations
 
+import builtins
 import collections
 import dataclasses
 import itertools
@@ -476,9 +477,9 @@ class TorchFunction:
     """
 
     __slots__ = ("_function", "_names_in", "_names_out", "_shapes_in", "_shapes_out", "_matrix_outputs",
-                 "_program", "_source", "_constant_values", "_constants", "_interval")
+                 "_program", "_source", "_constant_values", "_constants", "_interval", "_compiled")
 
-    def __init__(self, function: ca.Function, *, matrix_outputs: bool = False) -> None:
+    def __init__(self, function: ca.Function, *, matrix_outputs: bool = False, compile: bool = False) -> None:
         """Lowers ``function``; prefer :func:`lower`, which has the same arguments."""
         f = self._function = _merge_common_subexpressions(_as_sx_function(function))
         self._names_in, self._names_out = tuple(f.name_in()), tuple(f.name_out())
@@ -489,8 +490,11 @@ class TorchFunction:
         filename = f"<lowered CasADi Function {self._function.name()!r} #{next(_PROGRAM_COUNTER)}>"
         linecache.cache[filename] = (len(program.source), None, program.source.splitlines(True), filename)
         namespace: dict[str, Any] = {"torch": torch, "_remainder": _remainder, "_erfinv": _CasadiErfinv.apply}
-        exec(compile(program.source, filename, "exec"), namespace)
+        exec(builtins.compile(program.source, filename, "exec"), namespace)  # `compile` is the argument here
         self._program: Callable[..., tuple[torch.Tensor, ...]] = namespace["_program"]
+        self._compiled = bool(compile)
+        if self._compiled:  # fused by inductor on first call; values agree with the eager program to rounding
+            self._program = torch.compile(self._program, dynamic=True)
         self._source = program.source
         self._constant_values = program.constants
         self._constants: dict[tuple[torch.dtype, torch.device], tuple[torch.Tensor, ...]] = {}
@@ -532,13 +536,18 @@ class TorchFunction:
         return self._names_out
 
     @property
+    def compiled(self) -> bool:
+        """Whether the program is fused with ``torch.compile`` (``lower(..., compile=True)``)."""
+        return self._compiled
+
+    @property
     def matrix_outputs(self) -> bool:
         """Whether outputs are returned as ``(..., rows, cols)`` instead of ``(..., rows * cols)``."""
         return self._matrix_outputs
 
     def __reduce__(self):
         """Pickle as the CasADi Function (which pickles) and lower it again on load."""
-        return (_relower, (self._function, self._matrix_outputs))
+        return (_relower, (self._function, self._matrix_outputs, self._compiled))
 
     def __repr__(self) -> str:
         return (f"TorchFunction({self.name!r}, inputs={list(self.name_in)}, outputs={list(self.name_out)}, "
@@ -779,17 +788,20 @@ def _merge_common_subexpressions(function: ca.Function) -> ca.Function:
         return function
 
 
-def _relower(function: ca.Function, matrix_outputs: bool) -> "TorchFunction":
-    return TorchFunction(function, matrix_outputs=matrix_outputs)
+def _relower(function: ca.Function, matrix_outputs: bool, compile: bool = False) -> "TorchFunction":
+    return TorchFunction(function, matrix_outputs=matrix_outputs, compile=compile)
 
 
-def lower(function: ca.Function, *, matrix_outputs: bool = False) -> TorchFunction:
+def lower(function: ca.Function, *, matrix_outputs: bool = False, compile: bool = False) -> TorchFunction:
     """Lowers a CasADi Function to a batched torch callable.
 
     Args:
         function: An SX Function, or an MX Function that ``expand()`` turns into one.
         matrix_outputs: Return each output as ``(..., rows, cols)`` instead of ``(..., rows * cols)``
             flattened column-major.
+        compile: Fuse the generated program with ``torch.compile`` (CPU: C++ via inductor). The first call
+            takes tens of seconds; later calls on large batches are about 10–25× faster; values agree
+            with the eager program to float rounding. The interval mode is never compiled.
 
     Returns:
         The lowered function.
@@ -799,7 +811,7 @@ def lower(function: ca.Function, *, matrix_outputs: bool = False) -> TorchFuncti
         NotImplementedError: The algorithm uses an operation without a torch translation; the message
             names it (e.g. ``OP_CALL``).
     """
-    return TorchFunction(function, matrix_outputs=matrix_outputs)
+    return TorchFunction(function, matrix_outputs=matrix_outputs, compile=compile)
 
 
 _CACHE: collections.OrderedDict[tuple[int, bool], tuple[ca.Function, TorchFunction]] = collections.OrderedDict()

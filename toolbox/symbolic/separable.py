@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import casadi as ca
 import torch
 
+from toolbox.symbolic.adapters import first_output
 from toolbox.symbolic.lowering import TorchFunction, lower
 
 __all__ = ["SeparatedFunction", "SeparableFeatures", "separate"]
@@ -105,13 +106,11 @@ class SeparableFeatures:
 
     def pair(self, states: torch.Tensor) -> torch.Tensor:
         """(…, n) -> (…, d_p): the entries that read the ego block."""
-        out = self._pair(states)
-        return out[0] if isinstance(out, (tuple, list)) else out
+        return first_output(self._pair(states))
 
     def opponent(self, rest: torch.Tensor) -> torch.Tensor:
         """(…, n − ego_dim) -> (…, d_o): the entries that read only the rest of z."""
-        out = self._opponent(rest)
-        return out[0] if isinstance(out, (tuple, list)) else out
+        return first_output(self._opponent(rest))
 
     def assemble(self, pair: torch.Tensor, opponent: torch.Tensor) -> torch.Tensor:
         """φ in its original order from the two parts (leading dimensions broadcast)."""

@@ -25,6 +25,7 @@ from toolbox.networks.artifacts import network_hash
 from toolbox.networks.modules import NetworkSpec, ScoreNetwork
 from toolbox.rollout.closed_loop import rollout
 from toolbox.scenarios.base import InitialStates, InteractionScenario
+from toolbox.scenarios.capabilities import Trainable, require
 
 __all__ = ["InferenceScoreSettings", "label_inference", "train_inference_score", "classification_report",
            "label_cache_key"]
@@ -172,7 +173,7 @@ def train_inference_score(scenario: InteractionScenario, safety_filter, opponent
             _save_labels(label_cache, y_train, y_test, scenario, safety_filter, opponent, settings)
     else:
         y_train, y_test = y_train_test
-    feat = scenario.feature_function(settings.features)
+    feat = require(scenario, Trainable, purpose="train_inference_score").feature_function(settings.features)
     in_dim = int(feat(torch.zeros(1, scenario.state_dim, dtype=scenario.dtype)).shape[-1])
     spec = NetworkSpec(kind="score", features=settings.features, input_dim=in_dim, output_dim=1,
                        width=settings.width, depth=settings.depth)

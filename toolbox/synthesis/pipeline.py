@@ -27,6 +27,7 @@ from pathlib import Path
 import torch
 
 from toolbox.networks.artifacts import git_commit, load_network, network_hash, save_network
+from toolbox.scenarios.capabilities import Trainable, require
 from toolbox.synthesis.best_response import BestResponseSettings, train_best_response
 from toolbox.synthesis.inference_score import InferenceScoreSettings, train_inference_score
 from toolbox.synthesis.policies import AdversarySettings, FallbackSettings, train_adversary, train_fallback
@@ -206,6 +207,7 @@ def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "ru
     work = Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)
     sc = scenarios.get(scenario)
+    require(sc, Trainable, purpose="train_all")  # once, before any stage runs
     metrics: dict = {}
 
     stage_settings = {"value": cfg.value, "physical_value": cfg.physical_value, "fallback": cfg.fallback,

@@ -22,6 +22,7 @@ import torch
 from toolbox.conformal.streams import generator, torch_seed
 from toolbox.networks.modules import NetworkSpec, OpponentPolicyNetwork, PolicyNetwork, ValueNetwork
 from toolbox.scenarios.base import InteractionScenario, OpponentBound
+from toolbox.scenarios.capabilities import Trainable, require
 from toolbox.synthesis.minimax import minimax_grid, shaped_margin
 
 __all__ = ["FallbackSettings", "AdversarySettings", "train_fallback", "train_adversary"]
@@ -69,7 +70,7 @@ def train_fallback(scenario: InteractionScenario, value, bound: OpponentBound, f
 
     torch.manual_seed(torch_seed(settings.seed, "fallback_init"))
     rng = generator(settings.seed, "fallback_data")
-    feat = scenario.feature_function(features)
+    feat = require(scenario, Trainable, purpose="train_fallback").feature_function(features)
     in_dim = int(feat(torch.zeros(1, scenario.state_dim, dtype=scenario.dtype)).shape[-1])
     spec = NetworkSpec(kind="policy", features=features, input_dim=in_dim, output_dim=scenario.ego_control_dim,
                        width=settings.width, depth=settings.depth,
@@ -190,7 +191,7 @@ def train_adversary(scenario: InteractionScenario, safety_filter, settings: Adve
 
     torch.manual_seed(torch_seed(settings.seed, "adversary_init"))
     rng = generator(settings.seed, "adversary_data")
-    feat = scenario.feature_function("belief_features")
+    feat = require(scenario, Trainable, purpose="train_adversary").feature_function("belief_features")
     in_dim = int(feat(torch.zeros(1, scenario.state_dim, dtype=scenario.dtype)).shape[-1]) + scenario.n_types
     spec = NetworkSpec(kind="opponent_policy", features="belief_features", input_dim=in_dim,
                        output_dim=scenario.opponent_control_dim, width=settings.width, depth=settings.depth,

@@ -25,6 +25,7 @@ from toolbox.conformal.streams import generator, torch_seed
 from toolbox.filters.maxmin import ego_candidates, task_candidate_index
 from toolbox.networks.modules import NetworkSpec, ValueNetwork
 from toolbox.scenarios.base import InteractionScenario, OpponentBound, box_vertices_and_centre
+from toolbox.scenarios.capabilities import Trainable, require
 from toolbox.synthesis.minimax import minimax_grid, shaped_margin
 
 __all__ = ["ValueIterationSettings", "ValueIterationResult", "train_value", "bellman_targets", "evaluate_deployed"]
@@ -324,7 +325,7 @@ def train_value(
     from tqdm.auto import tqdm
 
     torch.manual_seed(torch_seed(settings.seed, "value_init"))
-    features = scenario.feature_function(settings.features)
+    features = require(scenario, Trainable, purpose="train_value").feature_function(settings.features)
     in_dim = int(features(torch.zeros(1, scenario.state_dim, dtype=scenario.dtype)).shape[-1])
     spec = NetworkSpec(kind="value", features=settings.features, input_dim=in_dim, output_dim=1,
                        width=settings.width, depth=settings.depth, activation="relu")
