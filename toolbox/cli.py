@@ -7,16 +7,10 @@ import json
 import sys
 import time
 
-from toolbox.conformal.cli import _nonnegative_int
+from toolbox.checks import nonnegative_int_argument as _nonnegative_int
+from toolbox.checks import positive_int_argument as _positive_int
 
 __all__ = ["main"]
-
-
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
-    return value
 
 
 def _levels(text: str) -> tuple[float, ...]:

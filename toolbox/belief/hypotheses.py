@@ -23,6 +23,7 @@ import casadi as ca
 import numpy as np
 
 from toolbox.symbolic.blocks import box_contains, clip
+from toolbox.symbolic.boxes import box_vertices_and_centre_sx
 
 __all__ = ["BoxTypeHypotheses", "CANDIDATES_PER_TYPE"]
 
@@ -231,12 +232,7 @@ class BoxTypeHypotheses:
 
     def _box_candidates(self, low: ca.SX, high: ca.SX) -> list[ca.SX]:
         """The 2^m vertices and the centre of one box (row vectors)."""
-        m = self.control_dim
-        out = []
-        for corner in itertools.product((0, 1), repeat=m):
-            out.append(ca.horzcat(*[high[j] if corner[j] else low[j] for j in range(m)]))
-        out.append(0.5 * (low + high))
-        return out
+        return box_vertices_and_centre_sx(low, high, self.control_dim)
 
     def inferred_bound(self) -> ca.Function:
         """Û(z) as a finite candidate set: (b, x, thresholds) -> (candidates (K × m_o), mask (K)).

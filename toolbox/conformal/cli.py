@@ -5,17 +5,14 @@ Wired into the ``toolbox`` command by ``add_verify_command(subparsers)``.
 
 from __future__ import annotations
 
-import multiprocessing
-
 import argparse
 
+from toolbox.checks import nonnegative_int_argument as _nonnegative_int
+from toolbox.checks import one_torch_thread as _one_thread  # noqa: F401 (the pool initializer, kept importable)
+from toolbox.checks import positive_int_argument as _positive_int
+from toolbox.checks import spawn_pool
+
 __all__ = ["add_verify_command", "run_verify"]
-
-
-def _one_thread() -> None:
-    import torch
-
-    torch.set_num_threads(1)
 
 
 def add_verify_command(subparsers: "argparse._SubParsersAction") -> argparse.ArgumentParser:
@@ -82,9 +79,7 @@ def run_verify(args: argparse.Namespace) -> int:
         scenario = scenarios.get(args.scenario)
         safety_filter = make_filter(scenario, args.filter, level=args.delta, fallback=args.fallback)
         if args.workers:
-            from concurrent.futures import ProcessPoolExecutor
-
-            with ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn"), initializer=_one_thread) as executor:
+            with spawn_pool(args.workers) as executor:
                 certificate = verify(scenario, safety_filter, executor=executor, **options)
         else:
             certificate = verify(scenario, safety_filter, **options)
@@ -101,20 +96,6 @@ def run_verify(args: argparse.Namespace) -> int:
         certificate.to_json(args.json)
         print(f"wrote {args.json}")
     return 0
-
-
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
-    return value
-
-
-def _nonnegative_int(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text}")
-    return value
 
 
 def _unit_interval(text: str) -> float:

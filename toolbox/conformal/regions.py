@@ -21,8 +21,6 @@ how the caller later shards or distributes the states.
 from __future__ import annotations
 
 import abc
-import math
-import numbers
 import warnings
 from dataclasses import dataclass
 from typing import Callable, Iterator, Optional, Union
@@ -30,6 +28,8 @@ from typing import Callable, Iterator, Optional, Union
 import numpy as np
 import torch
 
+from toolbox.checks import check_level as _check_level
+from toolbox.checks import check_positive_int as _check_positive_int
 from toolbox.conformal.streams import check_seed
 from toolbox.scenarios.base import InitialStates, InteractionScenario
 
@@ -394,18 +394,6 @@ def _evaluate(function: StateFunction, states: torch.Tensor, name: str) -> torch
 def _check_callable(function: object, name: str) -> None:
     if not callable(function):
         raise ValueError(f"{name} must be a callable (…, n) -> (…), got {type(function).__name__}")
-
-
-def _check_level(level: object) -> float:
-    if isinstance(level, (bool, np.bool_)) or not isinstance(level, numbers.Real) or not math.isfinite(level):
-        raise ValueError(f"level must be a finite number, got {level!r}")
-    return float(level)
-
-
-def _check_positive_int(value: object, name: str) -> int:
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral) or value <= 0:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
-    return int(value)
 
 
 def _as_seed_sequence(seed: Union[int, np.random.SeedSequence]) -> np.random.SeedSequence:

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import abc
 import enum
-import math
 from dataclasses import dataclass
 
 import torch
 
+from toolbox.checks import check_level
 from toolbox.scenarios.validation import BELIEF_TOLERANCE
 
 __all__ = ["FilterStatus", "FilterOutput", "SafetyFilter", "Policy", "check_level", "check_filter_inputs",
@@ -100,13 +100,6 @@ class SafetyFilter(abc.ABC):
     def with_level(self, level: float) -> "SafetyFilter":
         """A copy of this filter at another δ."""
         raise NotImplementedError(f"{type(self).__name__} does not support with_level")
-
-
-def check_level(level: float) -> float:
-    """δ must be a finite real."""
-    if isinstance(level, bool) or not isinstance(level, (int, float)) or not math.isfinite(level):
-        raise ValueError(f"level must be a finite number, got {level!r}")
-    return float(level)
 
 
 def check_filter_inputs(scenario, states, task_actions) -> tuple[torch.Tensor, torch.Tensor, bool]:

@@ -36,6 +36,7 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
+from toolbox.checks import check_positive_int
 from toolbox.rollout.closed_loop import RolloutResult, rollout
 from toolbox.rollout.opponents import GreedyOpponent, NominalOpponent, check_opponent_model, confine, opponent_box
 from toolbox.scenarios.base import InitialStates, InteractionScenario
@@ -348,8 +349,7 @@ class ModelPredictiveSearch(LeagueMember):
         m = scenario.opponent_control_dim
         consts = default_constant_coordinates(m) if constants is None else [tuple(c) for c in constants]
         for name_, v in (("plans", plans), ("pieces", pieces), ("max_rows", max_rows)):
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v <= 0:
-                raise ValueError(f"{name_} must be a positive integer, got {v!r}")
+            check_positive_int(v, name_)
         if plans < len(consts):
             raise ValueError(f"plans must be at least the {len(consts)} constant plans it includes, got {plans}")
         c = np.asarray(consts, dtype=float).reshape(len(consts), m)

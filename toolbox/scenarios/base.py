@@ -14,6 +14,7 @@ import casadi as ca
 import numpy as np
 import torch
 
+from toolbox.checks import check_positive_int
 from toolbox.dynamics.joint import InteractionSystem
 from toolbox.scenarios.validation import check_batch, check_beliefs
 from toolbox.symbolic.adapters import outputs as _outputs
@@ -473,8 +474,7 @@ class InteractionScenario(abc.ABC):
         if rng is None or isinstance(rng, bool) or not isinstance(rng, (np.random.Generator, int, np.integer)):
             raise ValueError(f"rng must be a numpy.random.Generator or an integer seed, got {rng!r}")
         rng = np.random.default_rng(rng)
-        if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n <= 0:
-            raise ValueError(f"n must be a positive integer, got {n!r}")
+        n = check_positive_int(n, "n")
         states, types, drawn, have = [], [], 0, 0
         while have < n:
             z, theta = self.draw_prior(self.prior_block_size, rng)

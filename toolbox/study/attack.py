@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from toolbox.checks import check_positive_int
 from toolbox.conformal.regions import SafeSetRegion, sample_region
 from toolbox.rollout.league import League, LeagueMember, MemberResult, default_members
 
@@ -150,8 +151,7 @@ def run_attack(*, filter_name: str = "switch", physical: bool = False, n: int = 
     from toolbox import scenarios
     from toolbox.filters import make_filter
 
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n <= 0:
-        raise ValueError(f"n must be a positive integer, got {n!r}")
+    check_positive_int(n, "n")
     start = time.perf_counter()
     sc = scenarios.get(scenario)
     flt = make_filter(sc, filter_name, level=0.0, physical=physical, fallback=fallback)

@@ -16,18 +16,16 @@ seed (``baseline_search="bisection"``), or reported as the bracketing grid level
 
 from __future__ import annotations
 
-import multiprocessing
-
 import json
 import math
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from toolbox.checks import spawn_pool
 from toolbox.conformal.certificate import Certificate, certify
 from toolbox.conformal.checkpoint import CheckpointStore, fingerprint
 from toolbox.conformal.regions import SafeSetRegion, TrustedInferenceRegion, sample_region
@@ -176,10 +174,6 @@ def _union(a: InitialStates, b: InitialStates) -> tuple[InitialStates, torch.Ten
     return union, torch.arange(len(a)), torch.as_tensor(index_b, dtype=torch.long)
 
 
-def _worker_init() -> None:
-    torch.set_num_threads(1)
-
-
 def run_study(settings: StudySettings, out_dir: str | Path, *, progress: bool = True,
               log=print, checkpoint_dir: str | Path | None = None) -> StudyResult:
     """Run the case study, write ``study.json`` and the figures into ``out_dir``, and return it.
@@ -198,8 +192,7 @@ def run_study(settings: StudySettings, out_dir: str | Path, *, progress: bool = 
     out.mkdir(parents=True, exist_ok=True)
     sc = scenarios.get(settings.scenario)
     V, h_L, adversary = _networks(sc, settings)
-    executor = ProcessPoolExecutor(settings.workers, mp_context=multiprocessing.get_context("spawn"),
-                                   initializer=_worker_init) if settings.workers > 1 else None
+    executor = spawn_pool(settings.workers) if settings.workers > 1 else None
     certificates: dict[tuple[str, float], Certificate] = {}
     checkpoints = out / "checkpoints" if checkpoint_dir is None else Path(checkpoint_dir)
     try:

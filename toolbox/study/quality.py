@@ -10,16 +10,14 @@ physical-space baseline.
 
 from __future__ import annotations
 
-import multiprocessing
-
 import json
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
 
+from toolbox.checks import spawn_pool
 from toolbox.conformal.regions import SafeSetRegion, sample_region
 from toolbox.conformal.streams import generator, stream
 from toolbox.conformal.verify import _describe, rollout_in_shards
@@ -99,12 +97,6 @@ class QualityReport:
         ])
 
 
-def _one_thread() -> None:
-    import torch
-
-    torch.set_num_threads(1)
-
-
 def evaluate_quality(*, n: int = 20000, seed: int = 0, workers: int = 2, shard_size: int = 2500,
                      out: str | Path | None = None, progress: bool = True, log=print, filter_name: str = "switch",
                      fallback: str = "exact", physical: bool = True, task_only: bool = True,
@@ -146,7 +138,7 @@ def evaluate_quality(*, n: int = 20000, seed: int = 0, workers: int = 2, shard_s
     init_b = sample_region(sc, SafeSetRegion(sc.value, 0.0), n, quality_seed, progress=progress).initial
     init_p = (sample_region(sc, SafeSetRegion(sc.physical_value, 0.0), n, quality_seed, progress=progress).initial
               if physical else None)
-    executor = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_one_thread) if workers > 1 else None
+    executor = spawn_pool(workers) if workers > 1 else None
     def _run(flt, initial, *, confine: bool, adversary) -> RolloutResult:
         return rollout_in_shards(sc, flt, adversary, initial, horizon=sc.horizon, shard_size=shard_size,
                                  executor=executor, progress=progress, confine_to_inferred_bound=confine)

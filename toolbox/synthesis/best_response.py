@@ -24,6 +24,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from toolbox.checks import check_nonnegative_int, check_positive_int
 from toolbox.conformal.regions import SafeSetRegion, sample_region
 from toolbox.rollout.closed_loop import rollout
 from toolbox.rollout.league import (ConstantPlan, DeceiveThenStrike, GreedyMember, League, LeadPursuit,
@@ -68,11 +69,8 @@ class BestResponseSettings:
     def __post_init__(self) -> None:
         for name in ("iterations", "rollouts", "labels", "label_horizon", "mpc_pieces", "fit_steps", "batch_size",
                      "heldout"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-                raise ValueError(f"{name} must be a positive integer, got {v!r}")
-        if isinstance(self.mpc_plans, bool) or not isinstance(self.mpc_plans, int) or self.mpc_plans < 0:
-            raise ValueError(f"mpc_plans must be a non-negative integer, got {self.mpc_plans!r}")
+            check_positive_int(getattr(self, name), name)
+        check_nonnegative_int(self.mpc_plans, "mpc_plans")
         if not (self.learning_rate > 0 and self.time_budget_s > 0):
             raise ValueError("learning_rate and time_budget_s must be positive")
 

@@ -1,0 +1,76 @@
+"""Argument checks shared by every layer, and the one process-pool set-up.
+
+Each check returns the normalised value or raises a ValueError naming the argument; the ``*_argument``
+variants are ``argparse`` types (they raise ``argparse.ArgumentTypeError``). :func:`spawn_pool` is the
+process pool that the CLI and the studies run rollout shards in.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import numbers
+
+import numpy as np
+
+__all__ = ["check_positive_int", "check_nonnegative_int", "check_level", "positive_int_argument",
+           "nonnegative_int_argument", "one_torch_thread", "spawn_pool"]
+
+
+def _is_integer(value: object) -> bool:
+    return not isinstance(value, (bool, np.bool_)) and isinstance(value, numbers.Integral)
+
+
+def check_positive_int(value: object, name: str) -> int:
+    """``value`` as an int if it is an integer > 0 (not a bool), else ValueError naming ``name``."""
+    if not _is_integer(value) or value <= 0:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
+
+
+def check_nonnegative_int(value: object, name: str) -> int:
+    """``value`` as an int if it is an integer ≥ 0 (not a bool), else ValueError naming ``name``."""
+    if not _is_integer(value) or value < 0:
+        raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
+    return int(value)
+
+
+def check_level(level: object, name: str = "level") -> float:
+    """δ (or another level) as a float if it is a finite real (not a bool), else ValueError naming ``name``."""
+    if isinstance(level, (bool, np.bool_)) or not isinstance(level, numbers.Real) or not math.isfinite(level):
+        raise ValueError(f"{name} must be a finite number, got {level!r}")
+    return float(level)
+
+
+def positive_int_argument(text: str) -> int:
+    """argparse type: an integer > 0."""
+    value = int(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
+    return value
+
+
+def nonnegative_int_argument(text: str) -> int:
+    """argparse type: an integer ≥ 0."""
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text}")
+    return value
+
+
+def one_torch_thread() -> None:
+    """A pool worker's initializer: one torch thread per process (on a few shared cores, torch's intra-op
+    pool otherwise stalls)."""
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def spawn_pool(workers: int):
+    """A ``ProcessPoolExecutor`` of ``workers`` spawned processes (not forked: torch and CasADi state is not
+    fork-safe), each with one torch thread."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    return ProcessPoolExecutor(check_positive_int(workers, "workers"), mp_context=multiprocessing.get_context("spawn"),
+                               initializer=one_torch_thread)
