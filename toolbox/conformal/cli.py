@@ -8,7 +8,6 @@ from __future__ import annotations
 import argparse
 
 from toolbox.checks import nonnegative_int_argument as _nonnegative_int
-from toolbox.checks import one_torch_thread as _one_thread  # noqa: F401 (the pool initializer, kept importable)
 from toolbox.checks import positive_int_argument as _positive_int
 from toolbox.checks import spawn_pool
 

@@ -29,7 +29,7 @@ def box_vertices_and_centre(low: torch.Tensor, high: torch.Tensor) -> torch.Tens
 
 
 def box_vertices_and_centre_sx(low, high, m: int) -> list:
-    """The same points of one symbolic box (CasADi SX, m entries each) as 1 × m row vectors."""
+    """The same points of one symbolic box (CasADi SX rows 1 × m: ``low``, ``high``) as 1 × m row vectors."""
     import casadi as ca
 
     out = [ca.horzcat(*[high[j] if c[j] else low[j] for j in range(m)]) for c in box_corners(m)]
