@@ -63,6 +63,7 @@ nav:
       - Synthesis of V, π^shield, the adversary and h_L: concepts/synthesis.md
       - Opponents (league, search, best response): concepts/opponents.md
       - Scenario variants and opponent models: concepts/regimes.md
+      - Architecture of the package: concepts/architecture.md
   - How-to guides:
       - Script filter variants: howto/script-filter-variants.md
       - Verify your own system: howto/verify-your-own-system.md
@@ -78,6 +79,8 @@ nav:
           - toolbox.symbolic.lowering: api/symbolic-lowering.md
           - toolbox.symbolic.intervals: api/symbolic-intervals.md
           - toolbox.symbolic.blocks: api/symbolic-blocks.md
+          - toolbox.symbolic.adapters and boxes: api/symbolic-adapters.md
+          - toolbox.checks: api/checks.md
       - Dynamics:
           - toolbox.dynamics.system: api/dynamics-system.md
           - toolbox.dynamics.joint: api/dynamics-joint.md
@@ -88,6 +91,7 @@ nav:
           - Kalman filters and noisy sensing: api/belief-kalman.md
       - Scenarios:
           - toolbox.scenarios.base: api/scenarios-base.md
+          - toolbox.scenarios.capabilities: api/scenarios-capabilities.md
           - toolbox.scenarios.vehicle_pedestrian: api/scenarios-vehicle_pedestrian.md
           - toolbox.scenarios.corridor: api/scenarios-corridor.md
       - Networks:

@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from toolbox.rollout import NominalOpponent, rollout
+from toolbox.scenarios.capabilities import ProvidesNetworks, require
 
 __all__ = ["SimulationSummary", "simulate"]
 
@@ -87,7 +88,8 @@ def simulate(*, n: int, seed: int, filter_name: str = "none", level: float = 0.0
         anticipated = flt if flt is not None else None
         ego = (lambda s: anticipated.filter(s, sc.task_policy(s, check=False)).actions) if anticipated is not None \
             else (lambda s: sc.task_policy(s, check=False))
-        opp = sc.sampled_opponent(GreedyOpponent(sc, sc.value, ego, opponent_model=opponent_model))
+        value = require(sc, ProvidesNetworks, purpose="the greedy opponent").value
+        opp = sc.sampled_opponent(GreedyOpponent(sc, value, ego, opponent_model=opponent_model))
         otext = opp.describe() + ", anticipating the filtered ego action"
     elif opponent_name == "adversary" and free:
         from toolbox.filters import make_filter
@@ -96,7 +98,7 @@ def simulate(*, n: int, seed: int, filter_name: str = "none", level: float = 0.0
         opp = sc.sampled_opponent(free_adversary(sc, target))
         otext = opp.describe() + (" (of the filter's V)" if flt is not None else " (of the shipped switch filter's V)")
     elif opponent_name == "adversary":
-        opp = sc.adversary
+        opp = require(sc, ProvidesNetworks, purpose="the shipped adversary").adversary
         otext = "shipped adversarial policy π_o(z, θ*), projected into A*"
     else:
         raise ValueError(f"opponent_name must be nominal, adversary or greedy, got {opponent_name!r}")

@@ -32,6 +32,7 @@ from toolbox.conformal.regions import SafeSetRegion, TrustedInferenceRegion, sam
 from toolbox.conformal.studies import LevelSweep, locate_baseline_level, rejection_rates
 from toolbox.conformal.verify import _describe, check_safety_scores, rollout_in_shards
 from toolbox.scenarios.base import InitialStates
+from toolbox.scenarios.capabilities import ProvidesNetworks, require
 
 __all__ = ["StudySettings", "StudyResult", "run_study", "QUICK", "FULL"]
 
@@ -356,6 +357,7 @@ def _networks(sc, settings: StudySettings):
     from toolbox.filters import make_filter
     from toolbox.rollout.opponents import check_opponent_model, free_adversary
 
+    require(sc, ProvidesNetworks, purpose="the case study")
     if check_opponent_model(settings.opponent_model) == "typed":
         return sc.value, sc.inference_score, sc.adversary
     # the free adversary reads only the filter's V (and its ε), not its level: one for every δ
