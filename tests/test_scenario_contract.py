@@ -15,6 +15,7 @@ from toolbox.scenarios.base import InteractionScenario
 from toolbox.scenarios.capabilities import (
     CAPABILITIES,
     CustomEgoCandidates,
+    FilterNetworks,
     PhysicalBaseline,
     ProvidesNetworks,
     Trainable,
@@ -65,6 +66,7 @@ def vp():
 
 # ---- 1. capabilities ------------------------------------------------------------------------------
 def test_capability_members_are_declared():
+    assert capability_members(FilterNetworks) == ("value", "fallback")
     assert capability_members(ProvidesNetworks) == ("value", "fallback", "adversary", "inference_score")
     assert capability_members(PhysicalBaseline) == ("physical_value", "physical_fallback")
     assert set(capability_members(Trainable)) == {"feature_function", "draw_training_states"}
@@ -74,7 +76,7 @@ def test_capability_members_are_declared():
 
 
 def test_capabilities_of_the_registered_scenarios(corridor, vp):
-    assert capabilities_of(corridor) == ("networks",)
+    assert capabilities_of(corridor) == ("filter networks", "networks")
     assert capabilities_of(vp) == tuple(CAPABILITIES)
     assert capabilities_of(BareCorridor()) == ()
     assert missing_members(corridor, PhysicalBaseline) == ("physical_value", "physical_fallback")
@@ -101,8 +103,14 @@ def test_make_filter_physical_on_the_corridor_names_the_missing_capability(corri
 
 def test_make_filter_works_for_any_scenario_given_its_networks(corridor):
     bare = BareCorridor(dtype=F64)
-    with pytest.raises(ValueError, match=r"networks capability \(ProvidesNetworks\).*no value, fallback"):
+    with pytest.raises(ValueError, match=r"filter networks capability \(FilterNetworks\).*no value, fallback"):
         make_filter(bare, "switch")
+
+    class OnlyFilterNetworks(BareCorridor):  # V and π^shield suffice for a filter (no adversary, no h_L)
+        value = CorridorValue()
+        fallback = CorridorFallback()
+
+    assert make_filter(OnlyFilterNetworks(dtype=F64), "switch").value is OnlyFilterNetworks.value
     flt = make_filter(bare, "switch", level=0.1, value=CorridorValue(), fallback_network=CorridorFallback())
     ref = make_filter(corridor, "switch", level=0.1)
     z = torch.tensor([[0.0, 0.5, 0.7, 0.3], [0.2, -0.6, 0.95, 0.05], [1.0, 0.1, 0.6, 0.4]], dtype=F64)

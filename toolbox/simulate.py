@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from toolbox.rollout import NominalOpponent, rollout
-from toolbox.scenarios.capabilities import ProvidesNetworks, require
+from toolbox.scenarios.capabilities import FilterNetworks, ProvidesNetworks, require
 
 __all__ = ["SimulationSummary", "simulate"]
 
@@ -88,7 +88,7 @@ def simulate(*, n: int, seed: int, filter_name: str = "none", level: float = 0.0
         anticipated = flt if flt is not None else None
         ego = (lambda s: anticipated.filter(s, sc.task_policy(s, check=False)).actions) if anticipated is not None \
             else (lambda s: sc.task_policy(s, check=False))
-        value = require(sc, ProvidesNetworks, purpose="the greedy opponent").value
+        value = require(sc, FilterNetworks, purpose="the greedy opponent").value
         opp = sc.sampled_opponent(GreedyOpponent(sc, value, ego, opponent_model=opponent_model))
         otext = opp.describe() + ", anticipating the filtered ego action"
     elif opponent_name == "adversary" and free:

@@ -39,9 +39,9 @@ FILTER_NAMES = ("switch", "qp", "gameplay")
 
 def _networks(scenario, physical: bool, value, network, *, need_value: bool, need_network: bool):
     """V and π_net: the explicit ones, else the scenario's (checked once against its capabilities)."""
-    from toolbox.scenarios.capabilities import PhysicalBaseline, ProvidesNetworks, require
+    from toolbox.scenarios.capabilities import FilterNetworks, PhysicalBaseline, require
 
-    capability = PhysicalBaseline if physical else ProvidesNetworks
+    capability = PhysicalBaseline if physical else FilterNetworks
     if (need_value and value is None) or (need_network and network is None):
         purpose = "make_filter(physical=True)" if physical else "make_filter without value= and fallback_network="
         require(scenario, capability, purpose=purpose,
@@ -59,7 +59,7 @@ def make_fallback(scenario, *, physical: bool = False, fallback: str = "exact", 
 
     Args:
         scenario: any scenario; without ``value`` / ``fallback_network`` it must provide networks
-            (:class:`~toolbox.scenarios.capabilities.ProvidesNetworks`, or
+            (:class:`~toolbox.scenarios.capabilities.FilterNetworks`, or
             :class:`~toolbox.scenarios.capabilities.PhysicalBaseline` with ``physical=True``).
         physical: the physical baseline's V, network and full opponent box D.
         fallback: "exact" (the max–min over E(z) plus the network's action, :class:`MaxMinFallback`) or

@@ -3,8 +3,10 @@
 Every scenario has the base contract (dynamics, margin, task policy, P_0, the inferred bound). Some
 scenarios add more, and the layers above use it only through these protocols:
 
-* :class:`ProvidesNetworks` — ``value``, ``fallback``, ``adversary``, ``inference_score``: shipped (or
-  closed-form) networks, so that filters, verification and studies can be built without passing them.
+* :class:`FilterNetworks` — ``value``, ``fallback``: what a filter is built from, so that
+  :func:`~toolbox.filters.make_filter` needs no networks passed;
+* :class:`ProvidesNetworks` — those and ``adversary``, ``inference_score``: all the shipped (or
+  closed-form) networks, so that verification and studies can run without passing them.
 * :class:`PhysicalBaseline` — ``physical_value``, ``physical_fallback``: the physical-space baseline.
 * :class:`Trainable` — ``feature_function``, ``draw_training_states``: what the synthesis pipeline
   (value iteration, policies, h_L) and artifact loading need.
@@ -29,13 +31,13 @@ from typing import Any, Protocol, runtime_checkable
 
 import torch
 
-__all__ = ["ProvidesNetworks", "PhysicalBaseline", "Trainable", "CustomEgoCandidates", "CAPABILITIES",
+__all__ = ["FilterNetworks", "ProvidesNetworks", "PhysicalBaseline", "Trainable", "CustomEgoCandidates", "CAPABILITIES",
            "capability_members", "missing_members", "supports", "require", "capabilities_of"]
 
 
 @runtime_checkable
-class ProvidesNetworks(Protocol):
-    """Shipped (or closed-form) networks: V, π^shield, the adversarial opponent and h_L."""
+class FilterNetworks(Protocol):
+    """The networks a filter is built from: V and π^shield (what :func:`~toolbox.filters.make_filter` needs)."""
 
     @property
     def value(self) -> Any:
@@ -44,6 +46,11 @@ class ProvidesNetworks(Protocol):
     @property
     def fallback(self) -> Any:
         """π^shield(z): (B, n) -> (B, m_e)."""
+
+
+@runtime_checkable
+class ProvidesNetworks(FilterNetworks, Protocol):
+    """All the shipped (or closed-form) networks: V and π^shield, the adversarial opponent and h_L."""
 
     @property
     def adversary(self) -> Any:
@@ -89,6 +96,7 @@ class CustomEgoCandidates(Protocol):
 
 
 CAPABILITIES: dict[str, type] = {
+    "filter networks": FilterNetworks,
     "networks": ProvidesNetworks,
     "physical baseline": PhysicalBaseline,
     "training": Trainable,
@@ -100,8 +108,11 @@ def capability_members(capability: type) -> tuple[str, ...]:
     """The attribute names a capability protocol declares, in declaration order."""
     if capability not in CAPABILITIES.values():
         raise ValueError(f"capability must be one of {[c.__name__ for c in CAPABILITIES.values()]}, got {capability!r}")
-    names = list(getattr(capability, "__annotations__", {}))
-    names += [k for k in vars(capability) if not k.startswith("_") and k not in names]
+    names: list[str] = []
+    for cls in reversed(capability.__mro__):  # inherited capabilities' members first
+        if cls in CAPABILITIES.values():
+            names += [k for k in vars(cls).get("__annotations__", {}) if k not in names]
+            names += [k for k in vars(cls) if not k.startswith("_") and k not in names]
     return tuple(names)
 
 
