@@ -14,6 +14,8 @@ from typing import Callable
 import torch
 
 from toolbox.scenarios.base import InteractionScenario, OpponentBound
+from toolbox.scenarios.capabilities import CustomEgoCandidates, supports
+from toolbox.symbolic.adapters import first_output
 
 __all__ = ["MinimaxGrid", "minimax_grid", "ego_candidates", "task_candidate_index"]
 
@@ -21,8 +23,8 @@ __all__ = ["MinimaxGrid", "minimax_grid", "ego_candidates", "task_candidate_inde
 def ego_candidates(scenario: InteractionScenario, states: torch.Tensor) -> torch.Tensor:
     """E(z), (B, I, m_e): the scenario's ``ego_action_candidates`` if it declares them, else a 3^m_e grid
     over the ego control box with the task action appended."""
-    if hasattr(scenario, "ego_action_candidates"):
-        return scenario.ego_action_candidates(states)
+    if supports(scenario, CustomEgoCandidates):
+        return scenario.ego_action_candidates(states)  # type: ignore[attr-defined]
     low, high = scenario.ego_control_low, scenario.ego_control_high
     grid = torch.stack(torch.meshgrid(*[torch.linspace(float(a), float(b), 3) for a, b in zip(low, high)],
                                       indexing="ij"), -1).reshape(-1, low.numel()).to(states)
@@ -33,7 +35,7 @@ def ego_candidates(scenario: InteractionScenario, states: torch.Tensor) -> torch
 def task_candidate_index(scenario: InteractionScenario, n_candidates: int) -> int:
     """Column of the task action in :func:`ego_candidates`: the scenario's ``task_candidate_index`` when it
     declares ``ego_action_candidates``, else the last column (the default grid appends it)."""
-    if hasattr(scenario, "ego_action_candidates"):
+    if supports(scenario, CustomEgoCandidates):
         return int(scenario.task_candidate_index)  # type: ignore[attr-defined]
     return n_candidates - 1
 
@@ -106,23 +108,21 @@ def minimax_grid(
     B, I = ego_candidates.shape[:2]
     cands, mask = bound.candidates(states)
     K = mask.shape[1]
-    ego_next = scenario._ego_step(states[:, None, :], ego_candidates)  # (B, I, ne)
-    ego_next = ego_next[0] if isinstance(ego_next, tuple) else ego_next
+    ego_next = first_output(scenario._ego_step(states[:, None, :], ego_candidates))  # (B, I, ne)
     rows, cols = mask.nonzero(as_tuple=True)
-    opp_next = scenario._opponent_step(states[rows], cands[rows, cols])  # (P, n - ne)
-    opp_next = opp_next[0] if isinstance(opp_next, tuple) else opp_next
+    opp_next = first_output(scenario._opponent_step(states[rows], cands[rows, cols]))  # (P, n - ne)
     P = rows.shape[0]
     values = torch.empty(P, I, dtype=states.dtype, device=states.device)
     step = max(1, chunk_rows // max(I, 1))
     if separable is not None:
-        if separable.ego_dim != ego_next.shape[-1]:  # type: ignore[union-attr]
+        if separable.ego_dim != ego_next.shape[-1]:
             raise ValueError(f"separable features split z after {separable.ego_dim} entries, but the ego part of "
-                             f"the state has {ego_next.shape[-1]}")  # type: ignore[union-attr]
+                             f"the state has {ego_next.shape[-1]}")
         opp_features = separable.opponent(opp_next)  # (P, d_o): once per opponent candidate
     for start in range(0, P, step):
         r = rows[start:start + step]
-        e = ego_next[r]  # type: ignore[index]  # (p, I, ne)
-        o = opp_next[start:start + step, None, :].expand(-1, I, -1)  # type: ignore[index]
+        e = ego_next[r]  # (p, I, ne)
+        o = opp_next[start:start + step, None, :].expand(-1, I, -1)
         if separable is None:
             values[start:start + step] = value(torch.cat([e, o], dim=-1).reshape(-1, states.shape[1])).reshape(-1, I)
         else:
