@@ -17,11 +17,7 @@ from safetensors import safe_open
 
 from toolbox.networks.artifacts import ARTIFACT_ROOT
 
-DIRTY_TODAY = {  # retrain from a clean commit (toolbox train --preset full --seed 0 --ship) and delete the entry
-    "vehicle_pedestrian/value.json",
-    "vehicle_pedestrian/physical_fallback.json",
-    "vehicle_pedestrian/inference_score.json",
-}
+DIRTY_TODAY: set[str] = set()  # retrain from a clean commit (toolbox train --preset full --seed 0 --ship) and delete the entry
 CLEAN_COMMIT = re.compile(r"[0-9a-f]{40}")
 
 
