@@ -258,7 +258,8 @@ def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "ru
             t = time.perf_counter()
             check_checkpoint(stage)
             r = train_value(sc, settings, checkpoint=work / f"{stage}.ckpt", progress=progress)
-            record(stage, r.value, settings, {"best_heldout": r.history[-1] if r.history else {},
+            best = max(r.history, key=lambda h: h["score"]) if r.history else {}  # the checkpoint returned
+            record(stage, r.value, settings, {"best_heldout": best,
                                               "best_score": r.best_score, "iterations": r.iterations,
                                               "bellman_targets": r.targets,
                                               "history": r.history, "wall_time_s": round(time.perf_counter() - t)})
