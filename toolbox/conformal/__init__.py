@@ -7,6 +7,11 @@ here also keeps ``toolbox.conformal.verify`` the function rather than its module
 The names of `regions` and `studies`, which import scenarios, filters and rollouts, are exported
 too but imported on first use.
 
+Naming, the same everywhere in the public API and the CLI: N is ``n_samples`` (``--n-samples``), β is
+``confidence`` (``--confidence``), δ is ``level`` (``--level``); levels may be Python, numpy or 0-d torch
+numbers; every ``progress`` defaults to ``True``. The old names (``n=``, ``--n``, ``--beta``, ``--delta``)
+still work and warn.
+
 The pytest plugin lives in `toolbox.conformal.pytest_plugin` and is not imported here,
 so that pytest is not a runtime dependency.
 """
@@ -15,8 +20,9 @@ from importlib import import_module
 from typing import Any
 
 from toolbox.conformal.bounds import confidence_for, samples_needed, violation_bound
-from toolbox.conformal.certificate import METHODS, Certificate, certify
-from toolbox.conformal.verify import RayExecutor, RayFuture, verify
+from toolbox.conformal.certificate import IDENTITY_FIELDS, METHODS, Certificate, certify
+from toolbox.conformal.identity import as_level, object_hash
+from toolbox.conformal.verify import RayExecutor, RayFuture, ShardFailedError, Verification, verify
 
 _LAZY_EXPORTS = {
     "PROPOSAL_BLOCK_SIZE": "regions",
@@ -45,11 +51,16 @@ _LAZY_EXPORTS = {
 }
 
 __all__ = [
+    "IDENTITY_FIELDS",
     "METHODS",
     "Certificate",
     "RayExecutor",
     "RayFuture",
+    "ShardFailedError",
+    "Verification",
+    "as_level",
     "certify",
+    "object_hash",
     "confidence_for",
     "samples_needed",
     "verify",

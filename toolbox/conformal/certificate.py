@@ -7,11 +7,12 @@ import numbers
 from dataclasses import dataclass
 from os import PathLike
 from pathlib import Path
-from typing import Any, Mapping, Union
+from typing import Any, Mapping, Optional, Union
 
 from toolbox.conformal.bounds import violation_bound
+from toolbox.conformal.identity import as_level
 
-__all__ = ["METHODS", "Certificate", "certify"]
+__all__ = ["IDENTITY_FIELDS", "METHODS", "Certificate", "certify"]
 
 OPPONENT_MODELS = ("typed", "free")  # the same names as toolbox.rollout.opponents (no torch import here)
 METHODS = ("directcp", "jist")
@@ -20,6 +21,8 @@ METHODS = ("directcp", "jist")
 _DISPLAY_NAMES = {"directcp": "DirectCP", "jist": "JIST"}
 # Fields that describe how a run was produced rather than what it certified.
 _PROVENANCE_FIELDS = frozenset({"wall_time_s", "toolbox_version"})
+IDENTITY_FIELDS = ("value_hash", "inference_score_hash", "opponent_hash", "inference_threshold", "bound_thresholds")
+"""Fields that identify what was certified (added in toolbox 0.2; older certificates have their defaults)."""
 
 
 @dataclass(frozen=True, kw_only=True, repr=False)
@@ -53,6 +56,15 @@ class Certificate:
         opponent_model: the opponent model the certificate holds for: ``"typed"`` (θ* ~ b_0, actions in
             A*(x)) or ``"free"`` (a deterministic adversary anywhere in D); see
             :mod:`toolbox.rollout.opponents`.
+        value_hash: content hash of V, the value network defining the region
+            (`toolbox.conformal.identity.object_hash`, i.e. `toolbox.networks.artifacts.network_hash` for a
+            network); ``""`` when not recorded (certificates from before these fields existed).
+        inference_score_hash: content hash of h_L (JIST); ``""`` for DirectCP or when not recorded.
+        opponent_hash: content hash of the opponent π_o the rollouts were run against; ``""`` when not recorded.
+        inference_threshold: the h_L threshold of the region, Ω_δ|h = {V ≥ δ, h_L ≥ threshold} (JIST: 0.0);
+            ``None`` for DirectCP or when not recorded.
+        bound_thresholds: the thresholds ε_θ of the filter's inferred opponent bound Û; ``()`` when the filter
+            has none (e.g. the physical baseline) or when not recorded.
     """
 
     method: str  # "directcp" | "jist"
@@ -73,20 +85,34 @@ class Certificate:
     filter: str = ""
     opponent: str = ""
     opponent_model: str = "typed"
+    value_hash: str = ""
+    inference_score_hash: str = ""
+    opponent_hash: str = ""
+    inference_threshold: Optional[float] = None
+    bound_thresholds: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         if not isinstance(self.method, str) or self.method.lower() not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         self._set("method", self.method.lower())
-        for name in ("scenario", "filter", "opponent", "toolbox_version"):
+        for name in ("scenario", "filter", "opponent", "toolbox_version", "value_hash", "inference_score_hash",
+                     "opponent_hash"):
             if not isinstance(getattr(self, name), str):
                 raise ValueError(f"{name} must be a str, got {getattr(self, name)!r}")
         if self.opponent_model not in OPPONENT_MODELS:
             raise ValueError(f"opponent_model must be one of {OPPONENT_MODELS}, got {self.opponent_model!r}")
 
-        level = self._normalise_float("level")
-        if not math.isfinite(level):
-            raise ValueError(f"level must be finite, got {level!r}")
+        if self.inference_threshold is not None:
+            threshold = self._normalise_float("inference_threshold")
+            if not math.isfinite(threshold):
+                raise ValueError(f"inference_threshold must be finite or None, got {threshold!r}")
+        thresholds = self.bound_thresholds
+        if isinstance(thresholds, (str, bytes)) or not isinstance(thresholds, (tuple, list)) or not all(
+                isinstance(t, numbers.Real) and not isinstance(t, bool) and math.isfinite(t) for t in thresholds):
+            raise ValueError(f"bound_thresholds must be a sequence of finite numbers, got {thresholds!r}")
+        self._set("bound_thresholds", tuple(float(t) for t in thresholds))
+
+        self._set("level", as_level(self.level, "level"))  # numpy and 0-d torch scalars too
         violation = self._normalise_float("violation")
         if not 0.0 <= violation <= 1.0:
             raise ValueError(f"violation must be in [0, 1], got {violation!r}")
@@ -140,7 +166,12 @@ class Certificate:
         return not self.result_differences(other)
 
     def result_differences(self, other: "Certificate") -> dict[str, tuple[Any, Any]]:
-        """Fields, other than provenance, whose values differ, as ``{name: (self, other)}``."""
+        """Fields, other than provenance, whose values differ, as ``{name: (self, other)}``.
+
+        ``other`` may also be a `toolbox.conformal.Verification` (its certificate is compared).
+        """
+        if not isinstance(other, Certificate) and isinstance(getattr(other, "certificate", None), Certificate):
+            other = other.certificate
         if not isinstance(other, Certificate):
             raise TypeError(f"other must be a Certificate, got {type(other).__name__}")
         return {
@@ -149,6 +180,11 @@ class Certificate:
             if field.name not in _PROVENANCE_FIELDS
             and getattr(self, field.name) != getattr(other, field.name)
         }
+
+    def identifies(self) -> dict[str, Any]:
+        """The identification fields that were recorded (not at their defaults), as ``{name: value}``."""
+        defaults = {field.name: field.default for field in dataclasses.fields(self)}
+        return {name: getattr(self, name) for name in IDENTITY_FIELDS if getattr(self, name) != defaults[name]}
 
     def to_dict(self) -> dict[str, Any]:
         """All fields as a dict of built-in types (the inverse of `from_dict`)."""
@@ -268,7 +304,9 @@ def certify(
         **metadata: the remaining `Certificate` fields (``seed``, ``horizon``,
             ``acceptance_rate``, ``n_inference_failures``,
             ``n_failures_with_inference_failure``, ``wall_time_s``, and optionally
-            ``n_solver_failures``, ``scenario``, ``filter``, ``opponent``, ``opponent_model``).
+            ``n_solver_failures``, ``scenario``, ``filter``, ``opponent``, ``opponent_model`` and the
+            identification fields ``value_hash``, ``inference_score_hash``, ``opponent_hash``,
+            ``inference_threshold``, ``bound_thresholds``).
             ``toolbox_version`` defaults to the running toolbox's version.
 
     Returns:

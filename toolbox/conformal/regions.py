@@ -21,15 +21,15 @@ how the caller later shards or distributes the states.
 from __future__ import annotations
 
 import abc
-import math
 import numbers
 import warnings
 from dataclasses import dataclass
-from typing import Callable, Iterator, Optional, Union
+from typing import Any, Callable, Iterator, Optional, Union
 
 import numpy as np
 import torch
 
+from toolbox.conformal.identity import as_level
 from toolbox.conformal.streams import check_seed
 from toolbox.scenarios.base import InitialStates, InteractionScenario
 
@@ -295,11 +295,12 @@ def proposal_generator(seed: Union[int, np.random.SeedSequence], block: int) -> 
 def sample_region(
     scenario: InteractionScenario,
     region: Optional[Region],
-    n: int,
-    seed: Union[int, np.random.SeedSequence],
+    n_samples: Optional[int] = None,
+    seed: Union[int, np.random.SeedSequence, None] = None,
     *,
     max_draws: Optional[int] = None,
-    progress: bool = False,
+    progress: bool = True,
+    **deprecated: Any,
 ) -> RegionSample:
     """Draw N i.i.d. initial states from P_0 restricted to ``region``, by rejection sampling.
 
@@ -311,10 +312,12 @@ def sample_region(
     Args:
         scenario: supplies P_0 (``sample_initial_states``).
         region: the region to condition on; ``None`` accepts every draw (plain P_0).
-        n: N, the number of states, a positive integer fixed in advance.
-        seed: a non-negative integer (or a SeedSequence, for a stream of its own).
+        n_samples: N, the number of states, a positive integer fixed in advance (the old keyword ``n``
+            still works and warns).
+        seed: a non-negative integer (or a SeedSequence, for a stream of its own); required.
         max_draws: give up after this many P_0 draws; defaults to 200 × N.
-        progress: show a tqdm bar over proposal blocks.
+        progress: show a tqdm bar over proposal blocks (``True`` by default, like every ``progress`` of the
+            public API).
 
     Returns:
         The N states with the acceptance rate and draw counts; unpacks as
@@ -328,7 +331,14 @@ def sample_region(
     Warns:
         RuntimeWarning: if any proposal was rejected because V or h_L was NaN.
     """
-    N = _check_positive_int(n, "n")
+    from toolbox.conformal.verify import renamed_keyword
+
+    n_samples = renamed_keyword("sample_region", deprecated, "n", "n_samples", n_samples)
+    if deprecated:
+        raise TypeError(f"sample_region() got unexpected keyword arguments {sorted(deprecated)}")
+    if n_samples is None or seed is None:
+        raise ValueError(f"sample_region needs n_samples and seed, got n_samples={n_samples!r}, seed={seed!r}")
+    N = _check_positive_int(n_samples, "n_samples")
     cap = _DEFAULT_MAX_DRAWS_PER_SAMPLE * N if max_draws is None else _check_positive_int(max_draws, "max_draws")
     root = _as_seed_sequence(seed)
     accepted_states: list[torch.Tensor] = []
@@ -397,9 +407,7 @@ def _check_callable(function: object, name: str) -> None:
 
 
 def _check_level(level: object) -> float:
-    if isinstance(level, (bool, np.bool_)) or not isinstance(level, numbers.Real) or not math.isfinite(level):
-        raise ValueError(f"level must be a finite number, got {level!r}")
-    return float(level)
+    return as_level(level, "level")
 
 
 def _check_positive_int(value: object, name: str) -> int:

@@ -30,7 +30,7 @@ from toolbox.conformal.bounds import _check_open_unit
 from toolbox.conformal.certificate import METHODS, Certificate
 from toolbox.conformal.regions import _evaluate, sample_region
 from toolbox.conformal.streams import EVALUATION_STREAM, check_seed
-from toolbox.conformal.verify import verify
+from toolbox.conformal.verify import renamed_keyword, verify
 
 __all__ = [
     "BASELINE_SEARCHES",
@@ -212,7 +212,7 @@ def sweep_levels(
     levels: Sequence[float],
     *,
     methods: Sequence[str] = ("directcp", "jist"),
-    n: int,
+    n_samples: Optional[int] = None,
     confidence: float,
     seed: int,
     **verify_options: Any,
@@ -228,7 +228,7 @@ def sweep_levels(
         make_filter: δ -> the safety filter at that level (its ``value`` defines the region).
         levels: the δ grid (finite, distinct; sorted increasing in the result).
         methods: a subset of ``("directcp", "jist")``.
-        n: N per certificate.
+        n_samples: N per certificate (the old keyword ``n`` still works and warns).
         confidence: β per certificate; the family confidence is β·m.
         seed: non-negative seed shared by all certificates.
         **verify_options: passed to `verify` (``opponent``, ``inference_score``, ``horizon``,
@@ -241,6 +241,7 @@ def sweep_levels(
         ValueError: on an empty or non-finite grid, duplicate levels, an unknown method, or any
             argument `verify` rejects.
     """
+    n_samples = renamed_keyword("sweep_levels", verify_options, "n", "n_samples", n_samples)
     grid = _check_levels(levels)
     names = _check_methods(methods)
     beta = _check_open_unit(confidence, "confidence")
@@ -251,8 +252,8 @@ def sweep_levels(
     for method in names:
         for level in grid:
             safety_filter = make_filter(level)
-            certificates.append(verify(scenario, safety_filter, method=method, n=n, confidence=beta, seed=seed,
-                                       level=level, **verify_options))
+            certificates.append(verify(scenario, safety_filter, method=method, n_samples=n_samples,
+                                       confidence=beta, seed=seed, level=level, **verify_options).certificate)
     return LevelSweep(levels=grid, methods=names, certificates=tuple(certificates), confidence=beta)
 
 
@@ -436,26 +437,27 @@ def family_confidence(sweep: LevelSweep, baselines: Sequence[BaselineLevel] = ()
     return min(1.0, sweep.confidence * m)
 
 
-def directcp_certifier(scenario, make_filter: Callable[[float], Any], *, n: int, confidence: float, seed: int,
-                       **verify_options: Any) -> Callable[[float], Certificate]:
+def directcp_certifier(scenario, make_filter: Callable[[float], Any], *, n_samples: Optional[int] = None,
+                       confidence: float, seed: int, **verify_options: Any) -> Callable[[float], Certificate]:
     """A ``certify_directcp`` for `locate_baseline_level`: δ' -> `verify` with DirectCP at δ', cached by δ'.
 
-    Use the sweep's ``n``, ``confidence`` and ``seed``, so the extra certificates share its proposals.
+    Use the sweep's ``n_samples``, ``confidence`` and ``seed``, so the extra certificates share its proposals.
 
     Args:
         scenario: the system.
         make_filter: δ -> the safety filter at that level.
-        n: N per certificate (the sweep's).
+        n_samples: N per certificate (the sweep's; the old keyword ``n`` still works and warns).
         confidence: β per certificate (the sweep's).
         seed: the sweep's seed.
         **verify_options: passed to `verify`, as in `sweep_levels`.
     """
+    n_samples = renamed_keyword("directcp_certifier", verify_options, "n", "n_samples", n_samples)
     cache: dict[float, Certificate] = {}
 
     def certify_directcp(level: float) -> Certificate:
         if level not in cache:
-            cache[level] = verify(scenario, make_filter(level), method="directcp", n=n, confidence=confidence,
-                                  seed=seed, level=level, **verify_options)
+            cache[level] = verify(scenario, make_filter(level), method="directcp", n_samples=n_samples,
+                                  confidence=confidence, seed=seed, level=level, **verify_options).certificate
         return cache[level]
 
     return certify_directcp
@@ -536,8 +538,9 @@ def rejection_rates(
     inference_score: Callable[[torch.Tensor], torch.Tensor],
     levels: Sequence[float],
     *,
-    n: int,
+    n_samples: Optional[int] = None,
     seed: int,
+    **deprecated: Any,
 ) -> RejectionRates:
     """Rejection rates of DirectCP and JIST at each δ, on N fresh i.i.d. states from P_0.
 
@@ -550,15 +553,18 @@ def rejection_rates(
         value: V.
         inference_score: h_L.
         levels: the δ grid.
-        n: number of fresh states.
+        n_samples: number of fresh states (the old keyword ``n`` still works and warns).
         seed: non-negative seed.
 
     Returns:
         The rates; ``rate(method, δ)`` also answers off the grid.
     """
+    n_samples = renamed_keyword("rejection_rates", deprecated, "n", "n_samples", n_samples)
+    if deprecated:
+        raise TypeError(f"rejection_rates() got unexpected keyword arguments {sorted(deprecated)}")
     grid = _check_levels(levels)
     stream = np.random.SeedSequence(check_seed(seed), spawn_key=(EVALUATION_STREAM,))
-    initial = sample_region(scenario, None, n, stream).initial
+    initial = sample_region(scenario, None, n_samples, stream, progress=False).initial
     with torch.no_grad():
         V = _as_vector(_evaluate(value, initial.states, "value"))
         h = _as_vector(_evaluate(inference_score, initial.states, "inference_score"))

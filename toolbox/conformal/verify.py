@@ -2,14 +2,16 @@
 
 `verify` samples N initial states i.i.d. from P_0 restricted to the method's region (Ω_δ or Ω_δ|h,
 `toolbox.conformal.regions`), rolls the filtered closed loop out from each, counts the k unsafe
-trials (J = min_t g(z_t) < 0, eq. 6) and returns the `Certificate` with ε from (N, k, β).
+trials (J = min_t g(z_t) < 0, eq. 6) and returns a `Verification`: the `Certificate` with ε from (N, k, β),
+the region, the initial states and the per-trial rollouts.
 
 N is fixed in advance and every trial is counted: there is no early stopping, which would void
 the binomial-tail guarantee.
 
 Streaming: the initial states are drawn shard by shard, as the region sampler accepts them, and at most a
-window of shards is in flight at once, so memory is bounded by the shard size, not by N. Only per-trial
-scalar outcomes are kept (18 bytes per trial), or, with ``keep_trials=False``, only the counts.
+window of shards is in flight at once, so memory is bounded by the shard size, not by N. Only the initial
+states and per-trial scalar outcomes are kept (the state plus 18 bytes per trial), or, with
+``keep_trials=False``, only the counts.
 
 Reproducibility: the states depend only on ``(seed, n)`` (see `sample_region`; the streaming sampler
 draws the same states, in the same order); shard ``i`` is ``states[i·S:(i+1)·S]`` for the shard size S,
@@ -31,6 +33,7 @@ from __future__ import annotations
 
 import collections
 import hashlib
+import math
 import numbers
 import os
 import pickle
@@ -50,6 +53,7 @@ if TYPE_CHECKING:
     import torch
 
     from toolbox.conformal.checkpoint import CheckpointStore
+    from toolbox.conformal.regions import Region
     from toolbox.filters.protocol import SafetyFilter
     from toolbox.rollout.closed_loop import RolloutResult
     from toolbox.scenarios.base import InitialStates, InteractionScenario
@@ -57,7 +61,8 @@ if TYPE_CHECKING:
 # torch, the regions and the rollouts are imported inside the functions that use them: this module is
 # imported by `toolbox.conformal` (and so by its pytest plugin), which must not need the layers below.
 
-__all__ = ["RayExecutor", "RayFuture", "ShardFailedError", "verify", "rollout_in_shards", "check_safety_scores"]
+__all__ = ["RayExecutor", "RayFuture", "ShardFailedError", "Verification", "verify", "rollout_in_shards",
+           "check_safety_scores"]
 
 _DEFAULT_SHARD_SIZE = 2000
 _DEFAULT_RETRIES = 2
@@ -71,12 +76,76 @@ class ShardFailedError(RuntimeError):
     """Shards whose worker died more often than the retries allow; they were not computed, so no result is given."""
 
 
+@dataclass(frozen=True, eq=False, repr=False)
+class Verification:
+    """The result of `verify`: the certificate and what it was computed on (paper Algorithm 1).
+
+    Deploy it with ``toolbox.filters.VerifiedFilter.from_verification(verification, fallback_filter=...)``
+    (Algorithm 2), which takes the region and the filter from here.
+
+    For backwards compatibility a Verification also answers the attributes of its certificate
+    (``verification.violation``, ``.coverage``, ``.to_json(...)``, …) with a DeprecationWarning, and unpacks
+    as ``certificate, rollouts = verification`` (the old ``return_rollouts=True`` return value), also with a
+    DeprecationWarning; use ``verification.certificate`` and ``verification.rollouts``.
+
+    Attributes:
+        certificate: the `Certificate`: P(unsafe) ≤ ε with probability ≥ 1 − β, with what it identifies
+            (δ, the hashes of V, h_L and the opponent, the h_L and Û thresholds).
+        region: the region the certificate holds on, Ω_δ (DirectCP) or Ω_δ|h (JIST), a
+            `toolbox.conformal.regions.Region`; ``region.contains(z_0)`` is Algorithm 2's check.
+        initial_states: the N initial states and true types θ* that were rolled out, in trial order
+            (``None`` with ``keep_trials=False``).
+        rollouts: the per-trial `toolbox.rollout.RolloutResult` (no trajectories), row i from
+            ``initial_states`` row i (``None`` with ``keep_trials=False``).
+        safety_filter: the certified filter φ.
+        opponent: the opponent policy π_o the rollouts were run against.
+    """
+
+    certificate: Certificate
+    region: Region
+    initial_states: Optional[InitialStates]
+    rollouts: Optional[RolloutResult]
+    safety_filter: SafetyFilter
+    opponent: Any
+
+    def __getattr__(self, name: str) -> Any:
+        if name.startswith("_"):
+            raise AttributeError(name)
+        certificate = self.__dict__.get("certificate")
+        if certificate is None or not hasattr(certificate, name):
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+        warnings.warn(f"verify returns a Verification; use verification.certificate.{name} (the certificate's "
+                      f"attributes on the Verification are deprecated)", DeprecationWarning, stacklevel=2)
+        return getattr(certificate, name)
+
+    def __iter__(self) -> Iterator[Any]:
+        warnings.warn("unpacking verify's result as (certificate, rollouts) is deprecated; use "
+                      "verification.certificate and verification.rollouts", DeprecationWarning, stacklevel=2)
+        return iter((self.certificate, self.rollouts))
+
+    @property
+    def method(self) -> str:
+        """The verification method, ``"directcp"`` or ``"jist"`` (the certificate's and the region's)."""
+        return self.certificate.method
+
+    @property
+    def level(self) -> float:
+        """δ, the level the certificate holds at (the certificate's and the region's)."""
+        return self.certificate.level
+
+    def __repr__(self) -> str:
+        trials = "counts only" if self.rollouts is None else f"{len(self.rollouts)} rollouts kept"
+        return f"Verification({self.certificate!r}, region {self.region.describe()}, {trials})"
+
+    __str__ = __repr__
+
+
 def verify(
     scenario: InteractionScenario,
     safety_filter: SafetyFilter,
     *,
     method: str,
-    n: int,
+    n_samples: Optional[int] = None,
     confidence: float,
     seed: int,
     level: Optional[float] = None,
@@ -89,12 +158,12 @@ def verify(
     shard_size: int = _DEFAULT_SHARD_SIZE,
     max_draws: Optional[int] = None,
     progress: bool = True,
-    return_rollouts: bool = False,
     keep_trials: bool = True,
     checkpoint_dir: Union[str, os.PathLike, None] = None,
     retries: int = _DEFAULT_RETRIES,
     max_in_flight: Optional[int] = None,
-) -> Union[Certificate, tuple[Certificate, RolloutResult]]:
+    **deprecated: Any,
+) -> Verification:
     """Certify a safety filter: P(unsafe) ≤ ε from z_0 in the method's region, with probability ≥ 1 − β.
 
     Steps: (1) N initial states i.i.d. from P_0 restricted to Ω_δ = {V ≥ δ} (DirectCP) or
@@ -102,15 +171,22 @@ def verify(
     policy against the opponent over T steps, one shard at a time (or a window of shards on ``executor``);
     (3) k = #{J < 0}; (4) ε = violation_bound(N, k, β).
 
+    The region is the filter's own: δ and V are ``safety_filter.level`` and ``safety_filter.value``. Passing
+    ``level`` or ``value`` is only for filters that lack them; a different one is refused (a certificate at
+    another δ or for another V would not be about this filter).
+
     Args:
         scenario: the system, P_0, the margin g and the task policy.
         safety_filter: φ, a `toolbox.filters.SafetyFilter`.
         method: ``"directcp"`` (Prop. 1) or ``"jist"`` (Thm. 1), case-insensitive.
-        n: N, the number of rollouts, fixed in advance (a positive integer).
+        n_samples: N, the number of rollouts, fixed in advance (a positive integer). The old name ``n``
+            still works and warns.
         confidence: β in (0, 1); the certificate holds with probability at least 1 − β.
         seed: non-negative integer seed of the initial-state sampler.
-        level: δ of the region; defaults to ``safety_filter.level``.
-        value: V defining the region; defaults to ``safety_filter.value``.
+        level: δ of the region (a Python, numpy or 0-d torch number); defaults to ``safety_filter.level``,
+            and must equal it when the filter has one.
+        value: V defining the region; defaults to ``safety_filter.value``, and must be it (or have the same
+            content hash) when the filter has one.
         opponent: π_o(z, θ*), deterministic; defaults to the model's opponent: ``scenario.adversary``
             (typed), or `toolbox.rollout.opponents.free_adversary` of the filter (free).
         opponent_model: ``"typed"`` or ``"free"`` (:mod:`toolbox.rollout.opponents`); defaults to the
@@ -125,34 +201,51 @@ def verify(
             once per worker.
         shard_size: S, rollouts per shard (a positive integer); memory grows with S, not with N.
         max_draws: cap on P_0 draws of the region sampler; defaults to 200 × N.
-        progress: show tqdm bars (rollouts, with their rate in rollouts per second).
-        return_rollouts: also return the per-trial `RolloutResult` (trajectories not recorded).
-        keep_trials: keep the per-trial outcomes (18 bytes per trial); ``False`` keeps only the counts the
-            certificate needs (then ``return_rollouts`` must be False).
+        progress: show tqdm bars (rollouts, with their rate in rollouts per second). ``True`` by default,
+            like every ``progress`` of the public API.
+        keep_trials: keep the initial states and the per-trial outcomes in the result (18 bytes per trial
+            for the outcomes, plus the states); ``False`` keeps only the counts the certificate needs
+            (``initial_states`` and ``rollouts`` are then ``None``), for N = 10^6 and more.
         checkpoint_dir: save every finished shard and the certificate under this directory
             (`toolbox.conformal.checkpoint.CheckpointStore`); a rerun with the same arguments reuses them.
         retries: how many times a shard whose worker process died is resubmitted (a non-negative integer).
         max_in_flight: shards submitted to ``executor`` ahead of the one being gathered; defaults to twice
             the executor's workers (at least 4).
+        **deprecated: ``n`` (now ``n_samples``) and ``return_rollouts`` (the rollouts are always in the
+            result with ``keep_trials``), accepted with a DeprecationWarning.
 
     Returns:
-        The `Certificate`, or ``(certificate, rollouts)`` with ``return_rollouts=True``.
+        The `Verification`: ``.certificate``, ``.region``, ``.initial_states``, ``.rollouts``.
 
     Raises:
         ValueError: a bad argument (the message names it): N ≤ 0, β outside (0, 1), an unknown
-            method, JIST without an inference score, a filter without ``level`` or ``value``, a
-            non-positive shard size or horizon, a negative seed or retries, ``return_rollouts`` without
-            ``keep_trials``.
-        TypeError: the executor has no ``submit``, or the payload cannot be serialised for it.
+            method, JIST without an inference score, a filter without ``level`` or ``value``, a ``level``
+            or ``value`` other than the filter's own, a non-positive shard size or horizon, a negative seed
+            or retries, ``return_rollouts`` without ``keep_trials``.
+        TypeError: the executor has no ``submit``, the payload cannot be serialised for it, or an unknown
+            keyword argument.
         FloatingPointError: a rollout produced a NaN safety score (never silently counted).
         RegionSamplingError: the region is too rare under P_0 to reach N within ``max_draws``.
         ShardFailedError: a shard's worker died more than ``retries`` times.
     """
+    import torch
+
+    from toolbox.conformal.identity import as_level, object_hash
     from toolbox.conformal.regions import region_for
+    from toolbox.scenarios.base import InitialStates
 
     start = time.perf_counter()
+    n_samples = renamed_keyword("verify", deprecated, "n", "n_samples", n_samples)
+    return_rollouts = deprecated.pop("return_rollouts", None)
+    if return_rollouts is not None:
+        warnings.warn("verify(return_rollouts=...) is deprecated: the rollouts are in the result "
+                      "(verification.rollouts) whenever keep_trials=True", DeprecationWarning, stacklevel=2)
+    if deprecated:
+        raise TypeError(f"verify() got unexpected keyword arguments {sorted(deprecated)}")
+    if n_samples is None:
+        raise ValueError("n_samples (N, the number of rollouts) must be given")
     method_name = _check_method(method)
-    N = _check_positive_int(n, "n")
+    N = _check_positive_int(n_samples, "n_samples")
     beta = _check_open_unit(confidence, "confidence")
     seed_value = _check_seed(seed)
     S = _check_positive_int(shard_size, "shard_size")
@@ -163,8 +256,24 @@ def verify(
         raise TypeError(f"executor must have a submit(fn, *args) method, got {type(executor).__name__}")
     if return_rollouts and not keep_trials:
         raise ValueError("return_rollouts=True needs keep_trials=True (the per-trial outcomes are not kept)")
-    delta = _filter_attribute(safety_filter, "level") if level is None else level
-    V = _filter_attribute(safety_filter, "value") if value is None else value
+    own_level = getattr(safety_filter, "level", None)
+    if level is None:
+        delta = as_level(_filter_attribute(safety_filter, "level"), "safety_filter.level")
+    else:
+        delta = as_level(level, "level")
+        if own_level is not None and not _same_level(delta, as_level(own_level, "safety_filter.level")):
+            raise ValueError(f"level={delta!r} differs from the filter's own level {float(own_level)!r}: the "
+                             f"certificate would not be about this filter; build the filter at that level "
+                             f"(e.g. safety_filter.with_level({delta!r})) instead of passing level")
+    own_value = getattr(safety_filter, "value", None)
+    if value is None:
+        V = _filter_attribute(safety_filter, "value")
+    else:
+        V = value
+        if own_value is not None and V is not own_value and object_hash(V) != object_hash(own_value):
+            raise ValueError("value differs from the filter's own value network (content hashes differ): the "
+                             "region would not be the filter's safe set; pass no value, or build the filter "
+                             "with this one")
     from toolbox.rollout.opponents import check_opponent_model, free_adversary, opponent_model_of
 
     if opponent is None:
@@ -184,6 +293,11 @@ def verify(
             h_L = _scenario_attribute(scenario, "inference_score" if model == "typed" else "inference_score_free")
     region = region_for(method_name, V, delta, h_L)
 
+    def result(certificate: Certificate, initial: Optional[InitialStates],
+               rollouts: Optional[RolloutResult]) -> Verification:
+        return Verification(certificate=certificate, region=region, initial_states=initial, rollouts=rollouts,
+                            safety_filter=safety_filter, opponent=pi_o)
+
     store = None
     if checkpoint_dir is not None:
         from toolbox.conformal.checkpoint import CheckpointStore, fingerprint
@@ -196,15 +310,26 @@ def verify(
             "fingerprint": fingerprint(scenario, safety_filter, pi_o, V, h_L)},
             kind="verify")
         finished = store.load_certificate()
-        if finished is not None and not return_rollouts:
-            return finished
+        if finished is not None and not keep_trials:
+            return result(finished, None, None)
 
     sampler = _StreamingSampler(scenario, region, N, seed_value, S, max_draws)
+    kept_states: list[np.ndarray] = []
+    kept_types: list[np.ndarray] = []
+
+    def shards() -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+        for index, states, types in sampler:
+            if keep_trials:
+                kept_states.append(states)
+                kept_types.append(types)
+            yield index, states, types
+
     outcomes = _Outcomes(keep_trials, T)
     with _rollout_bar(progress, N) as bar:
-        _run_shards(scenario, safety_filter, pi_o, sampler, horizon=T, executor=executor, confine=False,
+        _run_shards(scenario, safety_filter, pi_o, shards(), horizon=T, executor=executor, confine=False,
                     on_part=outcomes.add, checkpoint=store, retries=retry_count, window=window, bar=bar)
     sampler.warn_nan()
+    bound_thresholds = getattr(getattr(safety_filter, "bound", None), "thresholds", None)
     certificate = certify(
         method_name, region.level, N, outcomes.n_unsafe, beta,  # ε = violation_bound(N, k, β)   (Prop. 1 / Thm. 1)
         seed=seed_value,
@@ -218,6 +343,11 @@ def verify(
         filter=_describe(safety_filter),
         opponent=_describe(pi_o),
         opponent_model=model,
+        value_hash=object_hash(V),
+        inference_score_hash=object_hash(h_L),
+        opponent_hash=object_hash(pi_o),
+        inference_threshold=0.0 if method_name == "jist" else None,  # Ω_δ|h = {V ≥ δ, h_L ≥ 0}
+        bound_thresholds=tuple(bound_thresholds) if bound_thresholds is not None else (),
     )
     if store is not None:
         finished = store.load_certificate()
@@ -225,7 +355,32 @@ def verify(
             certificate = finished
         else:
             store.save_certificate(certificate)
-    return (certificate, outcomes.result()) if return_rollouts else certificate
+    if not keep_trials:
+        return result(certificate, None, None)
+    initial = InitialStates(
+        states=torch.tensor(np.concatenate(kept_states), dtype=scenario.dtype, device=scenario.device),
+        true_types=torch.tensor(np.concatenate(kept_types), dtype=torch.long, device=scenario.device),
+        n_drawn=sampler.n_drawn)
+    return result(certificate, initial, outcomes.result())
+
+
+def renamed_keyword(function: str, options: dict, old: str, new: str, value: Any) -> Any:
+    """The value of keyword ``new``, also accepting its deprecated name ``old`` from ``options`` (popped; warns).
+
+    Raises:
+        TypeError: if both names are given.
+    """
+    if old not in options:
+        return value
+    old_value = options.pop(old)
+    if value is not None:
+        raise TypeError(f"{function}() got both {new}= and its deprecated name {old}=; pass only {new}=")
+    warnings.warn(f"{function}({old}=...) is deprecated; use {new}=", DeprecationWarning, stacklevel=3)
+    return old_value
+
+
+def _same_level(a: float, b: float) -> bool:
+    return math.isclose(a, b, rel_tol=1e-12, abs_tol=1e-12)
 
 
 # ---- streaming sampler ------------------------------------------------------------------------------

@@ -11,8 +11,11 @@ verified T.
 
 Online use::
 
-    guard = VerifiedFilter(certificate, region, qp_filter, fallback_filter=physical_filter)
+    verification = toolbox.conformal.verify(scenario, qp_filter, method="jist", n_samples=N, confidence=β, seed=0)
+    guard = VerifiedFilter.from_verification(verification, fallback_filter=physical_filter)
     u = guard(z_t, u_task).actions          # z_t (n,) online, or a batch (B, n)
+
+(``VerifiedFilter(certificate, region, filter, ...)`` builds the same from the parts.)
 """
 
 from __future__ import annotations
@@ -149,6 +152,7 @@ class VerifiedFilter(SafetyFilter):
         if fallback_filter is not None and not callable(getattr(fallback_filter, "filter", None)):
             raise ValueError(f"fallback_filter must be a SafetyFilter, got {type(fallback_filter).__name__}")
         _check_certificate(certificate, region, filter)
+        self.verification = None  # set by from_verification
         self.certificate = certificate
         self.region = region
         self.safety_filter = filter
@@ -161,6 +165,39 @@ class VerifiedFilter(SafetyFilter):
         self._decisions: list[Decision] = []
         self._modes: torch.Tensor | None = None  # per-row mode fixed at start (non-receding)
         self._step = 0
+
+    @classmethod
+    def from_verification(cls, verification, *, fallback_filter: SafetyFilter | None = None,
+                          on_reject: str | None = None, receding: bool = False, raise_on_reject: bool = True,
+                          record: bool = True, logger: logging.Logger | None = None) -> "VerifiedFilter":
+        """Algorithm 2 from the result of `toolbox.conformal.verify`: its certificate, region and filter.
+
+        The region (Ω_δ or Ω_δ|h, with the very V, δ and h_L that were verified) and the filter are taken
+        from ``verification``, so nothing is rebuilt or matched by hand.
+
+        Args:
+            verification: a `toolbox.conformal.Verification` (``certificate``, ``region``, ``safety_filter``).
+            fallback_filter: the backup filter of Fallback(), e.g. the physical-space baseline (ideally
+                verified too).
+            on_reject: as for the constructor.
+            receding: as for the constructor.
+            raise_on_reject: as for the constructor.
+            record: as for the constructor.
+            logger: as for the constructor.
+
+        Raises:
+            ValueError: if ``verification`` is not a verification result (no certificate, region or filter),
+                or on any argument the constructor rejects.
+        """
+        missing = [name for name in ("certificate", "region", "safety_filter") if not hasattr(verification, name)]
+        if missing:
+            raise ValueError(f"verification must be the result of toolbox.conformal.verify (a Verification), got "
+                             f"{type(verification).__name__} without {missing}")
+        guard = cls(verification.certificate, verification.region, verification.safety_filter,
+                    fallback_filter=fallback_filter, on_reject=on_reject, receding=receding,
+                    raise_on_reject=raise_on_reject, record=record, logger=logger)
+        guard.verification = verification
+        return guard
 
     # ---- what the verified filter is ------------------------------------------------------------
     @property
@@ -336,7 +373,10 @@ def _as_batch(name: str, x) -> tuple[torch.Tensor, bool]:
 
 
 def _check_certificate(certificate, region, safety_filter) -> None:
-    """The certificate must be about this region (level, method); a different filter description warns."""
+    """The certificate must be about this region (level, method, V and h_L where it records their hashes).
+
+    A different filter description only warns (descriptions are for people; the hashes identify).
+    """
     if certificate is None:
         raise ValueError("certificate must be given (the certificate of filter on region)")
     for attribute in ("level", "method"):
@@ -347,6 +387,16 @@ def _check_certificate(certificate, region, safety_filter) -> None:
                 else str(certified).lower() == str(actual).lower())
         if not same:
             raise ValueError(f"the certificate's {attribute} {certified!r} does not match the region's {actual!r}")
+    for attribute, network in (("value_hash", getattr(region, "value", None)),
+                               ("inference_score_hash", getattr(region, "inference_score", None))):
+        certified = getattr(certificate, attribute, "")
+        if isinstance(certified, str) and certified and network is not None:
+            from toolbox.conformal.identity import object_hash
+
+            if object_hash(network) != certified:
+                name = "V" if attribute == "value_hash" else "h_L"
+                raise ValueError(f"the certificate's {attribute} does not match the region's {name}: the certificate "
+                                 f"is about another network")
     certified_filter = getattr(certificate, "filter", None)
     describe = getattr(safety_filter, "describe", None)
     if isinstance(certified_filter, str) and certified_filter and callable(describe):

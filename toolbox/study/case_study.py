@@ -242,7 +242,7 @@ def run_study(settings: StudySettings, out_dir: str | Path, *, progress: bool = 
         sweep = LevelSweep(levels=levels, methods=methods,
                            certificates=tuple(certificates[(m, d)] for m in methods for d in levels),
                            confidence=settings.confidence)
-        rej = rejection_rates(sc, V, h_L, levels, n=settings.rejection_samples, seed=settings.seed)
+        rej = rejection_rates(sc, V, h_L, levels, n_samples=settings.rejection_samples, seed=settings.seed)
         # the bisection's extra DirectCP certificates run on the same worker pool as the grid's
         certify_directcp = _directcp_certifier(sc, settings, progress, log, checkpoints, executor)
         baseline, extra = locate_baselines(sweep, rej, settings, certify_directcp)

@@ -1,0 +1,106 @@
+"""What a certificate certifies, as content hashes: V, h_L, the opponent (`object_hash`), and scalar checks.
+
+`object_hash` identifies a callable by what it computes: a torch module by
+`toolbox.networks.artifacts.network_hash` (class, spec and every weight); any other object by its class, its
+``describe()`` and the hashes of the modules and functions among its attributes; a plain function by its
+qualified name and byte code. Equal hashes mean the same function for the toolbox's networks and closed
+forms; a hash of ``""`` means "not identified" (older certificates).
+
+`as_level` accepts the scalar types a level arrives in (Python, numpy and 0-d torch numbers).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import numbers
+from typing import Any
+
+__all__ = ["as_level", "object_hash"]
+
+_MAX_DEPTH = 3
+
+
+def object_hash(thing: Any) -> str:
+    """SHA-256 (64 hex digits) of what ``thing`` computes; ``""`` for ``None``.
+
+    Args:
+        thing: a torch module (a network or a parameter-free closed form), an opponent object, a function, …
+    """
+    if thing is None:
+        return ""
+    digest = hashlib.sha256()
+    _update(digest, thing, _MAX_DEPTH, set())
+    return digest.hexdigest()
+
+
+def _update(digest, thing: Any, depth: int, seen: set[int]) -> None:
+    import torch
+
+    if id(thing) in seen:
+        digest.update(b"<cycle>")
+        return
+    seen = seen | {id(thing)}
+    if isinstance(thing, torch.nn.Module):
+        from toolbox.networks.artifacts import network_hash
+
+        digest.update(b"module:" + network_hash(thing).encode())
+        return
+    kind = type(thing)
+    digest.update(f"{kind.__module__}.{kind.__qualname__}|".encode())
+    code = getattr(thing, "__code__", None)
+    if code is not None:  # a function: its code and the callables it closes over
+        digest.update(getattr(thing, "__qualname__", "").encode())
+        digest.update(code.co_code)
+        digest.update(repr([c for c in code.co_consts if isinstance(c, (int, float, str, bytes, tuple))]).encode())
+        cells = [cell.cell_contents for cell in (getattr(thing, "__closure__", None) or ())
+                 if _has_contents(cell)]
+        children = [c for c in cells if callable(c) or isinstance(c, (int, float, str))]
+    else:
+        describe = getattr(thing, "describe", None)
+        if callable(describe):
+            try:
+                digest.update(str(describe()).encode())
+            except Exception:  # noqa: BLE001 (an identification must never break a verification)
+                pass
+        attributes = getattr(thing, "__dict__", {})
+        children = [attributes[name] for name in sorted(attributes)
+                    if isinstance(attributes[name], torch.nn.Module) or _is_function(attributes[name])]
+    if depth <= 0:
+        return
+    for child in children:
+        if isinstance(child, (int, float, str)):
+            digest.update(repr(child).encode())
+        else:
+            _update(digest, child, depth - 1, seen)
+
+
+def _has_contents(cell) -> bool:
+    try:
+        cell.cell_contents
+    except ValueError:
+        return False
+    return True
+
+
+def _is_function(value: Any) -> bool:
+    return callable(value) and hasattr(value, "__code__")
+
+
+def as_level(value: Any, name: str = "level") -> float:
+    """A finite real scalar as a float: Python and numpy numbers, 0-d numpy arrays and 0-d torch tensors.
+
+    Raises:
+        ValueError: on a bool, a non-number, an array with elements other than one 0-d value, or NaN/inf
+            (the message names ``name``).
+    """
+    scalar = value
+    if not isinstance(value, numbers.Number) and getattr(value, "ndim", None) == 0 and callable(
+            getattr(value, "item", None)):
+        scalar = value.item()  # a 0-d numpy array or torch tensor
+    if isinstance(scalar, bool) or type(scalar).__name__ == "bool_" or not isinstance(scalar, numbers.Real):
+        raise ValueError(f"{name} must be a finite real number (Python, numpy or 0-d torch scalar), got {value!r}")
+    number = float(scalar)
+    if not math.isfinite(number):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return number
