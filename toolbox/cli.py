@@ -7,7 +7,7 @@ import json
 import sys
 import time
 
-from toolbox.conformal.cli import _nonnegative_int
+from toolbox.conformal.cli import Renamed, _nonnegative_int
 
 __all__ = ["main"]
 
@@ -41,8 +41,8 @@ def _unit_interval(text: str) -> float:
 def _cmd_certify(args: argparse.Namespace) -> int:
     from toolbox.conformal.bounds import violation_bound
 
-    eps = violation_bound(args.n, args.k, args.beta)
-    print(f"N = {args.n}, k = {args.k}, β = {args.beta:g}")
+    eps = violation_bound(args.n_samples, args.k, args.confidence)
+    print(f"N = {args.n_samples}, k = {args.k}, β = {args.confidence:g}")
     print(f"ε   = {eps:.6g}")
     print(f"1−ε = {100 * (1 - eps):.4f} %")
     return 0
@@ -185,9 +185,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("certify", help="ε and 1−ε from N, k and β (exact binomial tail inversion)")
-    p.add_argument("--n", type=_positive_int, required=True, help="N, number of rollouts")
+    p.add_argument("--n-samples", "--n", dest="n_samples", type=_positive_int, required=True, action=Renamed,
+                   help="N, number of rollouts (--n: deprecated)")
     p.add_argument("--k", type=int, required=True, help="k, number of unsafe rollouts")
-    p.add_argument("--beta", type=_unit_interval, required=True, help="β, confidence parameter")
+    p.add_argument("--confidence", "--beta", dest="confidence", type=_unit_interval, required=True, action=Renamed,
+                   help="β, confidence parameter (--beta: deprecated)")
     p.set_defaults(run=_cmd_certify)
 
     p = sub.add_parser("simulate", help="N batched closed-loop trials of the 18-D scenario")

@@ -5,11 +5,11 @@ Wired into the ``toolbox`` command by ``add_verify_command(subparsers)``.
 
 from __future__ import annotations
 
-import multiprocessing
-
 import argparse
+import multiprocessing
+import sys
 
-__all__ = ["add_verify_command", "run_verify"]
+__all__ = ["Renamed", "add_verify_command", "run_verify"]
 
 
 def _one_thread() -> None:
@@ -21,9 +21,11 @@ def _one_thread() -> None:
 def add_verify_command(subparsers: "argparse._SubParsersAction") -> argparse.ArgumentParser:
     """Add the ``verify`` sub-command to the ``toolbox`` parser.
 
-    ``toolbox verify --method {directcp,jist} --delta D --n N --beta B --seed S [--filter switch|qp|gameplay]
-    [--fallback exact|network] [--json FILE]`` certifies the scenario's shipped filter at δ = D against its shipped adversary
-    and prints the certificate.
+    ``toolbox verify --method {directcp,jist} --level D --n-samples N --confidence B --seed S
+    [--filter switch|qp|gameplay] [--fallback exact|network] [--json FILE]`` certifies the scenario's shipped
+    filter at δ = D against its shipped adversary and prints the certificate. The options have the names of
+    `toolbox.conformal.verify`'s arguments; the old spellings ``--delta``, ``--n`` and ``--beta`` still work and
+    warn.
 
     Args:
         subparsers: the object returned by ``parser.add_subparsers()``.
@@ -36,9 +38,14 @@ def add_verify_command(subparsers: "argparse._SubParsersAction") -> argparse.Arg
                                           "filtered closed loop out against the adversary, and certify "
                                           "P(unsafe) ≤ ε with probability ≥ 1 − β.")
     p.add_argument("--method", choices=("directcp", "jist"), required=True, help="verification method")
-    p.add_argument("--delta", type=_finite_float, required=True, help="δ, the safe-set level of filter and region")
-    p.add_argument("--n", type=_positive_int, required=True, help="N, number of rollouts (fixed in advance)")
-    p.add_argument("--beta", type=_unit_interval, required=True, help="β, confidence parameter in (0, 1)")
+    p.add_argument("--level", "--delta", dest="level", metavar="DELTA", type=_finite_float, required=True,
+                   action=Renamed,
+                   help="δ, the safe-set level of filter and region (--delta: deprecated)")
+    p.add_argument("--n-samples", "--n", dest="n_samples", metavar="N", type=_positive_int, required=True,
+                   action=Renamed,
+                   help="N, number of rollouts (fixed in advance; --n: deprecated)")
+    p.add_argument("--confidence", "--beta", dest="confidence", metavar="BETA", type=_unit_interval,
+                   required=True, action=Renamed, help="β, confidence parameter in (0, 1) (--beta: deprecated)")
     p.add_argument("--seed", type=_nonnegative_int, required=True, help="seed of the initial-state sampler")
     p.add_argument("--filter", choices=("switch", "qp", "gameplay"), default="switch",
                    help="safety filter (default: switch)")
@@ -65,35 +72,49 @@ def add_verify_command(subparsers: "argparse._SubParsersAction") -> argparse.Arg
     return p
 
 
+class Renamed(argparse.Action):
+    """An argparse action that stores the value; the first option string is the option's name, the others are
+    deprecated spellings, which still work and print a warning to stderr."""
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        if option_string is not None and option_string != self.option_strings[0]:
+            print(f"{parser.prog}: warning: {option_string} is deprecated; use {self.option_strings[0]}",
+                  file=sys.stderr)
+        setattr(namespace, self.dest, values)
+
+
 def run_verify(args: argparse.Namespace) -> int:
     """Run ``toolbox verify`` for parsed arguments; returns the exit code (0 on success)."""
-    import sys
-
     from toolbox import scenarios
     from toolbox.conformal.regions import RegionSamplingError
     from toolbox.conformal.verify import ShardFailedError, verify
     from toolbox.filters import make_filter
 
-    options = dict(method=args.method, n=args.n, confidence=args.beta, seed=args.seed, level=args.delta,
+    options = dict(method=args.method, n_samples=args.n_samples, confidence=args.confidence, seed=args.seed,
                    horizon=args.horizon, shard_size=args.shard_size, progress=not args.no_progress,
                    checkpoint_dir=args.checkpoint_dir, retries=args.retries, keep_trials=not args.counts_only,
                    opponent_model=args.opponent_model)
     try:
         scenario = scenarios.get(args.scenario)
-        safety_filter = make_filter(scenario, args.filter, level=args.delta, fallback=args.fallback)
+        safety_filter = make_filter(scenario, args.filter, level=args.level, fallback=args.fallback)
         if args.workers:
             from concurrent.futures import ProcessPoolExecutor
 
-            with ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn"), initializer=_one_thread) as executor:
-                certificate = verify(scenario, safety_filter, executor=executor, **options)
+            with ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn"),
+                                     initializer=_one_thread) as executor:
+                verification = verify(scenario, safety_filter, executor=executor, **options)
         else:
-            certificate = verify(scenario, safety_filter, **options)
+            verification = verify(scenario, safety_filter, **options)
+        certificate = verification.certificate
     except (FileNotFoundError, RegionSamplingError, ShardFailedError) as error:  # missing networks, a rare region, lost shards
         print(f"toolbox verify: error: {error}", file=sys.stderr)
         return 1
     print(certificate)
     print(f"filter:   {certificate.filter}")
     print(f"opponent: {certificate.opponent} ({certificate.opponent_model} opponent model)")
+    print(f"region:   {verification.region.describe()}; V {certificate.value_hash[:12]}, opponent "
+          f"{certificate.opponent_hash[:12]}" + (f", h_L {certificate.inference_score_hash[:12]}"
+                                                 if certificate.inference_score_hash else ""))
     print(f"P(unsafe) ≤ ε = {certificate.violation:.6g} (1−ε = {100 * certificate.coverage:.4f} %) with "
           f"probability ≥ 1 − β = {1 - certificate.confidence:g}; "
           f"empirical safe rate {100 * certificate.empirical_safe_rate:.2f} %")

@@ -15,6 +15,11 @@ golden is missing, if the new certificate's result differs from it (all fields b
 below the golden's (or below ``min_coverage``). ``pytest --update-certificates`` writes
 goldens whose result changed, then passes.
 
+Goldens written before certificates identified what they certify (``value_hash``, ``inference_score_hash``,
+``opponent_hash``, ``inference_threshold``, ``bound_thresholds``; `toolbox.conformal.IDENTITY_FIELDS`) still
+pass: an identification field is compared only when the golden records it. ``--update-certificates`` leaves
+such a golden alone while its numbers are unchanged.
+
 ``check(..., provenance={...})`` also pins what made the certificate, e.g. the content hashes of
 the networks under test (`toolbox.networks.artifacts.network_hash`): the golden stores them under
 ``"provenance"``, and a check fails when they differ, even if the certificate happens to match.
@@ -28,7 +33,7 @@ from typing import Mapping, Optional
 
 import pytest
 
-from toolbox.conformal.certificate import Certificate
+from toolbox.conformal.certificate import IDENTITY_FIELDS, Certificate
 
 __all__ = ["CertificateRegression"]
 
@@ -98,7 +103,7 @@ class CertificateRegression:
         """Fail the test unless ``certificate`` matches its golden file.
 
         Args:
-            certificate: the certificate just computed.
+            certificate: the certificate just computed (or the `toolbox.conformal.Verification` holding it).
             name: golden file stem; defaults to the test's name. Must be unique per test.
             min_coverage: coverage floor 1 − ε; replaces the golden's coverage as the floor,
                 and is enforced under ``--update-certificates`` too (nothing is written
@@ -110,6 +115,9 @@ class CertificateRegression:
             TypeError: if ``certificate`` is not a Certificate.
             ValueError: if ``name`` is not a plain file stem or was already checked.
         """
+        if not isinstance(certificate, Certificate) and isinstance(getattr(certificate, "certificate", None),
+                                                                   Certificate):
+            certificate = certificate.certificate  # a Verification
         if not isinstance(certificate, Certificate):
             raise TypeError(f"certificate must be a Certificate, got {type(certificate).__name__}")
         if min_coverage is not None and not 0.0 <= min_coverage <= 1.0:
@@ -133,7 +141,7 @@ class CertificateRegression:
                 f"to create it",
                 pytrace=False,
             )
-        golden, golden_provenance = _read_golden(path)
+        golden, golden_provenance, recorded = _read_golden(path)
         problems = []
         if provenance is not None and golden_provenance != provenance:
             problems.append(_provenance_report(golden_provenance, provenance, path))
@@ -144,8 +152,8 @@ class CertificateRegression:
             problems.append(
                 f"coverage regressed: 1−ε = {new_text} is below the {source} {floor_text}"
             )
-        if not golden.same_result_as(certificate):
-            problems.append(_difference_report(golden, certificate, path))
+        if not _same_result(golden, certificate, recorded):
+            problems.append(_difference_report(golden, certificate, path, recorded))
         if problems:
             pytest.fail("\n\n".join(problems), pytrace=False)
 
@@ -159,8 +167,8 @@ class CertificateRegression:
                 pytrace=False,
             )
         if path.exists():
-            golden, golden_provenance = _read_golden(path)
-            if golden.same_result_as(certificate) and golden_provenance == provenance:
+            golden, golden_provenance, recorded = _read_golden(path)
+            if _same_result(golden, certificate, recorded) and golden_provenance == provenance:
                 return  # unchanged result: keep the file, avoid churn in wall_time_s
         path.parent.mkdir(parents=True, exist_ok=True)
         if provenance is None:
@@ -182,14 +190,14 @@ def certificate_regression(request: pytest.FixtureRequest) -> CertificateRegress
     )
 
 
-def _read_golden(path: Path) -> tuple[Certificate, Optional[dict[str, str]]]:
-    """The golden certificate and its provenance (None if the golden has none)."""
+def _read_golden(path: Path) -> tuple[Certificate, Optional[dict[str, str]], frozenset[str]]:
+    """The golden certificate, its provenance (None if the golden has none) and the keys the file records."""
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
         if not isinstance(data, dict):
             raise ValueError("the JSON is not an object")
         provenance = data.pop("provenance", None)
-        return Certificate.from_dict(data), provenance
+        return Certificate.from_dict(data), provenance, frozenset(data)
     except (ValueError, TypeError) as error:  # json.JSONDecodeError is a ValueError
         pytest.fail(f"golden certificate {path} is unreadable: {error}", pytrace=False)
 
@@ -207,7 +215,17 @@ def _provenance_report(golden: Optional[dict[str, str]], new: dict[str, str], pa
     return "\n".join(lines)
 
 
-def _difference_report(golden: Certificate, new: Certificate, path: Path) -> str:
+def _compared_differences(golden: Certificate, new: Certificate, recorded: frozenset[str]) -> dict:
+    """`Certificate.result_differences`, without the identification fields the golden does not record."""
+    return {name: values for name, values in golden.result_differences(new).items()
+            if name not in IDENTITY_FIELDS or name in recorded}
+
+
+def _same_result(golden: Certificate, new: Certificate, recorded: frozenset[str]) -> bool:
+    return not _compared_differences(golden, new, recorded)
+
+
+def _difference_report(golden: Certificate, new: Certificate, path: Path, recorded: frozenset[str]) -> str:
     rows = [
         ("method", golden.method, new.method),
         ("level δ", golden.level, new.level),
@@ -230,7 +248,7 @@ def _difference_report(golden: Certificate, new: Certificate, path: Path) -> str
     shown = {"method", "level", "n_samples", "n_failures", "violation", "seed"}
     others = {
         field: values
-        for field, values in golden.result_differences(new).items()
+        for field, values in _compared_differences(golden, new, recorded).items()
         if field not in shown
     }
     for field, (old, current) in others.items():
