@@ -30,11 +30,11 @@ def child(n: int, shard_size: int, keep_trials: bool) -> None:
 
     sc = scenarios.get("corridor")
     flt = make_filter(sc, "switch", level=0.1)
-    verify(sc, flt, method="directcp", n=100, confidence=1e-6, seed=1, progress=False)  # warm-up (lowering)
+    verify(sc, flt, method="directcp", n_samples=100, confidence=1e-6, seed=1, progress=False)  # warm-up (lowering)
     usage0 = resource.getrusage(resource.RUSAGE_SELF)
     wall0 = time.perf_counter()
-    certificate = verify(sc, flt, method="directcp", n=n, confidence=1e-6, seed=0, shard_size=shard_size,
-                         progress=False, keep_trials=keep_trials)
+    certificate = verify(sc, flt, method="directcp", n_samples=n, confidence=1e-6, seed=0, shard_size=shard_size,
+                         progress=False, keep_trials=keep_trials).certificate
     wall = time.perf_counter() - wall0
     usage = resource.getrusage(resource.RUSAGE_SELF)
     cpu = (usage.ru_utime - usage0.ru_utime) + (usage.ru_stime - usage0.ru_stime)

@@ -38,6 +38,7 @@ class CountingFunction:
 
     def __init__(self, function):
         self.function = function
+        self.__wrapped__ = function  # computes the same function: verify's identity check sees through it
         self.rows: list[int] = []
 
     def __call__(self, states: torch.Tensor) -> torch.Tensor:
@@ -138,9 +139,10 @@ def main() -> None:
     print(f"networks: {note}")
 
     def run(safety_filter):
-        return verify(scenario, safety_filter, method="directcp", n=args.n, confidence=1e-5, seed=args.seed,
+        return verify(scenario, safety_filter, method="directcp", n_samples=args.n, confidence=1e-5, seed=args.seed,
                       value=value,  # the region sampler's V calls are not part of the filter's rows
-                      opponent=adversary, horizon=args.horizon, shard_size=args.shard_size, progress=False)
+                      opponent=adversary, horizon=args.horizon, shard_size=args.shard_size,
+                      progress=False).certificate
 
     if args.skip_enumeration:
         floor_before = two_pass_floor_seconds(args.n, args.horizon, scenario.dtype, args.seed)

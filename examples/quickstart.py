@@ -16,7 +16,8 @@ def main(n: int = 500, seed: int = 0) -> dict:
     switch = tb.filters.make_filter(sc, "switch", level=0.1)
     certificates = {}
     for method in ("directcp", "jist"):
-        cert = tb.conformal.verify(sc, switch, method=method, n=n, confidence=1e-3, seed=seed, progress=False)
+        cert = tb.conformal.verify(sc, switch, method=method, n_samples=n, confidence=1e-3, seed=seed,
+                                   progress=False).certificate
         certificates[method] = cert
         print(cert)
     return certificates

@@ -26,7 +26,8 @@ def main(n: int = 200, seed: int = 0) -> dict:
     }
     results = {}
     for name, f in variants.items():
-        cert = tb.conformal.verify(sc, f, method="directcp", n=n, confidence=1e-3, seed=seed, progress=False)
+        cert = tb.conformal.verify(sc, f, method="directcp", n_samples=n, confidence=1e-3, seed=seed,
+                                   progress=False).certificate
         results[name] = cert
         print(f"{name:28s} k={cert.n_failures:4d}  1−ε={100 * cert.coverage:6.2f} %  "
               f"acceptance={100 * cert.acceptance_rate:5.1f} %")

@@ -64,12 +64,12 @@ def test_gradients_flow_through_the_blocks(scenario, states):
 
 
 def _run(scenario, safety_filter, shard_size, executor=None):
-    return verify(scenario, safety_filter, method="jist", n=N, confidence=1e-3, seed=5, horizon=HORIZON,
-                  shard_size=shard_size, executor=executor, progress=False, return_rollouts=True)
+    return verify(scenario, safety_filter, method="jist", n_samples=N, confidence=1e-3, seed=5, horizon=HORIZON,
+                  shard_size=shard_size, executor=executor, progress=False)
 
 
 def _assert_identical(reference, other, label):
-    (c0, r0), (c1, r1) = reference, other
+    (c0, r0), (c1, r1) = (reference.certificate, reference.rollouts), (other.certificate, other.rollouts)
     assert c0.same_result_as(c1), f"{label}: {c0.result_differences(c1)}"
     for field in FIELDS:
         a, b = getattr(r0, field), getattr(r1, field)
@@ -89,7 +89,7 @@ def test_certificate_is_bit_identical_for_three_shard_sizes_and_two_executors(sc
         for s in SHARD_SIZES:
             runs[("process pool", s)] = _run(scenario, safety_filter, s, pool)
     reference = runs[("serial", SHARD_SIZES[0])]
-    assert reference[0].n_samples == N
+    assert reference.certificate.n_samples == N
     for (executor, s), run in runs.items():
         _assert_identical(reference, run, f"{filter_name}, {executor}, shard size {s}")
 

@@ -135,14 +135,14 @@ def corridor_filter(corridor):
 
 
 def _corridor_run(corridor, corridor_filter, executor=None, **options):
-    return verify(corridor, corridor_filter, method="directcp", n=60, confidence=1e-3, seed=4, shard_size=10,
-                  executor=executor, progress=False, return_rollouts=True, **options)
+    return verify(corridor, corridor_filter, method="directcp", n_samples=60, confidence=1e-3, seed=4, shard_size=10,
+                  executor=executor, progress=False, **options)
 
 
 def _same(first, second):
-    assert first[0].same_result_as(second[0])
+    assert first.certificate.same_result_as(second.certificate)
     for name in ("safety_score", "inference_failed", "interventions"):
-        assert torch.equal(getattr(first[1], name), getattr(second[1], name))
+        assert torch.equal(getattr(first.rollouts, name), getattr(second.rollouts, name))
 
 
 def _pool():

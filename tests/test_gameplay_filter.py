@@ -122,7 +122,8 @@ def test_verify_runs_with_the_gameplay_filter(sc):
 
     flt = make_filter(sc, "gameplay", level=0.1)
     for method in ("directcp", "jist"):
-        cert = verify(sc, flt, method=method, n=16, confidence=0.1, seed=3, horizon=10, progress=False)
+        cert = verify(sc, flt, method=method, n_samples=16, confidence=0.1, seed=3, horizon=10,
+                      progress=False).certificate
         assert cert.n_samples == 16 and "gameplay filter" in cert.filter
 
 

@@ -145,10 +145,11 @@ def test_free_league_members_act_in_d(sc, flt, initial):
 
 
 def test_certificates_record_the_opponent_model(sc, flt):
-    cert = verify(sc, flt, method="directcp", n=8, confidence=0.1, seed=1, horizon=10, progress=False,
-                  opponent_model="free")
+    cert = verify(sc, flt, method="directcp", n_samples=8, confidence=0.1, seed=1, horizon=10, progress=False,
+                  opponent_model="free").certificate
     assert cert.opponent_model == "free" and "[free" in cert.opponent
-    typed = verify(sc, flt, method="directcp", n=8, confidence=0.1, seed=1, horizon=10, progress=False)
+    typed = verify(sc, flt, method="directcp", n_samples=8, confidence=0.1, seed=1, horizon=10,
+                   progress=False).certificate
     assert typed.opponent_model == "typed"
     data = typed.to_dict()
     del data["opponent_model"]  # a certificate written before the field existed reads as typed
@@ -156,7 +157,7 @@ def test_certificates_record_the_opponent_model(sc, flt):
     with pytest.raises(ValueError, match="opponent_model must be one of"):
         Certificate.from_dict(dict(data, opponent_model="random"))
     with pytest.raises(ValueError, match="declares 'typed'"):
-        verify(sc, flt, method="directcp", n=8, confidence=0.1, seed=1, horizon=10, progress=False,
+        verify(sc, flt, method="directcp", n_samples=8, confidence=0.1, seed=1, horizon=10, progress=False,
                opponent=sc.adversary, opponent_model="free")
 
 

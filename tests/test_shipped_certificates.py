@@ -73,8 +73,8 @@ def test_network_hash_sees_a_single_weight(scenario):
 @pytest.mark.parametrize("filter_name", ["switch", "qp"])
 def test_shipped_certificate(certificate_regression, scenario, shipped_hashes, filter_name, method):
     safety_filter = tb.filters.make_filter(scenario, filter_name, level=LEVEL)
-    certificate = tb.conformal.verify(scenario, safety_filter, method=method, n=N[filter_name], confidence=BETA,
-                                      seed=SEED, progress=False)
+    certificate = tb.conformal.verify(scenario, safety_filter, method=method, n_samples=N[filter_name],
+                                      confidence=BETA, seed=SEED, progress=False).certificate
     assert certificate.n_samples == N[filter_name] and certificate.method == method
     certificate_regression.check(certificate, provenance=shipped_hashes)
 

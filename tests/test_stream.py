@@ -38,11 +38,13 @@ def test_streamed_shards_are_the_sampled_states_in_order(corridor, n, shard_size
 
 
 def test_counts_only_gives_the_same_certificate(corridor, switch):
-    options = dict(method="directcp", n=500, confidence=1e-3, seed=1, shard_size=64, progress=False)
-    full, rollouts = verify(corridor, switch, return_rollouts=True, **options)
+    options = dict(method="directcp", n_samples=500, confidence=1e-3, seed=1, shard_size=64, progress=False)
+    full = verify(corridor, switch, **options)
     counts = verify(corridor, switch, keep_trials=False, **options)
-    assert counts.same_result_as(full) and full.n_failures == int(rollouts.unsafe.sum()) > 0
-    with pytest.raises(ValueError, match="keep_trials"):
+    assert counts.certificate.same_result_as(full.certificate)
+    assert full.certificate.n_failures == int(full.rollouts.unsafe.sum()) > 0
+    assert counts.rollouts is None and counts.initial_states is None
+    with pytest.warns(DeprecationWarning, match="return_rollouts"), pytest.raises(ValueError, match="keep_trials"):
         verify(corridor, switch, keep_trials=False, return_rollouts=True, **options)
 
 
@@ -70,20 +72,20 @@ class LazyExecutor:
 
 def test_at_most_max_in_flight_shards_are_outstanding(corridor, switch):
     executor = LazyExecutor()
-    options = dict(method="directcp", n=300, confidence=1e-3, seed=1, shard_size=10, progress=False)
+    options = dict(method="directcp", n_samples=300, confidence=1e-3, seed=1, shard_size=10, progress=False)
     lazy = verify(corridor, switch, executor=executor, max_in_flight=3, **options)
     assert executor.most_outstanding == 3
-    assert lazy.same_result_as(verify(corridor, switch, **options))
+    assert lazy.certificate.same_result_as(verify(corridor, switch, **options).certificate)
 
 
 def test_progress_shows_rollouts_per_second(corridor, switch, capsys):
-    verify(corridor, switch, method="directcp", n=200, confidence=1e-3, seed=1, shard_size=50, progress=True)
+    verify(corridor, switch, method="directcp", n_samples=200, confidence=1e-3, seed=1, shard_size=50, progress=True)
     err = capsys.readouterr().err
     assert "rollouts" in err and "rollout/s" in err, err[-500:]
 
 
 def test_bad_streaming_arguments_name_themselves(corridor, switch):
-    options = dict(method="directcp", n=10, confidence=1e-3, seed=1, progress=False)
+    options = dict(method="directcp", n_samples=10, confidence=1e-3, seed=1, progress=False)
     with pytest.raises(ValueError, match="retries"):
         verify(corridor, switch, retries=-1, **options)
     with pytest.raises(ValueError, match="max_in_flight"):

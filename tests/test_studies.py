@@ -103,18 +103,19 @@ def test_baseline_level_needs_both_methods_and_a_grid_reference():
 # ---- sweeps and rejection rates on the corridor ---------------------------------------------------------
 def test_sweep_levels_certifies_each_method_and_level_like_verify(corridor):
     make = lambda level: SwitchFilter(corridor, corridor.value, corridor.fallback, level=level)  # noqa: E731
-    sweep = sweep_levels(corridor, make, [0.5, 0.1], n=300, confidence=0.01, seed=5, progress=False)
+    sweep = sweep_levels(corridor, make, [0.5, 0.1], n_samples=300, confidence=0.01, seed=5, progress=False)
     assert sweep.levels == (0.1, 0.5) and sweep.methods == ("directcp", "jist")
     assert sweep.family_confidence == pytest.approx(4 * 0.01)
-    single = verify(corridor, make(0.5), method="jist", n=300, confidence=0.01, seed=5, progress=False)
+    single = verify(corridor, make(0.5), method="jist", n_samples=300, confidence=0.01, seed=5,
+                    progress=False).certificate
     assert sweep.certificate("jist", 0.5).same_result_as(single)
     with pytest.raises(ValueError, match="level is set by sweep_levels"):
-        sweep_levels(corridor, make, [0.1], n=10, confidence=0.1, seed=0, level=0.3)
+        sweep_levels(corridor, make, [0.1], n_samples=10, confidence=0.1, seed=0, level=0.3)
 
 
 def test_rejection_rates_match_the_corridor_closed_forms(corridor):
     n, levels = 20000, (0.1, 0.3, 0.6)
-    rates = rejection_rates(corridor, corridor.value, corridor.inference_score, levels, n=n, seed=9)
+    rates = rejection_rates(corridor, corridor.value, corridor.inference_score, levels, n_samples=n, seed=9)
     b_max, eps = corridor.parameters.rogue_belief_max, corridor.parameters.class_threshold
 
     def close(measured, exact):
@@ -139,7 +140,7 @@ def test_rejection_states_are_a_stream_apart_from_calibration(corridor):
 def test_compare_at_equal_coverage_puts_directcp_at_the_baseline_level(corridor):
     levels = (0.1, 0.3, 0.5, 0.7)
     sweep = constructed_sweep([40, 30, 15, 10], [15, 12, 9, 6], levels=levels)
-    rates = rejection_rates(corridor, corridor.value, corridor.inference_score, levels, n=4000, seed=21)
+    rates = rejection_rates(corridor, corridor.value, corridor.inference_score, levels, n_samples=4000, seed=21)
     comparison = compare_at_equal_coverage(sweep, rates)
     assert comparison.jist_level == 0.1 and comparison.baseline_level == 0.5
     assert comparison.directcp_coverage >= comparison.jist_coverage
@@ -216,7 +217,7 @@ def test_bisection_refuses_wrong_extra_certificates():
 def test_compare_at_equal_coverage_reports_the_search_and_the_bracket(corridor):
     levels = (0.1, 0.3, 0.5, 0.7)
     sweep = constructed_sweep([40, 30, 20, 10], [15, 12, 9, 6], levels=levels)
-    rates = rejection_rates(corridor, corridor.value, corridor.inference_score, levels, n=4000, seed=21)
+    rates = rejection_rates(corridor, corridor.value, corridor.inference_score, levels, n_samples=4000, seed=21)
     grid = compare_at_equal_coverage(sweep, rates)
     assert (grid.search, grid.baseline_level, grid.lower_level) == ("grid", 0.7, 0.5)
     assert grid.lower_rejection_rate == rates.rate("directcp", 0.5) < grid.directcp_rejection_rate
@@ -229,11 +230,12 @@ def test_compare_at_equal_coverage_reports_the_search_and_the_bracket(corridor):
 
 def test_directcp_certifier_runs_verify_at_the_requested_level_once(corridor):
     make = lambda level: SwitchFilter(corridor, corridor.value, corridor.fallback, level=level)  # noqa: E731
-    certify_directcp = directcp_certifier(corridor, make, n=200, confidence=0.01, seed=5, progress=False)
+    certify_directcp = directcp_certifier(corridor, make, n_samples=200, confidence=0.01, seed=5, progress=False)
     first = certify_directcp(0.35)
     assert first.method == "directcp" and first.level == 0.35 and first.n_samples == 200
     assert certify_directcp(0.35) is first  # cached: one run per level
-    again = verify(corridor, make(0.35), method="directcp", n=200, confidence=0.01, seed=5, progress=False)
+    again = verify(corridor, make(0.35), method="directcp", n_samples=200, confidence=0.01, seed=5,
+                   progress=False).certificate
     assert first.same_result_as(again)
 
 
@@ -242,7 +244,7 @@ def test_the_study_table_and_json_show_how_delta_baseline_was_located(corridor):
 
     levels = (0.1, 0.3, 0.5, 0.7)
     sweep = constructed_sweep([40, 30, 20, 10], [15, 12, 9, 6], levels=levels)
-    rates = rejection_rates(corridor, corridor.value, corridor.inference_score, levels, n=2000, seed=3)
+    rates = rejection_rates(corridor, corridor.value, corridor.inference_score, levels, n_samples=2000, seed=3)
     settings = StudySettings(n=1000, confidence=BETA, levels=levels)
     calls = []
     rows, extra = locate_baselines(sweep, rates, settings, linear_directcp(calls=calls))
@@ -279,8 +281,8 @@ def test_the_study_certifier_matches_verify_at_an_off_grid_level():
     certify_directcp = _directcp_certifier(sc, settings, False, logged.append)
     extra = certify_directcp(0.15)
     assert certify_directcp(0.15) is extra and len(logged) == 1  # cached
-    again = verify(sc, make_filter(sc, "switch", level=0.15), method="directcp", n=24, confidence=BETA, seed=2,
-                   progress=False)
+    again = verify(sc, make_filter(sc, "switch", level=0.15), method="directcp", n_samples=24, confidence=BETA,
+                   seed=2, progress=False).certificate
     assert (extra.method, extra.level, extra.n_samples, extra.confidence) == ("directcp", 0.15, 24, BETA)
     assert (extra.n_failures, extra.violation, extra.acceptance_rate, extra.n_inference_failures) == (
         again.n_failures, again.violation, again.acceptance_rate, again.n_inference_failures)

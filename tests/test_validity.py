@@ -151,8 +151,8 @@ def test_shortcut_equals_the_rollout_k(corridor, failures, method):
     """The rollout cross-check: `verify` (rejection sampling + closed-loop rollouts) gives the shortcut's k."""
     safety_filter = SwitchFilter(corridor, corridor.value, corridor.fallback, level=LEVEL)
     for seed in CROSS_CHECK_SEEDS:
-        certificate = verify(corridor, safety_filter, method=method, n=N, confidence=BETA, seed=seed,
-                             progress=False)
+        certificate = verify(corridor, safety_filter, method=method, n_samples=N, confidence=BETA, seed=seed,
+                             progress=False).certificate
         assert certificate.n_failures == failures[method][seed], (method, seed)
         assert certificate.violation == correct(certificate.n_failures)
         # every rogue trial fails and every inference failure is a rogue trial, so both are counted as failures

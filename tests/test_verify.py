@@ -15,6 +15,7 @@ from toolbox.conformal import (
     PROPOSAL_BLOCK_SIZE,
     Certificate,
     RegionSamplingError,
+    Verification,
     SafeSetRegion,
     TrustedInferenceRegion,
     proposal_generator,
@@ -28,7 +29,7 @@ from toolbox.rollout import NominalOpponent
 from toolbox.scenarios.corridor import CorridorParameters, CorridorScenario
 
 LEVEL = 0.2
-QUICK = dict(n=3000, confidence=0.01, seed=3, progress=False)
+QUICK = dict(n_samples=3000, confidence=0.01, seed=3, progress=False)
 
 
 @pytest.fixture(scope="module")
@@ -44,12 +45,14 @@ def switch(corridor):
 @pytest.fixture(scope="module")
 def reference(corridor, switch):
     """JIST in this process, shard size 2000: what every other code path must reproduce bit for bit."""
-    return verify(corridor, switch, method="jist", shard_size=2000, return_rollouts=True, **QUICK)
+    return verify(corridor, switch, method="jist", shard_size=2000, **QUICK)
 
 
 def assert_same_run(first, second):
-    (cert_a, rollouts_a), (cert_b, rollouts_b) = first, second
+    (cert_a, rollouts_a), (cert_b, rollouts_b) = (first.certificate, first.rollouts), (second.certificate, second.rollouts)
     assert cert_a.same_result_as(cert_b), cert_a.result_differences(cert_b)
+    assert torch.equal(first.initial_states.states, second.initial_states.states)
+    assert torch.equal(first.initial_states.true_types, second.initial_states.true_types)
     for name in ("safety_score", "completed", "inference_failed", "interventions", "solver_failures"):
         assert torch.equal(getattr(rollouts_a, name), getattr(rollouts_b, name)), name
 
@@ -71,11 +74,10 @@ def serialisable(*objects) -> bool:
 
 # ---- determinism ----------------------------------------------------------------------------------
 def test_same_seed_same_certificate_for_any_shard_size_and_thread_pool(corridor, switch, reference):
-    assert_same_run(reference, verify(corridor, switch, method="jist", shard_size=500, return_rollouts=True,
-                                      **QUICK))
+    assert_same_run(reference, verify(corridor, switch, method="jist", shard_size=500, **QUICK))
     with ThreadPoolExecutor(2) as executor:
         assert_same_run(reference, verify(corridor, switch, method="jist", shard_size=500, executor=executor,
-                                          return_rollouts=True, **QUICK))
+                                          **QUICK))
 
 
 def test_process_pool_gives_the_same_certificate(corridor, switch, reference):
@@ -84,7 +86,7 @@ def test_process_pool_gives_the_same_certificate(corridor, switch, reference):
     context = multiprocessing.get_context("spawn")  # fork after torch's thread pools is not safe
     with ProcessPoolExecutor(2, mp_context=context, initializer=torch.set_num_threads, initargs=(1,)) as executor:
         assert_same_run(reference, verify(corridor, switch, method="jist", shard_size=500, executor=executor,
-                                          return_rollouts=True, **QUICK))
+                                          **QUICK))
 
 
 def test_ray_executor_gives_the_same_certificate(corridor, switch, reference):
@@ -93,8 +95,7 @@ def test_ray_executor_gives_the_same_certificate(corridor, switch, reference):
 
     already_running = ray.is_initialized()  # then RayExecutor uses that cluster and leaves it running
     with RayExecutor(num_cpus=2, include_dashboard=False, log_to_driver=False) as executor:
-        run = verify(corridor, switch, method="jist", shard_size=1000, executor=executor, return_rollouts=True,
-                     **QUICK)
+        run = verify(corridor, switch, method="jist", shard_size=1000, executor=executor, **QUICK)
     assert ray.is_initialized() == already_running
     assert_same_run(reference, run)
 
@@ -108,10 +109,10 @@ def test_ray_executor_without_ray_is_a_clear_import_error(monkeypatch):
 
 
 def test_certificate_counts_match_the_rollouts(reference):
-    certificate, rollouts = reference
-    assert isinstance(certificate, Certificate)
+    certificate, rollouts = reference.certificate, reference.rollouts
+    assert isinstance(reference, Verification) and isinstance(certificate, Certificate)
     assert certificate.method == "jist" and certificate.level == LEVEL
-    assert certificate.n_samples == len(rollouts) == QUICK["n"]
+    assert certificate.n_samples == len(rollouts) == QUICK["n_samples"]
     assert certificate.n_failures == int((rollouts.safety_score < 0).sum())
     assert certificate.n_inference_failures == int(rollouts.inference_failed.sum())
     assert certificate.n_failures_with_inference_failure == int((rollouts.unsafe & rollouts.inference_failed).sum())
@@ -121,9 +122,9 @@ def test_certificate_counts_match_the_rollouts(reference):
 
 def test_level_and_value_default_to_the_filter(corridor, switch):
     explicit = verify(corridor, switch, method="directcp", level=LEVEL, value=corridor.value,
-                      opponent=corridor.adversary, n=500, confidence=0.1, seed=1, progress=False)
-    implicit = verify(corridor, switch, method="directcp", n=500, confidence=0.1, seed=1, progress=False)
-    assert explicit.same_result_as(implicit)
+                      opponent=corridor.adversary, n_samples=500, confidence=0.1, seed=1, progress=False)
+    implicit = verify(corridor, switch, method="directcp", n_samples=500, confidence=0.1, seed=1, progress=False)
+    assert explicit.certificate.same_result_as(implicit.certificate)
 
 
 # ---- the sampler --------------------------------------------------------------------------------------
@@ -200,17 +201,17 @@ def test_nan_safety_score_raises_instead_of_counting():
     scenario = _NaNMarginCorridor(CorridorParameters(horizon_steps=12))
     safety_filter = SwitchFilter(scenario, scenario.value, scenario.fallback, level=LEVEL)
     with pytest.raises(FloatingPointError, match="NaN safety score"):
-        verify(scenario, safety_filter, method="directcp", n=2000, confidence=0.1, seed=0, progress=False)
+        verify(scenario, safety_filter, method="directcp", n_samples=2000, confidence=0.1, seed=0, progress=False)
 
 
 # ---- bad inputs -------------------------------------------------------------------------------------------
 @pytest.mark.parametrize(
     "overrides, argument",
     [
-        (dict(n=0), "n"),
-        (dict(n=-5), "n"),
-        (dict(n=2.5), "n"),
-        (dict(n=True), "n"),
+        (dict(n_samples=0), "n_samples"),
+        (dict(n_samples=-5), "n_samples"),
+        (dict(n_samples=2.5), "n_samples"),
+        (dict(n_samples=True), "n_samples"),
         (dict(confidence=0.0), "confidence"),
         (dict(confidence=1.0), "confidence"),
         (dict(confidence=float("nan")), "confidence"),
@@ -222,7 +223,7 @@ def test_nan_safety_score_raises_instead_of_counting():
     ],
 )
 def test_bad_arguments_raise_naming_the_argument(corridor, switch, overrides, argument):
-    arguments = dict(method="directcp", n=100, confidence=0.1, seed=0, progress=False)
+    arguments = dict(method="directcp", n_samples=100, confidence=0.1, seed=0, progress=False)
     arguments.update(overrides)
     with pytest.raises(ValueError, match=rf"^{argument}\b"):
         verify(corridor, switch, **arguments)
@@ -236,14 +237,14 @@ def test_jist_without_an_inference_score_raises():
     scenario = _CorridorWithoutScore(CorridorParameters(horizon_steps=12))
     safety_filter = SwitchFilter(scenario, scenario.value, scenario.fallback, level=LEVEL)
     with pytest.raises(ValueError, match="inference_score"):
-        verify(scenario, safety_filter, method="jist", n=100, confidence=0.1, seed=0, progress=False)
+        verify(scenario, safety_filter, method="jist", n_samples=100, confidence=0.1, seed=0, progress=False)
     with pytest.raises(ValueError, match="inference_score"):
         region_for("jist", scenario.value, LEVEL)
 
 
 def test_executor_without_submit_is_rejected(corridor, switch):
     with pytest.raises(TypeError, match="submit"):
-        verify(corridor, switch, method="directcp", n=100, confidence=0.1, seed=0, executor=object(),
+        verify(corridor, switch, method="directcp", n_samples=100, confidence=0.1, seed=0, executor=object(),
                progress=False)
 
 
@@ -266,10 +267,10 @@ def test_vehicle_pedestrian_pipeline_with_stand_ins():
         return (states[..., 7] - 0.5).abs() - 0.1
 
     safety_filter = SwitchFilter(scenario, V, _Brake(scenario), level=0.5)
-    options = dict(n=64, confidence=0.1, seed=0, horizon=4, opponent=NominalOpponent(scenario), shard_size=32,
+    options = dict(n_samples=64, confidence=0.1, seed=0, horizon=4, opponent=NominalOpponent(scenario), shard_size=32,
                    progress=False)
-    directcp = verify(scenario, safety_filter, method="directcp", **options)
-    jist = verify(scenario, safety_filter, method="jist", inference_score=h_L, **options)
+    directcp = verify(scenario, safety_filter, method="directcp", **options).certificate
+    jist = verify(scenario, safety_filter, method="jist", inference_score=h_L, **options).certificate
     assert directcp.n_samples == jist.n_samples == 64
     assert jist.acceptance_rate < directcp.acceptance_rate  # Ω_δ|h ⊂ Ω_δ
     assert directcp.scenario == "vehicle_pedestrian" and "switch filter" in directcp.filter
@@ -280,11 +281,12 @@ def test_verify_command_prints_and_writes_the_certificate(tmp_path, capsys):
     parser = argparse.ArgumentParser(prog="toolbox")
     add_verify_command(parser.add_subparsers(dest="command", required=True))
     path = tmp_path / "certificate.json"
-    args = parser.parse_args(["verify", "--scenario", "corridor", "--method", "jist", "--delta", "0.2", "--n", "500",
-                              "--beta", "0.1", "--seed", "4", "--json", str(path), "--no-progress"])
+    args = parser.parse_args(["verify", "--scenario", "corridor", "--method", "jist", "--level", "0.2",
+                              "--n-samples", "500", "--confidence", "0.1", "--seed", "4", "--json", str(path), "--no-progress"])
     assert args.run(args) == 0
     written = Certificate.from_json(path)
     assert "JIST" in capsys.readouterr().out
     assert written.method == "jist" and written.n_samples == 500 and written.level == 0.2 and written.seed == 4
     with pytest.raises(SystemExit):
-        parser.parse_args(["verify", "--method", "jist", "--delta", "0.2", "--n", "0", "--beta", "0.1", "--seed", "0"])
+        parser.parse_args(["verify", "--method", "jist", "--level", "0.2", "--n-samples", "0", "--confidence", "0.1",
+                           "--seed", "0"])

@@ -3,7 +3,8 @@
 `object_hash` identifies a callable by what it computes: a torch module by
 `toolbox.networks.artifacts.network_hash` (class, spec and every weight); any other object by its class, its
 ``describe()`` and the hashes of the modules and functions among its attributes; a plain function by its
-qualified name and byte code. Equal hashes mean the same function for the toolbox's networks and closed
+qualified name and byte code; a wrapper that sets ``__wrapped__`` (the `functools.wraps` convention) by what it
+wraps. Equal hashes mean the same function for the toolbox's networks and closed
 forms; a hash of ``""`` means "not identified" (older certificates).
 
 `as_level` accepts the scalar types a level arrives in (Python, numpy and 0-d torch numbers).
@@ -37,6 +38,10 @@ def object_hash(thing: Any) -> str:
 def _update(digest, thing: Any, depth: int, seen: set[int]) -> None:
     import torch
 
+    wrapped = getattr(thing, "__wrapped__", None)
+    if wrapped is not None and not isinstance(thing, type):  # a transparent wrapper (functools convention)
+        _update(digest, wrapped, depth, seen | {id(thing)})
+        return
     if id(thing) in seen:
         digest.update(b"<cycle>")
         return
