@@ -69,7 +69,9 @@ def test_numpy_values_are_normalised_to_builtins():
         n_inference_failures=np.int32(120), n_failures_with_inference_failure=101,
         wall_time_s=12.3, toolbox_version="0.1.0",
     )
-    assert all(type(value) in (int, float, str) for value in certificate.to_dict().values())
+    values = certificate.to_dict().values()  # the identification fields: None and a tuple of floats by default
+    assert all(type(value) in (int, float, str, type(None), tuple) for value in values)
+    assert all(type(t) is float for value in values if isinstance(value, tuple) for t in value)
     assert Certificate.from_json(certificate.to_json()) == certificate
 
 
