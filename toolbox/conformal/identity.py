@@ -25,11 +25,22 @@ _MAX_DEPTH = 3
 def object_hash(thing: Any) -> str:
     """SHA-256 (64 hex digits) of what ``thing`` computes; ``""`` for ``None``.
 
+    For a torch module this is `toolbox.networks.artifacts.network_hash`, so a certificate's ``value_hash``
+    can be compared with the hashes the shipped networks are pinned by.
+
     Args:
         thing: a torch module (a network or a parameter-free closed form), an opponent object, a function, …
     """
     if thing is None:
         return ""
+    import torch
+
+    while getattr(thing, "__wrapped__", None) is not None and not isinstance(thing, type):
+        thing = thing.__wrapped__
+    if isinstance(thing, torch.nn.Module):  # the very network_hash the shipped networks are pinned by
+        from toolbox.networks.artifacts import network_hash
+
+        return network_hash(thing)
     digest = hashlib.sha256()
     _update(digest, thing, _MAX_DEPTH, set())
     return digest.hexdigest()
