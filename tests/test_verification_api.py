@@ -13,8 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-import toolbox.conformal as conformal
-from toolbox import scenarios
+from toolbox import conformal, scenarios
 from toolbox.conformal import (
     IDENTITY_FIELDS,
     Certificate,
@@ -33,7 +32,7 @@ from toolbox.scenarios.corridor import CorridorParameters
 
 LEVEL = 0.25  # exactly representable in float32 and float64
 N = 120
-OPTIONS = dict(n_samples=N, confidence=0.05, seed=7, progress=False)
+OPTIONS = {"n_samples": N, "confidence": 0.05, "seed": 7, "progress": False}
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -99,8 +98,7 @@ def test_the_old_return_value_still_works_and_warns(corridor, switch, jist):
     with pytest.warns(DeprecationWarning, match="return_rollouts"):
         old = verify(corridor, switch, method="jist", return_rollouts=True, **OPTIONS)
     assert old.certificate.same_result_as(jist)  # a Verification is accepted where a certificate is compared
-    with pytest.raises(AttributeError):
-        jist.no_such_attribute
+    assert not hasattr(jist, "no_such_attribute")
 
 
 def test_from_verification_deploys_algorithm_2(jist, corridor, switch):

@@ -49,7 +49,8 @@ def reference(corridor, switch):
 
 
 def assert_same_run(first, second):
-    (cert_a, rollouts_a), (cert_b, rollouts_b) = (first.certificate, first.rollouts), (second.certificate, second.rollouts)
+    cert_a, rollouts_a = first.certificate, first.rollouts
+    cert_b, rollouts_b = second.certificate, second.rollouts
     assert cert_a.same_result_as(cert_b), cert_a.result_differences(cert_b)
     assert torch.equal(first.initial_states.states, second.initial_states.states)
     assert torch.equal(first.initial_states.true_types, second.initial_states.true_types)
@@ -282,7 +283,8 @@ def test_verify_command_prints_and_writes_the_certificate(tmp_path, capsys):
     add_verify_command(parser.add_subparsers(dest="command", required=True))
     path = tmp_path / "certificate.json"
     args = parser.parse_args(["verify", "--scenario", "corridor", "--method", "jist", "--level", "0.2",
-                              "--n-samples", "500", "--confidence", "0.1", "--seed", "4", "--json", str(path), "--no-progress"])
+                              "--n-samples", "500", "--confidence", "0.1", "--seed", "4", "--json", str(path),
+                              "--no-progress"])
     assert args.run(args) == 0
     written = Certificate.from_json(path)
     assert "JIST" in capsys.readouterr().out

@@ -16,7 +16,7 @@ _LAZY_EXPORTS = {
     "velocity_particle": "particle",
 }
 
-__all__ = sorted(_LAZY_EXPORTS)
+__all__ = ["DiscreteSystem", "EgoOpponentSteps", "InteractionSystem", "SensedInteractionSystem", "kinematic_bicycle", "velocity_particle"]
 
 
 def __getattr__(name: str) -> Any:

@@ -14,7 +14,7 @@ _LAZY_EXPORTS = {
     "supported_operations": "lowering",
 }
 
-__all__ = sorted(_LAZY_EXPORTS)
+__all__ = ["TorchFunction", "interval_operations", "lower", "lower_cached", "supported_operations"]
 
 
 def __getattr__(name: str) -> Any:
