@@ -120,6 +120,7 @@ def test_from_verification_deploys_algorithm_2(jist, corridor, switch):
     assert layered.on_reject == "fallback" and bool(out.fell_back)
     with pytest.raises(ValueError, match="Verification"):
         VerifiedFilter.from_verification(jist.certificate)
+    assert VerifiedFilter(jist, jist.region, switch).certificate is jist.certificate  # old style, unwrapped
 
 
 def test_verified_filter_refuses_a_certificate_of_another_network(jist, corridor):

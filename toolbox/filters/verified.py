@@ -119,8 +119,9 @@ class VerifiedFilter(SafetyFilter):
 
     Args:
         certificate: the certificate of ``filter`` on ``region`` (a
-            :class:`toolbox.conformal.Certificate`); its ``level`` and ``method``, where present,
-            must match the region's.
+            :class:`toolbox.conformal.Certificate`, or the ``Verification`` holding it); its ``level``,
+            ``method`` and recorded hashes of V and h_L, where present, must match the region's. Prefer
+            :meth:`from_verification`, which takes certificate, region and filter from `verify`'s result.
         region: anything with ``contains(states (B, n)) -> (B,) bool``, e.g.
             ``toolbox.conformal.regions.SafeSetRegion`` or ``TrustedInferenceRegion``.
         filter: the verified safety filter φ.
@@ -151,6 +152,9 @@ class VerifiedFilter(SafetyFilter):
             raise ValueError(f"filter must be a SafetyFilter, got {type(filter).__name__}")
         if fallback_filter is not None and not callable(getattr(fallback_filter, "filter", None)):
             raise ValueError(f"fallback_filter must be a SafetyFilter, got {type(fallback_filter).__name__}")
+        inner = getattr(certificate, "certificate", None)
+        if inner is not None and hasattr(inner, "violation"):  # a Verification passed as the certificate
+            certificate = inner
         _check_certificate(certificate, region, filter)
         self.verification = None  # set by from_verification
         self.certificate = certificate
