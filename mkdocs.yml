@@ -118,7 +118,7 @@ nav:
       - Conformal verification:
           - toolbox.conformal.bounds: api/conformal-bounds.md
           - toolbox.conformal.certificate: api/conformal-certificate.md
-          - toolbox.conformal.identity: api/conformal-identity.md
+          - toolbox.identity: api/identity.md
           - toolbox.conformal.regions: api/conformal-regions.md
           - toolbox.conformal.verify: api/conformal-verify.md
           - toolbox.conformal.checkpoint: api/conformal-checkpoint.md

@@ -36,11 +36,16 @@ def check_nonnegative_int(value: Any, name: str) -> int:
     return int(value)
 
 
-def check_level(level: object, name: str = "level") -> float:
-    """δ (or another level) as a float if it is a finite real (not a bool), else ValueError naming ``name``."""
-    if isinstance(level, (bool, np.bool_)) or not isinstance(level, numbers.Real) or not math.isfinite(level):
-        raise ValueError(f"{name} must be a finite number, got {level!r}")
-    return float(level)
+def check_level(level: Any, name: str = "level") -> float:
+    """δ (or another level) as a float: a finite real scalar given as a Python or numpy number, or as a 0-d
+    numpy array or torch tensor (not a bool); else ValueError naming ``name``."""
+    scalar = level
+    if not isinstance(level, numbers.Number) and getattr(level, "ndim", None) == 0 and callable(
+            getattr(level, "item", None)):
+        scalar = level.item()  # a 0-d numpy array or torch tensor
+    if isinstance(scalar, (bool, np.bool_)) or not isinstance(scalar, numbers.Real) or not math.isfinite(scalar):
+        raise ValueError(f"{name} must be a finite number (Python, numpy or 0-d torch scalar), got {level!r}")
+    return float(scalar)
 
 
 def positive_int_argument(text: str) -> int:

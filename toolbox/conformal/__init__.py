@@ -21,7 +21,7 @@ from typing import Any
 
 from toolbox.conformal.bounds import confidence_for, samples_needed, violation_bound
 from toolbox.conformal.certificate import IDENTITY_FIELDS, METHODS, Certificate, certify
-from toolbox.conformal.identity import as_level, object_hash
+from toolbox.identity import as_level, object_hash
 from toolbox.conformal.verify import RayExecutor, RayFuture, ShardFailedError, Verification, verify
 
 _LAZY_EXPORTS = {

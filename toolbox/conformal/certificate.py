@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any, Mapping, Optional, Union
 
 from toolbox.conformal.bounds import violation_bound
-from toolbox.conformal.identity import as_level
+from toolbox.identity import as_level
 
 __all__ = ["IDENTITY_FIELDS", "METHODS", "Certificate", "certify"]
 
@@ -57,7 +57,7 @@ class Certificate:
             A*(x)) or ``"free"`` (a deterministic adversary anywhere in D); see
             :mod:`toolbox.rollout.opponents`.
         value_hash: content hash of V, the value network defining the region
-            (`toolbox.conformal.identity.object_hash`, i.e. `toolbox.networks.artifacts.network_hash` for a
+            (`toolbox.identity.object_hash`, i.e. `toolbox.networks.artifacts.network_hash` for a
             network); ``""`` when not recorded (certificates from before these fields existed).
         inference_score_hash: content hash of h_L (JIST); ``""`` for DirectCP or when not recorded.
         opponent_hash: content hash of the opponent π_o the rollouts were run against; ``""`` when not recorded.

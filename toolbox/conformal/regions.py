@@ -28,8 +28,8 @@ from typing import Any, Callable, Iterator, Optional, Union
 import numpy as np
 import torch
 
+from toolbox.checks import check_level as _check_level
 from toolbox.checks import check_positive_int as _check_positive_int
-from toolbox.conformal.identity import as_level
 from toolbox.conformal.streams import check_seed
 from toolbox.scenarios.base import InitialStates, InteractionScenario
 
@@ -404,10 +404,6 @@ def _evaluate(function: StateFunction, states: torch.Tensor, name: str) -> torch
 def _check_callable(function: object, name: str) -> None:
     if not callable(function):
         raise ValueError(f"{name} must be a callable (…, n) -> (…), got {type(function).__name__}")
-
-
-def _check_level(level: object) -> float:
-    return as_level(level, "level")
 
 
 def _as_seed_sequence(seed: Union[int, np.random.SeedSequence]) -> np.random.SeedSequence:

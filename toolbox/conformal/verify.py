@@ -230,7 +230,7 @@ def verify(
     """
     import torch
 
-    from toolbox.conformal.identity import as_level, object_hash
+    from toolbox.identity import as_level, object_hash
     from toolbox.conformal.regions import region_for
     from toolbox.scenarios.base import InitialStates
 

@@ -395,7 +395,7 @@ def _check_certificate(certificate, region, safety_filter) -> None:
                                ("inference_score_hash", getattr(region, "inference_score", None))):
         certified = getattr(certificate, attribute, "")
         if isinstance(certified, str) and certified and network is not None:
-            from toolbox.conformal.identity import object_hash
+            from toolbox.identity import object_hash
 
             if object_hash(network) != certified:
                 name = "V" if attribute == "value_hash" else "h_L"

@@ -13,8 +13,6 @@ forms; a hash of ``""`` means "not identified" (older certificates).
 from __future__ import annotations
 
 import hashlib
-import math
-import numbers
 from typing import Any
 
 __all__ = ["as_level", "object_hash"]
@@ -104,19 +102,8 @@ def _is_function(value: Any) -> bool:
 
 
 def as_level(value: Any, name: str = "level") -> float:
-    """A finite real scalar as a float: Python and numpy numbers, 0-d numpy arrays and 0-d torch tensors.
+    """A finite real scalar as a float (`toolbox.checks.check_level`): Python and numpy numbers, 0-d numpy
+    arrays and 0-d torch tensors; ValueError naming ``name`` otherwise."""
+    from toolbox.checks import check_level
 
-    Raises:
-        ValueError: on a bool, a non-number, an array with elements other than one 0-d value, or NaN/inf
-            (the message names ``name``).
-    """
-    scalar = value
-    if not isinstance(value, numbers.Number) and getattr(value, "ndim", None) == 0 and callable(
-            getattr(value, "item", None)):
-        scalar = value.item()  # a 0-d numpy array or torch tensor
-    if isinstance(scalar, bool) or type(scalar).__name__ == "bool_" or not isinstance(scalar, numbers.Real):
-        raise ValueError(f"{name} must be a finite real number (Python, numpy or 0-d torch scalar), got {value!r}")
-    number = float(scalar)
-    if not math.isfinite(number):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    return number
+    return check_level(value, name)
