@@ -99,12 +99,13 @@ def test_live_rows_keep_exactly_the_targets_of_the_full_collection(sc, league_fr
     with torch.no_grad():
         for live in (False, True):
             out[live] = _collect_rollouts(sc, sc.value, sc.inferred_bound(), replace(settings, live_rows_only=live),
-                                          generator(0, "value_data"), 0.99, torch.Generator().manual_seed(0),
-                                          sc.separable_features("belief_features") if live else None)
+                                          generator(0, "value_data"), 0.99, torch.Generator().manual_seed(0))
     (z0, y0), (z1, y1) = out[False], out[True]
     assert z0.shape == z1.shape and z0.shape[0] > 6
-    torch.testing.assert_close(z1, z0, rtol=0, atol=1e-5)
-    torch.testing.assert_close(y1, y0, rtol=0, atol=1e-5)
+    # same arithmetic on the live rows (the separable features are compared on the grid above: their
+    # rounding may flip a near-tie argmax and so a trajectory, which is not what this test is about)
+    torch.testing.assert_close(z1, z0, rtol=0, atol=0)
+    torch.testing.assert_close(y1, y0, rtol=0, atol=0)
 
 
 def test_settings_refuse_bad_values():

@@ -15,7 +15,6 @@ import torch
 
 from toolbox.scenarios.base import InteractionScenario, OpponentBound
 from toolbox.scenarios.capabilities import CustomEgoCandidates, supports
-from toolbox.symbolic.adapters import first_output
 
 __all__ = ["MinimaxGrid", "minimax_grid", "ego_candidates", "task_candidate_index"]
 
@@ -108,9 +107,9 @@ def minimax_grid(
     B, I = ego_candidates.shape[:2]
     cands, mask = bound.candidates(states)
     K = mask.shape[1]
-    ego_next = first_output(scenario._ego_step(states[:, None, :], ego_candidates))  # (B, I, ne)
+    ego_next = scenario.ego_successors(states[:, None, :], ego_candidates)  # (B, I, ne)
     rows, cols = mask.nonzero(as_tuple=True)
-    opp_next = first_output(scenario._opponent_step(states[rows], cands[rows, cols]))  # (P, n - ne)
+    opp_next = scenario.opponent_successors(states[rows], cands[rows, cols])  # (P, n - ne)
     P = rows.shape[0]
     values = torch.empty(P, I, dtype=states.dtype, device=states.device)
     step = max(1, chunk_rows // max(I, 1))

@@ -137,6 +137,11 @@ class _FeatureNetwork(nn.Module):
     def features(self, states: torch.Tensor) -> torch.Tensor:
         return self._features(states)
 
+    @property
+    def feature_map(self) -> Callable[[torch.Tensor], torch.Tensor]:
+        """φ, the feature callable the network reads (to build another network on the same features)."""
+        return self._features
+
     def describe(self) -> str:
         s = self.spec
         return f"{s.kind} MLP {s.depth}×{s.width} {s.activation} on {s.features}"

@@ -325,6 +325,16 @@ class InteractionScenario(abc.ABC):
         b_lo, b_hi = _outputs(belief_bounds(states, opponent_low, opponent_high))
         return torch.cat([ego_next, opp_lo, b_lo], dim=-1), torch.cat([ego_next, opp_hi, b_hi], dim=-1)
 
+    def ego_successors(self, states: torch.Tensor, ego_actions: torch.Tensor) -> torch.Tensor:
+        """The ego block of F(z, u_e, ·): (…, n) and (…, m_e) -> (…, n_e); it does not depend on u_o.
+        No input checks (a kernel for the layers above, e.g. the max–min grid)."""
+        return _outputs(self._ego_step(states, ego_actions))[0]
+
+    def opponent_successors(self, states: torch.Tensor, opponent_actions: torch.Tensor) -> torch.Tensor:
+        """The rest of F(z, ·, u_o), the human and the belief: (…, n) and (…, m_o) -> (…, n − n_e); it does
+        not depend on u_e. No input checks."""
+        return _outputs(self._opponent_step(states, opponent_actions))[0]
+
     def successors_grid(self, states: torch.Tensor, ego_actions: torch.Tensor, opponent_actions: torch.Tensor
                         ) -> torch.Tensor:
         """F for every (u_e^i, u_o^k) pair: (B, n), (B, I, m_e), (B, K, m_o) -> (B, I, K, n)."""

@@ -128,7 +128,7 @@ def train_best_response(scenario: InteractionScenario, safety_filter, warm_start
     start = time.perf_counter()
     from toolbox.networks.modules import build_network
 
-    net = build_network(warm_start.spec, warm_start._features)  # type: ignore[arg-type]
+    net = build_network(warm_start.spec, warm_start.feature_map)  # type: ignore[arg-type]
     net.load_state_dict(warm_start.state_dict())
     net.train().requires_grad_(True)
     value = getattr(safety_filter, "value", None)
@@ -168,7 +168,7 @@ def train_best_response(scenario: InteractionScenario, safety_filter, warm_start
         zs.append(visited.states), ts.append(visited.true_types), us.append(result.best_response_actions())  # type: ignore[func-returns-value]
         for name, c in result.wins:
             label_wins[name] += c
-        zs[-1] = net._features(visited.states).to(net.low.dtype)  # type: ignore[operator]  # the fit reads features, computed once
+        zs[-1] = net.feature_map(visited.states).to(net.low.dtype)  # type: ignore[operator]  # the fit reads features, computed once
         Z, Th, U = torch.cat(zs), torch.cat(ts), torch.cat(us)
         X = torch.cat([Z, scenario.true_type_onehot(Th).to(Z.dtype)], dim=-1)
         for _ in range(settings.fit_steps):
