@@ -21,7 +21,8 @@ METHODS = ("directcp", "jist")
 _DISPLAY_NAMES = {"directcp": "DirectCP", "jist": "JIST"}
 # Fields that describe how a run was produced rather than what it certified.
 _PROVENANCE_FIELDS = frozenset({"wall_time_s", "toolbox_version"})
-IDENTITY_FIELDS = ("value_hash", "inference_score_hash", "opponent_hash", "inference_threshold", "bound_thresholds")
+IDENTITY_FIELDS = ("value_hash", "inference_score_hash", "opponent_hash", "inference_threshold", "bound_thresholds",
+                   "backend", "dtype")
 """Fields that identify what was certified (added in toolbox 0.2; older certificates have their defaults)."""
 
 
@@ -65,6 +66,10 @@ class Certificate:
             ``None`` for DirectCP or when not recorded.
         bound_thresholds: the thresholds ε_θ of the filter's inferred opponent bound Û; ``()`` when the filter
             has none (e.g. the physical baseline) or when not recorded.
+        backend: the numerics the rollouts ran on, ``"torch-batched"`` (every `verify`); ``""`` when not
+            recorded. A one-state deployment may run another (``"casadi-online"``): see
+            :class:`~toolbox.filters.verified.VerifiedFilter`.
+        dtype: the floating type of those numerics, e.g. ``"float32"``; ``""`` when not recorded.
     """
 
     method: str  # "directcp" | "jist"
@@ -90,13 +95,15 @@ class Certificate:
     opponent_hash: str = ""
     inference_threshold: Optional[float] = None
     bound_thresholds: tuple[float, ...] = ()
+    backend: str = ""
+    dtype: str = ""
 
     def __post_init__(self) -> None:
         if not isinstance(self.method, str) or self.method.lower() not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         self._set("method", self.method.lower())
         for name in ("scenario", "filter", "opponent", "toolbox_version", "value_hash", "inference_score_hash",
-                     "opponent_hash"):
+                     "opponent_hash", "backend", "dtype"):
             if not isinstance(getattr(self, name), str):
                 raise ValueError(f"{name} must be a str, got {getattr(self, name)!r}")
         if self.opponent_model not in OPPONENT_MODELS:

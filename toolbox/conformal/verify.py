@@ -330,6 +330,9 @@ def verify(
                     on_part=outcomes.add, checkpoint=store, retries=retry_count, window=window, bar=bar)
     sampler.warn_nan()
     bound_thresholds = getattr(getattr(safety_filter, "bound", None), "thresholds", None)
+    from toolbox.filters.online import batched_numerics
+
+    backend, dtype = batched_numerics(scenario)  # shards are batches: the torch twins, whatever the filter's online flag
     certificate = certify(
         method_name, region.level, N, outcomes.n_unsafe, beta,  # ε = violation_bound(N, k, β)   (Prop. 1 / Thm. 1)
         seed=seed_value,
@@ -348,6 +351,7 @@ def verify(
         opponent_hash=object_hash(pi_o),
         inference_threshold=0.0 if method_name == "jist" else None,  # Ω_δ|h = {V ≥ δ, h_L ≥ 0}
         bound_thresholds=tuple(bound_thresholds) if bound_thresholds is not None else (),
+        backend=backend, dtype=dtype,
     )
     if store is not None:
         finished = store.load_certificate()

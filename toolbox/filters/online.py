@@ -226,6 +226,28 @@ def unsupported_reason(scenario, value, bound) -> str | None:
     return None
 
 
+BATCHED_BACKEND = "torch-batched"
+"""The numerics of every batch call (and so of every certificate): the lowered torch twins and the networks."""
+ONLINE_BACKEND = "casadi-online"
+"""The numerics of a one-state call on the fast path: CasADi (float64) for F, φ and the margin, then the MLP."""
+
+
+def batched_numerics(scenario) -> tuple[str, str]:
+    """(backend, dtype) of a filter's batch path: ``("torch-batched", "float32")`` for a float32 scenario."""
+    return BATCHED_BACKEND, str(getattr(scenario, "dtype", torch.float32)).replace("torch.", "")
+
+
+def single_state_numerics(safety_filter) -> tuple[str, str]:
+    """(backend, dtype) a one-state call of ``safety_filter`` runs on: the CasADi fast path
+    (``("casadi-online", "float64")``) when the filter has ``online`` set and the fast path serves its
+    scenario, V and bound; else the batch path's (see :func:`batched_numerics`)."""
+    scenario = getattr(safety_filter, "scenario", None)
+    if getattr(safety_filter, "online", False) and unsupported_reason(
+            scenario, getattr(safety_filter, "value", None), getattr(safety_filter, "bound", None)) is None:
+        return ONLINE_BACKEND, "float64"
+    return batched_numerics(scenario)
+
+
 # ----------------------------------------------------------------------------- the evaluators
 
 

@@ -100,6 +100,42 @@ class Rejected(RuntimeError):
         self.decisions = decisions
 
 
+NUMERICS = ("warn", "certified", "error", "ignore")
+"""What :class:`VerifiedFilter` does when deployment would run other numerics than the certificate's."""
+
+
+def _deployed_numerics(certificate, filter, numerics: str):
+    """``filter``, or a copy with ``online=False`` (``numerics="certified"``), after comparing a one-state
+    call's numerics with the certificate's."""
+    import copy
+
+    from toolbox.filters.online import batched_numerics, single_state_numerics
+
+    certified = (getattr(certificate, "backend", ""), getattr(certificate, "dtype", ""))
+    if not certified[0] or numerics == "ignore":
+        return filter
+    deployed = single_state_numerics(filter)
+    if deployed == certified:
+        return filter
+    if numerics == "certified":
+        if getattr(filter, "online", None) is None:
+            raise ValueError(f"numerics='certified': the filter runs {deployed} on one state, the certificate "
+                             f"{certified}, and it has no `online` switch")
+        twin = copy.copy(filter)
+        twin.online = False
+        if single_state_numerics(twin) != certified:
+            raise ValueError(f"numerics='certified': even without its online path the filter runs "
+                             f"{batched_numerics(getattr(filter, 'scenario', None))}, the certificate {certified}")
+        return twin
+    message = (f"the certificate was computed on {certified[0]} ({certified[1]}), but one-state calls of this filter "
+               f"run {deployed[0]} ({deployed[1]}); the two decide the same except within about 1e-4 of δ. "
+               f"Pass numerics='certified' to deploy the certified numerics, or numerics='ignore'")
+    if numerics == "error":
+        raise ValueError(message)
+    warnings.warn(message, UserWarning, stacklevel=3)
+    return filter
+
+
 class VerifiedFilter(SafetyFilter):
     """Algorithm 2: deploy ``filter`` only from states inside the region its certificate holds on.
 
@@ -131,6 +167,13 @@ class VerifiedFilter(SafetyFilter):
         raise_on_reject: raise :class:`Rejected` when a row is rejected (else flag it and return).
         record: keep the :class:`Decision` log.
         logger: where the checks are logged; ``logging.getLogger("toolbox.filters.verified")`` by default.
+        numerics: what to do when a one-state call of ``filter`` would run other numerics than the
+            certificate's (``backend``/``dtype``: every `verify` rolls out batches on the float32 torch
+            twins, while a filter with ``online=True`` serves one state on the float64 CasADi fast path):
+            ``"warn"`` (default) warns once here, ``"certified"`` deploys a copy of ``filter`` with
+            ``online=False`` so that every call runs the certified numerics, ``"error"`` raises, ``"ignore"``
+            accepts. The two paths decide the same except within 1e-4 of δ (tested on 10^4 P_0 states,
+            ``tests/test_numerics.py``). Certificates that do not record their numerics are not checked.
 
     Raises:
         ValueError: on an unknown ``on_reject``, "fallback" without a fallback filter, a region
@@ -139,7 +182,9 @@ class VerifiedFilter(SafetyFilter):
 
     def __init__(self, certificate, region, filter: SafetyFilter, *, fallback_filter: SafetyFilter | None = None,
                  on_reject: str | None = None, receding: bool = False, raise_on_reject: bool = True,
-                 record: bool = True, logger: logging.Logger | None = None) -> None:
+                 record: bool = True, logger: logging.Logger | None = None, numerics: str = "warn") -> None:
+        if numerics not in NUMERICS:
+            raise ValueError(f"numerics must be one of {NUMERICS}, got {numerics!r}")
         if on_reject is None:
             on_reject = "fallback" if fallback_filter is not None else "reject"
         if on_reject not in ("reject", "fallback"):
@@ -156,6 +201,7 @@ class VerifiedFilter(SafetyFilter):
         if inner is not None and hasattr(inner, "violation"):  # a Verification passed as the certificate
             certificate = inner
         _check_certificate(certificate, region, filter)
+        filter = _deployed_numerics(certificate, filter, numerics)
         self.verification = None  # set by from_verification
         self.certificate = certificate
         self.region = region
@@ -173,7 +219,8 @@ class VerifiedFilter(SafetyFilter):
     @classmethod
     def from_verification(cls, verification, *, fallback_filter: SafetyFilter | None = None,
                           on_reject: str | None = None, receding: bool = False, raise_on_reject: bool = True,
-                          record: bool = True, logger: logging.Logger | None = None) -> "VerifiedFilter":
+                          record: bool = True, logger: logging.Logger | None = None,
+                          numerics: str = "warn") -> "VerifiedFilter":
         """Algorithm 2 from the result of `toolbox.conformal.verify`: its certificate, region and filter.
 
         The region (Ω_δ or Ω_δ|h, with the very V, δ and h_L that were verified) and the filter are taken
@@ -188,6 +235,7 @@ class VerifiedFilter(SafetyFilter):
             raise_on_reject: as for the constructor.
             record: as for the constructor.
             logger: as for the constructor.
+            numerics: as for the constructor.
 
         Raises:
             ValueError: if ``verification`` is not a verification result (no certificate, region or filter),
@@ -199,7 +247,7 @@ class VerifiedFilter(SafetyFilter):
                              f"{type(verification).__name__} without {missing}")
         guard = cls(verification.certificate, verification.region, verification.safety_filter,
                     fallback_filter=fallback_filter, on_reject=on_reject, receding=receding,
-                    raise_on_reject=raise_on_reject, record=record, logger=logger)
+                    raise_on_reject=raise_on_reject, record=record, logger=logger, numerics=numerics)
         guard.verification = verification
         return guard
 
