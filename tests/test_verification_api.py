@@ -179,7 +179,8 @@ def test_object_hash_is_the_network_hash_for_networks_and_sees_content():
 def test_older_certificate_json_still_loads(pinned):
     data = json.loads(pinned.read_text(encoding="utf-8"))
     data.pop("provenance", None)
-    assert not set(IDENTITY_FIELDS) & set(data)  # written before the identification fields existed
+    for name in IDENTITY_FIELDS:  # as written before the identification fields existed
+        data.pop(name, None)
     certificate = Certificate.from_dict(data)
     assert certificate.identifies() == {} and certificate.value_hash == "" and certificate.bound_thresholds == ()
 
