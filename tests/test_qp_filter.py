@@ -388,11 +388,23 @@ def test_gradcheck_on_the_vehicle_pedestrian_scenario_in_float64():
     """∂u*/∂z (incl. the opponent position x_H, y_H) and ∂u*/∂u_task of the shipped networks, float64."""
     from toolbox.scenarios.vehicle_pedestrian import VehiclePedestrian
 
+    from toolbox.filters import worst_successor_value
+
     sc = VehiclePedestrian(dtype=F64)
-    states = sc.sample_initial_states(400, 3).states[73:74]  # projected strictly inside the box, away from switches
-    task = sc.task_policy(states)
-    f = QPFilter(sc, sc.value, sc.fallback, level=0.997567645288292, online=False)
-    assert f(states, task).status.tolist() == [FilterStatus.PROJECTED]
+    pool = sc.sample_initial_states(400, 3).states
+    tasks = sc.task_policy(pool)
+    worst = worst_successor_value(sc, sc.value, sc.inferred_bound(), pool, tasks)
+    low, high = sc.ego_control_low.to(F64), sc.ego_control_high.to(F64)
+    margin = 0.05 * (high - low)
+    for i in range(pool.shape[0]):  # the first state the QP projects strictly inside the box, away from switches
+        states, task = pool[i:i + 1], tasks[i:i + 1]
+        f = QPFilter(sc, sc.value, sc.fallback, level=float(worst[i]) + 0.02, online=False)
+        out = f(states, task)
+        if out.status.tolist() == [FilterStatus.PROJECTED] and bool(
+                ((out.actions > low + margin) & (out.actions < high - margin)).all()):
+            break
+    else:
+        pytest.fail("no state of the pool is projected strictly inside the control box")
     z, u = states.clone().requires_grad_(), task.clone().requires_grad_()
     assert torch.autograd.gradcheck(lambda u_, z_: f.differentiable(z_, u_), (u, z), eps=1e-6, atol=1e-6, rtol=1e-4)
 
