@@ -39,3 +39,13 @@ def test_simulate_is_seeded(tmp_path):
     ja, jb = json.loads(a.read_text()), json.loads(b.read_text())
     ja.pop("wall_time_s"), jb.pop("wall_time_s")
     assert ja == jb
+
+
+def test_study_level_commands_take_n_samples_as_well_as_n():
+    """Issue 12, deliverable 8: one name for N on the command line (``--n-samples``, as ``verify``); ``--n`` stays."""
+    from toolbox.cli import build_parser
+
+    parser = build_parser()
+    for command in (["simulate"], ["evaluate"], ["attack"], ["study", "--out", "x"], ["regimes", "--out", "x"]):
+        assert parser.parse_args(command + ["--n-samples", "7"]).n == 7
+        assert parser.parse_args(command + ["--n", "7"]).n == 7

@@ -187,7 +187,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(run=_cmd_certify)
 
     p = sub.add_parser("simulate", help="N batched closed-loop trials of the 18-D scenario")
-    p.add_argument("--n", type=_positive_int, default=1000)
+    p.add_argument("--n-samples", "--n", dest="n", metavar="N", type=_positive_int, default=1000,
+                   help="trials (default 1000)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--filter", choices=("none", "switch", "qp", "gameplay"), default="none")
     _add_fallback_argument(p)
@@ -224,7 +225,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--filter", choices=("switch", "qp", "gameplay"), default="switch")
     _add_fallback_argument(p)
     p.add_argument("--out", required=True, help="directory for study.json and the figures")
-    p.add_argument("--n", type=_positive_int, default=None, help="override N")
+    p.add_argument("--n-samples", "--n", dest="n", metavar="N", type=_positive_int, default=None,
+                   help="override N, the rollouts per certificate")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--workers", type=_positive_int, default=2, help="rollout processes (one torch thread each)")
     p.add_argument("--baseline-search", choices=("bisection", "grid"), default="bisection",
@@ -252,7 +254,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="N = 2000 and a short δ grid (minutes)")
     p.add_argument("--filter", choices=("switch", "qp", "gameplay"), default="switch")
     _add_fallback_argument(p)
-    p.add_argument("--n", type=_positive_int, default=None, help="override N")
+    p.add_argument("--n-samples", "--n", dest="n", metavar="N", type=_positive_int, default=None,
+                   help="override N, the rollouts per certificate")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--levels", type=_levels, default=None, help="the δ grid (default 0,0.1,0.2)")
     p.add_argument("--reference-level", type=float, default=0.1, help="δ of the JIST-vs-DirectCP row (default 0.1)")
@@ -265,7 +268,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(run=_cmd_regimes)
 
     p = sub.add_parser("evaluate", help="quality of the shipped filters: safe rate, completion, volume")
-    p.add_argument("--n", type=_positive_int, default=20000)
+    p.add_argument("--n-samples", "--n", dest="n", metavar="N", type=_positive_int, default=20000,
+                   help="starts per filter (default 20000)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=_positive_int, default=2)
     p.add_argument("--filter", choices=("switch", "qp", "gameplay"), default="switch",
@@ -283,7 +287,8 @@ def build_parser() -> argparse.ArgumentParser:
     # gameplay arrives with the gameplay filter; make_filter raises for a name it does not know
     p.add_argument("--filter", choices=("switch", "qp", "gameplay"), default="switch")
     p.add_argument("--physical", action="store_true", help="the physical-space baseline filter")
-    p.add_argument("--n", type=_positive_int, default=2000)
+    p.add_argument("--n-samples", "--n", dest="n", metavar="N", type=_positive_int, default=2000,
+                   help="starts, the same for every member (default 2000)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--members", default=None,
                    help="comma-separated member names or groups (constant, lead_pursuit, scripted, all); default all")
