@@ -81,3 +81,12 @@ def test_both_backends_decide_the_same_outside_a_band_around_delta(sc, kind):
     actions = torch.stack([s.actions for s in single])
     kept = outside & (batch.status == 0)
     torch.testing.assert_close(actions[kept], batch.actions[kept], rtol=0, atol=1e-4)
+
+
+@pytest.mark.parametrize("kind", ["switch", "qp", "gameplay"])
+@pytest.mark.parametrize("level", [torch.tensor(0.25, dtype=torch.float64), np.float64(0.25), np.array(0.25)])
+def test_filters_take_numpy_and_torch_scalar_levels(sc, kind, level):
+    """Issue 12, deliverable 8: levels accept numpy and 0-d torch scalars in the filters too (one check)."""
+    assert make_filter(sc, kind, level=level).level == 0.25
+    with pytest.raises(ValueError, match="level must be a finite number"):
+        make_filter(sc, kind, level=torch.tensor([0.25, 0.3]))
