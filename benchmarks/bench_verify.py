@@ -122,6 +122,10 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--skip-enumeration", action="store_true",
                         help="time only the early-exit filter and the 2-pass floor (before and after it)")
+    parser.add_argument("--fallback", choices=("exact", "network"), default="network",
+                        help="π^shield of the early-exit filter with --skip-enumeration: the fallback network "
+                             "(default, as in the earlier runs) or the exact max–min with it as a candidate (the "
+                             "filter make_filter deploys)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -151,7 +155,12 @@ def main() -> None:
         switch_module.worst_value_with_early_exit = counter
         cpu = time.process_time()
         try:
-            fast = run(SwitchFilter(scenario, value, fallback, level=level, early_exit=True))
+            shield = fallback
+            if args.fallback == "exact":
+                from toolbox.filters import MaxMinFallback
+
+                shield = MaxMinFallback(scenario, value, scenario.inferred_bound(), fallback)
+            fast = run(SwitchFilter(scenario, value, shield, level=level, early_exit=True))
         finally:
             switch_module.worst_value_with_early_exit = counter.check
         cpu_verify = time.process_time() - cpu
