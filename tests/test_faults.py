@@ -199,3 +199,33 @@ def test_a_ray_worker_killed_is_retried(corridor, corridor_filter, tmp_path, mon
         retried = _corridor_run(corridor, corridor_filter, executor)
     assert marker.exists()
     _same(reference, retried)
+
+
+class _BreaksOnSubmit(ProcessPoolExecutor):
+    """A pool that reports itself broken on its ``breaks_at``-th submission, as a pool does when a worker died
+    between two submissions (the race the CI run of 2026-12-15 hit)."""
+
+    def __init__(self, breaks_at: int):
+        super().__init__(2, mp_context=multiprocessing.get_context("spawn"), initializer=torch.set_num_threads,
+                         initargs=(1,))
+        self.breaks_at, self.submitted = breaks_at, 0
+
+    def submit(self, fn, /, *args, **kwargs):
+        self.submitted += 1
+        if self.submitted == self.breaks_at:
+            from concurrent.futures.process import BrokenProcessPool
+
+            raise BrokenProcessPool("a child process terminated abruptly (injected at submit)")
+        return super().submit(fn, *args, **kwargs)
+
+
+@pytest.mark.slow
+def test_a_pool_that_breaks_at_submission_is_replaced_and_loses_no_shard(corridor, corridor_filter):
+    reference = _corridor_run(corridor, corridor_filter)
+    pool = _BreaksOnSubmit(breaks_at=3)
+    try:
+        with pytest.warns(RuntimeWarning, match="resubmitting"):
+            recovered = _corridor_run(corridor, corridor_filter, pool)
+    finally:
+        pool.shutdown(wait=True)
+    _same(recovered, reference)

@@ -40,7 +40,7 @@ import pickle
 import threading
 import time
 import warnings
-from concurrent.futures import Executor, ThreadPoolExecutor
+from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Optional, Union
 
@@ -562,9 +562,19 @@ def _run_shards(scenario, safety_filter, opponent, shards: Iterable[tuple[int, n
     current, owned = executor, None
 
     def submit(index: int, states: np.ndarray, types: np.ndarray):
-        if threads:
-            return current.submit(_rollout_shard, scenario, safety_filter, opponent, states, types, horizon, confine)
-        return current.submit(_rollout_shard_from_payload, payload, index, states, types, horizon, confine)
+        try:
+            if threads:
+                return current.submit(_rollout_shard, scenario, safety_filter, opponent, states, types, horizon,
+                                      confine)
+            return current.submit(_rollout_shard_from_payload, payload, index, states, types, horizon, confine)
+        except Exception as error:  # noqa: BLE001 (only a broken pool is turned into a failed future)
+            if not _is_broken_pool(error):
+                raise
+            # a worker died before this shard was handed over: the shard fails like the ones inside the
+            # pool, and the loop below resubmits it to a fresh pool (or reports it)
+            failed: Future = Future()
+            failed.set_exception(error)
+            return failed
 
     pending: collections.deque = collections.deque()  # [index, states, types, future | arrays, deaths]
     iterator = iter(shards)
