@@ -15,7 +15,9 @@ from __future__ import annotations
 import hashlib
 from typing import Any
 
-__all__ = ["as_level", "object_hash"]
+from toolbox.checks import check_level as as_level  # the one level check, under the name certificates use
+
+__all__ = ["as_level", "object_hash", "safe_describe"]
 
 _MAX_DEPTH = 3
 
@@ -71,12 +73,7 @@ def _update(digest, thing: Any, depth: int, seen: set[int]) -> None:
                  if _has_contents(cell)]
         children = [c for c in cells if callable(c) or isinstance(c, (int, float, str))]
     else:
-        describe = getattr(thing, "describe", None)
-        if callable(describe):
-            try:
-                digest.update(str(describe()).encode())
-            except Exception:  # noqa: BLE001 (an identification must never break a verification)
-                pass
+        digest.update(safe_describe(thing).encode())
         attributes = getattr(thing, "__dict__", {})
         children = [attributes[name] for name in sorted(attributes)
                     if isinstance(attributes[name], torch.nn.Module) or _is_function(attributes[name])]
@@ -101,9 +98,13 @@ def _is_function(value: Any) -> bool:
     return callable(value) and hasattr(value, "__code__")
 
 
-def as_level(value: Any, name: str = "level") -> float:
-    """A finite real scalar as a float (`toolbox.checks.check_level`): Python and numpy numbers, 0-d numpy
-    arrays and 0-d torch tensors; ValueError naming ``name`` otherwise."""
-    from toolbox.checks import check_level
-
-    return check_level(value, name)
+def safe_describe(thing: Any) -> str:
+    """``thing.describe()`` as a str, or ``""`` if it has none or it raises: an identification (a hash, a
+    fingerprint) must never break a run."""
+    describe = getattr(thing, "describe", None)
+    if not callable(describe):
+        return ""
+    try:
+        return str(describe())
+    except Exception:  # noqa: BLE001 (see above)
+        return ""

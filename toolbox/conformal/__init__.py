@@ -16,8 +16,7 @@ The pytest plugin lives in `toolbox.conformal.pytest_plugin` and is not imported
 so that pytest is not a runtime dependency.
 """
 
-from importlib import import_module
-from typing import Any
+from toolbox._lazy import lazy_exports
 
 from toolbox.conformal.bounds import confidence_for, samples_needed, violation_bound
 from toolbox.conformal.certificate import IDENTITY_FIELDS, METHODS, Certificate, certify
@@ -69,14 +68,4 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str) -> Any:
-    module_name = _LAZY_EXPORTS.get(name)
-    if module_name is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(import_module(f"{__name__}.{module_name}"), name)
-    globals()[name] = value  # later lookups skip __getattr__
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _LAZY_EXPORTS, __all__)

@@ -29,6 +29,7 @@ from typing import Any, Mapping, Optional, Union
 import numpy as np
 
 from toolbox.conformal.certificate import Certificate
+from toolbox.identity import safe_describe
 
 __all__ = ["CheckpointStore", "fingerprint"]
 
@@ -48,12 +49,7 @@ def fingerprint(*objects: Any) -> str:
         if thing is None:
             continue
         digest.update(type(thing).__qualname__.encode())
-        describe = getattr(thing, "describe", None)
-        if callable(describe):
-            try:
-                digest.update(str(describe()).encode())
-            except Exception:  # noqa: BLE001 (a description must never break a run)
-                pass
+        digest.update(safe_describe(thing).encode())
         parameters = getattr(thing, "parameters", None)
         if parameters is not None and not callable(parameters):
             digest.update(repr(parameters).encode())

@@ -4,8 +4,7 @@ The names are imported on first use (``from toolbox.dynamics import InteractionS
 package stays cheap and free of cycles with `toolbox.belief`.
 """
 
-from importlib import import_module
-from typing import Any
+from toolbox._lazy import lazy_exports
 
 _LAZY_EXPORTS = {
     "DiscreteSystem": "system",
@@ -19,14 +18,4 @@ _LAZY_EXPORTS = {
 __all__ = ["DiscreteSystem", "EgoOpponentSteps", "InteractionSystem", "SensedInteractionSystem", "kinematic_bicycle", "velocity_particle"]
 
 
-def __getattr__(name: str) -> Any:
-    module_name = _LAZY_EXPORTS.get(name)
-    if module_name is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(import_module(f"{__name__}.{module_name}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _LAZY_EXPORTS, __all__)

@@ -3,8 +3,7 @@
 ``from toolbox.symbolic import lower`` (imported on first use, so the package stays cheap to import).
 """
 
-from importlib import import_module
-from typing import Any
+from toolbox._lazy import lazy_exports
 
 _LAZY_EXPORTS = {
     "TorchFunction": "lowering",
@@ -17,14 +16,4 @@ _LAZY_EXPORTS = {
 __all__ = ["TorchFunction", "interval_operations", "lower", "lower_cached", "supported_operations"]
 
 
-def __getattr__(name: str) -> Any:
-    module_name = _LAZY_EXPORTS.get(name)
-    if module_name is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(import_module(f"{__name__}.{module_name}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _LAZY_EXPORTS, __all__)
