@@ -14,7 +14,7 @@ import torch
 from toolbox import scenarios
 from toolbox.filters import FilterStatus, QPFilter, SwitchFilter, worst_successor_value
 from toolbox.filters.online import LazyOnlineEvaluator, OnlineEvaluator, OnlinePolicy, unsupported_reason
-from toolbox.filters.qp import _linearisation_point_numpy
+from toolbox.filters.kernel import linearisation_point
 from toolbox.networks import NetworkSpec, PolicyNetwork, ValueNetwork
 
 N_STATES = 50
@@ -150,11 +150,11 @@ def test_gradient_matches_autograd_on_the_torch_twin(sc, networks, batch):
     value, _ = networks
     states, task = batch
     online = OnlineEvaluator(sc, value, sc.inferred_bound())
-    lo, hi = sc.ego_control_low.numpy(), sc.ego_control_high.numpy()
+    lo, hi = sc.ego_control_low, sc.ego_control_high
     for i in range(N_STATES):
         successors = online.at(states[i])
         _, k = successors.worst_case(task[i])
-        u_bar = _linearisation_point_numpy(task[i].numpy(), lo, hi)
+        u_bar = linearisation_point(task[i:i + 1], lo, hi)[0].numpy()
         v, gradient = successors.value_and_gradient(u_bar, k)
         u = torch.tensor(u_bar[None], requires_grad=True)
         u_o = torch.tensor(successors.candidates[k][None, None], dtype=sc.dtype)
@@ -171,16 +171,26 @@ def test_online_policy_matches_the_network(sc, networks, batch):
     torch.testing.assert_close(OnlinePolicy(fallback)(states), fallback(states), rtol=0, atol=1e-5)
 
 
-def test_numpy_linearisation_point_matches_the_filters(sc, networks):
+@pytest.mark.parametrize("name", ["switch", "qp"])
+def test_one_kernel_serves_both_backends(sc, networks, batch, monkeypatch, name):
+    """A one-state call and a batch call run the same decision function, on the CasADi and the torch backend."""
+    import toolbox.filters.qp as qp_module
+    import toolbox.filters.switch as switch_module
+
     value, fallback = networks
-    f = QPFilter(sc, value, fallback)
-    lo, hi = sc.ego_control_low, sc.ego_control_high
-    rng = np.random.default_rng(3)
-    u = torch.tensor(rng.uniform(-8.0, 6.0, size=(200, 2)), dtype=sc.dtype)
-    u[:20] = torch.stack([lo, hi])[rng.integers(0, 2, size=(20, 2)), [0, 1]]  # exactly on the bounds
-    expected = f._linearisation_point(u)
-    got = np.stack([_linearisation_point_numpy(row, lo.numpy(), hi.numpy()) for row in u.numpy()])
-    assert np.array_equal(got, expected.numpy())
+    states, task = batch
+    module, kernel = (switch_module, "switch_decision") if name == "switch" else (qp_module, "qp_decision")
+    original, seen = getattr(module, kernel), []
+
+    def spy(successors, *args, **kwargs):
+        seen.append(type(successors).__name__)
+        return original(successors, *args, **kwargs)
+
+    monkeypatch.setattr(module, kernel, spy)
+    f = (SwitchFilter if name == "switch" else QPFilter)(sc, value, fallback, level=0.1)
+    f(states[0], task[0])
+    f(states[:3], task[:3])
+    assert seen == ["OnlineSuccessors", "BatchedSuccessors"]
 
 
 # ---- when the fast path is taken ----------------------------------------------------------------------------

@@ -26,7 +26,7 @@ import torch
 from toolbox.networks.bounds import network_interval, supports_interval
 from toolbox.scenarios.base import InteractionScenario, OpponentBound
 
-__all__ = ["DEFAULT_RTOL", "EarlyExitCheck", "successor_value_lower_bound",
+__all__ = ["DEFAULT_RTOL", "EarlyExitCheck", "successor_value_lower_bound", "early_exit_rows",
            "supports_early_exit", "worst_value_with_early_exit"]
 
 DEFAULT_RTOL = 1e-4
@@ -121,6 +121,22 @@ def worst_value_with_early_exit(
         The per-state worst value and which states exited early. ``worst >= level`` decides exactly as
         the full enumeration on every state.
     """
+    certified, lower = early_exit_rows(scenario, value, bound, states, ego_actions, level, rtol=rtol, method=method)
+    worst = lower.clone()
+    rest = (~certified).nonzero(as_tuple=True)[0]
+    if rest.numel():
+        worst[rest] = enumerate_worst(scenario, value, bound, states[rest], ego_actions[rest]).to(worst.dtype)
+    return EarlyExitCheck(worst=worst, certified=certified, lower_bound=lower)
+
+
+def early_exit_rows(scenario: InteractionScenario, value, bound: OpponentBound, states: torch.Tensor,
+                    ego_actions: torch.Tensor, level: float, *, rtol: float = DEFAULT_RTOL,
+                    method: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The rows the early exit decides: (certified (B,) bool, lower bound (B,)).
+
+    A row is certified where the lower bound of V over its successor box is ≥ δ + rtol · (1 + |δ|); the
+    full check keeps its action too. Arguments as :func:`worst_value_with_early_exit`.
+    """
     if not (rtol >= 0):
         raise ValueError(f"rtol must be >= 0, got {rtol!r}")
     if method is None:
@@ -128,9 +144,4 @@ def worst_value_with_early_exit(
     threshold = level + rtol * (1.0 + abs(level))
     lower = successor_value_lower_bound(scenario, value, bound, states, ego_actions, method=method,
                                         refine_below=threshold)
-    certified = lower >= threshold  # False where NaN
-    worst = lower.clone()
-    rest = (~certified).nonzero(as_tuple=True)[0]
-    if rest.numel():
-        worst[rest] = enumerate_worst(scenario, value, bound, states[rest], ego_actions[rest]).to(worst.dtype)
-    return EarlyExitCheck(worst=worst, certified=certified, lower_bound=lower)
+    return lower >= threshold, lower  # False where NaN

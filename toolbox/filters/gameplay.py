@@ -27,8 +27,9 @@ from typing import Callable
 import torch
 
 from toolbox.filters.fallback import MaxMinFallback
-from toolbox.filters.protocol import FilterOutput, FilterStatus, SafetyFilter, check_filter_inputs, check_level
-from toolbox.filters.switch import successor_value_table, worst_successor_value
+from toolbox.filters.kernel import clip_to_box, switch_decision
+from toolbox.filters.numerics import BatchedSuccessors, successor_value_table
+from toolbox.filters.protocol import FilterOutput, SafetyFilter, check_filter_inputs, check_level
 from toolbox.scenarios.base import InteractionScenario, OpponentBound
 
 __all__ = ["GameplaySettings", "GameplayFilter", "greedy_opponent"]
@@ -126,36 +127,22 @@ class GameplayFilter(SafetyFilter):
         return out.row(0) if single else out
 
     def _filter(self, states: torch.Tensor, task_actions: torch.Tensor) -> FilterOutput:
-        B = states.shape[0]
-        if B == 0:
+        if states.shape[0] == 0:
             return FilterOutput.empty(states, task_actions)
         # out-of-box task actions are clipped (F applies the clip anyway) and counted, as in the switch filter
-        lo = self.scenario.ego_control_low.to(task_actions.dtype)
-        hi = self.scenario.ego_control_high.to(task_actions.dtype)
-        clipped = ((task_actions < lo) | (task_actions > hi)).any(dim=1)
-        if bool(clipped.any()):
-            task_actions = torch.minimum(torch.maximum(task_actions, lo), hi)
-        worst = worst_successor_value(self.scenario, self.value, self.bound, states, task_actions)
-        nan = torch.isnan(worst)
-        empty = worst == float("inf")  # no valid opponent candidate at z: fail closed
-        passed = (worst >= self.level) & ~nan & ~empty
-        gated = passed & (worst < self.level + self.settings.gate_band)
-        game_failed = torch.zeros_like(passed)
-        if self.settings.horizon > 0 and bool(gated.any()):
-            rows = gated.nonzero(as_tuple=True)[0]
-            game_failed[rows] = ~self.imagined_game(states[rows], task_actions[rows])
-        keep = passed & ~game_failed
-        actions = task_actions.clone()
-        override = (~keep).nonzero(as_tuple=True)[0]
-        if override.numel():
-            actions[override] = self.fallback(states[override]).to(actions.dtype)
-        status = torch.full((B,), int(FilterStatus.TASK), dtype=torch.int8, device=states.device)
-        status[~passed] = FilterStatus.FALLBACK
-        status[nan] = FilterStatus.NAN_VALUE
-        status[game_failed] = FilterStatus.GAME_FAILED
-        status[empty] = FilterStatus.EMPTY_BOUND
-        status[keep & clipped] = FilterStatus.TASK_CLIPPED
-        return FilterOutput(actions=actions, intervened=~keep, value=worst, status=status)
+        checked, clipped = clip_to_box(self.scenario, task_actions)
+        successors = BatchedSuccessors(self.scenario, self.value, self.bound, self.fallback, states)
+
+        def game(worst: torch.Tensor, passed: torch.Tensor) -> torch.Tensor:
+            """The veto: the gated rows whose imagined game fails."""
+            gated = passed & (worst < self.level + self.settings.gate_band)
+            failed = torch.zeros_like(passed)
+            if self.settings.horizon > 0 and bool(gated.any()):
+                rows = gated.nonzero(as_tuple=True)[0]
+                failed[rows] = ~self.imagined_game(states[rows], checked[rows])
+            return failed
+
+        return switch_decision(successors, checked, clipped, self.level, game=game)
 
     @torch.no_grad()
     def imagined_game(self, states: torch.Tensor, task_actions: torch.Tensor) -> torch.Tensor:

@@ -26,6 +26,7 @@ otherwise they keep the batched path.
 
 from __future__ import annotations
 
+import math
 import threading
 import weakref
 from dataclasses import dataclass
@@ -34,12 +35,13 @@ import casadi as ca
 import numpy as np
 import torch
 
-from toolbox.networks.modules import MLP, PolicyNetwork, ValueNetwork
+from toolbox.filters.numerics import BATCHED_BACKEND, ONLINE_BACKEND, Successors, WorstCase, batched_numerics
+from toolbox.networks.modules import PolicyNetwork, ValueNetwork
 from toolbox.scenarios.base import FullBound, InferredBound, InteractionScenario, box_vertices_and_centre
-from toolbox.symbolic.lowering import TorchFunction
 
-__all__ = ["OnlineEvaluator", "SuccessorSet", "OnlinePolicy", "LazyOnlineEvaluator", "SuccessorFunctions",
-           "successor_functions", "unsupported_reason"]
+__all__ = ["OnlineEvaluator", "OnlineSuccessors", "SuccessorSet", "OnlinePolicy", "LazyOnlineEvaluator",
+           "SuccessorFunctions", "successor_functions", "unsupported_reason", "single_state_numerics",
+           "BATCHED_BACKEND", "ONLINE_BACKEND", "batched_numerics"]
 
 
 # ----------------------------------------------------------------------------- the CasADi Functions
@@ -75,10 +77,8 @@ class SuccessorFunctions:
 
 
 def _feature_function(network) -> ca.Function | None:
-    """The CasADi Function behind a network's features, if they are a lowered twin (possibly wrapped)."""
-    features = getattr(network, "_features", None)  # where _FeatureNetwork keeps its feature callable
-    twin = features if isinstance(features, TorchFunction) else getattr(features, "twin", None)
-    return twin.function if isinstance(twin, TorchFunction) else None
+    """The CasADi Function behind a network's features (its public ``casadi_features``), or None."""
+    return getattr(network, "casadi_features", None)
 
 
 def _build_successor_functions(scenario: InteractionScenario, features: ca.Function, full_box: bool
@@ -175,34 +175,6 @@ def _distinct_rows(rows: np.ndarray) -> np.ndarray:
 
 
 _NUMPY_DTYPES = {torch.float32: np.float32, torch.float64: np.float64}
-_ACTIVATION_FUNCTIONS = {torch.nn.ReLU: torch.relu, torch.nn.Tanh: torch.tanh, torch.nn.SiLU: torch.nn.functional.silu}
-
-
-def _functional_layers(body: torch.nn.Module) -> list | None:
-    """MLP.forward as a list of (Linear | activation function), or None for another module.
-
-    Calling F.linear and the activation directly skips nn.Module's per-call overhead (tens of µs at B = 1).
-    """
-    if type(body) is not MLP:
-        return None
-    layers = []
-    for layer in body.layers:
-        if type(layer) is torch.nn.Linear:
-            layers.append(layer)
-        elif type(layer) in _ACTIVATION_FUNCTIONS:
-            layers.append(_ACTIVATION_FUNCTIONS[type(layer)])  # type: ignore[arg-type]
-        else:
-            return None
-    return layers
-
-
-def _run_mlp(body: torch.nn.Module, layers: list | None, x: torch.Tensor) -> torch.Tensor:
-    """body(x), through ``layers`` (:func:`_functional_layers`) when they are given."""
-    if layers is None:
-        return body(x)
-    for layer in layers:
-        x = torch.nn.functional.linear(x, layer.weight, layer.bias) if isinstance(layer, torch.nn.Linear) else layer(x)
-    return x
 
 
 # ----------------------------------------------------------------------------- support
@@ -224,17 +196,6 @@ def unsupported_reason(scenario, value, bound) -> str | None:
     if not isinstance(bound, (InferredBound, FullBound)) or bound.scenario is not scenario:
         return "the bound is not the scenario's InferredBound or FullBound"
     return None
-
-
-BATCHED_BACKEND = "torch-batched"
-"""The numerics of every batch call (and so of every certificate): the lowered torch twins and the networks."""
-ONLINE_BACKEND = "casadi-online"
-"""The numerics of a one-state call on the fast path: CasADi (float64) for F, φ and the margin, then the MLP."""
-
-
-def batched_numerics(scenario) -> tuple[str, str]:
-    """(backend, dtype) of a filter's batch path: ``("torch-batched", "float32")`` for a float32 scenario."""
-    return BATCHED_BACKEND, str(getattr(scenario, "dtype", torch.float32)).replace("torch.", "")
 
 
 def single_state_numerics(safety_filter) -> tuple[str, str]:
@@ -267,7 +228,6 @@ class OnlinePolicy:
                              f"{type(policy).__name__}")
         self.policy = policy
         self._features = _NumericFunction(features)
-        self._layers = _functional_layers(policy.body)
 
     @staticmethod
     def supports(policy) -> bool:
@@ -278,7 +238,7 @@ class OnlinePolicy:
         rows = [self._features(_as_float64(z))[0] for z in states]
         phi = torch.as_tensor(np.stack(rows) if rows else np.zeros((0, self.policy.spec.input_dim)),
                               dtype=self.policy.low.dtype)
-        return self.policy.squash(_run_mlp(self.policy.body, self._layers, phi)).to(states.dtype)  # as forward()
+        return self.policy.squash(self.policy.body.few_rows(phi)).to(states.dtype)  # as forward()
 
 
 class OnlineEvaluator:
@@ -314,7 +274,6 @@ class OnlineEvaluator:
         # the batched path compares beliefs with thresholds in the scenario's dtype
         self._thresholds = torch.tensor(thresholds, dtype=scenario.dtype).to(torch.float64).numpy()
         self.n_candidates = self.functions.candidates.size1_out(0)
-        self._layers = _functional_layers(value.body)
         self._policy = None
         if fallback is not None:
             self._policy = OnlinePolicy(fallback) if OnlinePolicy.supports(fallback) else fallback
@@ -322,6 +281,10 @@ class OnlineEvaluator:
     def at(self, state) -> "SuccessorSet":
         """The successors of one state z (n,), with the part of F and φ that does not depend on u evaluated."""
         return SuccessorSet(self, _as_float64(state))
+
+    def bind(self, states: torch.Tensor) -> "OnlineSuccessors":
+        """This backend bound to one state (1, n), for the decision kernel (:mod:`toolbox.filters.kernel`)."""
+        return OnlineSuccessors(self, states)
 
     def fallback(self, states: torch.Tensor) -> torch.Tensor:
         """π^shield(z) (B, m_e)."""
@@ -338,11 +301,11 @@ class OnlineEvaluator:
 
     def _mlp(self, phi: np.ndarray, *, requires_grad: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """(input, output) of V's MLP on feature rows (P, d) -> (P,), cast to its dtype as ValueNetwork does."""
-        dtype = self.value.body.layers[0].weight.dtype
-        numpy_dtype = _NUMPY_DTYPES.get(dtype)  # type: ignore[arg-type]
-        x = torch.from_numpy(phi).to(dtype) if numpy_dtype is None else torch.from_numpy(phi.astype(numpy_dtype))  # type: ignore[arg-type]
+        dtype = self.value.body.dtype
+        numpy_dtype = _NUMPY_DTYPES.get(dtype)
+        x = torch.from_numpy(phi).to(dtype) if numpy_dtype is None else torch.from_numpy(phi.astype(numpy_dtype))
         x.requires_grad_(requires_grad)
-        return x, _run_mlp(self.value.body, self._layers, x)[:, 0]
+        return x, self.value.body.few_rows(x)[:, 0]
 
 
 class SuccessorSet:
@@ -397,6 +360,51 @@ class SuccessorSet:
             (dv_dphi,) = torch.autograd.grad(v[0], x)
         m_e = jacobian.size // phi.size
         return float(v[0].detach()), jacobian.reshape(m_e, phi.size) @ dv_dphi.numpy()[0].astype(np.float64)
+
+
+class OnlineSuccessors(Successors):
+    """The CasADi backend of the decision kernel (:mod:`toolbox.filters.numerics`), bound to one state.
+
+    F, φ and their Jacobian are evaluated by CasADi in float64, V's MLP in torch; the results are
+    returned as tensors of the states' dtype, so that the kernel's arithmetic is the batched backend's.
+
+    Args:
+        evaluator: the :class:`OnlineEvaluator` of the filter's scenario, V, bound and π^shield.
+        states: (1, n) the call's state.
+    """
+
+    backend = ONLINE_BACKEND
+    dtype = "float64"
+
+    def __init__(self, evaluator: OnlineEvaluator, states: torch.Tensor) -> None:
+        if states.ndim != 2 or states.shape[0] != 1:
+            raise ValueError(f"OnlineSuccessors takes one state (1, n), got {tuple(states.shape)}")
+        self.states = states
+        self._evaluator = evaluator
+        self._set = evaluator.at(states[0])
+        self._n_opponent = evaluator.scenario.opponent_control_dim
+
+    def worst(self, rows, actions, *, level):
+        """The kernel's worst case at the state's one row (``rows`` None or one index; ``level`` unused:
+        this backend enumerates every call)."""
+        dtype = self.states.dtype
+        if actions.shape[0] == 0:
+            none = torch.zeros(0, dtype=torch.bool)
+            return WorstCase.of(torch.zeros(0, dtype=dtype), torch.zeros(0, dtype=torch.long), none, none,
+                                self._n_opponent)
+        value, k = self._set.worst_case(actions[0])
+        return WorstCase.of(torch.tensor([value], dtype=dtype), torch.tensor([k]), torch.tensor([math.isnan(value)]),
+                            torch.tensor([self._set.valid.size == 0]), self._n_opponent)
+
+    def value_and_gradient(self, rows, actions, worst, *, differentiable):
+        if differentiable:
+            raise ValueError("the CasADi backend is not differentiable; differentiable calls take the batched one")
+        v, gradient = self._set.value_and_gradient(actions[0], int(worst.argmin[0]))
+        a = torch.from_numpy(gradient.astype(_NUMPY_DTYPES.get(actions.dtype, np.float64))).to(actions.dtype)
+        return torch.tensor([v], dtype=actions.dtype), a[None], actions
+
+    def fallback(self, rows):
+        return self._evaluator.fallback(self.states[rows])
 
 
 class LazyOnlineEvaluator:

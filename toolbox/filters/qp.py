@@ -20,44 +20,24 @@ the features, ∇_u V∘F from CasADi's Jacobian and autograd through V's MLP) i
 
 from __future__ import annotations
 
-import copy
 import math
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 import torch
 
-from toolbox.filters.online import LazyOnlineEvaluator, OnlineEvaluator
-from toolbox.filters.protocol import FilterOutput, FilterStatus, SafetyFilter, check_filter_inputs, check_level
+from toolbox.filters.kernel import bind_successors, clip_to_box, linearisation_point, qp_decision
+from toolbox.filters.numerics import BatchedSuccessors, float64_copy
+from toolbox.filters.online import LazyOnlineEvaluator
+from toolbox.filters.protocol import FilterOutput, SafetyFilter, check_filter_inputs, check_level
 from toolbox.filters.qp_solvers import QPSolution, QPSolverSettings, QPStatus, project, solve_projection
-from toolbox.filters.refinement import check_refine_steps, refine_worst
+from toolbox.filters.refinement import check_refine_steps
 from toolbox.scenarios.base import InteractionScenario, OpponentBound
 
 __all__ = ["QPFilter", "ProjectionProblem", "solve_projection_small", "SMALL_BATCH_ROWS"]
 
 SMALL_BATCH_ROWS = 8
 """At most this many QPs go to the plain-Python closed form instead of the batched torch solver (online use)."""
-
-_FALLBACK_STATUSES = (FilterStatus.NAN_VALUE, FilterStatus.QP_INFEASIBLE, FilterStatus.QP_REJECTED,
-                      FilterStatus.EMPTY_BOUND)
-_UNSOLVED_STATUS = {QPStatus.NAN_INPUT: FilterStatus.NAN_VALUE, QPStatus.INFEASIBLE: FilterStatus.QP_INFEASIBLE,
-                    QPStatus.SOLVER_ERROR: FilterStatus.QP_REJECTED}
-
-
-@dataclass(frozen=True, eq=False)
-class _Worst:
-    """The true-constraint check on a batch: min value (B,), argmin candidate (B,), NaN / empty rows (B,),
-    and where refinement found the minimum (refined rows (B,): box index (B,), fraction in the box (B, m_o))."""
-
-    value: torch.Tensor
-    argmin: torch.Tensor
-    nan: torch.Tensor
-    empty: torch.Tensor
-    refined: torch.Tensor
-    box: torch.Tensor
-    fraction: torch.Tensor
-
 
 @dataclass(frozen=True, eq=False)
 class ProjectionProblem:
@@ -284,7 +264,7 @@ class QPFilter(SafetyFilter):
         self.online = bool(online)
         self.refine_steps = check_refine_steps(refine_steps)
         self.float64_linearisation = bool(float64_linearisation)
-        self._value64 = None
+        self._value64: tuple | None = None
         self._online_evaluator = LazyOnlineEvaluator()
 
     # ---- the protocol ---------------------------------------------------------------------------
@@ -334,16 +314,32 @@ class QPFilter(SafetyFilter):
             raise ValueError("differentiable filtering with float64_linearisation needs float64 states")
         if states.shape[0] == 0:
             return FilterOutput.empty(states, task_actions)
-        lo, hi = self._box(task_actions.dtype)
-        clipped = ((task_actions < lo) | (task_actions > hi)).any(dim=1)
+        checked, clipped = clip_to_box(self.scenario, task_actions)
         if differentiable:
-            return self._filter(states, task_actions, clipped, differentiable=True)
-        online = self._online_evaluator.get(self.scenario, self.value, self.bound, self.fallback, states,
-                                            task_actions, enabled=self.online and not self.refine_steps)
+            return self._decide(states, task_actions, checked, clipped, differentiable=True)
         with torch.no_grad():
-            if online is not None:
-                return self._filter_one(online, states, task_actions, clipped)
-            return self._filter(states, task_actions, clipped, differentiable=False)
+            return self._decide(states, task_actions, checked, clipped, differentiable=False)
+
+    def _decide(self, states, task_actions, checked, clipped, *, differentiable: bool) -> FilterOutput:
+        """The QP kernel (:func:`toolbox.filters.kernel.qp_decision`) on this call's backend."""
+        successors = self._successors(states, checked, differentiable=differentiable)
+        return qp_decision(successors, task_actions, checked, clipped, self.level, box=self._box(checked.dtype),
+                           margin=self._margin(states.dtype), relinearisations=self.relinearisations,
+                           solve=lambda u_ref, a, c: self._solve(u_ref, a, c, differentiable=differentiable),
+                           differentiable=differentiable)
+
+    def _successors(self, states, actions, *, differentiable: bool):
+        return bind_successors(self.scenario, self.value, self.bound, self.fallback, states, actions,
+                               online=self._online_evaluator if self.online else None,
+                               refine_steps=self.refine_steps, differentiable=differentiable,
+                               value64=self._float64_value())
+
+    def _float64_value(self):
+        """V in float64 for ``float64_linearisation`` (a copy made once per V), else None."""
+        if not self.float64_linearisation:
+            return None
+        self._value64 = float64_copy(self.value, self._value64)
+        return self._value64[1]
 
     def differentiable(self, states: torch.Tensor, task_actions: torch.Tensor) -> torch.Tensor:
         """(B, m_e) filtered actions that keep the autograd graph to u_task, z and the parameters of V.
@@ -376,13 +372,18 @@ class QPFilter(SafetyFilter):
         states, task_actions, _ = check_filter_inputs(self.scenario, states, task_actions)
         lo, hi = self._box(states.dtype)
         with torch.no_grad():
-            candidates, mask = self.bound.candidates(states)
             checked = torch.clamp(task_actions, lo, hi)  # the check is about clip(u_task), as in filter()
-            worst = self._worst(states, checked, candidates, mask)
+            successors = BatchedSuccessors(self.scenario, self.value, self.bound, self.fallback, states,
+                                           refine_steps=self.refine_steps, value64=self._float64_value())
+            worst = successors.worst(None, checked, level=self.level)
             rows = ((worst.value < self.level) & ~worst.nan & ~worst.empty).nonzero(as_tuple=True)[0]
-            u_o = self._opponent(worst, rows, states, candidates)
-            a, c = self._linearise(states[rows], checked[rows], u_o, differentiable=False)
-        return ProjectionProblem(rows=rows, u_ref=task_actions[rows], a=a, c=c, lo=lo, hi=hi, worst_opponent=u_o)
+            selected = worst.select(rows)
+            v, a, u = successors.value_and_gradient(rows, linearisation_point(checked[rows], lo, hi), selected,
+                                                    differentiable=False)
+            c = self.level + self._margin(states.dtype) - v + (a * u).sum(1)
+            u_o = successors.opponent(rows, selected)
+        return ProjectionProblem(rows=rows, u_ref=task_actions[rows], a=a.to(states.dtype), c=c.to(states.dtype),
+                                 lo=lo, hi=hi, worst_opponent=u_o)
 
     # ---- internals ------------------------------------------------------------------------------
     def _box(self, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
@@ -392,97 +393,6 @@ class QPFilter(SafetyFilter):
         if self.margin is not None:
             return self.margin
         return 64.0 * torch.finfo(dtype).eps * (1.0 + abs(self.level))
-
-    def _worst(self, states, actions, candidates, mask) -> "_Worst":
-        """min_k V(F(z, u, u_o^k)) over the valid candidates, refined (``refine_steps``) where it passes δ."""
-        B, K = mask.shape
-        rows, cols = mask.nonzero(as_tuple=True)
-        successors = self.scenario.successors(states[rows], actions[rows], candidates[rows, cols][:, None, :],
-                                                 check=False)[:, 0]
-        v = self.value(successors)
-        table = torch.full((B, K), math.inf, dtype=v.dtype, device=v.device)
-        table[rows, cols] = v
-        nan = torch.zeros(B, dtype=torch.bool, device=v.device)
-        nan[rows[torch.isnan(v)]] = True
-        worst, argmin = torch.nan_to_num(table, nan=-math.inf, posinf=math.inf).min(dim=1)
-        empty = ~mask.any(dim=1)
-        refined = torch.zeros(B, dtype=torch.bool, device=v.device)
-        box = torch.zeros(B, dtype=torch.long, device=v.device)
-        fraction = torch.zeros(B, candidates.shape[-1], dtype=candidates.dtype, device=v.device)
-        if self.refine_steps:  # refinement can only lower the value: only rows that pass the vertex check
-            check = ((worst >= self.level) & ~nan & ~empty).nonzero(as_tuple=True)[0]
-            if check.numel():
-                r = refine_worst(self.scenario, self.value, self.bound, states[check], actions[check],
-                                 steps=self.refine_steps)
-                lower = r.value.to(worst.dtype) < worst[check]
-                worst[check] = torch.where(lower, r.value.to(worst.dtype), worst[check])
-                nan[check[r.nan]] = True
-                refined[check[lower]] = True
-                box[check], fraction[check] = r.box, r.fraction.to(fraction.dtype)
-        return _Worst(value=torch.where(nan, math.nan, worst), argmin=argmin, nan=nan, empty=empty,
-                      refined=refined, box=box, fraction=fraction)
-
-    def _opponent(self, worst: "_Worst", index: torch.Tensor, states: torch.Tensor, candidates: torch.Tensor
-                  ) -> torch.Tensor:
-        """u_o* (P, m_o) of rows ``index``: their worst candidate, or their refined point, as a function of
-        ``candidates`` and (refined rows) of the bound's boxes at ``states``, so that gradients reach z."""
-        u_o = candidates[index, worst.argmin[index]]
-        refined = worst.refined[index]
-        if bool(refined.any()):
-            low, high, _ = self.bound.boxes(states[index])  # type: ignore[misc]
-            arange = torch.arange(index.numel(), device=index.device)
-            lo, hi = low[arange, worst.box[index]], high[arange, worst.box[index]]
-            u_o = torch.where(refined[:, None], lo + worst.fraction[index] * (hi - lo), u_o)
-        return u_o
-
-    def _linearisation_point(self, u_bar: torch.Tensor) -> torch.Tensor:
-        """clip(ū) to the control box, moved inward by a tiny step on coordinates at a bound.
-
-        F clips the control, so V(F(z, ū)) = V(F(z, clip(ū))); at a bound the clip's subgradient is
-        the average of its one-sided slopes, and only the slope from inside the box matters to the QP.
-        """
-        lo, hi = self._box(u_bar.dtype)
-        u = torch.clamp(u_bar, lo, hi)
-        width = torch.where(torch.isfinite(hi - lo), hi - lo, 0.0)
-        step = max(1e-6, 32.0 * torch.finfo(u_bar.dtype).eps) * width
-        inward = torch.where(u >= hi, -step, 0.0) + torch.where(u <= lo, step, 0.0)
-        return u + inward.detach()
-
-    def _linearise(self, states, u_bar, u_o, *, differentiable: bool):
-        """a = ∇_u V(F(z, ū, u_o*)) (P, m_e) and c = δ + margin − V + a·ū (P,); per-row gradients of the sum.
-
-        ū is taken inside the box (:meth:`_linearisation_point`).
-        """
-        dtype = states.dtype
-        value = self.value
-        with torch.enable_grad():
-            u_bar = self._linearisation_point(u_bar)
-            if self.float64_linearisation and dtype != torch.float64:
-                states, u_bar, u_o = states.double(), u_bar.double(), u_o.double()
-                value = self._value_float64()
-            if not differentiable:
-                states, u_o, u_bar = states.detach(), u_o.detach(), u_bar.detach().requires_grad_(True)
-            elif not u_bar.requires_grad:
-                u_bar = u_bar.detach().requires_grad_(True)
-            successors = self.scenario.successors(states, u_bar, u_o[:, None, :], check=False)[:, 0]
-            v = value(successors)
-            if not v.requires_grad:
-                raise ValueError("value must be differentiable by torch autograd (its output has no graph)")
-            (a,) = torch.autograd.grad(v.sum(), u_bar, create_graph=differentiable, allow_unused=True)
-        if a is None:  # V does not depend on the ego action
-            a = torch.zeros_like(u_bar)
-        c = self.level + self._margin(dtype) - v + (a * u_bar).sum(1)
-        if not differentiable:
-            a, c = a.detach(), c.detach()
-        return a.to(dtype), c.to(dtype)
-
-    def _value_float64(self):
-        """V in float64: a float64 copy of V if it is a torch module (made once), else V itself."""
-        if not isinstance(self.value, torch.nn.Module):
-            return self.value
-        if self._value64 is None or self._value64[0] is not self.value:
-            self._value64 = (self.value, copy.deepcopy(self.value).double())
-        return self._value64[1]
 
     def _solve(self, u_ref, a, c, *, differentiable: bool) -> QPSolution:
         lo, hi = self._box(u_ref.dtype)
@@ -496,132 +406,6 @@ class QPFilter(SafetyFilter):
                                   multiplier=solution.multiplier, residual=solution.residual,
                                   backend=solution.backend)
         return solution
-
-    def _filter(self, states, task_actions, clipped, *, differentiable: bool) -> FilterOutput:
-        B = states.shape[0]
-        device = states.device
-        # the candidates keep their graph to z (they depend on the physical state) when differentiable
-        candidates, mask = self.bound.candidates(states if differentiable else states.detach())
-        lo, hi = self._box(task_actions.dtype)
-        checked = torch.clamp(task_actions, lo, hi) if bool(clipped.any()) else task_actions  # what F applies
-        with torch.no_grad():
-            worst = self._worst(states.detach(), checked.detach(), candidates.detach(), mask)
-        status = torch.full((B,), int(FilterStatus.TASK), dtype=torch.int8, device=device)
-        status[clipped] = FilterStatus.TASK_CLIPPED
-        status[worst.nan] = FilterStatus.NAN_VALUE
-        status[worst.empty] = FilterStatus.EMPTY_BOUND
-        value = worst.value.clone()
-        project_rows = ((worst.value < self.level) & ~worst.nan & ~worst.empty).nonzero(as_tuple=True)[0]
-
-        projected_rows, projected_actions = [], []
-        pending = project_rows  # global indices still being linearised
-        u_bar = checked[pending]
-        u_o = self._opponent(worst, pending, states, candidates)
-        for round_ in range(1 + self.relinearisations):
-            if pending.numel() == 0:
-                break
-            a, c = self._linearise(states[pending], u_bar, u_o, differentiable=differentiable)
-            solution = self._solve(task_actions[pending], a, c, differentiable=differentiable)
-            qp_status = solution.status
-            status[pending[qp_status == QPStatus.NAN_INPUT]] = FilterStatus.NAN_VALUE
-            status[pending[qp_status == QPStatus.INFEASIBLE]] = FilterStatus.QP_INFEASIBLE
-            status[pending[qp_status == QPStatus.SOLVER_ERROR]] = FilterStatus.QP_REJECTED
-            solved = (qp_status == QPStatus.OPTIMAL) | (qp_status == QPStatus.INACCURATE)
-            rows, u_star = pending[solved], solution.u[solved]
-            with torch.no_grad():  # the true constraint at u*
-                at_star = self._worst(states[rows].detach(), u_star.detach(), candidates[rows].detach(), mask[rows])
-            value[rows] = at_star.value
-            accepted = (at_star.value >= self.level) & ~at_star.nan
-            status[rows[accepted]] = FilterStatus.PROJECTED
-            status[rows[at_star.nan]] = FilterStatus.NAN_VALUE
-            projected_rows.append(rows[accepted])
-            projected_actions.append(u_star[accepted])
-            retry = ~accepted & ~at_star.nan
-            status[rows[retry]] = FilterStatus.QP_REJECTED  # unless a later round accepts it
-            pending, u_bar = rows[retry], u_star[retry]
-            u_o = self._opponent(at_star, retry.nonzero(as_tuple=True)[0], states[rows], candidates[rows])
-
-        override = torch.zeros(B, dtype=torch.bool, device=device)
-        for s in _FALLBACK_STATUSES:
-            override |= status == s
-        override_rows = override.nonzero(as_tuple=True)[0]
-        actions = checked if differentiable else checked.detach().clone()
-        pieces = [(r, u) for r, u in zip(projected_rows, projected_actions) if r.numel()]
-        if override_rows.numel():
-            pieces.append((override_rows, self.fallback(states[override_rows]).to(task_actions.dtype)))
-        for rows, u in pieces:
-            if differentiable:
-                actions = actions.index_put((rows,), u)
-            else:
-                actions[rows] = u.detach()
-        intervened = (status != FilterStatus.TASK) & (status != FilterStatus.TASK_CLIPPED)
-        return FilterOutput(actions=actions, intervened=intervened, value=value.detach(), status=status)
-
-    def _filter_one(self, online: OnlineEvaluator, states, task_actions, clipped) -> FilterOutput:
-        """:meth:`_filter` for one row (1, n) on the online evaluator: same steps, same statuses.
-
-        The arithmetic around the evaluator is numpy in the states' dtype, as the batched path's is torch.
-        """
-        successors = online.at(states[0])
-        u_task = task_actions.detach().numpy()[0]
-        lo, hi = (bound.numpy() for bound in self._box(task_actions.dtype))
-        u_checked = np.clip(u_task, lo, hi)  # what F applies
-        worst, k = successors.worst_case(u_checked)
-        value, status, action = worst, FilterStatus.TASK_CLIPPED if bool(clipped[0]) else FilterStatus.TASK, None
-        if successors.valid.size == 0:
-            status = FilterStatus.EMPTY_BOUND
-        elif math.isnan(worst):
-            status = FilterStatus.NAN_VALUE
-        elif worst < self.level:
-            shift = u_task.dtype.type(self.level + self._margin(states.dtype))
-            u_bar = u_checked
-            for _ in range(1 + self.relinearisations):
-                u_lin = _linearisation_point_numpy(u_bar, lo, hi)
-                v, gradient = successors.value_and_gradient(u_lin, k)
-                a = gradient.astype(u_task.dtype)
-                c = (shift - u_task.dtype.type(v)) + (a * u_lin).sum()  # a·u ≥ c, as in _linearise
-                qp_status, u_star = self._solve_one(u_task, a, c, lo, hi)
-                if qp_status in _UNSOLVED_STATUS:
-                    status = _UNSOLVED_STATUS[qp_status]  # type: ignore[index]
-                    break
-                u_bar = u_star
-                value, k = successors.worst_case(u_star)  # the true constraint at u*
-                if math.isnan(value):
-                    status = FilterStatus.NAN_VALUE
-                    break
-                if value >= self.level:
-                    status, action = FilterStatus.PROJECTED, torch.from_numpy(u_star)[None]
-                    break
-                status = FilterStatus.QP_REJECTED  # unless a later round accepts it
-        if status in _FALLBACK_STATUSES:
-            action = online.fallback(states)
-        if action is None:  # kept: clip(u_task), what F applies
-            action = torch.from_numpy(u_checked)[None]
-        actions = action.detach().to(task_actions.dtype)
-        intervened = status not in (FilterStatus.TASK, FilterStatus.TASK_CLIPPED)
-        return FilterOutput(actions=actions, intervened=torch.tensor([intervened]),
-                            value=torch.tensor([value], dtype=states.dtype),
-                            status=torch.tensor([int(status)], dtype=torch.int8))
-
-    def _solve_one(self, u_ref: np.ndarray, a: np.ndarray, c, lo: np.ndarray, hi: np.ndarray
-                   ) -> tuple[int, np.ndarray]:
-        """One projection QP as :meth:`_solve` solves a row: (QPStatus, u* (m_e,) in u_ref's dtype)."""
-        if self.solver.backend == "exact":  # solve_projection_small's core, without the tensor round trip
-            tol = (64.0 * np.finfo(u_ref.dtype).eps if self.solver.residual_tol is None
-                   else float(self.solver.residual_tol))
-            u, _, status, _ = _project_one(u_ref.tolist(), a.tolist(), float(c), lo.tolist(), hi.tolist(), tol)
-            return status, np.asarray(u, dtype=u_ref.dtype)
-        solution = self._solve(torch.from_numpy(u_ref[None]), torch.from_numpy(a[None]),
-                               torch.from_numpy(np.asarray([c], dtype=u_ref.dtype)), differentiable=False)
-        return int(solution.status[0]), solution.u[0].numpy()
-
-
-def _linearisation_point_numpy(u_bar: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """:meth:`QPFilter._linearisation_point` for one numpy row, in its dtype (the same float operations)."""
-    u = np.clip(u_bar, lo, hi)
-    width = np.where(np.isfinite(hi - lo), hi - lo, 0.0).astype(u.dtype)
-    step = max(1e-6, 32.0 * np.finfo(u.dtype).eps) * width
-    return u + (np.where(u >= hi, -step, 0.0) + np.where(u <= lo, step, 0.0)).astype(u.dtype)
 
 
 QP = QPFilter

@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-import math
 from typing import Callable
 
 import torch
 
-from toolbox.filters.early_exit import supports_early_exit, worst_value_with_early_exit
-from toolbox.filters.online import LazyOnlineEvaluator, OnlineEvaluator
-from toolbox.filters.protocol import FilterOutput, FilterStatus, SafetyFilter, check_filter_inputs, check_level
+from toolbox.filters.kernel import bind_successors, clip_to_box, switch_decision
+from toolbox.filters.numerics import successor_value_table
+from toolbox.filters.online import LazyOnlineEvaluator
+from toolbox.filters.protocol import FilterOutput, SafetyFilter, check_filter_inputs, check_level
 from toolbox.filters.refinement import check_refine_steps, refine_worst
 from toolbox.scenarios.base import InteractionScenario, OpponentBound
 
@@ -38,27 +38,6 @@ def worst_successor_value(
         worst = torch.minimum(worst, refined.value.to(worst.dtype))
         has_nan |= refined.nan
     return torch.where(has_nan, torch.full_like(worst, float("nan")), worst)
-
-
-def successor_value_table(scenario, value, bound, states, ego_actions
-                          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """V(F(z, u_e, u_o^k)) for the bound's valid candidates, evaluated as one flat batch of the valid pairs.
-
-    Returns:
-        (table (B, K) with +inf where candidate k is invalid, candidates (B, K, m_o), mask (B, K),
-        has_nan (B,): some valid candidate's V is NaN).
-    """
-    candidates, mask = bound.candidates(states)
-    B, K = mask.shape
-    rows, cols = mask.nonzero(as_tuple=True)
-    successors = scenario.successors(states[rows], ego_actions[rows], candidates[rows, cols][:, None, :],
-                                    check=False)[:, 0]
-    v = value(successors)
-    table = torch.full((B, K), float("inf"), dtype=v.dtype, device=v.device)
-    table[rows, cols] = v
-    has_nan = torch.zeros(B, dtype=torch.bool, device=v.device)
-    has_nan[rows[torch.isnan(v)]] = True
-    return table, candidates, mask, has_nan
 
 
 def _vertex_worst(scenario, value, bound, states, ego_actions):
@@ -125,10 +104,6 @@ class SwitchFilter(SafetyFilter):
         shield = f", π^shield: {shield()}" if callable(shield) else ""
         return f"switch filter, δ={self.level:g}{refine}, V: {name}, bound: {self.bound.describe()}{shield}"
 
-    def _box(self, dtype):
-        lo, hi = getattr(self.scenario, "ego_control_low", None), getattr(self.scenario, "ego_control_high", None)
-        return (None, None) if lo is None or hi is None else (lo.to(dtype), hi.to(dtype))
-
     def filter(self, states: torch.Tensor, task_actions: torch.Tensor) -> FilterOutput:
         states, task_actions, single = check_filter_inputs(self.scenario, states, task_actions)
         out = self._filter(states, task_actions)
@@ -137,61 +112,8 @@ class SwitchFilter(SafetyFilter):
     def _filter(self, states: torch.Tensor, task_actions: torch.Tensor) -> FilterOutput:
         if states.shape[0] == 0:
             return FilterOutput.empty(states, task_actions)
-        lo, hi = self._box(task_actions.dtype)
-        clipped = torch.zeros(states.shape[0], dtype=torch.bool, device=states.device)
-        if lo is not None:
-            clipped = ((task_actions < lo) | (task_actions > hi)).any(dim=1)
-            if bool(clipped.any()):
-                task_actions = torch.minimum(torch.maximum(task_actions, lo), hi)
-        online = self._online_evaluator.get(self.scenario, self.value, self.bound, self.fallback, states,
-                                            task_actions, enabled=self.online and not self.refine_steps)
-        if online is not None:
-            return self._filter_one(online, states, task_actions, clipped)
-        # ---- certified early exit (toolbox.filters.early_exit): same decisions, fewer enumerations ----
-        certified = torch.zeros(states.shape[0], dtype=torch.bool, device=states.device)
-        if self.early_exit and supports_early_exit(self.scenario, self.value):
-            check = worst_value_with_early_exit(self.scenario, self.value, self.bound, states, task_actions,
-                                                self.level, enumerate_worst=worst_successor_value)
-            worst, certified = check.worst, check.certified
-        else:
-            worst = worst_successor_value(self.scenario, self.value, self.bound, states, task_actions)
-        # ---- end of the early exit ----
-        empty = torch.isposinf(worst)  # no valid opponent candidate (the enumeration's min over nothing)
-        if self.refine_steps:  # refinement can only lower the value: only enumerated rows the vertex check keeps
-            # (a certified row's bound already holds over the whole box of Û(z))
-            rows = ((worst >= self.level) & ~empty & ~certified).nonzero(as_tuple=True)[0]
-            if rows.numel():
-                refined = refine_worst(self.scenario, self.value, self.bound, states[rows], task_actions[rows],
-                                       steps=self.refine_steps)
-                worst[rows] = torch.where(refined.nan, float("nan"),
-                                          torch.minimum(worst[rows], refined.value.to(worst.dtype)))
-        nan = torch.isnan(worst)
-        keep = (worst >= self.level) & ~nan & ~empty  # a NaN value or an empty bound is an intervention
-        actions = task_actions.clone()
-        override = (~keep).nonzero(as_tuple=True)[0]
-        if override.numel():
-            actions[override] = self.fallback(states[override]).to(actions.dtype)
-        status = torch.full_like(keep, FilterStatus.TASK, dtype=torch.int8)
-        status[keep & clipped] = FilterStatus.TASK_CLIPPED
-        status[~keep] = FilterStatus.FALLBACK
-        status[nan] = FilterStatus.NAN_VALUE
-        status[empty] = FilterStatus.EMPTY_BOUND
-        return FilterOutput(actions=actions, intervened=~keep, value=worst, status=status)
-
-    def _filter_one(self, online: OnlineEvaluator, states: torch.Tensor, task_actions: torch.Tensor,
-                    clipped: torch.Tensor) -> FilterOutput:
-        """:meth:`filter` for one row (1, n), V's check from CasADi's evaluation: same decision, same status."""
-        successors = online.at(states[0])
-        empty = successors.valid.size == 0
-        worst, _ = successors.worst_case(task_actions[0])
-        keep = worst >= self.level and not empty  # False for NaN: a NaN value counts as an intervention
-        if empty:
-            status = FilterStatus.EMPTY_BOUND
-        elif keep:
-            status = FilterStatus.TASK_CLIPPED if bool(clipped[0]) else FilterStatus.TASK
-        else:
-            status = FilterStatus.NAN_VALUE if math.isnan(worst) else FilterStatus.FALLBACK
-        actions = task_actions.clone() if keep else online.fallback(states).to(task_actions.dtype)
-        return FilterOutput(actions=actions, intervened=torch.tensor([not keep]),
-                            value=torch.tensor([worst], dtype=states.dtype),
-                            status=torch.tensor([int(status)], dtype=torch.int8))
+        checked, clipped = clip_to_box(self.scenario, task_actions)
+        successors = bind_successors(self.scenario, self.value, self.bound, self.fallback, states, checked,
+                                     online=self._online_evaluator if self.online else None,
+                                     early_exit=self.early_exit, refine_steps=self.refine_steps)
+        return switch_decision(successors, checked, clipped, self.level)

@@ -8,6 +8,8 @@ from typing import Callable
 import torch
 from torch import nn
 
+from toolbox.symbolic.adapters import casadi_function
+
 __all__ = ["BLOCK_ROWS", "NetworkSpec", "MLP", "ValueNetwork", "PolicyNetwork", "OpponentPolicyNetwork",
            "ScoreNetwork", "build_network"]
 
@@ -124,6 +126,31 @@ class MLP(nn.Module):
         return out[:n].reshape(*lead, out.shape[-1])
 
 
+    @property
+    def dtype(self) -> torch.dtype:
+        """The dtype of the weights (inputs are cast to it by the networks)."""
+        return self.layers[0].weight.dtype  # type: ignore[return-value]
+
+    def few_rows(self, x: torch.Tensor) -> torch.Tensor:
+        """``self.layers(x)`` for a few rows, with ``Linear`` layers and activations called as functions.
+
+        This skips ``nn.Module``'s per-call overhead (tens of µs per call at one row). It does not use
+        the canonical blocks of :meth:`forward`, so a row may differ from :meth:`forward`'s by rounding.
+        The one-state fast path (:mod:`toolbox.filters.online`) uses it. Layers of another type are
+        called as modules.
+        """
+        for layer in self.layers:
+            if type(layer) is nn.Linear:
+                x = torch.nn.functional.linear(x, layer.weight, layer.bias)
+            else:
+                x = _ACTIVATION_FUNCTIONS.get(type(layer), layer)(x)
+        return x
+
+
+_ACTIVATION_FUNCTIONS: dict[type, Callable[[torch.Tensor], torch.Tensor]] = {
+    nn.ReLU: torch.relu, nn.Tanh: torch.tanh, nn.SiLU: torch.nn.functional.silu}
+
+
 class _FeatureNetwork(nn.Module):
     body: "MLP"
     _features: Callable[[torch.Tensor], torch.Tensor]
@@ -141,6 +168,12 @@ class _FeatureNetwork(nn.Module):
     def feature_map(self) -> Callable[[torch.Tensor], torch.Tensor]:
         """φ, the feature callable the network reads (to build another network on the same features)."""
         return self._features
+
+    @property
+    def casadi_features(self):
+        """The CasADi Function behind φ when φ is a lowered CasADi Function (the scenarios' feature maps),
+        else None; the one-state fast path (:mod:`toolbox.filters.online`) evaluates it in CasADi."""
+        return casadi_function(self._features)
 
     def describe(self) -> str:
         s = self.spec

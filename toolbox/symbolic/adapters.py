@@ -16,7 +16,7 @@ from torch import nn
 
 from toolbox.symbolic.lowering import TorchFunction, lower
 
-__all__ = ["outputs", "first_output", "SingleOutput", "LoweredModule"]
+__all__ = ["outputs", "first_output", "SingleOutput", "LoweredModule", "casadi_function"]
 
 
 def outputs(result: Any) -> tuple[torch.Tensor, ...]:
@@ -49,6 +49,13 @@ class SingleOutput:
         entries where lo = hi on every row."""
         out = self.twin.interval((lo, hi), exact={self.twin.name_in[0]: exact})
         return out if isinstance(out[0], torch.Tensor) else out[0]
+
+
+def casadi_function(features: Any) -> ca.Function | None:
+    """The CasADi Function behind a lowered callable: a :class:`~toolbox.symbolic.lowering.TorchFunction`, or
+    a :class:`SingleOutput` of one; None for anything else (e.g. a feature map written in torch)."""
+    twin = features.twin if isinstance(features, SingleOutput) else features
+    return twin.function if isinstance(twin, TorchFunction) else None
 
 
 class LoweredModule(nn.Module):

@@ -1,0 +1,285 @@
+"""The numerics backends of the filters' decision kernel (:mod:`toolbox.filters.kernel`).
+
+A filter decides from three quantities at its states z, for actions u it checks:
+
+    worst(z, u)        = min over the bound's valid candidates u_o^k of V(F(z, u, u_o^k)), and its argmin
+    (v, ∇_u v)(z, ū)   = V(F(z, ū, u_o*)) and its slope in u, at the worst candidate u_o* (the QP's constraint)
+    π^shield(z)        the fallback action
+
+A backend computes them; the kernel turns them into decisions, the same code for every backend. A call
+binds the backend to its states (:class:`Successors`), so that what does not depend on u (the bound's
+candidates, the opponent and belief part of F) is computed once per call.
+
+Two backends:
+
+* :class:`BatchedSuccessors` (``"torch-batched"``): the lowered torch twins of F and of V's features, on
+  any batch; what verification certifies. It also runs the certified early exit
+  (:mod:`toolbox.filters.early_exit`), opponent-set refinement (:mod:`toolbox.filters.refinement`), a
+  float64 linearisation and the differentiable QP.
+* :class:`toolbox.filters.online.OnlineSuccessors` (``"casadi-online"``): one state, evaluated by
+  CasADi's virtual machine in float64, then V's MLP in torch; the fast path of one-state calls.
+
+Which backend served a call, and so which numerics it ran, is :func:`call_numerics`.
+"""
+
+from __future__ import annotations
+
+import abc
+import copy
+import math
+from dataclasses import dataclass, fields
+
+import torch
+
+from toolbox.filters.early_exit import early_exit_rows, supports_early_exit
+from toolbox.filters.refinement import check_refine_steps, refine_worst
+from toolbox.scenarios.base import InteractionScenario, OpponentBound
+
+__all__ = ["BATCHED_BACKEND", "ONLINE_BACKEND", "WorstCase", "Successors", "BatchedSuccessors", "batched_numerics",
+           "successor_value_table"]
+
+BATCHED_BACKEND = "torch-batched"
+"""The numerics of every batch call (and so of every certificate): the lowered torch twins and the networks."""
+ONLINE_BACKEND = "casadi-online"
+"""The numerics of a one-state call on the fast path: CasADi (float64) for F, φ and the margin, then the MLP."""
+
+
+def batched_numerics(scenario) -> tuple[str, str]:
+    """(backend, dtype) of a filter's batch path: ``("torch-batched", "float32")`` for a float32 scenario."""
+    return BATCHED_BACKEND, str(getattr(scenario, "dtype", torch.float32)).replace("torch.", "")
+
+
+@dataclass(frozen=True, eq=False)
+class WorstCase:
+    """The worst case over the bound's candidates at R checked (state, action) rows.
+
+    Attributes:
+        value: (R,) min over the valid candidates of V(F(z, u, u_o^k)); NaN where one of them is NaN,
+            +inf where none is valid; on ``certified`` rows the certified lower bound (≤ the min).
+        argmin: (R,) the minimising candidate's index among the bound's K candidates.
+        nan: (R,) bool, some V was NaN.
+        empty: (R,) bool, no valid candidate.
+        certified: (R,) bool, decided by the early exit's lower bound without enumeration.
+        refined: (R,) bool, refinement found the minimum inside a box (then ``box``, ``fraction`` say where).
+        box: (R,) long, the box of the refined minimum.
+        fraction: (R, m_o) the refined minimum's position in its box, (u_o − low) / (high − low).
+    """
+
+    value: torch.Tensor
+    argmin: torch.Tensor
+    nan: torch.Tensor
+    empty: torch.Tensor
+    certified: torch.Tensor
+    refined: torch.Tensor
+    box: torch.Tensor
+    fraction: torch.Tensor
+
+    def passes(self, level: float) -> torch.Tensor:
+        """(R,) bool: the check V ≥ δ holds (False on NaN and empty rows)."""
+        return (self.value >= level) & ~self.nan & ~self.empty
+
+    def select(self, index: torch.Tensor) -> "WorstCase":
+        """The rows ``index`` (a long tensor or a bool mask)."""
+        return WorstCase(*(getattr(self, f.name)[index] for f in fields(self)))
+
+    @staticmethod
+    def of(value: torch.Tensor, argmin: torch.Tensor, nan: torch.Tensor, empty: torch.Tensor,
+           n_opponent: int) -> "WorstCase":
+        """A worst case without early exit or refinement; ``value`` is set to NaN on the ``nan`` rows."""
+        zeros = torch.zeros_like(nan)
+        return WorstCase(value=torch.where(nan, math.nan, value), argmin=argmin, nan=nan, empty=empty,
+                         certified=zeros, refined=zeros.clone(), box=torch.zeros_like(argmin),
+                         fraction=value.new_zeros(value.shape[0], n_opponent))
+
+
+class Successors(abc.ABC):
+    """A backend bound to the states of one filter call.
+
+    Attributes:
+        states: (B, n) the call's states.
+        backend: the numerics' name, e.g. ``"torch-batched"``.
+        dtype: the numerics' float type, e.g. ``"float32"``.
+    """
+
+    states: torch.Tensor
+    backend: str
+    dtype: str
+
+    @abc.abstractmethod
+    def worst(self, rows: torch.Tensor | None, actions: torch.Tensor, *, level: float) -> WorstCase:
+        """The worst case over the bound's candidates at ``states[rows]`` (all rows for None) and ``actions``
+        (R, m_e), not differentiated. ``level`` is δ: a backend may decide rows that clear it by a certified
+        bound (``certified``) or refine only the rows that pass it."""
+
+    @abc.abstractmethod
+    def value_and_gradient(self, rows: torch.Tensor, actions: torch.Tensor, worst: WorstCase, *,
+                           differentiable: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """V(F(z, u, u_o*)) (R,), ∇_u V(F(z, u, u_o*)) (R, m_e) and u as used (R, m_e), at ``states[rows]``
+        and ``actions``, where u_o* is the worst candidate ``worst`` (of the same R rows) found.
+
+        The three are in the backend's linearisation dtype; with ``differentiable`` they keep the
+        autograd graph to z, u and V's parameters (``create_graph``)."""
+
+    @abc.abstractmethod
+    def fallback(self, rows: torch.Tensor) -> torch.Tensor:
+        """π^shield at ``states[rows]``, (R, m_e)."""
+
+
+def successor_value_table(scenario, value, bound, states, ego_actions, *, candidates=None, mask=None
+                          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """V(F(z, u_e, u_o^k)) for the bound's valid candidates, evaluated as one flat batch of the valid pairs.
+
+    Args:
+        scenario, value, bound: the system, V and the opponent set.
+        states: (B, n).
+        ego_actions: (B, m_e).
+        candidates, mask: the bound's candidates at ``states`` if already computed (else computed here).
+
+    Returns:
+        (table (B, K) with +inf where candidate k is invalid, candidates (B, K, m_o), mask (B, K),
+        has_nan (B,): some valid candidate's V is NaN).
+    """
+    if candidates is None or mask is None:
+        candidates, mask = bound.candidates(states)
+    B, K = mask.shape
+    rows, cols = mask.nonzero(as_tuple=True)
+    successors = scenario.successors(states[rows], ego_actions[rows], candidates[rows, cols][:, None, :],
+                                     check=False)[:, 0]
+    v = value(successors)
+    table = torch.full((B, K), float("inf"), dtype=v.dtype, device=v.device)
+    table[rows, cols] = v
+    has_nan = torch.zeros(B, dtype=torch.bool, device=v.device)
+    has_nan[rows[torch.isnan(v)]] = True
+    return table, candidates, mask, has_nan
+
+
+class BatchedSuccessors(Successors):
+    """The batched torch backend: the lowered twins of F and of V's features, on any batch.
+
+    Args:
+        scenario: the system whose F is evaluated.
+        value: V, a callable (P, n) -> (P,); differentiable by autograd for :meth:`value_and_gradient`.
+        bound: the opponent set.
+        fallback: π^shield, a callable (R, n) -> (R, m_e).
+        states: (B, n) the call's states.
+        early_exit: decide rows whose certified lower bound clears δ without enumerating them
+            (:mod:`toolbox.filters.early_exit`; only where V supports it).
+        refine_steps: opponent-set refinement on the rows the vertex check passes (0: none).
+        value64: V in float64 for the linearisation (``float64_linearisation``), or None.
+        differentiable: the bound's candidates keep their graph to z, for u_o* in :meth:`value_and_gradient`.
+    """
+
+    backend = BATCHED_BACKEND
+
+    def __init__(self, scenario: InteractionScenario, value, bound: OpponentBound, fallback, states: torch.Tensor, *,
+                 early_exit: bool = False, refine_steps: int = 0, value64=None, differentiable: bool = False) -> None:
+        self.scenario, self.value, self.bound, self._fallback = scenario, value, bound, fallback
+        self.states = states
+        self.dtype = batched_numerics(scenario)[1]
+        self.early_exit = bool(early_exit) and supports_early_exit(scenario, value)
+        self.refine_steps = check_refine_steps(refine_steps)
+        self.value64 = value64
+        self.differentiable = bool(differentiable)
+        self._all: tuple[torch.Tensor, torch.Tensor] | None = None
+
+    def _candidates(self, rows: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The bound's candidates and mask at ``states[rows]``; computed once for all rows when first needed
+        for all of them, else for the rows asked (the early exit enumerates only the rows it leaves)."""
+        if rows is None or self._all is not None:
+            if self._all is None:  # with the graph to z when differentiable, even if asked under no_grad
+                with torch.set_grad_enabled(self.differentiable):
+                    self._all = self.bound.candidates(self.states if self.differentiable else self.states.detach())
+            return self._all if rows is None else (self._all[0][rows], self._all[1][rows])
+        return self.bound.candidates(self.states[rows].detach())
+
+    @torch.no_grad()
+    def _enumerate(self, rows: torch.Tensor | None, actions: torch.Tensor) -> WorstCase:
+        states = (self.states if rows is None else self.states[rows]).detach()
+        candidates, mask = self._candidates(rows)
+        table, _, _, nan = successor_value_table(self.scenario, self.value, self.bound, states, actions.detach(),
+                                                 candidates=candidates.detach(), mask=mask)
+        worst, argmin = torch.nan_to_num(table, nan=-math.inf, posinf=math.inf).min(dim=1)
+        return WorstCase.of(worst, argmin, nan, ~mask.any(dim=1), candidates.shape[-1])
+
+    @torch.no_grad()
+    def worst(self, rows: torch.Tensor | None, actions: torch.Tensor, *, level: float) -> WorstCase:
+        states = (self.states if rows is None else self.states[rows]).detach()
+        if self.early_exit:
+            certified, lower = early_exit_rows(self.scenario, self.value, self.bound, states, actions.detach(), level)
+            rest = (~certified).nonzero(as_tuple=True)[0]
+            enumerated = self._enumerate(rest if rows is None else rows[rest], actions[rest])
+            value = lower.clone()
+            value[rest] = enumerated.value.to(value.dtype)
+            argmin = torch.zeros(states.shape[0], dtype=torch.long, device=states.device)
+            argmin[rest] = enumerated.argmin
+            nan, empty = torch.zeros_like(certified), torch.zeros_like(certified)
+            nan[rest], empty[rest] = enumerated.nan, enumerated.empty
+            result = WorstCase(value=value, argmin=argmin, nan=nan, empty=empty, certified=certified,
+                               refined=torch.zeros_like(certified), box=torch.zeros_like(argmin),
+                               fraction=value.new_zeros(states.shape[0], enumerated.fraction.shape[-1]))
+        else:
+            result = self._enumerate(rows, actions)
+        if self.refine_steps:  # refinement can only lower the value: only enumerated rows that pass the check
+            check = (result.passes(level) & ~result.certified).nonzero(as_tuple=True)[0]
+            if check.numel():
+                r = refine_worst(self.scenario, self.value, self.bound, states[check], actions[check].detach(),
+                                 steps=self.refine_steps)
+                value = result.value.clone()
+                lower = r.value.to(value.dtype) < value[check]
+                value[check] = torch.where(lower, r.value.to(value.dtype), value[check])
+                nan, refined = result.nan.clone(), result.refined.clone()
+                box, fraction = result.box.clone(), result.fraction.clone()
+                nan[check[r.nan]] = True
+                refined[check[lower]] = True
+                box[check], fraction[check] = r.box, r.fraction.to(fraction.dtype)
+                result = WorstCase(value=torch.where(nan, math.nan, value), argmin=result.argmin, nan=nan,
+                                   empty=result.empty, certified=result.certified, refined=refined, box=box,
+                                   fraction=fraction)
+        return result
+
+    def opponent(self, rows: torch.Tensor, worst: WorstCase) -> torch.Tensor:
+        """u_o* (R, m_o): the worst candidate, or the refined point, as a function of the candidates and
+        (refined rows) of the bound's boxes at ``states[rows]``, so that gradients reach z."""
+        candidates, _ = self._candidates(None)
+        u_o = candidates[rows, worst.argmin]
+        if bool(worst.refined.any()):
+            boxes = self.bound.boxes(self.states[rows])
+            assert boxes is not None  # refinement ran, so the bound has boxes
+            low, high, _ = boxes
+            arange = torch.arange(rows.numel(), device=rows.device)
+            lo, hi = low[arange, worst.box], high[arange, worst.box]
+            u_o = torch.where(worst.refined[:, None], lo + worst.fraction * (hi - lo), u_o)
+        return u_o
+
+    def value_and_gradient(self, rows, actions, worst, *, differentiable):
+        states, u, u_o = self.states[rows], actions, self.opponent(rows, worst)
+        value = self.value
+        with torch.enable_grad():
+            if self.value64 is not None and states.dtype != torch.float64:
+                states, u, u_o = states.double(), u.double(), u_o.double()
+                value = self.value64
+            if not differentiable:
+                states, u_o, u = states.detach(), u_o.detach(), u.detach().requires_grad_(True)
+            elif not u.requires_grad:
+                u = u.detach().requires_grad_(True)
+            successors = self.scenario.successors(states, u, u_o[:, None, :], check=False)[:, 0]
+            v = value(successors)
+            if not v.requires_grad:
+                raise ValueError("value must be differentiable by torch autograd (its output has no graph)")
+            (a,) = torch.autograd.grad(v.sum(), u, create_graph=differentiable, allow_unused=True)
+        if a is None:  # V does not depend on the ego action
+            a = torch.zeros_like(u)
+        return v, a, u
+
+    def fallback(self, rows):
+        return self._fallback(self.states[rows])
+
+
+def float64_copy(value, cached: tuple | None) -> tuple:
+    """(value, its float64 copy) for a float64 linearisation: a deep copy in float64 if V is a torch module
+    (reused from ``cached`` while V is the same object), else V itself."""
+    if not isinstance(value, torch.nn.Module):
+        return value, value
+    if cached is None or cached[0] is not value:
+        cached = (value, copy.deepcopy(value).double())
+    return cached
