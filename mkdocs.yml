@@ -107,6 +107,8 @@ nav:
           - toolbox.filters.gameplay: api/filters-gameplay.md
           - toolbox.filters.qp: api/filters-qp.md
           - toolbox.filters.qp_solvers: api/filters-qp_solvers.md
+          - toolbox.filters.kernel: api/filters-kernel.md
+          - toolbox.filters.numerics: api/filters-numerics.md
           - toolbox.filters.online: api/filters-online.md
           - toolbox.filters.refinement: api/filters-refinement.md
           - toolbox.filters.verified: api/filters-verified.md

@@ -27,7 +27,7 @@ from typing import Callable
 import torch
 
 from toolbox.filters.fallback import MaxMinFallback
-from toolbox.filters.kernel import clip_to_box, switch_decision
+from toolbox.filters.kernel import clip_to_box, control_box, switch_decision
 from toolbox.filters.numerics import BatchedSuccessors, successor_value_table
 from toolbox.filters.protocol import FilterOutput, SafetyFilter, check_filter_inputs, check_level
 from toolbox.scenarios.base import InteractionScenario, OpponentBound
@@ -104,6 +104,7 @@ class GameplayFilter(SafetyFilter):
         self.level = check_level(level)
         self.bound = bound if bound is not None else scenario.inferred_bound()
         self.settings = settings
+        self._box = control_box(scenario)
 
     def with_level(self, level: float) -> "GameplayFilter":
         return GameplayFilter(self.scenario, self.value, self.fallback, level=level, bound=self.bound,
@@ -130,7 +131,7 @@ class GameplayFilter(SafetyFilter):
         if states.shape[0] == 0:
             return FilterOutput.empty(states, task_actions)
         # out-of-box task actions are clipped (F applies the clip anyway) and counted, as in the switch filter
-        checked, clipped = clip_to_box(self.scenario, task_actions)
+        checked, clipped = clip_to_box(self._box, task_actions)
         successors = BatchedSuccessors(self.scenario, self.value, self.bound, self.fallback, states)
 
         def game(worst: torch.Tensor, passed: torch.Tensor) -> torch.Tensor:

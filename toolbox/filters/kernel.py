@@ -25,24 +25,27 @@ from toolbox.filters.online import LazyOnlineEvaluator
 from toolbox.filters.protocol import FilterOutput, FilterStatus
 from toolbox.filters.qp_solvers import QPSolution, QPStatus
 
-__all__ = ["clip_to_box", "linearisation_point", "bind_successors", "switch_decision", "qp_decision",
-           "FALLBACK_STATUSES"]
-
-FALLBACK_STATUSES = (FilterStatus.FALLBACK, FilterStatus.NAN_VALUE, FilterStatus.QP_INFEASIBLE,
-                     FilterStatus.QP_REJECTED, FilterStatus.EMPTY_BOUND, FilterStatus.GAME_FAILED)
-"""The statuses on which π^shield acts."""
+__all__ = ["control_box", "clip_to_box", "linearisation_point", "bind_successors", "switch_decision", "qp_decision"]
 
 
-def clip_to_box(scenario, task_actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def control_box(scenario) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """The scenario's ego control box (low, high), or None if it declares none (then nothing is clipped).
+
+    The filters read it once, when they are made: the scenario builds these tensors on every access."""
+    low, high = getattr(scenario, "ego_control_low", None), getattr(scenario, "ego_control_high", None)
+    return None if low is None or high is None else (low, high)
+
+
+def clip_to_box(box: tuple[torch.Tensor, torch.Tensor] | None, task_actions: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor]:
     """(clip(u_task) to the ego control box, (B,) bool: the rows that were outside it).
 
-    F clips the control, so the filters check, and keep, clip(u_task). A scenario without
-    ``ego_control_low`` / ``ego_control_high`` has no box: nothing is clipped.
+    F clips the control, so the filters check, and keep, clip(u_task). Without a box (``box`` None,
+    :func:`control_box`) nothing is clipped.
     """
-    low, high = getattr(scenario, "ego_control_low", None), getattr(scenario, "ego_control_high", None)
-    if low is None or high is None:
+    if box is None:
         return task_actions, torch.zeros(task_actions.shape[0], dtype=torch.bool, device=task_actions.device)
-    low, high = low.to(task_actions.dtype), high.to(task_actions.dtype)
+    low, high = box[0].to(task_actions.dtype), box[1].to(task_actions.dtype)
     clipped = ((task_actions < low) | (task_actions > high)).any(dim=1)
     return (torch.clamp(task_actions, low, high) if bool(clipped.any()) else task_actions), clipped
 
@@ -81,8 +84,10 @@ def bind_successors(scenario, value, bound, fallback, states: torch.Tensor, task
                              refine_steps=refine_steps, value64=value64, differentiable=differentiable)
 
 
-def _assign(status: torch.Tensor, rows: torch.Tensor, code: FilterStatus) -> None:
-    status[rows] = int(code)
+def _take(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """x[index] for an ascending index from ``nonzero``: x itself when the index holds every row (the usual case
+    of a one-state call, where it saves the copy)."""
+    return x if index.numel() == x.shape[0] else x.index_select(0, index)
 
 
 def switch_decision(successors: Successors, actions: torch.Tensor, clipped: torch.Tensor, level: float, *,
@@ -107,15 +112,23 @@ def switch_decision(successors: Successors, actions: torch.Tensor, clipped: torc
     out = actions.clone()
     override = (~keep).nonzero(as_tuple=True)[0]
     if override.numel():
-        out[override] = successors.fallback(override).to(out.dtype)
+        out.index_copy_(0, override, successors.fallback(override).to(out.dtype))
     status = torch.full(keep.shape, int(FilterStatus.TASK), dtype=torch.int8, device=keep.device)
-    _assign(status, ~passed, FilterStatus.FALLBACK)
-    _assign(status, worst.nan, FilterStatus.NAN_VALUE)
+    status.masked_fill_(~passed, int(FilterStatus.FALLBACK))
+    status.masked_fill_(worst.nan, int(FilterStatus.NAN_VALUE))
     if failed is not None:
-        _assign(status, failed, FilterStatus.GAME_FAILED)
-    _assign(status, worst.empty, FilterStatus.EMPTY_BOUND)
-    _assign(status, keep & clipped, FilterStatus.TASK_CLIPPED)
+        status.masked_fill_(failed, int(FilterStatus.GAME_FAILED))
+    status.masked_fill_(worst.empty, int(FilterStatus.EMPTY_BOUND))
+    status.masked_fill_(keep & clipped, int(FilterStatus.TASK_CLIPPED))
     return FilterOutput(actions=out, intervened=~keep, value=worst.value, status=status)
+
+
+_UNSOLVED = torch.tensor([int(FilterStatus.PROJECTED), int(FilterStatus.QP_INFEASIBLE), int(FilterStatus.QP_REJECTED),
+                          int(FilterStatus.NAN_VALUE), int(FilterStatus.PROJECTED)], dtype=torch.int8)
+"""The filter status of a row whose QP ended with each :class:`~toolbox.filters.qp_solvers.QPStatus` (indexed by
+it); OPTIMAL and INACCURATE rows are solved, and their status is decided by the true check at u*."""
+assert [int(s) for s in QPStatus] == [0, 1, 2, 3, 4] and QPStatus.INFEASIBLE == 1 and QPStatus.SOLVER_ERROR == 2 \
+    and QPStatus.NAN_INPUT == 3 and QPStatus.INACCURATE == 4
 
 
 def qp_decision(successors: Successors, task_actions: torch.Tensor, checked: torch.Tensor, clipped: torch.Tensor,
@@ -127,7 +140,7 @@ def qp_decision(successors: Successors, task_actions: torch.Tensor, checked: tor
     Per row: check clip(u_task); where it fails, linearise at ū = clip(u_task) (at the worst candidate
     u_o* there), solve the projection QP a·u ≥ c = δ + margin − V + a·ū, and accept u* if the true
     check holds at u*; else re-linearise at ū = u* (u_o* recomputed there), at most ``relinearisations``
-    more times. π^shield acts on the statuses in :data:`FALLBACK_STATUSES`.
+    more times. π^shield acts where the outcome is neither kept nor projected.
 
     Args:
         successors: the call's backend.
@@ -144,15 +157,16 @@ def qp_decision(successors: Successors, task_actions: torch.Tensor, checked: tor
     B, dtype, device = checked.shape[0], checked.dtype, checked.device
     worst = successors.worst(None, checked, level=level)
     status = torch.full((B,), int(FilterStatus.TASK), dtype=torch.int8, device=device)
-    _assign(status, clipped, FilterStatus.TASK_CLIPPED)
-    _assign(status, worst.nan, FilterStatus.NAN_VALUE)
-    _assign(status, worst.empty, FilterStatus.EMPTY_BOUND)
+    status.masked_fill_(clipped, int(FilterStatus.TASK_CLIPPED))
+    status.masked_fill_(worst.nan, int(FilterStatus.NAN_VALUE))
+    status.masked_fill_(worst.empty, int(FilterStatus.EMPTY_BOUND))
     value = worst.value.clone()
-    pending = ((worst.value < level) & ~worst.nan & ~worst.empty).nonzero(as_tuple=True)[0]
-    reference = worst.select(pending)  # where u_o* comes from
-    u_bar = checked[pending]
+    pending = ((worst.value < level) & ~worst.empty).nonzero(as_tuple=True)[0]  # NaN rows compare False
+    reference = worst if pending.numel() == B else worst.select(pending)  # where u_o* comes from
+    u_bar = _take(checked, pending)
     low, high = box
     offset = level + margin
+    unsolved = _UNSOLVED.to(device)
     projected: list[tuple[torch.Tensor, torch.Tensor]] = []
     for _ in range(1 + relinearisations):
         if pending.numel() == 0:
@@ -162,27 +176,25 @@ def qp_decision(successors: Successors, task_actions: torch.Tensor, checked: tor
         c = offset - v + (a * u_used).sum(1)
         if not differentiable:
             a, c = a.detach(), c.detach()
-        solution = solve(task_actions[pending], a.to(dtype), c.to(dtype))
-        qp_status = solution.status
-        _assign(status, pending[qp_status == QPStatus.NAN_INPUT], FilterStatus.NAN_VALUE)
-        _assign(status, pending[qp_status == QPStatus.INFEASIBLE], FilterStatus.QP_INFEASIBLE)
-        _assign(status, pending[qp_status == QPStatus.SOLVER_ERROR], FilterStatus.QP_REJECTED)
-        solved = (qp_status == QPStatus.OPTIMAL) | (qp_status == QPStatus.INACCURATE)
-        rows, u_star = pending[solved], solution.u[solved]
+        solution = solve(_take(task_actions, pending), a.to(dtype), c.to(dtype))
+        outcome = unsolved[solution.status]  # (P,) the status of each row, for the solved ones a placeholder
+        solved = ((solution.status == QPStatus.OPTIMAL) | (solution.status == QPStatus.INACCURATE)).nonzero(
+            as_tuple=True)[0]
+        rows, u_star = _take(pending, solved), _take(solution.u, solved)
         at_star = successors.worst(rows, u_star.detach(), level=level)  # the true check at u*
-        value[rows] = at_star.value.to(value.dtype)
+        value.index_copy_(0, rows, at_star.value.to(value.dtype))
         accepted = at_star.passes(level)
-        _assign(status, rows[accepted], FilterStatus.PROJECTED)
-        _assign(status, rows[at_star.nan], FilterStatus.NAN_VALUE)
+        # a rejected row stays QP_REJECTED unless a later round accepts it
+        outcome.index_copy_(0, solved, torch.where(accepted, unsolved[0], torch.where(
+            at_star.nan, int(FilterStatus.NAN_VALUE), int(FilterStatus.QP_REJECTED))).to(torch.int8))
+        status.index_copy_(0, pending, outcome)
         projected.append((rows[accepted], u_star[accepted]))
-        retry = ~accepted & ~at_star.nan
-        _assign(status, rows[retry], FilterStatus.QP_REJECTED)  # unless a later round accepts it
-        pending, u_bar, reference = rows[retry], u_star[retry], at_star.select(retry)
+        retry = (~accepted & ~at_star.nan).nonzero(as_tuple=True)[0]
+        pending, u_bar = _take(rows, retry), _take(u_star, retry)
+        reference = at_star if retry.numel() == rows.numel() else at_star.select(retry)
 
-    override = torch.zeros(B, dtype=torch.bool, device=device)
-    for code in FALLBACK_STATUSES:
-        override |= status == int(code)
-    override_rows = override.nonzero(as_tuple=True)[0]
+    intervened = (status != int(FilterStatus.TASK)) & (status != int(FilterStatus.TASK_CLIPPED))
+    override_rows = (intervened & (status != int(FilterStatus.PROJECTED))).nonzero(as_tuple=True)[0]
     actions = checked if differentiable else checked.detach().clone()
     pieces = [(rows, u) for rows, u in projected if rows.numel()]
     if override_rows.numel():
@@ -191,6 +203,5 @@ def qp_decision(successors: Successors, task_actions: torch.Tensor, checked: tor
         if differentiable:
             actions = actions.index_put((rows,), u)
         else:
-            actions[rows] = u.detach()
-    intervened = (status != int(FilterStatus.TASK)) & (status != int(FilterStatus.TASK_CLIPPED))
+            actions.index_copy_(0, rows, u.detach())
     return FilterOutput(actions=actions, intervened=intervened, value=value.detach(), status=status)

@@ -27,7 +27,7 @@ from __future__ import annotations
 import abc
 import copy
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import torch
 
@@ -54,42 +54,37 @@ class WorstCase:
     """The worst case over the bound's candidates at R checked (state, action) rows.
 
     Attributes:
-        value: (R,) min over the valid candidates of V(F(z, u, u_o^k)); NaN where one of them is NaN,
-            +inf where none is valid; on ``certified`` rows the certified lower bound (≤ the min).
+        value: (R,) min over the valid candidates of V(F(z, u, u_o^k)); NaN where one of them is NaN
+            (always: a backend sets it), +inf where none is valid; on ``certified`` rows the certified
+            lower bound (≤ the min).
         argmin: (R,) the minimising candidate's index among the bound's K candidates.
         nan: (R,) bool, some V was NaN.
         empty: (R,) bool, no valid candidate.
-        certified: (R,) bool, decided by the early exit's lower bound without enumeration.
-        refined: (R,) bool, refinement found the minimum inside a box (then ``box``, ``fraction`` say where).
-        box: (R,) long, the box of the refined minimum.
-        fraction: (R, m_o) the refined minimum's position in its box, (u_o − low) / (high − low).
+        certified: (R,) bool, decided by the early exit's lower bound without enumeration; None when the
+            early exit did not run.
+        refinement: where refinement found the minimum inside a box, or None when it did not run:
+            (refined (R,) bool, box (R,) long, fraction (R, m_o) = (u_o − low) / (high − low) in that box).
     """
 
     value: torch.Tensor
     argmin: torch.Tensor
     nan: torch.Tensor
     empty: torch.Tensor
-    certified: torch.Tensor
-    refined: torch.Tensor
-    box: torch.Tensor
-    fraction: torch.Tensor
+    certified: torch.Tensor | None = None
+    refinement: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
 
     def passes(self, level: float) -> torch.Tensor:
-        """(R,) bool: the check V ≥ δ holds (False on NaN and empty rows)."""
-        return (self.value >= level) & ~self.nan & ~self.empty
+        """(R,) bool: the check V ≥ δ holds (False on NaN rows, whose value is NaN, and on empty rows)."""
+        return (self.value >= level) & ~self.empty
 
     def select(self, index: torch.Tensor) -> "WorstCase":
-        """The rows ``index`` (a long tensor or a bool mask)."""
-        return WorstCase(*(getattr(self, f.name)[index] for f in fields(self)))
-
-    @staticmethod
-    def of(value: torch.Tensor, argmin: torch.Tensor, nan: torch.Tensor, empty: torch.Tensor,
-           n_opponent: int) -> "WorstCase":
-        """A worst case without early exit or refinement; ``value`` is set to NaN on the ``nan`` rows."""
-        zeros = torch.zeros_like(nan)
-        return WorstCase(value=torch.where(nan, math.nan, value), argmin=argmin, nan=nan, empty=empty,
-                         certified=zeros, refined=zeros.clone(), box=torch.zeros_like(argmin),
-                         fraction=value.new_zeros(value.shape[0], n_opponent))
+        """The rows ``index``, a long tensor (or a bool mask)."""
+        if index.dtype == torch.bool:
+            index = index.nonzero(as_tuple=True)[0]
+        pick = lambda x: x.index_select(0, index)  # noqa: E731
+        return WorstCase(value=pick(self.value), argmin=pick(self.argmin), nan=pick(self.nan), empty=pick(self.empty),
+                         certified=None if self.certified is None else pick(self.certified),
+                         refinement=None if self.refinement is None else tuple(map(pick, self.refinement)))
 
 
 class Successors(abc.ABC):
@@ -199,7 +194,7 @@ class BatchedSuccessors(Successors):
         table, _, _, nan = successor_value_table(self.scenario, self.value, self.bound, states, actions.detach(),
                                                  candidates=candidates.detach(), mask=mask)
         worst, argmin = torch.nan_to_num(table, nan=-math.inf, posinf=math.inf).min(dim=1)
-        return WorstCase.of(worst, argmin, nan, ~mask.any(dim=1), candidates.shape[-1])
+        return WorstCase(value=torch.where(nan, math.nan, worst), argmin=argmin, nan=nan, empty=~mask.any(dim=1))
 
     @torch.no_grad()
     def worst(self, rows: torch.Tensor | None, actions: torch.Tensor, *, level: float) -> WorstCase:
@@ -214,27 +209,26 @@ class BatchedSuccessors(Successors):
             argmin[rest] = enumerated.argmin
             nan, empty = torch.zeros_like(certified), torch.zeros_like(certified)
             nan[rest], empty[rest] = enumerated.nan, enumerated.empty
-            result = WorstCase(value=value, argmin=argmin, nan=nan, empty=empty, certified=certified,
-                               refined=torch.zeros_like(certified), box=torch.zeros_like(argmin),
-                               fraction=value.new_zeros(states.shape[0], enumerated.fraction.shape[-1]))
+            result = WorstCase(value=value, argmin=argmin, nan=nan, empty=empty, certified=certified)
         else:
             result = self._enumerate(rows, actions)
         if self.refine_steps:  # refinement can only lower the value: only enumerated rows that pass the check
-            check = (result.passes(level) & ~result.certified).nonzero(as_tuple=True)[0]
+            passed = result.passes(level) if result.certified is None else result.passes(level) & ~result.certified
+            check = passed.nonzero(as_tuple=True)[0]
+            value, nan = result.value.clone(), result.nan.clone()
+            refined = torch.zeros_like(nan)
+            box = torch.zeros_like(result.argmin)
+            fraction = value.new_zeros(value.shape[0], self._candidates(rows)[0].shape[-1])
             if check.numel():
                 r = refine_worst(self.scenario, self.value, self.bound, states[check], actions[check].detach(),
                                  steps=self.refine_steps)
-                value = result.value.clone()
                 lower = r.value.to(value.dtype) < value[check]
                 value[check] = torch.where(lower, r.value.to(value.dtype), value[check])
-                nan, refined = result.nan.clone(), result.refined.clone()
-                box, fraction = result.box.clone(), result.fraction.clone()
                 nan[check[r.nan]] = True
                 refined[check[lower]] = True
                 box[check], fraction[check] = r.box, r.fraction.to(fraction.dtype)
-                result = WorstCase(value=torch.where(nan, math.nan, value), argmin=result.argmin, nan=nan,
-                                   empty=result.empty, certified=result.certified, refined=refined, box=box,
-                                   fraction=fraction)
+            result = WorstCase(value=torch.where(nan, math.nan, value), argmin=result.argmin, nan=nan,
+                               empty=result.empty, certified=result.certified, refinement=(refined, box, fraction))
         return result
 
     def opponent(self, rows: torch.Tensor, worst: WorstCase) -> torch.Tensor:
@@ -242,13 +236,14 @@ class BatchedSuccessors(Successors):
         (refined rows) of the bound's boxes at ``states[rows]``, so that gradients reach z."""
         candidates, _ = self._candidates(None)
         u_o = candidates[rows, worst.argmin]
-        if bool(worst.refined.any()):
+        if worst.refinement is not None and bool(worst.refinement[0].any()):
+            refined, box, fraction = worst.refinement
             boxes = self.bound.boxes(self.states[rows])
             assert boxes is not None  # refinement ran, so the bound has boxes
             low, high, _ = boxes
             arange = torch.arange(rows.numel(), device=rows.device)
-            lo, hi = low[arange, worst.box], high[arange, worst.box]
-            u_o = torch.where(worst.refined[:, None], lo + worst.fraction * (hi - lo), u_o)
+            lo, hi = low[arange, box], high[arange, box]
+            u_o = torch.where(refined[:, None], lo + fraction * (hi - lo), u_o)
         return u_o
 
     def value_and_gradient(self, rows, actions, worst, *, differentiable):

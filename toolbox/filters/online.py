@@ -18,10 +18,14 @@ Only the MLP part of V = MLP ∘ φ runs in torch, on the k rows φ(y_k); the QP
 ∇_u V(F(z, ū, u_o*)) = Jᵀ ∂MLP/∂φ, torch autograd chained with J. The twins compute in the
 scenario's dtype and CasADi in float64, so the two paths agree to that dtype's rounding.
 
-The filters take this path by themselves for one CPU row (:class:`LazyOnlineEvaluator`) when V is a
-:class:`~toolbox.networks.ValueNetwork` over a lowered CasADi feature Function and the bound is the
-scenario's :class:`~toolbox.scenarios.InferredBound` or :class:`~toolbox.scenarios.FullBound`;
-otherwise they keep the batched path.
+This module is the CasADi numerics backend of the filters' decision kernel (:mod:`toolbox.filters.kernel`):
+:class:`OnlineSuccessors` computes the worst case, the value and slope at the worst candidate and
+π^shield for one state, and the kernel decides from them exactly as it does from the batched torch
+backend (:class:`~toolbox.filters.numerics.BatchedSuccessors`). The filters take it by themselves for one
+CPU row (:class:`LazyOnlineEvaluator`, :func:`~toolbox.filters.kernel.bind_successors`) when V is a
+:class:`~toolbox.networks.ValueNetwork` over a lowered CasADi feature Function (``V.casadi_features``) and
+the bound is the scenario's :class:`~toolbox.scenarios.InferredBound` or :class:`~toolbox.scenarios.FullBound`;
+otherwise they keep the batched backend.
 """
 
 from __future__ import annotations
@@ -274,6 +278,7 @@ class OnlineEvaluator:
         # the batched path compares beliefs with thresholds in the scenario's dtype
         self._thresholds = torch.tensor(thresholds, dtype=scenario.dtype).to(torch.float64).numpy()
         self.n_candidates = self.functions.candidates.size1_out(0)
+        self._mlp_dtype = value.body.dtype  # V's weights' dtype (the evaluator is rebuilt if V is replaced)
         self._policy = None
         if fallback is not None:
             self._policy = OnlinePolicy(fallback) if OnlinePolicy.supports(fallback) else fallback
@@ -301,7 +306,7 @@ class OnlineEvaluator:
 
     def _mlp(self, phi: np.ndarray, *, requires_grad: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """(input, output) of V's MLP on feature rows (P, d) -> (P,), cast to its dtype as ValueNetwork does."""
-        dtype = self.value.body.dtype
+        dtype = self._mlp_dtype
         numpy_dtype = _NUMPY_DTYPES.get(dtype)
         x = torch.from_numpy(phi).to(dtype) if numpy_dtype is None else torch.from_numpy(phi.astype(numpy_dtype))
         x.requires_grad_(requires_grad)
@@ -382,19 +387,18 @@ class OnlineSuccessors(Successors):
         self.states = states
         self._evaluator = evaluator
         self._set = evaluator.at(states[0])
-        self._n_opponent = evaluator.scenario.opponent_control_dim
 
     def worst(self, rows, actions, *, level):
         """The kernel's worst case at the state's one row (``rows`` None or one index; ``level`` unused:
         this backend enumerates every call)."""
-        dtype = self.states.dtype
         if actions.shape[0] == 0:
             none = torch.zeros(0, dtype=torch.bool)
-            return WorstCase.of(torch.zeros(0, dtype=dtype), torch.zeros(0, dtype=torch.long), none, none,
-                                self._n_opponent)
-        value, k = self._set.worst_case(actions[0])
-        return WorstCase.of(torch.tensor([value], dtype=dtype), torch.tensor([k]), torch.tensor([math.isnan(value)]),
-                            torch.tensor([self._set.valid.size == 0]), self._n_opponent)
+            return WorstCase(value=torch.zeros(0, dtype=self.states.dtype), argmin=torch.zeros(0, dtype=torch.long),
+                             nan=none, empty=none)
+        value, k = self._set.worst_case(actions[0])  # NaN if one V is NaN, +inf if no candidate is valid
+        flags = torch.tensor([math.isnan(value), self._set.valid.size == 0])
+        return WorstCase(value=torch.tensor([value], dtype=self.states.dtype), argmin=torch.tensor([k]),
+                         nan=flags[:1], empty=flags[1:])
 
     def value_and_gradient(self, rows, actions, worst, *, differentiable):
         if differentiable:

@@ -14,8 +14,9 @@ box (F clips the control; on a bound, ū is moved inward by a tiny step so that 
 from inside the box, not the average of the clip's one-sided slopes). u* is accepted only if the true
 constraint min_k V(F(z, u*, u_o^k)) ≥ δ holds; otherwise, or if the QP is infeasible, π^shield acts.
 
-One state per call takes the same steps on ``toolbox.filters.online`` (CasADi's evaluation of F and
-the features, ∇_u V∘F from CasADi's Jacobian and autograd through V's MLP) instead of the twins.
+The steps are one kernel, :func:`toolbox.filters.kernel.qp_decision`. A batch runs it on the torch twins;
+one state per call runs it on the CasADi backend of :mod:`toolbox.filters.online` (CasADi's evaluation of
+F and the features, ∇_u V∘F from CasADi's Jacobian and autograd through V's MLP).
 """
 
 from __future__ import annotations
@@ -163,6 +164,13 @@ def solve_projection_small(u_ref, a, c, lo, hi, *, residual_tol: float | None = 
         raise ValueError(f"lo and hi must have shape ({m},)")
     if any(l > h for l, h in zip(lo_list, hi_list)):
         raise ValueError("lo must be <= hi in every coordinate (got lo > hi)")
+    return _solve_small(u_ref, a, c, lo_list, hi_list, residual_tol)
+
+
+def _solve_small(u_ref: torch.Tensor, a: torch.Tensor, c: torch.Tensor, lo_list: list[float], hi_list: list[float],
+                 residual_tol: float | None) -> QPSolution:
+    """:func:`solve_projection_small` on checked arguments (the filter's own QPs)."""
+    B, m = u_ref.shape
     tol = 64.0 * torch.finfo(u_ref.dtype).eps if residual_tol is None else float(residual_tol)
     r_rows, a_rows, c_rows = u_ref.detach().tolist(), a.detach().tolist(), c.detach().tolist()
     results = [_project_one(r_rows[b], a_rows[b], c_rows[b], lo_list, hi_list, tol) for b in range(B)]
@@ -314,7 +322,7 @@ class QPFilter(SafetyFilter):
             raise ValueError("differentiable filtering with float64_linearisation needs float64 states")
         if states.shape[0] == 0:
             return FilterOutput.empty(states, task_actions)
-        checked, clipped = clip_to_box(self.scenario, task_actions)
+        checked, clipped = clip_to_box((self._lo, self._hi), task_actions)
         if differentiable:
             return self._decide(states, task_actions, checked, clipped, differentiable=True)
         with torch.no_grad():
@@ -398,8 +406,8 @@ class QPFilter(SafetyFilter):
         lo, hi = self._box(u_ref.dtype)
         if differentiable:
             return project(u_ref, a, c, lo, hi, residual_tol=self.solver.residual_tol)
-        if self.solver.backend == "exact" and u_ref.shape[0] <= SMALL_BATCH_ROWS:
-            return solve_projection_small(u_ref, a, c, lo, hi, residual_tol=self.solver.residual_tol)
+        if self.solver.backend == "exact" and u_ref.shape[0] <= SMALL_BATCH_ROWS:  # shapes are the filter's own
+            return _solve_small(u_ref, a, c, lo.tolist(), hi.tolist(), self.solver.residual_tol)
         solution = solve_projection(u_ref, a, c, lo, hi, self.solver)
         if self.solver.backend != "exact":  # iterative solutions may overshoot the box by their tolerance
             solution = QPSolution(u=torch.minimum(torch.maximum(solution.u, lo), hi), status=solution.status,

@@ -6,7 +6,7 @@ from typing import Callable
 
 import torch
 
-from toolbox.filters.kernel import bind_successors, clip_to_box, switch_decision
+from toolbox.filters.kernel import bind_successors, clip_to_box, control_box, switch_decision
 from toolbox.filters.numerics import successor_value_table
 from toolbox.filters.online import LazyOnlineEvaluator
 from toolbox.filters.protocol import FilterOutput, SafetyFilter, check_filter_inputs, check_level
@@ -91,6 +91,7 @@ class SwitchFilter(SafetyFilter):
         self.online = bool(online)
         self.refine_steps = check_refine_steps(refine_steps)
         self.early_exit = bool(early_exit)
+        self._box = control_box(scenario)
         self._online_evaluator = LazyOnlineEvaluator()
 
     def with_level(self, level: float) -> "SwitchFilter":
@@ -112,7 +113,7 @@ class SwitchFilter(SafetyFilter):
     def _filter(self, states: torch.Tensor, task_actions: torch.Tensor) -> FilterOutput:
         if states.shape[0] == 0:
             return FilterOutput.empty(states, task_actions)
-        checked, clipped = clip_to_box(self.scenario, task_actions)
+        checked, clipped = clip_to_box(self._box, task_actions)
         successors = bind_successors(self.scenario, self.value, self.bound, self.fallback, states, checked,
                                      online=self._online_evaluator if self.online else None,
                                      early_exit=self.early_exit, refine_steps=self.refine_steps)

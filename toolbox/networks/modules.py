@@ -139,11 +139,14 @@ class MLP(nn.Module):
         The one-state fast path (:mod:`toolbox.filters.online`) uses it. Layers of another type are
         called as modules.
         """
-        for layer in self.layers:
-            if type(layer) is nn.Linear:
-                x = torch.nn.functional.linear(x, layer.weight, layer.bias)
-            else:
-                x = _ACTIVATION_FUNCTIONS.get(type(layer), layer)(x)
+        plan = self.__dict__.get("_few_rows_plan")
+        if plan is None or plan[0] is not self.layers:  # built once per layer stack
+            steps = tuple(layer if type(layer) is nn.Linear else _ACTIVATION_FUNCTIONS.get(type(layer), layer)
+                          for layer in self.layers)
+            plan = (self.layers, steps)
+            self.__dict__["_few_rows_plan"] = plan
+        for step in plan[1]:
+            x = torch.nn.functional.linear(x, step.weight, step.bias) if type(step) is nn.Linear else step(x)
         return x
 
 
