@@ -6,7 +6,7 @@ plugin twice). It adds the ``--update-certificates`` option and the
 ``certificate_regression`` fixture:
 
     def test_jist_certificate(certificate_regression):
-        certificate = verify(...)  # a Certificate, from a seeded run
+        certificate = verify(...).certificate  # from a seeded run
         certificate_regression.check(certificate, min_coverage=0.99)
 
 The golden file is ``<test file dir>/certificates/<test name>.json``. A check fails if the
