@@ -2,7 +2,7 @@
 
 Switch vs QP, two δ, a looser class threshold ε_class, and the physical-space baseline.
 
-    python examples/script_filter_variants.py [--n 300]
+    python examples/script_filter_variants.py [--n-samples 300]
 """
 
 import argparse
@@ -12,7 +12,7 @@ import torch
 import toolbox as tb
 
 
-def main(n: int = 200, seed: int = 0) -> dict:
+def main(n_samples: int = 200, seed: int = 0) -> dict:
     torch.set_num_threads(1)
     sc = tb.scenarios.get("vehicle_pedestrian")
     V, fallback = sc.value, sc.fallback
@@ -26,7 +26,7 @@ def main(n: int = 200, seed: int = 0) -> dict:
     }
     results = {}
     for name, f in variants.items():
-        cert = tb.conformal.verify(sc, f, method="directcp", n_samples=n, confidence=1e-3, seed=seed,
+        cert = tb.conformal.verify(sc, f, method="directcp", n_samples=n_samples, confidence=1e-3, seed=seed,
                                    progress=False).certificate
         results[name] = cert
         print(f"{name:28s} k={cert.n_failures:4d}  1−ε={100 * cert.coverage:6.2f} %  "
@@ -36,5 +36,5 @@ def main(n: int = 200, seed: int = 0) -> dict:
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser()
-    parser.add_argument("--n", type=int, default=200)
-    main(parser.parse_args().n)
+    parser.add_argument("--n-samples", type=int, default=200, help="N, rollouts per certificate")
+    main(parser.parse_args().n_samples)

@@ -13,11 +13,15 @@ import re
 import sys
 from pathlib import Path
 
+import pytest
+
 from toolbox import scenarios
 from toolbox.conformal import violation_bound
 from toolbox.networks.artifacts import network_hash
 
 HERE = Path(__file__).parent
+# the examples show the current API: a deprecated name or pattern (toolbox warns on each) fails them
+pytestmark = pytest.mark.filterwarnings("error::DeprecationWarning")
 SHIPPED = ("value", "fallback", "adversary", "inference_score", "physical_value", "physical_fallback")
 
 
@@ -45,7 +49,7 @@ def _check_consistent(certificate, n: int, confidence: float) -> None:
 
 
 def test_quickstart(certificate_regression):
-    certs = _load("quickstart").main(n=200)
+    certs = _load("quickstart").main(n_samples=200)
     assert set(certs) == {"directcp", "jist"}
     hashes = _shipped_hashes()
     for method, c in certs.items():
@@ -56,7 +60,7 @@ def test_quickstart(certificate_regression):
 
 
 def test_script_filter_variants(certificate_regression):
-    results = _load("script_filter_variants").main(n=100)
+    results = _load("script_filter_variants").main(n_samples=100)
     assert len(results) == 5
     hashes = _shipped_hashes()
     for name, c in results.items():
