@@ -51,6 +51,10 @@ def deprecated_keywords() -> dict[str, frozenset[str]]:
                 function, old = node.args[0], node.args[2]
                 if isinstance(function, ast.Constant) and isinstance(old, ast.Constant):
                     found.setdefault(function.value, set()).add(old.value)
+            if isinstance(node, ast.Call) and _called_name(node) == "n_samples_keyword" and node.args:
+                function = node.args[0]  # n_samples_keyword(function, ...) renames n to n_samples
+                if isinstance(function, ast.Constant):
+                    found.setdefault(function.value, set()).add("n")
             if isinstance(node, ast.FunctionDef) and node.args.kwarg is not None and node.args.kwarg.arg == "deprecated":
                 for inner in ast.walk(node):
                     if (isinstance(inner, ast.Call) and isinstance(inner.func, ast.Attribute)
@@ -221,7 +225,8 @@ def check_file(path: Path) -> list[str]:
 def test_the_deprecated_names_are_read_from_the_code():
     keywords = deprecated_keywords()
     assert {"n", "return_rollouts"} <= keywords["verify"]
-    for function in ("sample_region", "sweep_levels", "directcp_certifier", "rejection_rates"):
+    for function in ("sample_region", "sweep_levels", "directcp_certifier", "rejection_rates", "simulate",
+                     "evaluate_quality", "run_attack"):
         assert "n" in keywords[function], function
     _, old = cli_spellings()
     assert old["verify"] == {"--n": "--n-samples", "--beta": "--confidence", "--delta": "--level"}

@@ -51,7 +51,7 @@ def captured_quality_seed(monkeypatch):
 
     monkeypatch.setattr(quality, "sample_region", fake_sample_region)
     with pytest.raises(Captured):
-        quality.evaluate_quality(n=10, seed=0, workers=1, progress=False, log=lambda *_: None)
+        quality.evaluate_quality(n_samples=10, seed=0, workers=1, progress=False, log=lambda *_: None)
     return seen[0]
 
 

@@ -45,7 +45,7 @@ def _cmd_certify(args: argparse.Namespace) -> int:
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from toolbox.simulate import simulate
 
-    summary = simulate(n=args.n, seed=args.seed, filter_name=args.filter, level=args.level,
+    summary = simulate(n_samples=args.n, seed=args.seed, filter_name=args.filter, level=args.level,
                        opponent_name=args.opponent, physical=args.physical, progress=not args.no_progress,
                        fallback=args.fallback, scenario=args.scenario, opponent_model=args.opponent_model)
     print(summary.report())
@@ -120,7 +120,7 @@ def _cmd_regimes(args: argparse.Namespace) -> int:
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from toolbox.study.quality import evaluate_quality
 
-    report = evaluate_quality(n=args.n, seed=args.seed, workers=args.workers, out=args.json,
+    report = evaluate_quality(n_samples=args.n, seed=args.seed, workers=args.workers, out=args.json,
                               progress=not args.no_progress, filter_name=args.filter, fallback=args.fallback,
                               physical=not args.no_physical, task_only=not args.no_task_only,
                               scenario=args.scenario, opponent_model=args.opponent_model)
@@ -141,7 +141,7 @@ def _cmd_attack(args: argparse.Namespace) -> int:
         sc = scenarios.get(args.scenario)
         adversary = load_network(args.adversary, sc.feature_function("belief_features"))  # type: ignore[attr-defined]
     members = tuple(m for m in args.members.split(",") if m) if args.members else None
-    report = run_attack(filter_name=args.filter, physical=args.physical, n=args.n, seed=args.seed, members=members,
+    report = run_attack(filter_name=args.filter, physical=args.physical, n_samples=args.n, seed=args.seed, members=members,
                         mpc_plans=args.mpc_plans, mpc_pieces=args.mpc_pieces, adversary=adversary, out=args.json,
                         progress=not args.no_progress, log=None if args.no_progress else print,
                         fallback=args.fallback, scenario=args.scenario, opponent_model=args.opponent_model)
@@ -187,7 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(run=_cmd_certify)
 
     p = sub.add_parser("simulate", help="N batched closed-loop trials of the 18-D scenario")
-    p.add_argument("--n-samples", "--n", dest="n", metavar="N", type=_positive_int, default=1000,
+    p.add_argument("--n-samples", "--n", dest="n", metavar="N", type=_positive_int, default=1000, action=Renamed,
                    help="trials (default 1000)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--filter", choices=("none", "switch", "qp", "gameplay"), default="none")
@@ -225,7 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--filter", choices=("switch", "qp", "gameplay"), default="switch")
     _add_fallback_argument(p)
     p.add_argument("--out", required=True, help="directory for study.json and the figures")
-    p.add_argument("--n-samples", "--n", dest="n", metavar="N", type=_positive_int, default=None,
+    p.add_argument("--n-samples", "--n", dest="n", metavar="N", type=_positive_int, default=None, action=Renamed,
                    help="override N, the rollouts per certificate")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--workers", type=_positive_int, default=2, help="rollout processes (one torch thread each)")
@@ -254,7 +254,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="N = 2000 and a short δ grid (minutes)")
     p.add_argument("--filter", choices=("switch", "qp", "gameplay"), default="switch")
     _add_fallback_argument(p)
-    p.add_argument("--n-samples", "--n", dest="n", metavar="N", type=_positive_int, default=None,
+    p.add_argument("--n-samples", "--n", dest="n", metavar="N", type=_positive_int, default=None, action=Renamed,
                    help="override N, the rollouts per certificate")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--levels", type=_levels, default=None, help="the δ grid (default 0,0.1,0.2)")
@@ -268,7 +268,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(run=_cmd_regimes)
 
     p = sub.add_parser("evaluate", help="quality of the shipped filters: safe rate, completion, volume")
-    p.add_argument("--n-samples", "--n", dest="n", metavar="N", type=_positive_int, default=20000,
+    p.add_argument("--n-samples", "--n", dest="n", metavar="N", type=_positive_int, default=20000, action=Renamed,
                    help="starts per filter (default 20000)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=_positive_int, default=2)
@@ -287,7 +287,7 @@ def build_parser() -> argparse.ArgumentParser:
     # gameplay arrives with the gameplay filter; make_filter raises for a name it does not know
     p.add_argument("--filter", choices=("switch", "qp", "gameplay"), default="switch")
     p.add_argument("--physical", action="store_true", help="the physical-space baseline filter")
-    p.add_argument("--n-samples", "--n", dest="n", metavar="N", type=_positive_int, default=2000,
+    p.add_argument("--n-samples", "--n", dest="n", metavar="N", type=_positive_int, default=2000, action=Renamed,
                    help="starts, the same for every member (default 2000)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--members", default=None,

@@ -52,15 +52,19 @@ class SimulationSummary:
         ])
 
 
-def simulate(*, n: int, seed: int, filter_name: str = "none", level: float = 0.0,
+def simulate(*, n_samples: int | None = None, seed: int, filter_name: str = "none", level: float = 0.0,
              opponent_name: str = "nominal", physical: bool = False, progress: bool = True,
              fallback: str = "exact", scenario: str = "vehicle_pedestrian",
-             opponent_model: str = "typed") -> SimulationSummary:
+             opponent_model: str = "typed", **deprecated) -> SimulationSummary:
     """Closed-loop trials from P_0 of the registered ``scenario``'s task policy (optionally filtered)
     against an opponent (as :meth:`~toolbox.scenarios.InteractionScenario.sampled_opponent` makes it act).
 
-    ``fallback`` selects π^shield of the filter: "exact" (max–min over E(z) plus the network) or "network".
+    ``n_samples`` is N, the number of trials (``n=`` is its deprecated name). ``fallback`` selects π^shield
+    of the filter: "exact" (max–min over E(z) plus the network) or "network".
     """
+    from toolbox.checks import n_samples_keyword
+
+    n = n_samples_keyword("simulate", n_samples, deprecated)
     from tqdm.auto import tqdm
 
     from toolbox import scenarios

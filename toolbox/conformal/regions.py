@@ -331,7 +331,7 @@ def sample_region(
     Warns:
         RuntimeWarning: if any proposal was rejected because V or h_L was NaN.
     """
-    from toolbox.conformal.verify import renamed_keyword
+    from toolbox.checks import renamed_keyword
 
     n_samples = renamed_keyword("sample_region", deprecated, "n", "n_samples", n_samples)
     if deprecated:

@@ -30,7 +30,8 @@ from toolbox.conformal.bounds import _check_open_unit
 from toolbox.conformal.certificate import METHODS, Certificate
 from toolbox.conformal.regions import _evaluate, sample_region
 from toolbox.conformal.streams import EVALUATION_STREAM, check_seed
-from toolbox.conformal.verify import renamed_keyword, verify
+from toolbox.checks import renamed_keyword
+from toolbox.conformal.verify import verify
 
 __all__ = [
     "BASELINE_SEARCHES",

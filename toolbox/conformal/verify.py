@@ -46,6 +46,7 @@ from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Optional, U
 
 import numpy as np
 
+from toolbox.checks import renamed_keyword
 from toolbox.conformal.bounds import _check_open_unit
 from toolbox.conformal.certificate import METHODS, Certificate, certify
 
@@ -366,21 +367,6 @@ def verify(
         true_types=torch.tensor(np.concatenate(kept_types), dtype=torch.long, device=scenario.device),
         n_drawn=sampler.n_drawn)
     return result(certificate, initial, outcomes.result())
-
-
-def renamed_keyword(function: str, options: dict, old: str, new: str, value: Any) -> Any:
-    """The value of keyword ``new``, also accepting its deprecated name ``old`` from ``options`` (popped; warns).
-
-    Raises:
-        TypeError: if both names are given.
-    """
-    if old not in options:
-        return value
-    old_value = options.pop(old)
-    if value is not None:
-        raise TypeError(f"{function}() got both {new}= and its deprecated name {old}=; pass only {new}=")
-    warnings.warn(f"{function}({old}=...) is deprecated; use {new}=", DeprecationWarning, stacklevel=3)
-    return old_value
 
 
 def _same_level(a: float, b: float) -> bool:

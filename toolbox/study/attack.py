@@ -18,7 +18,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from toolbox.checks import check_positive_int
 from toolbox.conformal.regions import SafeSetRegion, sample_region
 from toolbox.rollout.league import League, LeagueMember, MemberResult, default_members
 
@@ -121,17 +120,17 @@ class AttackReport:
         raise KeyError(name)
 
 
-def run_attack(*, filter_name: str = "switch", physical: bool = False, n: int = 2000, seed: int = 0,
+def run_attack(*, filter_name: str = "switch", physical: bool = False, n_samples: int | None = None, seed: int = 0,
                members: list[str] | tuple[str, ...] | None = None, mpc_plans: int = 32, mpc_pieces: int = 4,
                adversary=None, out: str | Path | None = None, progress: bool = True, log=print,
                fallback: str = "exact", scenario: str = "vehicle_pedestrian",
-               opponent_model: str = "typed") -> AttackReport:
+               opponent_model: str = "typed", **deprecated) -> AttackReport:
     """Run the league against the shipped ``filter_name`` filter (see the module docstring).
 
     Args:
         filter_name: any name `toolbox.filters.make_filter` accepts ("switch", "qp", …).
         physical: the physical-space baseline networks instead of BeliefSF.
-        n: number of starts.
+        n_samples: N, the number of starts (default 2000; ``n=`` is its deprecated name).
         seed: the user's seed (streams are spawned from it, see `attack_stream`).
         members: member names or groups (`MEMBER_GROUPS`); None runs the whole league.
         mpc_plans: M, plans of the model-predictive search.
@@ -144,13 +143,14 @@ def run_attack(*, filter_name: str = "switch", physical: bool = False, n: int = 
         scenario: a registered scenario with shipped networks.
         opponent_model: ``"typed"`` (members confined to A*(x)) or ``"free"`` (to D).
     """
+    from toolbox.checks import n_samples_keyword
     from toolbox.rollout.opponents import check_opponent_model
 
     check_opponent_model(opponent_model)
     from toolbox import scenarios
     from toolbox.filters import make_filter
 
-    check_positive_int(n, "n")
+    n = n_samples_keyword("run_attack", n_samples, deprecated, default=2000)
     start = time.perf_counter()
     sc = scenarios.get(scenario)
     flt = make_filter(sc, filter_name, level=0.0, physical=physical, fallback=fallback)

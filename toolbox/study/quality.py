@@ -97,14 +97,15 @@ class QualityReport:
         ])
 
 
-def evaluate_quality(*, n: int = 20000, seed: int = 0, workers: int = 2, shard_size: int = 2500,
+def evaluate_quality(*, n_samples: int | None = None, seed: int = 0, workers: int = 2, shard_size: int = 2500,
                      out: str | Path | None = None, progress: bool = True, log=print, filter_name: str = "switch",
                      fallback: str = "exact", physical: bool = True, task_only: bool = True,
-                     scenario: str = "vehicle_pedestrian", opponent_model: str = "typed") -> QualityReport:
+                     scenario: str = "vehicle_pedestrian", opponent_model: str = "typed", **deprecated
+                     ) -> QualityReport:
     """Measure the shipped BeliefSF and physical baseline (see the module docstring).
 
     Args:
-        n: starts per filter.
+        n_samples: N, starts per filter (default 20000; ``n=`` is its deprecated name).
         seed: the seed (the starts use their own stream derived from it).
         workers: rollout processes.
         shard_size: rollouts per shard.
@@ -120,8 +121,10 @@ def evaluate_quality(*, n: int = 20000, seed: int = 0, workers: int = 2, shard_s
             ``"free"``: each filter plays `toolbox.rollout.opponents.free_adversary` of its own V,
             anywhere in D (the unfiltered task policy plays BeliefSF's).
     """
+    from toolbox.checks import n_samples_keyword
     from toolbox.rollout.opponents import check_opponent_model, free_adversary
 
+    n = n_samples_keyword("evaluate_quality", n_samples, deprecated, default=20000)
     check_opponent_model(opponent_model)
     from toolbox import scenarios
     from toolbox.filters import make_filter
