@@ -92,6 +92,7 @@ nav:
           - Kalman filters and noisy sensing: api/belief-kalman.md
       - Scenarios:
           - toolbox.scenarios.base: api/scenarios-base.md
+          - toolbox.scenarios.declaration: api/scenarios-declaration.md
           - toolbox.scenarios.capabilities: api/scenarios-capabilities.md
           - toolbox.scenarios.vehicle_pedestrian: api/scenarios-vehicle_pedestrian.md
           - toolbox.scenarios.corridor: api/scenarios-corridor.md

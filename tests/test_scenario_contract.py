@@ -290,3 +290,42 @@ def test_one_spawn_pool_helper():
         pool.shutdown()
     with pytest.raises(ValueError, match="workers must be a positive integer"):
         spawn_pool(0)
+
+
+def test_a_scenario_is_one_frozen_declaration(corridor, vp):
+    """Every scenario has a frozen declaration (dynamics and hypotheses, g, π_task, P_0, T, completion), and a
+    scenario built from it computes what the original does, down to the certificate."""
+    import dataclasses
+
+    from toolbox.conformal.verify import verify
+    from toolbox.scenarios import DeclaredScenario, ScenarioDeclaration
+
+    declaration = vp.declaration
+    assert isinstance(declaration, ScenarioDeclaration) and declaration.hypotheses is vp.system.hypotheses
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        declaration.horizon = 3  # type: ignore[misc]
+    twin = DeclaredScenario(declaration)
+    a, b = vp.sample_initial_states(64, 5), twin.sample_initial_states(64, 5)
+    assert torch.equal(a.states, b.states) and torch.equal(a.true_types, b.true_types)
+    u = vp.task_policy(a.states)
+    assert torch.equal(twin.task_policy(a.states), u)
+    u_o = torch.zeros(64, vp.opponent_control_dim, dtype=vp.dtype)
+    assert torch.equal(twin.step(a.states, u, u_o), vp.step(a.states, u, u_o))
+    assert torch.equal(twin.margin(a.states), vp.margin(a.states))
+    assert all(torch.equal(x, y) for x, y in zip(twin.inferred_bound().candidates(a.states),
+                                                  vp.inferred_bound().candidates(a.states)))
+
+    # the corridor, declared without a subclass, certifies as the corridor does (given its networks)
+    declared = DeclaredScenario(corridor.declaration, dtype=corridor.dtype)
+    options = dict(method="directcp", n_samples=200, confidence=1e-3, seed=3, progress=False,
+                   opponent=corridor.adversary)
+    mine = make_filter(declared, "switch", level=0.1, value=corridor.value, fallback_network=corridor.fallback)
+    reference = make_filter(corridor, "switch", level=0.1)
+    got, expected = verify(declared, mine, **options).certificate, verify(corridor, reference, **options).certificate
+    assert (got.n_samples, got.n_failures, got.violation, got.acceptance_rate) == (
+        expected.n_samples, expected.n_failures, expected.violation, expected.acceptance_rate)
+
+    with pytest.raises(ValueError, match="margin must be a casadi.Function"):
+        dataclasses.replace(declaration, margin=lambda z: z)
+    with pytest.raises(ValueError, match="horizon must be a positive integer"):
+        dataclasses.replace(declaration, horizon=0)

@@ -9,9 +9,10 @@ from __future__ import annotations
 from typing import Callable
 
 from toolbox.scenarios.base import FullBound, InferredBound, InitialStates, InteractionScenario, OpponentBound
+from toolbox.scenarios.declaration import DeclaredScenario, ScenarioDeclaration
 
 __all__ = ["get", "register", "names", "InteractionScenario", "InitialStates", "OpponentBound",
-           "InferredBound", "FullBound"]
+           "InferredBound", "FullBound", "ScenarioDeclaration", "DeclaredScenario"]
 
 _REGISTRY: dict[str, Callable[..., InteractionScenario]] = {}
 _CACHE: dict[tuple, InteractionScenario] = {}

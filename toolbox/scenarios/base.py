@@ -184,6 +184,17 @@ class InteractionScenario(abc.ABC):
         self.default_thresholds = tuple(h.thresholds)
         self._box_twins: tuple | None = None  # successor_box's twins, lowered on first use
 
+    @property
+    def declaration(self):
+        """This scenario as a frozen :class:`~toolbox.scenarios.declaration.ScenarioDeclaration`: the system
+        (dynamics and hypotheses), g, π_task, P_0, T and completion; a
+        :class:`~toolbox.scenarios.declaration.DeclaredScenario` built from it is an equivalent scenario."""
+        from toolbox.scenarios.declaration import ScenarioDeclaration
+
+        return ScenarioDeclaration(name=self.name, system=self.system, margin=self.margin_function,
+                                   task_policy=self.task_policy_function, draw_prior=self.draw_prior,
+                                   horizon=self.horizon, task_completed=self.task_completed)
+
     def lower(self, function: ca.Function):
         """``function`` lowered to torch, fused with ``torch.compile`` if the scenario was built with
         ``compile=True``: for the scenario's own Functions (dynamics, margin, features, …)."""
