@@ -135,7 +135,7 @@ class MaxMinFallback(Policy):
                                 chunk_rows=self.chunk_rows)
         n_ego = candidates.shape[1] - 1
         table = grid.table  # (B, I + 1, K), +inf at invalid opponent candidates
-        worst = table.amin(dim=2)  # NaN where one successor value is NaN
+        worst = grid.worst_case  # (B, I + 1), NaN where one successor value is NaN
         nan = torch.isnan(worst)
         ranked = torch.where(nan, torch.full_like(worst, -float("inf")), worst)
         best = ranked.argmax(dim=1)  # the first maximum; a NaN candidate only when all are NaN

@@ -36,7 +36,7 @@ from toolbox.filters.refinement import check_refine_steps, refine_worst
 from toolbox.scenarios.base import InteractionScenario, OpponentBound
 
 __all__ = ["BATCHED_BACKEND", "ONLINE_BACKEND", "WorstCase", "Successors", "BatchedSuccessors", "batched_numerics",
-           "successor_value_table"]
+           "successor_value_table", "enumerate_worst"]
 
 BATCHED_BACKEND = "torch-batched"
 """The numerics of every batch call (and so of every certificate): the lowered torch twins and the networks."""
@@ -148,6 +148,16 @@ def successor_value_table(scenario, value, bound, states, ego_actions, *, candid
     return table, candidates, mask, has_nan
 
 
+def enumerate_worst(scenario, value, bound, states: torch.Tensor, ego_actions: torch.Tensor, *,
+                    candidates: torch.Tensor | None = None, mask: torch.Tensor | None = None) -> WorstCase:
+    """The worst case over the bound's valid candidates, by enumeration: the one place it is computed from the
+    table of :func:`successor_value_table` (the filters, the early exit's remainder, ``worst_successor_value``)."""
+    table, candidates, mask, nan = successor_value_table(scenario, value, bound, states, ego_actions,
+                                                         candidates=candidates, mask=mask)
+    worst, argmin = torch.nan_to_num(table, nan=-math.inf, posinf=math.inf).min(dim=1)
+    return WorstCase(value=torch.where(nan, math.nan, worst), argmin=argmin, nan=nan, empty=~mask.any(dim=1))
+
+
 class BatchedSuccessors(Successors):
     """The batched torch backend: the lowered twins of F and of V's features, on any batch.
 
@@ -191,10 +201,8 @@ class BatchedSuccessors(Successors):
     def _enumerate(self, rows: torch.Tensor | None, actions: torch.Tensor) -> WorstCase:
         states = (self.states if rows is None else self.states[rows]).detach()
         candidates, mask = self._candidates(rows)
-        table, _, _, nan = successor_value_table(self.scenario, self.value, self.bound, states, actions.detach(),
-                                                 candidates=candidates.detach(), mask=mask)
-        worst, argmin = torch.nan_to_num(table, nan=-math.inf, posinf=math.inf).min(dim=1)
-        return WorstCase(value=torch.where(nan, math.nan, worst), argmin=argmin, nan=nan, empty=~mask.any(dim=1))
+        return enumerate_worst(self.scenario, self.value, self.bound, states, actions.detach(),
+                               candidates=candidates.detach(), mask=mask)
 
     @torch.no_grad()
     def worst(self, rows: torch.Tensor | None, actions: torch.Tensor, *, level: float) -> WorstCase:

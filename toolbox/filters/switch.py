@@ -7,7 +7,7 @@ from typing import Callable
 import torch
 
 from toolbox.filters.kernel import bind_successors, clip_to_box, control_box, switch_decision
-from toolbox.filters.numerics import successor_value_table
+from toolbox.filters.numerics import enumerate_worst, successor_value_table
 from toolbox.filters.online import LazyOnlineEvaluator
 from toolbox.filters.protocol import FilterOutput, SafetyFilter, check_filter_inputs, check_level
 from toolbox.filters.refinement import check_refine_steps, refine_worst
@@ -32,18 +32,13 @@ def worst_successor_value(
     ``refine_steps`` > 0, the minimum also runs over the points of opponent-set refinement
     (:func:`toolbox.filters.refinement.refine_worst`) in every plausible box.
     """
-    worst, has_nan, _ = _vertex_worst(scenario, value, bound, states, ego_actions)
+    vertex = enumerate_worst(scenario, value, bound, states, ego_actions)
+    worst, has_nan = vertex.value, vertex.nan
     if check_refine_steps(refine_steps):
         refined = refine_worst(scenario, value, bound, states, ego_actions, steps=refine_steps)
         worst = torch.minimum(worst, refined.value.to(worst.dtype))
-        has_nan |= refined.nan
+        has_nan = has_nan | refined.nan
     return torch.where(has_nan, torch.full_like(worst, float("nan")), worst)
-
-
-def _vertex_worst(scenario, value, bound, states, ego_actions):
-    """min over the bound's valid candidates (B,), the NaN rows (B,) and the rows with no valid candidate (B,)."""
-    table, _, mask, has_nan = successor_value_table(scenario, value, bound, states, ego_actions)
-    return table.amin(dim=1), has_nan, ~mask.any(dim=1)
 
 
 class SwitchFilter(SafetyFilter):
