@@ -25,7 +25,7 @@ from toolbox.filters.online import LazyOnlineEvaluator
 from toolbox.filters.protocol import FilterOutput, FilterStatus
 from toolbox.filters.qp_solvers import QPSolution, QPStatus
 
-__all__ = ["control_box", "clip_to_box", "linearisation_point", "bind_successors", "switch_decision", "qp_decision"]
+__all__ = ["control_box", "clip_to_box", "inward_step", "linearisation_point", "bind_successors", "switch_decision", "qp_decision"]
 
 
 def control_box(scenario) -> tuple[torch.Tensor, torch.Tensor] | None:
@@ -50,16 +50,24 @@ def clip_to_box(box: tuple[torch.Tensor, torch.Tensor] | None, task_actions: tor
     return (torch.clamp(task_actions, low, high) if bool(clipped.any()) else task_actions), clipped
 
 
-def linearisation_point(u_bar: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
+def inward_step(low: torch.Tensor, high: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """(m,) the step by which :func:`linearisation_point` moves a coordinate at a bound inward:
+    max(1e-6, 32 ε) times the box's width (0 on an unbounded coordinate)."""
+    width = torch.where(torch.isfinite(high - low), high - low, 0.0)
+    return max(1e-6, 32.0 * torch.finfo(dtype).eps) * width
+
+
+def linearisation_point(u_bar: torch.Tensor, low: torch.Tensor, high: torch.Tensor,
+                        step: torch.Tensor | None = None) -> torch.Tensor:
     """clip(ū) to the control box [low, high], moved inward by a tiny step on coordinates at a bound.
 
     F clips the control, so V(F(z, ū)) = V(F(z, clip(ū))); at a bound the clip's subgradient is the
     average of its one-sided slopes, and only the slope from inside the box matters to the QP.
+    ``step`` is :func:`inward_step` of the box, if already computed.
     """
     u = torch.clamp(u_bar, low, high)
-    width = torch.where(torch.isfinite(high - low), high - low, 0.0)
-    step = max(1e-6, 32.0 * torch.finfo(u_bar.dtype).eps) * width
-    inward = torch.where(u >= high, -step, 0.0) + torch.where(u <= low, step, 0.0)
+    step = inward_step(low, high, u_bar.dtype) if step is None else step
+    inward = torch.where(u >= high, -step, torch.where(u <= low, step, 0.0))
     return u + inward.detach()
 
 
@@ -129,6 +137,17 @@ _UNSOLVED = torch.tensor([int(FilterStatus.PROJECTED), int(FilterStatus.QP_INFEA
 it); OPTIMAL and INACCURATE rows are solved, and their status is decided by the true check at u*."""
 assert [int(s) for s in QPStatus] == [0, 1, 2, 3, 4] and QPStatus.INFEASIBLE == 1 and QPStatus.SOLVER_ERROR == 2 \
     and QPStatus.NAN_INPUT == 3 and QPStatus.INACCURATE == 4
+_SOLVED = torch.tensor([True, False, False, False, True])
+"""Whether the QP returned an action, by :class:`~toolbox.filters.qp_solvers.QPStatus` (OPTIMAL, INACCURATE)."""
+_CHECKED = torch.tensor([int(FilterStatus.QP_REJECTED), int(FilterStatus.NAN_VALUE), int(FilterStatus.PROJECTED)],
+                        dtype=torch.int8)
+"""The status of a solved row by its true check at u*: index 0 fails (retried), 1 NaN, 2 passes."""
+_INTERVENED = torch.ones(max(int(s) for s in FilterStatus) + 1, dtype=torch.bool)
+_INTERVENED[[int(FilterStatus.TASK), int(FilterStatus.TASK_CLIPPED)]] = False
+"""Whether a filter status is an intervention (every status but TASK and TASK_CLIPPED), indexed by the status."""
+_OVERRIDDEN = _INTERVENED.clone()
+_OVERRIDDEN[int(FilterStatus.PROJECTED)] = False
+"""Whether π^shield acts on a filter status (an intervention that is not a projection), indexed by the status."""
 
 
 def qp_decision(successors: Successors, task_actions: torch.Tensor, checked: torch.Tensor, clipped: torch.Tensor,
@@ -165,37 +184,43 @@ def qp_decision(successors: Successors, task_actions: torch.Tensor, checked: tor
     reference = worst if pending.numel() == B else worst.select(pending)  # where u_o* comes from
     u_bar = _take(checked, pending)
     low, high = box
+    step = inward_step(low, high, dtype) if pending.numel() else None
     offset = level + margin
-    unsolved = _UNSOLVED.to(device)
+    unsolved, solved_codes, checked_codes = _UNSOLVED.to(device), _SOLVED.to(device), _CHECKED.to(device)
     projected: list[tuple[torch.Tensor, torch.Tensor]] = []
     for _ in range(1 + relinearisations):
         if pending.numel() == 0:
             break
-        u_lin = linearisation_point(u_bar, low, high)
+        u_lin = linearisation_point(u_bar, low, high, step)
         v, a, u_used = successors.value_and_gradient(pending, u_lin, reference, differentiable=differentiable)
         c = offset - v + (a * u_used).sum(1)
         if not differentiable:
             a, c = a.detach(), c.detach()
-        solution = solve(_take(task_actions, pending), a.to(dtype), c.to(dtype))
+        if a.dtype != dtype:  # the float64 linearisation
+            a, c = a.to(dtype), c.to(dtype)
+        solution = solve(_take(task_actions, pending), a, c)
         outcome = unsolved[solution.status]  # (P,) the status of each row, for the solved ones a placeholder
-        solved = ((solution.status == QPStatus.OPTIMAL) | (solution.status == QPStatus.INACCURATE)).nonzero(
-            as_tuple=True)[0]
+        solved = solved_codes[solution.status].nonzero(as_tuple=True)[0]
         rows, u_star = _take(pending, solved), _take(solution.u, solved)
         at_star = successors.worst(rows, u_star.detach(), level=level)  # the true check at u*
         value.index_copy_(0, rows, at_star.value.to(value.dtype))
         accepted = at_star.passes(level)
-        # a rejected row stays QP_REJECTED unless a later round accepts it
-        outcome.index_copy_(0, solved, torch.where(accepted, unsolved[0], torch.where(
-            at_star.nan, int(FilterStatus.NAN_VALUE), int(FilterStatus.QP_REJECTED))).to(torch.int8))
+        # 0: fails the check (QP_REJECTED unless a later round accepts it), 1: NaN, 2: passes
+        code = accepted.to(torch.long) * 2 + at_star.nan.to(torch.long)
+        outcome.index_copy_(0, solved, checked_codes[code])
         status.index_copy_(0, pending, outcome)
-        projected.append((rows[accepted], u_star[accepted]))
-        retry = (~accepted & ~at_star.nan).nonzero(as_tuple=True)[0]
+        kept = accepted.nonzero(as_tuple=True)[0]
+        projected.append((_take(rows, kept), _take(u_star, kept)))
+        retry = (code == 0).nonzero(as_tuple=True)[0]
+        if retry.numel() == 0:
+            break
         pending, u_bar = _take(rows, retry), _take(u_star, retry)
         reference = at_star if retry.numel() == rows.numel() else at_star.select(retry)
 
-    intervened = (status != int(FilterStatus.TASK)) & (status != int(FilterStatus.TASK_CLIPPED))
-    override_rows = (intervened & (status != int(FilterStatus.PROJECTED))).nonzero(as_tuple=True)[0]
-    actions = checked if differentiable else checked.detach().clone()
+    index = status.to(torch.long)
+    intervened = _INTERVENED.to(device)[index]
+    override_rows = _OVERRIDDEN.to(device)[index].nonzero(as_tuple=True)[0]
+    actions = checked if differentiable else (checked.detach() if checked.requires_grad else checked).clone()
     pieces = [(rows, u) for rows, u in projected if rows.numel()]
     if override_rows.numel():
         pieces.append((override_rows, successors.fallback(override_rows).to(dtype)))
@@ -203,5 +228,6 @@ def qp_decision(successors: Successors, task_actions: torch.Tensor, checked: tor
         if differentiable:
             actions = actions.index_put((rows,), u)
         else:
-            actions.index_copy_(0, rows, u.detach())
-    return FilterOutput(actions=actions, intervened=intervened, value=value.detach(), status=status)
+            actions.index_copy_(0, rows, u.detach() if u.requires_grad else u)
+    return FilterOutput(actions=actions, intervened=intervened, value=value.detach() if value.requires_grad else value,
+                        status=status)
