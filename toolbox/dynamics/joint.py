@@ -3,13 +3,60 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
 
 import casadi as ca
 
 from toolbox.belief.hypotheses import BoxTypeHypotheses
 from toolbox.dynamics.system import DiscreteSystem
 
-__all__ = ["EgoOpponentSteps", "InteractionSystem"]
+__all__ = ["JointSystem", "BeliefStepBounds", "EgoOpponentSteps", "InteractionSystem"]
+
+
+class JointSystem(Protocol):
+    """What a scenario reads of its joint system F: an :class:`InteractionSystem`, or a
+    :class:`~toolbox.dynamics.sensed.SensedInteractionSystem`.
+
+    Attributes:
+        ego: the ego's discrete system.
+        opponent: the opponent as the game sees it (its control is the opponent's action).
+        hypotheses: the opponent's hidden-type model over the physical state.
+    """
+
+    @property
+    def ego(self) -> DiscreteSystem: ...
+
+    @property
+    def opponent(self) -> DiscreteSystem: ...
+
+    @property
+    def hypotheses(self) -> BoxTypeHypotheses: ...
+
+    @property
+    def physical_dim(self) -> int: ...
+
+    @property
+    def state_dim(self) -> int: ...
+
+    @property
+    def dt_s(self) -> float: ...
+
+    def joint_step(self) -> ca.Function:
+        """F: (z, u_e, u_o) -> z'."""
+
+    def ego_step(self) -> ca.Function:
+        """(z, u_e) -> x_e'."""
+
+    def opponent_step(self) -> ca.Function:
+        """(z, u_o) -> the rest of z'."""
+
+
+@runtime_checkable
+class BeliefStepBounds(Protocol):
+    """A joint system that bounds its belief step over a box of opponent actions
+    (:meth:`InteractionSystem.belief_step_bounds`; a sensed system does not)."""
+
+    def belief_step_bounds(self) -> ca.Function: ...
 
 
 class EgoOpponentSteps:
@@ -20,6 +67,16 @@ class EgoOpponentSteps:
     ego: DiscreteSystem
     opponent: DiscreteSystem
     _functions: dict
+
+    @property
+    def physical_dim(self) -> int:
+        """x = (x_e, x_o): defined by every subclass."""
+        raise NotImplementedError
+
+    @property
+    def state_dim(self) -> int:
+        """z: defined by every subclass."""
+        raise NotImplementedError
 
     @property
     def dt_s(self) -> float:
@@ -35,7 +92,7 @@ class EgoOpponentSteps:
 
         def build() -> ca.Function:
             ne = self.ego.state_dim
-            x = ca.SX.sym("x", self.physical_dim)  # type: ignore[attr-defined]
+            x = ca.SX.sym("x", self.physical_dim)
             ue = ca.SX.sym("u_e", self.ego.control_dim)
             uo = ca.SX.sym("u_o", self.opponent.control_dim)
             (xe,) = self.ego.step.call([x[:ne], ue])
@@ -49,7 +106,7 @@ class EgoOpponentSteps:
 
         def build() -> ca.Function:
             ne = self.ego.state_dim
-            z = ca.SX.sym("z", self.state_dim)  # type: ignore[attr-defined]
+            z = ca.SX.sym("z", self.state_dim)
             ue = ca.SX.sym("u_e", self.ego.control_dim)
             (xe,) = self.ego.step.call([z[:ne], ue])
             return ca.Function("F_ego", [z, ue], [xe], ["z", "u_e"], ["x_e_next"])

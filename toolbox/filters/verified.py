@@ -279,7 +279,10 @@ class VerifiedFilter(SafetyFilter):
 
     def describe(self) -> str:
         region = getattr(self.region, "describe", lambda: type(self.region).__name__)()
-        fallback = f", fallback: {self.fallback_filter.describe()}" if self.on_reject == "fallback" else ""
+        fallback = ""
+        if self.on_reject == "fallback":
+            assert self.fallback_filter is not None  # the constructor requires one for on_reject="fallback"
+            fallback = f", fallback: {self.fallback_filter.describe()}"
         return (f"verified ({'receding' if self.receding else 'initial-state'} check, on reject: {self.on_reject}) "
                 f"{self.safety_filter.describe()}, region: {region}{fallback}")
 
@@ -398,6 +401,8 @@ class VerifiedFilter(SafetyFilter):
             rows = (modes == mode).nonzero(as_tuple=True)[0]
             if rows.numel() == 0:
                 continue
+            # rows in fallback mode exist only with on_reject="fallback", which requires a fallback filter
+            assert chosen is not None
             if rows.numel() == B:  # the common case: no gather / scatter
                 out = chosen.filter(states, task_actions)
             else:

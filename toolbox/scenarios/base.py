@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from toolbox.checks import check_positive_int
-from toolbox.dynamics.joint import InteractionSystem
+from toolbox.dynamics.joint import BeliefStepBounds, JointSystem
 from toolbox.scenarios.validation import check_batch, check_beliefs
 from toolbox.symbolic.adapters import outputs as _outputs
 from toolbox.symbolic.boxes import box_vertices_and_centre
@@ -124,7 +124,8 @@ def compact_candidates(candidates: torch.Tensor, mask: torch.Tensor) -> tuple[to
 
 
 class InteractionScenario(abc.ABC):
-    """Batched numerics for an :class:`~toolbox.dynamics.joint.InteractionSystem`.
+    """Batched numerics for a joint system (:class:`~toolbox.dynamics.joint.JointSystem`: an
+    :class:`~toolbox.dynamics.joint.InteractionSystem` or a :class:`~toolbox.dynamics.sensed.SensedInteractionSystem`).
 
     Subclasses declare the margin, task policy and initial-state distribution; this base class
     lowers them all to torch once and validates every public input. What some scenarios add (networks,
@@ -148,7 +149,7 @@ class InteractionScenario(abc.ABC):
 
     def __init__(
         self,
-        system: InteractionSystem,
+        system: JointSystem,
         margin: ca.Function,
         task_policy: ca.Function,
         *,
@@ -317,6 +318,9 @@ class InteractionScenario(abc.ABC):
         natural interval extension of Bayes' rule). Where a box reaches a NaN, its bounds are NaN.
         """
         if self._box_twins is None:
+            if not isinstance(self.system, BeliefStepBounds):
+                raise AttributeError(f"successor_box needs a system that bounds its belief step "
+                                     f"(belief_step_bounds); {type(self.system).__name__} does not")
             self._box_twins = (lower(self.system.opponent.step), lower(self.system.belief_step_bounds()))
         opponent_step, belief_bounds = self._box_twins
         ne, np_ = self.system.ego.state_dim, self.physical_dim
@@ -451,7 +455,8 @@ class InteractionScenario(abc.ABC):
 
     def true_type_box(self, states: torch.Tensor, true_types: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """A*(x) = U_θ*(x): (B, m_o) low and high."""
-        return _outputs(self._true_box(states[..., :self.physical_dim], self.true_type_onehot(true_types)))
+        low, high = _outputs(self._true_box(states[..., :self.physical_dim], self.true_type_onehot(true_types)))
+        return low, high
 
     def project_to_true_type(self, states: torch.Tensor, true_types: torch.Tensor, opponent_actions: torch.Tensor
                              ) -> torch.Tensor:

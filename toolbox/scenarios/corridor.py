@@ -26,7 +26,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TypeVar, cast
 
 import casadi as ca
 import numpy as np
@@ -54,6 +56,7 @@ STATE_LAYOUT: dict[str, slice] = {
 }
 CALM, ROGUE = 0, 1  # joint-type indices (one family, product order = member order)
 REGIONS = ("directcp", "jist")
+_Module = TypeVar("_Module", bound=nn.Module)
 
 
 
@@ -344,10 +347,12 @@ class CorridorScenario(InteractionScenario):
         return self.system.hypotheses.member_names[0][int(true_type)]
 
     # ---- closed-form artifacts ------------------------------------------------------------------
-    def _module(self, key: str, build) -> nn.Module:
+    def _module(self, key: str, build: Callable[[], _Module]) -> _Module:
+        """The closed-form module cached under ``key``, built by ``build`` on first use."""
         if key not in self._closed_forms:
             self._closed_forms[key] = build()
-        return self._closed_forms[key]
+        # each key is only ever built by one property's ``build``, so the cached module is its type
+        return cast(_Module, self._closed_forms[key])
 
     @property
     def value(self) -> CorridorValue:

@@ -238,8 +238,9 @@ def build_value_features(p: VehiclePedestrianParameters, *, physical_only: bool 
         feats += [box[0] / 0.75, box[1] / 0.75, box[2] / 4.0, box[3] / 4.0]
         if inference:
             # P(θ* plausible) under the calibrated prior b: the chance that inference can hold at t = 0
-            class_mass = sum(ca.if_else(b[i] >= p.class_threshold, b[i], 0.0) for i in range(2))
-            goal_mass = sum(ca.if_else(b[2 + i] >= p.goal_threshold, b[2 + i], 0.0) for i in range(9))
+            # (summed from an SX zero, which CasADi folds away as it does the int 0 of a plain sum)
+            class_mass = sum((ca.if_else(b[i] >= p.class_threshold, b[i], 0.0) for i in range(2)), ca.SX(0))
+            goal_mass = sum((ca.if_else(b[2 + i] >= p.goal_threshold, b[2 + i], 0.0) for i in range(9)), ca.SX(0))
             feats += [class_mass, goal_mass, class_mass * goal_mass]
     name = "physical_features" if physical_only else ("inference_features" if inference else "belief_features")
     return ca.Function(name, [z], [ca.vertcat(*feats)], ["z"], ["features"])

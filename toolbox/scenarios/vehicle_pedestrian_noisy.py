@@ -32,7 +32,7 @@ from toolbox.dynamics.sensed import SensedInteractionSystem
 from toolbox.scenarios.vehicle_pedestrian import VehiclePedestrian
 from toolbox.scenarios.vehicle_pedestrian_model import VehiclePedestrianParameters, build_margin, build_system, \
     build_task_policy, build_value_features
-from toolbox.symbolic.adapters import SingleOutput
+from toolbox.symbolic.adapters import SingleOutput, outputs
 from toolbox.symbolic.lowering import lower
 
 __all__ = ["NoisySensorParameters", "VehiclePedestrianNoisy", "GaussianSensorOpponent", "build_tracker",
@@ -144,6 +144,7 @@ class VehiclePedestrianNoisy(VehiclePedestrian):
 
     name = "vehicle_pedestrian_noisy"
     layout = NOISY_STATE_LAYOUT
+    system: SensedInteractionSystem
 
     def __init__(self, parameters: VehiclePedestrianParameters | None = None, *, sensor=None, prior=None,
                  dtype: torch.dtype = torch.float32, device: str | torch.device = "cpu",
@@ -192,7 +193,7 @@ class VehiclePedestrianNoisy(VehiclePedestrian):
             onehot = torch.nn.functional.one_hot(torch.as_tensor(theta, dtype=torch.long), self.n_types).double()
             bound = self.sensor.noise_bound_m
             for _ in range(self.sensor.warmup_steps):
-                low, high = self._true_box(x, onehot)
+                low, high = outputs(self._true_box(x, onehot))
                 x = torch.cat([x[:, :5], x[:, 5:7] + self.dt_s * 0.5 * (low[:, :2] + high[:, :2])], 1)
                 w = np.clip(rng.normal(scale=self.sensor.position_sigma_m, size=(n, 2)), -bound, bound)
                 b, s, nis, log_evidence = update(b, s, x[:, :5], x[:, 5:7] + torch.as_tensor(w))
