@@ -137,9 +137,11 @@ def _cmd_attack(args: argparse.Namespace) -> int:
     if args.adversary:
         from toolbox import scenarios
         from toolbox.networks.artifacts import load_network
+        from toolbox.scenarios.capabilities import Trainable, require
 
         sc = scenarios.get(args.scenario)
-        adversary = load_network(args.adversary, sc.feature_function("belief_features"))  # type: ignore[attr-defined]
+        features = require(sc, Trainable, purpose="attack --adversary").feature_function("belief_features")
+        adversary = load_network(args.adversary, features)
     members = tuple(m for m in args.members.split(",") if m) if args.members else None
     report = run_attack(filter_name=args.filter, physical=args.physical, n=args.n, seed=args.seed, members=members,
                         mpc_plans=args.mpc_plans, mpc_pieces=args.mpc_pieces, adversary=adversary, out=args.json,

@@ -118,7 +118,7 @@ class BoxTypeHypotheses:
         """log b(θ) = Σ_f log b_f(θ_f) for each joint type θ (factored prior)."""
         slices = self.family_slices()
         return [
-            sum(ca.log(b[slices[f].start + m]) for f, m in enumerate(members))  # type: ignore[misc]
+            sum((ca.log(b[slices[f].start + m]) for f, m in enumerate(members)), ca.SX(0))
             for members in self.joint_types()
         ]
 
@@ -198,11 +198,13 @@ class BoxTypeHypotheses:
             for m in range(n):
                 inside = [i for i, t in enumerate(types) if t[f] == m]
                 outside = [i for i, t in enumerate(types) if t[f] != m]
-                ratio_lo, ratio_hi = 0, 0  # bounds of Σ_{θ ∉ S} w_θ / Σ_{θ' ∈ S} w_θ'
+                # bounds of Σ_{θ ∉ S} w_θ / Σ_{θ' ∈ S} w_θ', summed from a Python 0
+                ratio_lo: ca.SX | float = 0
+                ratio_hi: ca.SX | float = 0
                 for i in outside:
                     ranges = [affine_range(i, j) for j in inside]
-                    ratio_lo = ratio_lo + 1 / sum(ca.exp(hi) for _, hi in ranges)  # type: ignore[assignment]
-                    ratio_hi = ratio_hi + 1 / sum(ca.exp(lo) for lo, _ in ranges)  # type: ignore[assignment]
+                    ratio_lo = ratio_lo + 1 / sum(ca.exp(hi) for _, hi in ranges)
+                    ratio_hi = ratio_hi + 1 / sum(ca.exp(lo) for lo, _ in ranges)
                 m_lo.append(1 / (1 + ratio_hi))
                 m_hi.append(1 / (1 + ratio_lo))
             floor = self.belief_floor
@@ -223,9 +225,9 @@ class BoxTypeHypotheses:
         slices = self.family_slices()
         mask = []
         for members in self.joint_types():
-            ok = 1
+            ok: ca.SX | int = 1
             for f, m in enumerate(members):
-                ok = ca.logic_and(ok, b[slices[f].start + m] >= eps[f])  # type: ignore[assignment]
+                ok = ca.logic_and(ok, b[slices[f].start + m] >= eps[f])
             mask.append(ok)
         return ca.Function(
             "plausible", [b, eps], [ca.vertcat(*mask)], ["b", "thresholds"], ["mask"]
@@ -267,9 +269,9 @@ class BoxTypeHypotheses:
         eps = ca.SX.sym("thresholds", len(self.family_names))
         low, high = self.type_box(x)
         (mask,) = self.plausible().call([b, eps])
-        inside = 0
+        inside: ca.SX | int = 0
         for i in range(self.n_types):
-            inside = ca.logic_or(inside, ca.logic_and(mask[i], box_contains(u, low[i, :].T, high[i, :].T)))  # type: ignore[assignment]
+            inside = ca.logic_or(inside, ca.logic_and(mask[i], box_contains(u, low[i, :].T, high[i, :].T)))
         return ca.Function(
             "inferred_bound_contains", [b, x, u, eps], [inside], ["b", "x", "u", "thresholds"], ["inside"]
         )

@@ -189,6 +189,7 @@ def _as_int(value: object, name: str) -> int:
     if isinstance(value, numbers.Integral):
         return int(value)
     if isinstance(value, numbers.Real) and math.isfinite(value) and float(value).is_integer():
+        # exact for any Real (float(value) would round a large Fraction); typeshed's Real has no __int__
         return int(value)  # type: ignore[call-overload]
     raise ValueError(f"{name} must be an integer, got {value!r}")
 

@@ -120,6 +120,7 @@ class CheckpointStore:
         fd, tmp = tempfile.mkstemp(dir=self.directory, prefix=path.name, suffix=".tmp")
         try:
             with os.fdopen(fd, "wb") as f:
+                # numpy's stub cannot tell the arrays from its allow_pickle: bool keyword
                 np.savez(f, **{name: np.asarray(a) for name, a in arrays.items()})  # type: ignore[arg-type]
             os.replace(tmp, path)
         except BaseException:

@@ -365,8 +365,8 @@ def sample_region(
             bar.update(1)
     finally:
         bar.close()
-    if n_nan:
-        warnings.warn(f"{n_nan} of {n_drawn} proposals were rejected from {region.describe()} because V or h_L "  # type: ignore[union-attr]
+    if n_nan and region is not None:  # only region.classify counts NaNs
+        warnings.warn(f"{n_nan} of {n_drawn} proposals were rejected from {region.describe()} because V or h_L "
                       f"was NaN", RuntimeWarning, stacklevel=2)
     initial = InitialStates(states=torch.cat(accepted_states)[:N], true_types=torch.cat(accepted_types)[:N],
                             n_drawn=n_drawn)

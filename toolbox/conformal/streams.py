@@ -77,9 +77,10 @@ if len(set(STREAMS.values())) != len(STREAMS):  # pragma: no cover - a guard on 
 
 def check_seed(seed: object, name: str = "seed") -> int:
     """A seed as a Python int in [0, 2**64), else a ValueError naming ``name``."""
-    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, numbers.Integral) or not 0 <= seed < SEED_LIMIT:  # type: ignore[operator]
+    value = None if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, numbers.Integral) else int(seed)
+    if value is None or not 0 <= value < SEED_LIMIT:
         raise ValueError(f"{name} must be an integer in [0, 2**64), got {seed!r}")
-    return int(seed)
+    return value
 
 
 def stream(seed: Union[int, np.random.SeedSequence], name: str, *path: int) -> np.random.SeedSequence:

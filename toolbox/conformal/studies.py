@@ -399,9 +399,10 @@ def locate_baseline_level(
                              and lower is not None) else "grid"
     extra: list[Certificate] = []
     if search == "bisection":
-        while round(upper - lower, 9) > tolerance and len(extra) < max_steps:  # type: ignore[operator]
-            middle = round(0.5 * (lower + upper), 9)  # type: ignore[operator]  # readable levels; tolerance ≥ 1e-6 keeps it inside
-            certificate = certify_directcp(middle)  # type: ignore[misc]
+        assert upper is not None and lower is not None and certify_directcp is not None  # what "bisection" needs
+        while round(upper - lower, 9) > tolerance and len(extra) < max_steps:
+            middle = round(0.5 * (lower + upper), 9)  # readable levels; tolerance ≥ 1e-6 keeps it inside
+            certificate = certify_directcp(middle)
             _check_extra_certificate(certificate, middle, sweep.confidence)
             extra.append(certificate)
             if certificate.coverage >= target:
@@ -507,8 +508,8 @@ class RejectionRates:
     n_samples: int
     seed: int
     n_nan: int
-    _value: np.ndarray = field(default=None, repr=False, compare=False)  # type: ignore[arg-type]  # V(z_0), NaN kept
-    _score: np.ndarray = field(default=None, repr=False, compare=False)  # type: ignore[arg-type]  # h_L(z_0), NaN kept
+    _value: np.ndarray | None = field(default=None, repr=False, compare=False)  # V(z_0), NaN kept
+    _score: np.ndarray | None = field(default=None, repr=False, compare=False)  # h_L(z_0), NaN kept
 
     def rate(self, method: str, level: float) -> float:
         """The rejection rate of ``method`` at any δ, from the stored V and h_L of the fresh states."""

@@ -57,6 +57,8 @@ class SensedInteractionSystem(EgoOpponentSteps):
             raise ValueError("ego and opponent must share dt_s")
 
     # ---- the game's view: the opponent's action is (u_o, w) ---------------------------------------
+    # EgoOpponentSteps declares ``opponent`` as a plain attribute: InteractionSystem's dataclass field (a
+    # property there would become that field's default); here it is derived, so read-only
     @property
     def opponent(self) -> DiscreteSystem:  # type: ignore[override]
         """The opponent as the game sees it: control (u_o, w), the sensor error w ignored by the physics."""

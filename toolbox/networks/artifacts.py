@@ -58,8 +58,9 @@ def network_hash(module: torch.nn.Module) -> str:
     if spec is not None and hasattr(spec, "to_dict"):
         digest.update(json.dumps(spec.to_dict(), sort_keys=True).encode())
     state = module.state_dict()
-    if not state and hasattr(module, "describe"):
-        digest.update(str(module.describe()).encode())  # type: ignore[operator]
+    describe = getattr(module, "describe", None) if not state else None
+    if describe is not None:
+        digest.update(str(describe()).encode())
     for name in sorted(state):
         tensor = state[name].detach().to(device="cpu", dtype=torch.float32).contiguous()
         digest.update(f"{name}|{tuple(tensor.shape)}|".encode())
@@ -72,7 +73,10 @@ def save_network(module: torch.nn.Module, path: str | Path, metadata: dict) -> P
     path = Path(path).with_suffix(".safetensors")
     path.parent.mkdir(parents=True, exist_ok=True)
     meta = dict(metadata)
-    meta["spec"] = module.spec.to_dict()  # type: ignore[operator, union-attr]
+    spec = getattr(module, "spec", None)
+    if not isinstance(spec, NetworkSpec):
+        raise ValueError(f"save_network needs a network with a NetworkSpec (its spec), got {type(module).__name__}")
+    meta["spec"] = spec.to_dict()
     tensors = {k: v.detach().to(torch.float32).contiguous().cpu() for k, v in module.state_dict().items()}
     save_file(tensors, str(path), metadata={"toolbox": json.dumps(meta, sort_keys=True)})
     path.with_suffix(".json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")

@@ -14,6 +14,8 @@ bound with a threshold keeps a margin.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 from torch import nn
 
@@ -105,36 +107,44 @@ def mlp_linear_bounds(layers: nn.Module, lo: torch.Tensor, hi: torch.Tensor, *, 
     return lower, torch.minimum(ibp_hi, -_linear_lower(modules, lo, hi, pre, -1.0)[..., None])
 
 
-def _relu_modules(layers: nn.Module) -> list[nn.Module]:
+class _ReluLayers(NamedTuple):
+    """A ReLU MLP's layers: the Linear and ReLU layers before the output, and the (scalar) output layer."""
+
+    hidden: list[nn.Linear | nn.ReLU]
+    output: nn.Linear
+
+
+def _relu_modules(layers: nn.Module) -> _ReluLayers:
     modules = _modules(layers)
-    if not all(isinstance(m, (nn.Linear, nn.ReLU)) for m in modules) or not isinstance(modules[-1], nn.Linear):
+    hidden, output = [m for m in modules[:-1] if isinstance(m, (nn.Linear, nn.ReLU))], modules[-1]
+    if len(hidden) != len(modules) - 1 or not isinstance(output, nn.Linear):
         raise TypeError("mlp_linear_bounds needs Linear and ReLU layers ending in a Linear layer")
-    if modules[-1].out_features != 1:
-        raise TypeError(f"mlp_linear_bounds needs a scalar output, got {modules[-1].out_features}")
-    return modules
+    if output.out_features != 1:
+        raise TypeError(f"mlp_linear_bounds needs a scalar output, got {output.out_features}")
+    return _ReluLayers(hidden, output)
 
 
-def _ibp_with_preactivations(modules: list[nn.Module], lo: torch.Tensor, hi: torch.Tensor):
+def _ibp_with_preactivations(modules: _ReluLayers, lo: torch.Tensor, hi: torch.Tensor):
     """IBP's output bounds and the pre-activation bounds of every ReLU, in one pass."""
     pre: list[tuple[torch.Tensor, torch.Tensor]] = []
-    for layer in modules:
+    for layer in [*modules.hidden, modules.output]:
         if isinstance(layer, nn.ReLU):
             pre.append((lo, hi))
             lo, hi = layer(lo), layer(hi)
         else:
-            centre = nn.functional.linear(0.5 * (lo + hi), layer.weight, layer.bias)  # type: ignore[arg-type]
-            radius = nn.functional.linear(0.5 * (hi - lo), layer.weight.abs())  # type: ignore[operator]
+            centre = nn.functional.linear(0.5 * (lo + hi), layer.weight, layer.bias)
+            radius = nn.functional.linear(0.5 * (hi - lo), layer.weight.abs())
             lo, hi = centre - radius, centre + radius
     return lo, hi, pre
 
 
-def _linear_lower(modules: list[nn.Module], lo: torch.Tensor, hi: torch.Tensor,
+def _linear_lower(modules: _ReluLayers, lo: torch.Tensor, hi: torch.Tensor,
                   pre: list[tuple[torch.Tensor, torch.Tensor]], sign: float) -> torch.Tensor:
     """The backward pass: a lower bound (...,) of sign · y over the box, from linear ReLU relaxations."""
-    coefficient = sign * modules[-1].weight[0].expand(*lo.shape[:-1], -1)  # type: ignore[index]  # (..., width)
-    constant = sign * modules[-1].bias[0] * torch.ones(lo.shape[:-1], dtype=lo.dtype, device=lo.device)  # type: ignore[index]
+    coefficient = sign * modules.output.weight[0].expand(*lo.shape[:-1], -1)  # (..., width)
+    constant = sign * modules.output.bias[0] * torch.ones(lo.shape[:-1], dtype=lo.dtype, device=lo.device)
     relu_index = len(pre)
-    for layer in reversed(modules[:-1]):
+    for layer in reversed(modules.hidden):
         if isinstance(layer, nn.ReLU):
             relu_index -= 1
             l, u = pre[relu_index]
@@ -147,8 +157,8 @@ def _linear_lower(modules: list[nn.Module], lo: torch.Tensor, hi: torch.Tensor,
             constant = constant + (coefficient.clamp(max=0) * intercept).sum(-1)
             coefficient = coefficient * torch.where(coefficient >= 0, lower_slope, chord)
         else:
-            constant = constant + coefficient @ layer.bias  # type: ignore[operator]
-            coefficient = coefficient @ layer.weight  # type: ignore[operator]
+            constant = constant + coefficient @ layer.bias
+            coefficient = coefficient @ layer.weight
     centre, radius = 0.5 * (lo + hi), 0.5 * (hi - lo)
     return constant + (coefficient * centre).sum(-1) - (coefficient.abs() * radius).sum(-1)
 
@@ -219,9 +229,9 @@ def network_interval(network, states_lo: torch.Tensor, states_hi: torch.Tensor, 
         raise ValueError(f"method must be 'ibp' or 'crown', got {method!r}")
     if not supports_interval(network):
         raise TypeError(f"{type(network).__name__} has no interval bounds: its features need an interval twin")
-    points = ()
+    points: list[int] = []
     if exact and states_lo.ndim >= 1 and states_lo.numel():
-        points = (states_lo == states_hi).reshape(-1, states_lo.shape[-1]).all(dim=0).nonzero()[:, 0].tolist()  # type: ignore[assignment]
+        points = (states_lo == states_hi).reshape(-1, states_lo.shape[-1]).all(dim=0).nonzero()[:, 0].tolist()
     f_lo, f_hi = _feature_interval(network._features, states_lo, states_hi, points)
     dtype = network.body.layers[0].weight.dtype
     f_lo, f_hi = f_lo.to(dtype), f_hi.to(dtype)

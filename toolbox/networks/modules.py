@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from typing import Callable
+from typing import Callable, cast
 
 import torch
 from torch import nn
@@ -102,6 +102,21 @@ class MLP(nn.Module):
             raise ValueError(f"block_rows must be a positive integer or None, got {block_rows!r}")
         self.block_rows = block_rows
 
+    @property
+    def input_layer(self) -> nn.Linear:
+        """The first affine layer (``layers[0]``); its weight's dtype is the network's."""
+        return cast(nn.Linear, self.layers[0])  # built as a Linear in __init__ (Sequential indexes as Module)
+
+    @property
+    def output_layer(self) -> nn.Linear:
+        """The last affine layer (``layers[-1]``)."""
+        return cast(nn.Linear, self.layers[-1])
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The dtype of the weights (of the first layer)."""
+        return self.input_layer.weight.dtype
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(…, input_dim) -> (…, output_dim), each row bit-identical whatever the batch it is in.
 
@@ -156,7 +171,7 @@ class ValueNetwork(_FeatureNetwork):
     def head(self, features: torch.Tensor) -> torch.Tensor:
         """V from precomputed features φ(z): (…, input_dim) -> (…), in the network's dtype (value iteration
         assembles φ from parts, :mod:`toolbox.symbolic.separable`)."""
-        return self.body(features.to(self.body.layers[0].weight.dtype))[..., 0]  # type: ignore[arg-type]
+        return self.body(features.to(self.body.dtype))[..., 0]
 
     def head_from_parts(self, pair: torch.Tensor, opponent: torch.Tensor, separable) -> torch.Tensor:
         """V from φ given in the two parts of ``separable`` (:class:`~toolbox.symbolic.separable.SeparableFeatures`):
@@ -168,14 +183,14 @@ class ValueNetwork(_FeatureNetwork):
         :meth:`head` on the assembled φ up to float rounding (the first layer sums in another order), so
         value iteration uses it and the certified filters do not.
         """
-        first = self.body.layers[0]
+        first = self.body.input_layer
         dtype = first.weight.dtype
         P, I = pair.shape[:2]
-        x = torch.cat([pair.to(dtype), opponent.to(dtype)[:, None, :].expand(-1, I, -1)], dim=-1).reshape(P * I, -1)  # type: ignore[arg-type]
-        weight = first.weight.index_select(1, separable.order.to(first.weight.device))  # type: ignore[operator]
+        x = torch.cat([pair.to(dtype), opponent.to(dtype)[:, None, :].expand(-1, I, -1)], dim=-1).reshape(P * I, -1)
+        weight = first.weight.index_select(1, separable.order.to(first.weight.device))
         rows = self.body.block_rows or max(P * I, 1)
         rest = self.body.layers[1:]
-        out = [rest(torch.nn.functional.linear(x[i:i + rows], weight, first.bias)) for i in range(0, P * I, rows)]  # type: ignore[arg-type]
+        out = [rest(torch.nn.functional.linear(x[i:i + rows], weight, first.bias)) for i in range(0, P * I, rows)]
         return (torch.cat(out) if out else x.new_zeros(0, 1))[..., 0].reshape(P, I)
 
 
@@ -183,7 +198,7 @@ class ScoreNetwork(_FeatureNetwork):
     """h_L(z): a logit, ≥ 0 where inference is predicted to hold (paper Sec. 4.2)."""
 
     def forward(self, states: torch.Tensor) -> torch.Tensor:
-        return self.body(self._features(states).to(self.body.layers[0].weight.dtype))[..., 0].to(states.dtype)  # type: ignore[arg-type]
+        return self.body(self._features(states).to(self.body.dtype))[..., 0].to(states.dtype)
 
 
 class PolicyNetwork(_FeatureNetwork):
@@ -208,6 +223,8 @@ class PolicyNetwork(_FeatureNetwork):
 class OpponentPolicyNetwork(PolicyNetwork):
     """π_o(z, θ*): the opponent's action from the information state and its one-hot true type."""
 
+    # it takes the true types too: an opponent policy is not called where a PolicyNetwork is, but it shares
+    # the squashed MLP (and pickled networks keep the class hierarchy)
     def forward(self, states: torch.Tensor, true_types: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
         onehot = torch.nn.functional.one_hot(true_types.long(), self.spec.n_types).to(self.low.dtype)
         raw = self.body(torch.cat([self._features(states).to(self.low.dtype), onehot], dim=-1))

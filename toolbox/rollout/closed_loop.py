@@ -60,7 +60,7 @@ class RolloutResult:
             safety_score=self.safety_score[index], completed=self.completed[index],
             inference_failed=self.inference_failed[index], interventions=self.interventions[index],
             solver_failures=self.solver_failures[index], nan_values=self.nan_values[index],
-            states=pick(self.states), empty_bounds=self.empty_bounds[index], progress=pick(self.progress),  # type: ignore[index]
+            states=pick(self.states), empty_bounds=pick(self.empty_bounds), progress=pick(self.progress),
             completion_step=pick(self.completion_step), horizon=self.horizon)
 
     # ---- permissiveness ---------------------------------------------------------------------------
@@ -110,8 +110,6 @@ class RolloutResult:
 
     @staticmethod
     def concatenate(parts: list["RolloutResult"]) -> "RolloutResult":
-        states = None if any(p.states is None for p in parts) else torch.cat([p.states for p in parts])  # type: ignore[misc]
-
         def joined(name: str):
             return None if any(getattr(p, name) is None for p in parts) else torch.cat([getattr(p, name) for p in parts])
 
@@ -123,12 +121,22 @@ class RolloutResult:
             interventions=torch.cat([p.interventions for p in parts]),
             solver_failures=torch.cat([p.solver_failures for p in parts]),
             nan_values=torch.cat([p.nan_values for p in parts]),
-            states=states,
-            empty_bounds=torch.cat([p.empty_bounds for p in parts]),  # type: ignore[misc]
+            states=joined("states"),
+            empty_bounds=joined("empty_bounds"),  # never None (filled in by __post_init__)
             progress=joined("progress"),
             completion_step=joined("completion_step"),
             horizon=horizons.pop() if len(horizons) == 1 else 0,
         )
+
+
+def _progress_made(scenario: InteractionScenario, z: torch.Tensor, progress_0: torch.Tensor | None
+                   ) -> torch.Tensor | None:
+    """``task_progress(z) − progress_0``, or None if the scenario does not define progress."""
+    if progress_0 is None:
+        return None
+    progress_t = scenario.task_progress(z)
+    assert progress_t is not None  # a scenario defines progress at every state or at none
+    return progress_t - progress_0
 
 
 @torch.no_grad()
@@ -186,7 +194,7 @@ def rollout(
     solver_failures = torch.zeros(N, dtype=torch.int32, device=z.device)
     nan_values = torch.zeros(N, dtype=torch.int32, device=z.device)
     empty_bounds = torch.zeros(N, dtype=torch.int32, device=z.device)
-    trajectory = [z] if record else None
+    trajectory = [z]  # kept only if record
     for step in range(T):
         u_task = policy(z)
         if safety_filter is not None:
@@ -214,13 +222,13 @@ def rollout(
         completion_step = torch.where(now & ~completed, step + 1, completion_step).to(torch.int32)
         completed |= now
         if record:
-            trajectory.append(z)  # type: ignore[union-attr]
+            trajectory.append(z)
         if progress is not None:
             progress(1)
     return RolloutResult(
         safety_score=J, completed=completed, inference_failed=inference_failed, interventions=interventions,
         solver_failures=solver_failures, nan_values=nan_values,
-        states=torch.stack(trajectory, dim=1) if record else None, empty_bounds=empty_bounds,  # type: ignore[arg-type]
-        progress=None if progress_0 is None else scenario.task_progress(z) - progress_0,  # type: ignore[operator]
+        states=torch.stack(trajectory, dim=1) if record else None, empty_bounds=empty_bounds,
+        progress=_progress_made(scenario, z, progress_0),
         completion_step=completion_step, horizon=T,
     )

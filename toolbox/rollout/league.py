@@ -31,7 +31,7 @@ import dataclasses
 import itertools
 import math
 from dataclasses import asdict, dataclass
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
@@ -460,7 +460,8 @@ class MemberResult:
     @staticmethod
     def from_dict(data: dict) -> "MemberResult":
         known = {f.name for f in dataclasses.fields(MemberResult)}
-        return MemberResult(**{k: (float("nan") if v is None else v) for k, v in data.items() if k in known})  # type: ignore[arg-type]
+        values: dict[str, Any] = {k: (float("nan") if v is None else v) for k, v in data.items() if k in known}
+        return MemberResult(**values)
 
 
 @dataclass(frozen=True, eq=False)
@@ -548,8 +549,8 @@ class League:
         completed = torch.stack([r.completed for r in rollouts])[best, cols]
         failed = torch.stack([r.inference_failed for r in rollouts])[best, cols]
         interventions = torch.stack([r.interventions for r in rollouts])[best, cols]
-        progress = (torch.stack([r.progress for r in rollouts])[best, cols]  # type: ignore[misc]
-                    if all(r.progress is not None for r in rollouts) else None)
+        progresses = [r.progress for r in rollouts if r.progress is not None]
+        progress = torch.stack(progresses)[best, cols] if len(progresses) == len(rollouts) else None
         results = tuple(MemberResult.from_outcomes(m.name, m.describe(), r.safety_score, r.completed,
                                                    r.inference_failed, interventions=r.interventions,
                                                    horizon=self.horizon, progress=r.progress)

@@ -55,7 +55,7 @@ class InitialStates:
     def __len__(self) -> int:
         return int(self.states.shape[0])
 
-    def subset(self, index: torch.Tensor) -> "InitialStates":
+    def subset(self, index: torch.Tensor | slice) -> "InitialStates":
         return InitialStates(self.states[index], self.true_types[index], self.n_drawn)
 
 

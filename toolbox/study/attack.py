@@ -149,15 +149,20 @@ def run_attack(*, filter_name: str = "switch", physical: bool = False, n: int = 
     check_opponent_model(opponent_model)
     from toolbox import scenarios
     from toolbox.filters import make_filter
+    from toolbox.scenarios.capabilities import FilterNetworks, PhysicalBaseline, ProvidesNetworks, require
 
     check_positive_int(n, "n")
     start = time.perf_counter()
     sc = scenarios.get(scenario)
     flt = make_filter(sc, filter_name, level=0.0, physical=physical, fallback=fallback)
     value = getattr(flt, "value", None)
-    if value is None:
-        value = sc.physical_value if physical else sc.value  # type: ignore[attr-defined]
-    pool = default_members(sc, flt, adversary=sc.adversary if adversary is None else adversary,  # type: ignore[attr-defined]
+    if value is None:  # make_filter has checked the capability
+        value = (require(sc, PhysicalBaseline).physical_value if physical
+                 else require(sc, FilterNetworks).value)
+    if adversary is None:
+        adversary = require(sc, ProvidesNetworks, purpose="run_attack's default adversary",
+                            hint="pass adversary=").adversary
+    pool = default_members(sc, flt, adversary=adversary,
                            mpc_plans=mpc_plans, mpc_pieces=mpc_pieces, seed=attack_stream(seed, 1),
                            opponent_model=opponent_model)
     chosen = select_members(pool, list(members) if members is not None else None)

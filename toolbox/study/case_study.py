@@ -391,6 +391,7 @@ def compare_filters(sc, settings: StudySettings, *, executor=None, progress: boo
                               executor=executor, progress=progress)
         check_safety_scores(r)
         with torch.no_grad():
+            # every make_filter filter has its V as .value; the SafetyFilter protocol does not declare it
             inside = flt.value(initial.states) >= 0  # type: ignore[attr-defined]
         entry: dict[str, Any] = {"opponent": _describe(opponent), "volume": float(inside.float().mean())}
         for where, rows in (("all", torch.ones_like(inside)), ("omega0", inside)):
@@ -465,11 +466,13 @@ def _figures(sc, V, h_L, adversary, settings, result: StudyResult, out: Path) ->
     init = sc.sample_initial_states(64, np.random.default_rng(settings.trajectory_seed))
     flt = make_filter(sc, settings.filter, level=levels[0], fallback=settings.fallback)
     traj = rollout(sc, flt, adversary, init, record=True)
+    states = traj.states
+    assert states is not None  # record=True
     # show the trajectory whose class belief stayed closest to uniform the longest (the deceptive kind)
-    b_ped = traj.states[:, :, 7]  # type: ignore[index]
+    b_ped = states[:, :, 7]
     i = int((b_ped - 0.5).abs().mean(dim=1).argmin())
     paths.append(figures.plot_belief_trajectory(
-        traj.states[i].numpy(), sc.dt_s, sc.parameters.class_threshold, out / "belief_trajectory.png",  # type: ignore[index]
+        states[i].numpy(), sc.dt_s, sc.parameters.class_threshold, out / "belief_trajectory.png",
         title=f"b(ped) vs the adversary (true type: {sc.describe_type(int(init.true_types[i]))}, "
               f"J = {float(traj.safety_score[i]):.2f})"))
     return [str(p) for p in paths]

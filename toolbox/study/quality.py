@@ -125,18 +125,22 @@ def evaluate_quality(*, n: int = 20000, seed: int = 0, workers: int = 2, shard_s
     check_opponent_model(opponent_model)
     from toolbox import scenarios
     from toolbox.filters import make_filter
+    from toolbox.scenarios.capabilities import FilterNetworks, PhysicalBaseline, ProvidesNetworks, require
 
     start = time.perf_counter()
     sc = scenarios.get(scenario)
     quality_seed = stream(seed, "quality")  # its children are the proposal blocks; never a calibration stream
     belief = make_filter(sc, filter_name, level=0.0, fallback=fallback)
     physical_filter = make_filter(sc, filter_name, level=0.0, physical=True, fallback=fallback)
+    # both make_filter calls have checked the filter networks and the physical baseline
+    networks: FilterNetworks = require(sc, FilterNetworks)
+    baseline: PhysicalBaseline = require(sc, PhysicalBaseline)
     if opponent_model == "typed":
-        adversary_b = adversary_p = sc.adversary  # type: ignore[attr-defined]
+        adversary_b = adversary_p = require(sc, ProvidesNetworks, purpose="the typed opponent model").adversary
     else:
         adversary_b, adversary_p = free_adversary(sc, belief), free_adversary(sc, physical_filter)
-    init_b = sample_region(sc, SafeSetRegion(sc.value, 0.0), n, quality_seed, progress=progress).initial  # type: ignore[attr-defined]
-    init_p = (sample_region(sc, SafeSetRegion(sc.physical_value, 0.0), n, quality_seed, progress=progress).initial  # type: ignore[attr-defined]
+    init_b = sample_region(sc, SafeSetRegion(networks.value, 0.0), n, quality_seed, progress=progress).initial
+    init_p = (sample_region(sc, SafeSetRegion(baseline.physical_value, 0.0), n, quality_seed, progress=progress).initial
               if physical else None)
     executor = spawn_pool(workers) if workers > 1 else None
     def _run(flt, initial, *, confine: bool, adversary) -> RolloutResult:
@@ -163,8 +167,8 @@ def evaluate_quality(*, n: int = 20000, seed: int = 0, workers: int = 2, shard_s
             executor.shutdown()
     fresh = sc.sample_initial_states(n, generator(seed, "quality_volume"))
     with torch.no_grad():
-        vol_b = float((sc.value(fresh.states) >= 0).float().mean())  # type: ignore[attr-defined]
-        vol_p = float((sc.physical_value(fresh.states) >= 0).float().mean())  # type: ignore[attr-defined]
+        vol_b = float((networks.value(fresh.states) >= 0).float().mean())
+        vol_p = float((baseline.physical_value(fresh.states) >= 0).float().mean())
     held = ~rb.inference_failed
     unsafe = rb.unsafe
     report = QualityReport(

@@ -604,7 +604,8 @@ class TorchFunction:
             if key in values:
                 raise TypeError(f"input {key!r} of '{self.name}' given twice")
             values[key] = value
-        lows, highs, exact_positions = {}, {}, {}
+        lows, highs = {}, {}
+        exact_positions: dict[str, frozenset[int] | None] = {}  # None: every entry
         exact = dict(exact or {})
         unknown = set(exact) - set(names)
         if unknown:
@@ -618,7 +619,7 @@ class TorchFunction:
                 exact_positions[key] = frozenset(int(i) for i in exact.get(key, ()))
             else:
                 lows[key] = highs[key] = value
-                exact_positions[key] = None  # type: ignore[assignment]  # every entry
+                exact_positions[key] = None  # every entry
         lo_inputs, hi_inputs = self._bind((), lows), self._bind((), highs)
         for name, lo, hi in zip(names, lo_inputs, hi_inputs):
             if lo.shape != hi.shape:
@@ -645,14 +646,15 @@ class TorchFunction:
             batch_shape = torch.broadcast_shapes(*(x.shape[:-1] for x in inputs))
         except RuntimeError as error:
             raise ValueError(f"batch shapes of the inputs of '{self.name}' do not broadcast") from error
-        signature = tuple(frozenset(range(self._function.numel_in(i))) if exact_positions[n] is None
-                          else exact_positions[n] for i, n in enumerate(names))
+        signature = tuple(frozenset(range(self._function.numel_in(i))) if positions is None else positions
+                          for i, positions in enumerate(exact_positions[n] for n in names))
         compiled = self._interval_program(signature)
-        key = (dtype, device)  # type: ignore[assignment]
-        if key not in compiled.constants:
-            compiled.constants[key] = tuple(torch.tensor(v, dtype=dtype, device=device) for v in compiled.values)
+        constants_key = (dtype, device)
+        if constants_key not in compiled.constants:
+            compiled.constants[constants_key] = tuple(torch.tensor(v, dtype=dtype, device=device)
+                                                      for v in compiled.values)
         pairs = [x for pair in zip(lo_inputs, hi_inputs) for x in pair]
-        stacked = compiled.program(compiled.constants[key], dtype, batch_shape, *pairs)
+        stacked = compiled.program(compiled.constants[constants_key], dtype, batch_shape, *pairs)
         outputs = []
         for i, (lo, hi) in enumerate(stacked):
             if self._matrix_outputs:

@@ -26,6 +26,7 @@ import torch
 
 from toolbox.checks import check_nonnegative_int, check_positive_int
 from toolbox.conformal.regions import SafeSetRegion, sample_region
+from toolbox.networks.modules import OpponentPolicyNetwork
 from toolbox.rollout.closed_loop import rollout
 from toolbox.rollout.league import (ConstantPlan, DeceiveThenStrike, GreedyMember, League, LeadPursuit,
                                     ModelPredictiveSearch, NominalMember, default_constant_coordinates)
@@ -98,18 +99,19 @@ def _visited(scenario, safety_filter, adversary, initial: InitialStates, n: int,
     """``n`` states visited by the adversary's filtered rollouts from ``initial``, before any failure."""
     r = rollout(scenario, safety_filter, adversary, initial, record=True)
     z = r.states  # (N, T+1, n)
-    N, T1, _ = z.shape  # type: ignore[union-attr]
-    g = scenario.margin(z.reshape(-1, z.shape[-1]), check=False).reshape(N, T1)  # type: ignore[union-attr]
+    assert z is not None  # record=True
+    N, T1, _ = z.shape
+    g = scenario.margin(z.reshape(-1, z.shape[-1]), check=False).reshape(N, T1)
     alive = torch.cummin(g, dim=1).values >= 0  # no failure up to and including t
     alive[:, -1] = False  # the last state has no step left
     rows, cols = alive.nonzero(as_tuple=True)
     pick = torch.as_tensor(rng.choice(rows.numel(), size=min(n, rows.numel()), replace=False))
-    return InitialStates(z[rows[pick], cols[pick]], initial.true_types[rows[pick]], initial.n_drawn)  # type: ignore[index]
+    return InitialStates(z[rows[pick], cols[pick]], initial.true_types[rows[pick]], initial.n_drawn)
 
 
 def train_best_response(scenario: InteractionScenario, safety_filter, warm_start: torch.nn.Module,
                         settings: BestResponseSettings = BestResponseSettings(), *, progress: bool = True,
-                        log: Callable[[str], None] = print) -> tuple[torch.nn.Module, dict]:
+                        log: Callable[[str], None] = print) -> tuple[OpponentPolicyNetwork, dict]:
     """Distil the league's best responses against ``safety_filter`` into a copy of ``warm_start`` (DAgger).
 
     Args:
@@ -126,9 +128,9 @@ def train_best_response(scenario: InteractionScenario, safety_filter, warm_start
     """
     torch.manual_seed(settings.seed)
     start = time.perf_counter()
-    from toolbox.networks.modules import build_network
-
-    net = build_network(warm_start.spec, warm_start.feature_map)  # type: ignore[arg-type]
+    if not isinstance(warm_start, OpponentPolicyNetwork):
+        raise ValueError(f"warm_start must be an OpponentPolicyNetwork, got {type(warm_start).__name__}")
+    net = OpponentPolicyNetwork(warm_start.spec, warm_start.feature_map)  # build_network of its spec
     net.load_state_dict(warm_start.state_dict())
     net.train().requires_grad_(True)
     value = getattr(safety_filter, "value", None)
@@ -165,15 +167,17 @@ def train_best_response(scenario: InteractionScenario, safety_filter, warm_start
         visited = _visited(scenario, safety_filter, net, initial, settings.labels, rng)
         net.train()
         result = league.run(visited)
-        zs.append(visited.states), ts.append(visited.true_types), us.append(result.best_response_actions())  # type: ignore[func-returns-value]
+        zs.append(visited.states)
+        ts.append(visited.true_types)
+        us.append(result.best_response_actions())
         for name, c in result.wins:
             label_wins[name] += c
-        zs[-1] = net.feature_map(visited.states).to(net.low.dtype)  # type: ignore[operator]  # the fit reads features, computed once
+        zs[-1] = net.feature_map(visited.states).to(net.low.dtype)  # the fit reads features, computed once
         Z, Th, U = torch.cat(zs), torch.cat(ts), torch.cat(us)
         X = torch.cat([Z, scenario.true_type_onehot(Th).to(Z.dtype)], dim=-1)
         for _ in range(settings.fit_steps):
             idx = torch.as_tensor(fit_rng.integers(0, Z.shape[0], settings.batch_size))
-            loss = (((net.squash(net.body(X[idx])) - U[idx].to(X.dtype)) / span) ** 2).mean()  # type: ignore[operator]
+            loss = (((net.squash(net.body(X[idx])) - U[idx].to(X.dtype)) / span) ** 2).mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

@@ -77,7 +77,7 @@ def label_inference(scenario: InteractionScenario, safety_filter, opponent, init
     labels = []
     with tqdm(total=len(initial), desc="labelling h_L data", unit="traj", disable=not progress) as bar:
         for start in range(0, len(initial), shard_size):
-            part = initial.subset(slice(start, start + shard_size))  # type: ignore[arg-type]
+            part = initial.subset(slice(start, start + shard_size))
             result = rollout(scenario, safety_filter, opponent, part)
             labels.append(~result.inference_failed)
             bar.update(len(part))
@@ -205,7 +205,7 @@ def train_inference_score(scenario: InteractionScenario, safety_filter, opponent
         fail_rate = float((~y_val).float().mean()) if n_val else 0.0
         reject = min(0.5, settings.rejection_per_failure * fail_rate)
         tau = float(torch.quantile(logits_val, reject)) if n_val and reject > 0 else 0.0
-        net.body.layers[-1].bias -= tau  # type: ignore[assignment, operator]
+        net.body.output_layer.bias.sub_(tau)
         report = {"test": classification_report(net(test.states), y_test),
                   "validation": classification_report(net(train.states[n_fit:]), y_val),
                   "fit": classification_report(net(train.states[:n_fit]), y_fit),

@@ -27,7 +27,7 @@ from pathlib import Path
 import torch
 
 from toolbox.networks.artifacts import git_commit, load_network, network_hash, save_network
-from toolbox.scenarios.capabilities import Trainable, require
+from toolbox.scenarios.capabilities import FilterNetworks, ProvidesNetworks, Trainable, require
 from toolbox.synthesis.best_response import BestResponseSettings, train_best_response
 from toolbox.synthesis.inference_score import InferenceScoreSettings, train_inference_score
 from toolbox.synthesis.policies import AdversarySettings, FallbackSettings, train_adversary, train_fallback
@@ -207,7 +207,7 @@ def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "ru
     work = Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)
     sc = scenarios.get(scenario)
-    require(sc, Trainable, purpose="train_all")  # once, before any stage runs
+    trainable: Trainable = require(sc, Trainable, purpose="train_all")  # once, before any stage runs
     metrics: dict = {}
 
     stage_settings = {"value": cfg.value, "physical_value": cfg.physical_value, "fallback": cfg.fallback,
@@ -217,7 +217,7 @@ def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "ru
 
     def load(stage: str):
         meta = json.loads((work / f"{stage}.json").read_text())
-        return load_network(work / f"{stage}.safetensors", sc.feature_function(meta["spec"]["features"]))  # type: ignore[attr-defined]
+        return load_network(work / f"{stage}.safetensors", trainable.feature_function(meta["spec"]["features"]))
 
     def inputs(stage: str) -> dict[str, str]:
         # an upstream stage this run did not train is the shipped network (only the optional stages allow it)
@@ -263,14 +263,14 @@ def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "ru
                                               "best_score": r.best_score, "iterations": r.iterations,
                                               "bellman_targets": r.targets,
                                               "history": r.history, "wall_time_s": round(time.perf_counter() - t)})
-    for stage, vstage, settings, bound, feats in (  # type: ignore[assignment]
+    for stage, vstage, fallback_settings, bound, feats in (
             ("fallback", "value", cfg.fallback, sc.inferred_bound(), "belief_features"),
             ("physical_fallback", "physical_value", cfg.physical_fallback, sc.full_bound(), "physical_features")):
         if stage in stages and not done(stage):
             t = time.perf_counter()
-            actor, info = train_fallback(sc, load(vstage), bound, feats, settings, progress=progress)  # type: ignore[arg-type]
+            actor, info = train_fallback(sc, load(vstage), bound, feats, fallback_settings, progress=progress)
             info["wall_time_s"] = round(time.perf_counter() - t)
-            record(stage, actor, settings, info)
+            record(stage, actor, fallback_settings, info)
     def deployed(value_net, fallback_net):
         # the filter as make_filter deploys it: δ = 0 switch filter with the exact max–min fallback
         from toolbox.filters.fallback import MaxMinFallback
@@ -296,8 +296,11 @@ def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "ru
         from toolbox.rollout.opponents import free_adversary
 
         t = time.perf_counter()
-        value_net = load("value") if (work / "value.safetensors").exists() else sc.value  # type: ignore[attr-defined]
-        fallback_net = load("fallback") if (work / "fallback.safetensors").exists() else sc.fallback  # type: ignore[attr-defined]
+        shipped = "inference_score_free without this run's value and fallback"
+        value_net = (load("value") if (work / "value.safetensors").exists()
+                     else require(sc, FilterNetworks, purpose=shipped).value)
+        fallback_net = (load("fallback") if (work / "fallback.safetensors").exists()
+                        else require(sc, FilterNetworks, purpose=shipped).fallback)
         flt = deployed(value_net, fallback_net)
         net, info = train_inference_score(sc, flt, free_adversary(sc, flt), cfg.inference_score, progress=progress,
                                           label_cache=work / "inference_labels_free.safetensors")
@@ -313,8 +316,9 @@ def train_all(*, preset: str = "full", seed: int = 0, work_dir: str | Path = "ru
             from toolbox.filters import make_filter
 
             flt = make_filter(sc, "switch", level=0.0)
-        warm = load("adversary") if done("adversary") else sc.adversary  # type: ignore[attr-defined]
-        adversary, info = train_best_response(sc, flt, warm, cfg.adversary_br, progress=progress)  # type: ignore[assignment]
+        warm = (load("adversary") if done("adversary")
+                else require(sc, ProvidesNetworks, purpose="adversary_br without this run's adversary").adversary)
+        adversary, info = train_best_response(sc, flt, warm, cfg.adversary_br, progress=progress)
         info["wall_time_s"] = round(time.perf_counter() - t)
         info["filter"] = flt.describe()
         record("adversary_br", adversary, cfg.adversary_br, info)

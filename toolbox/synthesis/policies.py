@@ -172,7 +172,9 @@ def _greedy_dataset(scenario, safety_filter, n: int, rng: np.random.Generator) -
     for _ in range(scenario.horizon):
         u_e = safety_filter.filter(z, scenario.task_policy(z, check=False)).actions
         u_o = greedy(z, theta)
-        states.append(z), types.append(theta), actions.append(u_o)  # type: ignore[func-returns-value]
+        states.append(z)
+        types.append(theta)
+        actions.append(u_o)
         z = scenario.step(z, u_e, scenario.project_to_true_type(z, theta, u_o), check=False)
     return torch.cat(states), torch.cat(types), torch.cat(actions)
 

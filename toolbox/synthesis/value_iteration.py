@@ -325,7 +325,8 @@ def train_value(
     from tqdm.auto import tqdm
 
     torch.manual_seed(torch_seed(settings.seed, "value_init"))
-    features = require(scenario, Trainable, purpose="train_value").feature_function(settings.features)
+    trainable: Trainable = require(scenario, Trainable, purpose="train_value")
+    features = trainable.feature_function(settings.features)
     in_dim = int(features(torch.zeros(1, scenario.state_dim, dtype=scenario.dtype)).shape[-1])
     spec = NetworkSpec(kind="value", features=settings.features, input_dim=in_dim, output_dim=1,
                        width=settings.width, depth=settings.depth, activation="relu")
@@ -370,7 +371,7 @@ def train_value(
     last_ckpt = time.perf_counter()
     if state["iteration"] == 0 and state["adam_steps"] == 0:
         z = torch.cat([scenario.sample_initial_states(4096, data_rng).states,
-                       scenario.draw_training_states(4096, data_rng)])  # type: ignore[attr-defined]
+                       trainable.draw_training_states(4096, data_rng)])
         g_s = shaped_margin(scenario.margin(z, check=False))
         fit(z, g_s, settings.warmup_steps)
         target.load_state_dict(value.state_dict())
@@ -385,7 +386,7 @@ def train_value(
             roll_z, roll_y = _collect_rollouts(scenario, target, bound, settings, data_rng, gamma, torch_gen,
                                                separable)
             fresh = torch.cat([scenario.sample_initial_states(settings.fresh_states, data_rng).states,
-                               scenario.draw_training_states(settings.broad_states, data_rng)])  # type: ignore[attr-defined]
+                               trainable.draw_training_states(settings.broad_states, data_rng)])
             if replay.shape[0]:
                 fresh = torch.cat([fresh, _replay_sample(replay, target, settings, data_rng)])
             fresh_y, _ = bellman_targets(scenario, target, bound, fresh, gamma, settings.chunk_rows, separable)
