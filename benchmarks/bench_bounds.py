@@ -44,8 +44,8 @@ def main() -> None:
     sc.successor_box(z, u, low, high)  # lowers the box twins once
     boxes = {}
     start = time.perf_counter()
-    ego = sc._ego_step(z, u)
-    opp_lo, opp_hi = sc._opponent_step.interval(z, (low, high))
+    ego = sc.ego_successors(z, u)
+    opp_lo, opp_hi = sc.opponent_successor_interval(z, low, high)
     boxes["natural interval of Bayes' rule"] = (torch.cat([ego, opp_lo], -1), torch.cat([ego, opp_hi], -1),
                                                 time.perf_counter() - start)
     start = time.perf_counter()

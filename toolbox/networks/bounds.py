@@ -184,7 +184,7 @@ def mlp_lower_bound_cascade(layers: nn.Module, lo: torch.Tensor, hi: torch.Tenso
 def supports_interval(network) -> bool:
     """Whether :func:`network_interval` can bound ``network``: a feature network (V, h_L) whose feature
     Function has an interval twin."""
-    features = getattr(network, "_features", None)
+    features = getattr(network, "feature_map", None)
     return hasattr(network, "body") and callable(getattr(features, "interval", None))
 
 
@@ -232,7 +232,7 @@ def network_interval(network, states_lo: torch.Tensor, states_hi: torch.Tensor, 
     points: list[int] = []
     if exact and states_lo.ndim >= 1 and states_lo.numel():
         points = (states_lo == states_hi).reshape(-1, states_lo.shape[-1]).all(dim=0).nonzero()[:, 0].tolist()
-    f_lo, f_hi = _feature_interval(network._features, states_lo, states_hi, points)
+    f_lo, f_hi = _feature_interval(network.feature_map, states_lo, states_hi, points)
     dtype = network.body.layers[0].weight.dtype
     f_lo, f_hi = f_lo.to(dtype), f_hi.to(dtype)
     if method == "crown" and refine_below is not None and lower_only:

@@ -339,6 +339,14 @@ class InteractionScenario(abc.ABC):
         not depend on u_e. No input checks."""
         return _outputs(self._opponent_step(states, opponent_actions))[0]
 
+    def opponent_successor_interval(self, states: torch.Tensor, opponent_low: torch.Tensor,
+                                    opponent_high: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The natural interval extension of :meth:`opponent_successors` over u_o in [opponent_low,
+        opponent_high]: (…, n − n_e) low and high, the interval twin of F_opponent (its belief part is much
+        looser than :meth:`successor_box`'s). No input checks."""
+        low, high = self._opponent_step.interval(states, (opponent_low, opponent_high))
+        return low, high
+
     def successors_grid(self, states: torch.Tensor, ego_actions: torch.Tensor, opponent_actions: torch.Tensor
                         ) -> torch.Tensor:
         """F for every (u_e^i, u_o^k) pair: (B, n), (B, I, m_e), (B, K, m_o) -> (B, I, K, n)."""
