@@ -4,7 +4,8 @@
   uninterrupted run and recomputes nothing it had finished (the finished files are not rewritten, and the
   restored certificate keeps its first run's wall time).
 * A worker process that dies (``os._exit`` through the test hook `FAULT_SHARD_ENV`) is retried, and one that
-  always dies is reported by `ShardFailedError`, in a process pool and on Ray.
+  always dies is reported by `ShardFailedError`, in a process pool and on Ray. A broken pool is replaced from
+  its recipe (`toolbox.checks.PoolRecipe`); one made without a recipe is reported, not rebuilt.
 """
 
 import json
@@ -22,6 +23,7 @@ import torch
 
 import toolbox
 from toolbox import scenarios
+from toolbox.checks import PoolRecipe, RecordedProcessPool
 from toolbox.conformal import Certificate, verify
 from toolbox.conformal.verify import FAULT_ONCE_ENV, FAULT_SHARD_ENV, ShardFailedError
 from toolbox.filters import make_filter
@@ -145,9 +147,13 @@ def _same(first, second):
         assert torch.equal(getattr(first.rollouts, name), getattr(second.rollouts, name))
 
 
+def _recipe() -> PoolRecipe:
+    return PoolRecipe(2, mp_context=multiprocessing.get_context("spawn"), initializer=torch.set_num_threads,
+                      initargs=(1,))
+
+
 def _pool():
-    return ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn"), initializer=torch.set_num_threads,
-                               initargs=(1,))
+    return _recipe().create()
 
 
 @pytest.mark.slow
@@ -201,22 +207,41 @@ def test_a_ray_worker_killed_is_retried(corridor, corridor_filter, tmp_path, mon
     _same(reference, retried)
 
 
-class _BreaksOnSubmit(ProcessPoolExecutor):
-    """A pool that reports itself broken on its ``breaks_at``-th submission, as a pool does when a worker died
-    between two submissions (the race the CI run of 2026-12-15 hit)."""
+class _BreaksAtSubmission:
+    """Makes a pool report itself broken on its ``breaks_at``-th submission (and, with ``stays_broken``, on every
+    later one, as a broken pool does), as a pool does when a worker died between two submissions (the race
+    the CI run of 2026-12-15 hit)."""
+
+    breaks_at: int
+    submitted: int
+    stays_broken = False
+
+    def submit(self, fn, /, *args, **kwargs):
+        self.submitted += 1
+        if self.submitted == self.breaks_at or (self.stays_broken and self.submitted > self.breaks_at):
+            from concurrent.futures.process import BrokenProcessPool
+
+            raise BrokenProcessPool("a child process terminated abruptly (injected at submit)")
+        return super().submit(fn, *args, **kwargs)
+
+
+class _BreaksOnSubmit(_BreaksAtSubmission, RecordedProcessPool):
+    """A pool with a recipe (as `toolbox.checks.spawn_pool` makes) that breaks on a submission."""
+
+    def __init__(self, breaks_at: int):
+        super().__init__(_recipe())
+        self.breaks_at, self.submitted = breaks_at, 0
+
+
+class _PlainBreaksOnSubmit(_BreaksAtSubmission, ProcessPoolExecutor):
+    """A ``ProcessPoolExecutor`` made directly (no recipe) that breaks on a submission, for good."""
+
+    stays_broken = True
 
     def __init__(self, breaks_at: int):
         super().__init__(2, mp_context=multiprocessing.get_context("spawn"), initializer=torch.set_num_threads,
                          initargs=(1,))
         self.breaks_at, self.submitted = breaks_at, 0
-
-    def submit(self, fn, /, *args, **kwargs):
-        self.submitted += 1
-        if self.submitted == self.breaks_at:
-            from concurrent.futures.process import BrokenProcessPool
-
-            raise BrokenProcessPool("a child process terminated abruptly (injected at submit)")
-        return super().submit(fn, *args, **kwargs)
 
 
 @pytest.mark.slow
@@ -229,3 +254,13 @@ def test_a_pool_that_breaks_at_submission_is_replaced_and_loses_no_shard(corrido
     finally:
         pool.shutdown(wait=True)
     _same(recovered, reference)
+
+
+def test_a_broken_pool_without_a_recipe_is_reported_not_rebuilt(corridor, corridor_filter):
+    pool = _PlainBreaksOnSubmit(breaks_at=1)  # broken before any worker starts
+    try:
+        with pytest.warns(RuntimeWarning, match="resubmitting"), \
+                pytest.raises(ShardFailedError, match="cannot be rebuilt.*PoolRecipe"):
+            _corridor_run(corridor, corridor_filter, pool)
+    finally:
+        pool.shutdown(wait=True)

@@ -2,7 +2,8 @@
 
 Each check returns the normalised value or raises a ValueError naming the argument; the ``*_argument``
 variants are ``argparse`` types (they raise ``argparse.ArgumentTypeError``). :func:`spawn_pool` is the
-process pool that the CLI and the studies run rollout shards in.
+process pool that the CLI and the studies run rollout shards in; it keeps the :class:`PoolRecipe` it was made
+from, so that a broken one can be replaced by another like it.
 """
 
 from __future__ import annotations
@@ -10,12 +11,14 @@ from __future__ import annotations
 import argparse
 import math
 import numbers
-from typing import Any
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from typing import Any, Callable
 
 import numpy as np
 
 __all__ = ["check_positive_int", "check_nonnegative_int", "check_level", "positive_int_argument",
-           "nonnegative_int_argument", "one_torch_thread", "spawn_pool"]
+           "nonnegative_int_argument", "one_torch_thread", "spawn_pool", "PoolRecipe", "RecordedProcessPool"]
 
 
 def _is_integer(value: object) -> bool:
@@ -72,11 +75,53 @@ def one_torch_thread() -> None:
     torch.set_num_threads(1)
 
 
-def spawn_pool(workers: int):
-    """A ``ProcessPoolExecutor`` of ``workers`` spawned processes (not forked: torch and CasADi state is not
-    fork-safe), each with one torch thread."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
+@dataclass(frozen=True)
+class PoolRecipe:
+    """The arguments a process pool is made with, kept so that another like it can be made.
 
-    return ProcessPoolExecutor(check_positive_int(workers, "workers"), mp_context=multiprocessing.get_context("spawn"),
-                               initializer=one_torch_thread)
+    ``toolbox.conformal.verify`` sizes its window of shards in flight by ``workers`` and replaces a broken pool
+    by ``recipe.create()``; it can do so only for a pool that keeps its recipe (:class:`RecordedProcessPool`:
+    :func:`spawn_pool`, or ``PoolRecipe(...).create()``), as the standard library keeps no public record of
+    the arguments of a ``ProcessPoolExecutor``.
+
+    Attributes:
+        workers: the number of worker processes (a positive integer).
+        mp_context: the multiprocessing context (None: the default start method).
+        initializer: called in every worker when it starts (None: nothing).
+        initargs: the initializer's arguments.
+    """
+
+    workers: int
+    mp_context: Any = None
+    initializer: Callable[..., object] | None = None
+    initargs: tuple[Any, ...] = ()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "workers", check_positive_int(self.workers, "workers"))
+        object.__setattr__(self, "initargs", tuple(self.initargs))
+
+    def create(self) -> RecordedProcessPool:
+        """A new pool made from this recipe (no process starts before its first submission)."""
+        return RecordedProcessPool(self)
+
+
+class RecordedProcessPool(ProcessPoolExecutor):
+    """A ``ProcessPoolExecutor`` that keeps the :class:`PoolRecipe` it was made from.
+
+    Attributes:
+        recipe: the recipe (``recipe.create()`` makes another pool like this one).
+    """
+
+    def __init__(self, recipe: PoolRecipe) -> None:
+        super().__init__(recipe.workers, mp_context=recipe.mp_context, initializer=recipe.initializer,
+                         initargs=recipe.initargs)
+        self.recipe = recipe
+
+
+def spawn_pool(workers: int) -> RecordedProcessPool:
+    """A ``ProcessPoolExecutor`` of ``workers`` spawned processes (not forked: torch and CasADi state is not
+    fork-safe), each with one torch thread; it keeps its :class:`PoolRecipe`."""
+    import multiprocessing
+
+    return PoolRecipe(check_positive_int(workers, "workers"), multiprocessing.get_context("spawn"),
+                      one_torch_thread).create()

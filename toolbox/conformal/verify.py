@@ -46,6 +46,7 @@ from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Optional, U
 
 import numpy as np
 
+from toolbox.checks import PoolRecipe, RecordedProcessPool
 from toolbox.conformal.bounds import _check_open_unit
 from toolbox.conformal.certificate import METHODS, Certificate, certify
 
@@ -209,8 +210,10 @@ def verify(
         checkpoint_dir: save every finished shard and the certificate under this directory
             (`toolbox.conformal.checkpoint.CheckpointStore`); a rerun with the same arguments reuses them.
         retries: how many times a shard whose worker process died is resubmitted (a non-negative integer).
+            A broken process pool is replaced by a new one if it keeps its recipe (`toolbox.checks.spawn_pool`,
+            ``toolbox.checks.PoolRecipe(...).create()``); otherwise its shards fail with `ShardFailedError`.
         max_in_flight: shards submitted to ``executor`` ahead of the one being gathered; defaults to twice
-            the executor's workers (at least 4).
+            the workers of a pool that keeps its recipe (at least 4), else 4.
         **deprecated: ``n`` (now ``n_samples``) and ``return_rollouts`` (the rollouts are always in the
             result with ``keep_trials``), accepted with a DeprecationWarning.
 
@@ -558,7 +561,8 @@ def _run_shards(scenario, safety_filter, opponent, shards: Iterable[tuple[int, n
 
     threads = isinstance(executor, ThreadPoolExecutor)
     payload = None if threads else _Payload.of(scenario, safety_filter, opponent, executor)
-    limit = window or max(4, 2 * int(getattr(executor, "_max_workers", 2) or 2))
+    recipe = _recipe(executor)
+    limit = window or max(4, 2 * (recipe.workers if recipe is not None else 2))
     current, owned = executor, None
 
     def submit(index: int, states: np.ndarray, types: np.ndarray):
@@ -659,16 +663,21 @@ def _returned(future) -> bool:
     return future.done() and future.exception() is None
 
 
-def _fresh_pool(pool, error: BaseException):
-    """A new ProcessPoolExecutor like the broken ``pool`` (same size, start method and initializer)."""
-    from concurrent.futures import ProcessPoolExecutor
+def _recipe(executor) -> Optional[PoolRecipe]:
+    """The recipe of a pool made by toolbox (`toolbox.checks.spawn_pool`, ``PoolRecipe(...).create()``, or a
+    replacement made here); None for any other executor, whose arguments are not known."""
+    return executor.recipe if isinstance(executor, RecordedProcessPool) else None
 
-    try:
-        return ProcessPoolExecutor(pool._max_workers, mp_context=pool._mp_context, initializer=pool._initializer,
-                                   initargs=pool._initargs)
-    except AttributeError as missing:
-        raise ShardFailedError(f"the process pool broke ({error}) and cannot be rebuilt ({missing}); pass a fresh "
-                               f"executor") from error
+
+def _fresh_pool(pool, error: BaseException) -> RecordedProcessPool:
+    """A new pool like the broken ``pool`` (same size, start method and initializer), from its recipe."""
+    recipe = _recipe(pool)
+    if recipe is None:
+        raise ShardFailedError(f"the process pool broke ({error}) and cannot be rebuilt: {type(pool).__name__} "
+                               f"does not keep the arguments it was made with (make it with "
+                               f"toolbox.checks.spawn_pool or PoolRecipe(...).create()); pass a fresh executor"
+                               ) from error
+    return recipe.create()
 
 
 def _shard_arrays(initial: InitialStates, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
