@@ -8,7 +8,7 @@ run so that they share the machine's load; the median of ``--repeats`` is report
 1. **targets on a batch** (``bellman_targets`` on P_0 states): the whole feature map per (ego, opponent) pair
    ("before") against the features that read only the opponent/belief part evaluated once per opponent
    candidate ("separable");
-2. **collected rollouts** (``_collect_rollouts``, the on-policy data of each iteration): every trajectory
+2. **collected rollouts** (``collect_rollouts``, the on-policy data of each iteration): every trajectory
    stepped for the whole horizon ("before") against only the live rows, with separable features ("after").
    Targets/s counts the targets the iteration keeps (states of live trajectories), the same in both modes
    by construction.
@@ -26,7 +26,7 @@ import torch
 
 from toolbox import scenarios
 from toolbox.conformal.streams import generator
-from toolbox.synthesis.value_iteration import ValueIterationSettings, _collect_rollouts, bellman_targets
+from toolbox.synthesis.value_iteration import ValueIterationSettings, collect_rollouts, bellman_targets
 
 
 def main() -> None:
@@ -52,10 +52,10 @@ def main() -> None:
     modes = {
         "batch/before": lambda: bellman_targets(sc, target, bound, states, 0.99, base.chunk_rows),
         "batch/separable": lambda: bellman_targets(sc, target, bound, states, 0.99, base.chunk_rows, separable),
-        "rollouts/before": lambda: _collect_rollouts(sc, target, bound, replace(base, live_rows_only=False,
+        "rollouts/before": lambda: collect_rollouts(sc, target, bound, replace(base, live_rows_only=False,
                                                                                  league_fraction=0.0),
                                                      generator(0, "value_data"), 0.99, torch.Generator().manual_seed(0)),
-        "rollouts/after": lambda: _collect_rollouts(sc, target, bound, replace(base, league_fraction=0.0),
+        "rollouts/after": lambda: collect_rollouts(sc, target, bound, replace(base, league_fraction=0.0),
                                                     generator(0, "value_data"), 0.99, torch.Generator().manual_seed(0),
                                                     separable),
     }

@@ -17,7 +17,7 @@ from toolbox import scenarios
 from toolbox.conformal.streams import generator
 from toolbox.filters.maxmin import ego_candidates, minimax_grid
 from toolbox.symbolic.separable import SeparableFeatures, separate
-from toolbox.synthesis.value_iteration import (ValueIterationSettings, _collect_rollouts, _replay_sample,
+from toolbox.synthesis.value_iteration import (ValueIterationSettings, collect_rollouts, _replay_sample,
                                                evaluate_deployed)
 
 
@@ -98,7 +98,7 @@ def test_live_rows_keep_exactly_the_targets_of_the_full_collection(sc, league_fr
     out = {}
     with torch.no_grad():
         for live in (False, True):
-            out[live] = _collect_rollouts(sc, sc.value, sc.inferred_bound(), replace(settings, live_rows_only=live),
+            out[live] = collect_rollouts(sc, sc.value, sc.inferred_bound(), replace(settings, live_rows_only=live),
                                           generator(0, "value_data"), 0.99, torch.Generator().manual_seed(0))
     (z0, y0), (z1, y1) = out[False], out[True]
     assert z0.shape == z1.shape and z0.shape[0] > 6

@@ -17,7 +17,7 @@ from typing import Any
 
 from toolbox.checks import check_level as as_level  # the one level check, under the name certificates use
 
-__all__ = ["as_level", "object_hash", "safe_describe"]
+__all__ = ["as_level", "object_hash", "safe_describe", "describe"]
 
 _MAX_DEPTH = 3
 
@@ -108,3 +108,9 @@ def safe_describe(thing: Any) -> str:
         return str(describe())
     except Exception:  # noqa: BLE001 (see above)
         return ""
+
+
+def describe(thing: Any) -> str:
+    """``thing.describe()``, or the name of its type if it has none or it raises (what a certificate or a
+    report records of a filter or an opponent)."""
+    return safe_describe(thing) or type(thing).__name__

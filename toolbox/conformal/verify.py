@@ -934,10 +934,6 @@ def _scenario_attribute(scenario: Any, name: str) -> Any:
 
 
 def _describe(thing: Any) -> str:
-    describe = getattr(thing, "describe", None)
-    if callable(describe):
-        try:
-            return str(describe())
-        except Exception:  # noqa: BLE001 (a description must never break a verification)
-            pass
-    return type(thing).__name__
+    from toolbox.identity import describe
+
+    return describe(thing)

@@ -31,7 +31,8 @@ from toolbox.conformal.certificate import Certificate, certify
 from toolbox.conformal.checkpoint import CheckpointStore, fingerprint
 from toolbox.conformal.regions import SafeSetRegion, TrustedInferenceRegion, sample_region
 from toolbox.conformal.studies import LevelSweep, locate_baseline_level, rejection_rates
-from toolbox.conformal.verify import _describe, check_safety_scores, rollout_in_shards
+from toolbox.conformal.verify import check_safety_scores, rollout_in_shards
+from toolbox.identity import describe as _describe
 from toolbox.scenarios.base import InitialStates
 from toolbox.scenarios.capabilities import ProvidesNetworks, require
 

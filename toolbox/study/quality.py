@@ -20,7 +20,8 @@ import torch
 from toolbox.checks import spawn_pool
 from toolbox.conformal.regions import SafeSetRegion, sample_region
 from toolbox.conformal.streams import generator, stream
-from toolbox.conformal.verify import _describe, rollout_in_shards
+from toolbox.conformal.verify import rollout_in_shards
+from toolbox.identity import describe as _describe
 from toolbox.rollout.closed_loop import RolloutResult
 
 __all__ = ["QualityReport", "evaluate_quality"]

@@ -28,7 +28,8 @@ from toolbox.scenarios.base import InteractionScenario, OpponentBound, box_verti
 from toolbox.scenarios.capabilities import Trainable, require
 from toolbox.synthesis.minimax import minimax_grid, shaped_margin
 
-__all__ = ["ValueIterationSettings", "ValueIterationResult", "train_value", "bellman_targets", "evaluate_deployed"]
+__all__ = ["ValueIterationSettings", "ValueIterationResult", "train_value", "bellman_targets", "evaluate_deployed",
+           "collect_rollouts"]
 
 
 @dataclass(frozen=True)
@@ -178,7 +179,7 @@ def _league_opponents(scenario) -> list:
 
 
 @torch.no_grad()
-def _collect_rollouts(scenario, value_target, bound, settings, rng: np.random.Generator, gamma: float,
+def collect_rollouts(scenario, value_target, bound, settings, rng: np.random.Generator, gamma: float,
                       torch_gen: torch.Generator, separable=None):
     """Closed-loop states of the current switch filter (δ = 0, greedy minimax fallback) and variants.
 
@@ -383,7 +384,7 @@ def train_value(
             break
         gamma = settings.gamma(elapsed / settings.time_budget_s)
         with torch.no_grad():
-            roll_z, roll_y = _collect_rollouts(scenario, target, bound, settings, data_rng, gamma, torch_gen,
+            roll_z, roll_y = collect_rollouts(scenario, target, bound, settings, data_rng, gamma, torch_gen,
                                                separable)
             fresh = torch.cat([scenario.sample_initial_states(settings.fresh_states, data_rng).states,
                                trainable.draw_training_states(settings.broad_states, data_rng)])
