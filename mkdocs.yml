@@ -93,6 +93,7 @@ nav:
       - Scenarios:
           - toolbox.scenarios.base: api/scenarios-base.md
           - toolbox.scenarios.declaration: api/scenarios-declaration.md
+          - toolbox.scenarios.bounds: api/scenarios-bounds.md
           - toolbox.scenarios.capabilities: api/scenarios-capabilities.md
           - toolbox.scenarios.vehicle_pedestrian: api/scenarios-vehicle_pedestrian.md
           - toolbox.scenarios.corridor: api/scenarios-corridor.md

@@ -1,5 +1,9 @@
 """A scenario: a symbolic interaction system plus margin, task policy and P_0, with batched torch numerics.
 
+The opponent sets (Û(z), D) live in :mod:`toolbox.scenarios.bounds`, input checks in
+:mod:`toolbox.scenarios.validation`, the frozen declaration in :mod:`toolbox.scenarios.declaration`; their
+names are re-exported here.
+
 Every batched number here comes from lowering a CasADi Function (``toolbox.symbolic.lowering``);
 nothing is re-typed by hand.
 """
@@ -18,6 +22,7 @@ from toolbox.checks import check_positive_int
 from toolbox.dynamics.joint import BeliefStepBounds, JointSystem
 from toolbox.scenarios.validation import check_batch, check_beliefs
 from toolbox.symbolic.adapters import outputs as _outputs
+from toolbox.scenarios.bounds import FullBound, InferredBound, OpponentBound, candidate_box, compact_candidates
 from toolbox.symbolic.boxes import box_vertices_and_centre
 from toolbox.symbolic.lowering import lower
 
@@ -57,70 +62,6 @@ class InitialStates:
 
     def subset(self, index: torch.Tensor | slice) -> "InitialStates":
         return InitialStates(self.states[index], self.true_types[index], self.n_drawn)
-
-
-class OpponentBound(abc.ABC):
-    """A set of opponent actions that a filter guards against, given as finite candidates per state."""
-
-    @abc.abstractmethod
-    def candidates(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, K, m_o) candidate actions and a (B, K) bool mask of the valid ones."""
-
-    @abc.abstractmethod
-    def contains(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """(B,) bool: whether each action lies in the bound at its state."""
-
-    def bounding_box(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(B, m_o) low and high corners of a box holding every valid candidate, and (B,) bool "has a
-        valid candidate" (where False, the corners are 0). By default the box of the candidates."""
-        candidates, mask = self.candidates(states)
-        return candidate_box(candidates, mask)
-
-    def describe(self) -> str:
-        return type(self).__name__
-
-    def boxes(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
-        """The boxes whose union the bound is: (B, J, m_o) low and high corners and a (B, J) bool mask of
-        the ones in the set, or None if the bound is not a union of boxes (opponent-set refinement,
-        :mod:`toolbox.filters.refinement`, needs them)."""
-        return None
-
-
-def candidate_box(candidates: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Bounding box of the valid candidates (B, K, m) under mask (B, K): low, high (B, m) and (B,) any valid."""
-    big = torch.finfo(candidates.dtype).max
-    valid = mask[..., None]
-    any_valid = mask.any(dim=1)
-    low = torch.where(valid, candidates, torch.full_like(candidates, big)).amin(dim=1)
-    high = torch.where(valid, candidates, torch.full_like(candidates, -big)).amax(dim=1)
-    keep = any_valid[:, None]
-    return torch.where(keep, low, 0.0), torch.where(keep, high, 0.0), any_valid
-
-
-def compact_candidates(candidates: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Drop invalid and duplicate candidates; keep the first K_max columns (K_max = most valid in a row).
-
-    The set of valid candidates per row is unchanged, so min over it is unchanged.
-    """
-    B, K, m = candidates.shape
-    big = torch.finfo(candidates.dtype).max
-    keyed = torch.where(mask[..., None], candidates, torch.full_like(candidates, big))
-    order = torch.arange(K, device=candidates.device).expand(B, K)
-    for j in reversed(range(m)):  # lexicographic sort by stable sorts, last key first
-        col = torch.gather(keyed[..., j], 1, order)
-        idx = torch.sort(col, dim=1, stable=True).indices
-        order = torch.gather(order, 1, idx)
-    sorted_c = torch.gather(keyed, 1, order[..., None].expand(B, K, m))
-    sorted_m = torch.gather(mask, 1, order)
-    duplicate = torch.zeros_like(sorted_m)
-    duplicate[:, 1:] = (sorted_c[:, 1:] == sorted_c[:, :-1]).all(dim=-1)
-    keep = sorted_m & ~duplicate
-    k_max = max(int(keep.sum(dim=1).max()), 1) if B else 1  # a batch of 0 rows keeps one (masked) column
-    front = torch.sort((~keep).to(torch.int8), dim=1, stable=True).indices[:, :k_max]
-    return (
-        torch.gather(sorted_c, 1, front[..., None].expand(B, k_max, m)),
-        torch.gather(keep, 1, front),
-    )
 
 
 class InteractionScenario(abc.ABC):
@@ -427,9 +368,7 @@ class InteractionScenario(abc.ABC):
         """Box of Û(z), the union of the plausible type boxes: (B, m_o) low, high, (B,) bool "Û(z) ≠ ∅"
         (where False, the corners are 0). Equal to the box of :meth:`opponent_candidates`."""
         low, high = self.type_boxes(states)  # (B, n_types, m)
-        nb, np_ = self.system.hypotheses.belief_dim, self.physical_dim
-        (mask,) = _outputs(self._plausible(states[..., np_:np_ + nb], self._thresholds(thresholds)))
-        plausible = mask > 0.5
+        plausible = self.plausible_types(states, thresholds)
         big = torch.finfo(low.dtype).max
         any_plausible = plausible.any(dim=1, keepdim=True)
         box_low = torch.where(plausible[..., None], low, big).amin(dim=1)
@@ -488,12 +427,11 @@ class InteractionScenario(abc.ABC):
         """The nearest point of Û(z) = ∪ plausible U_θ(x) to u_o (Euclidean): the Inference Hypothesis,
         enforced. Used to measure the filter when inference holds."""
         low, high = self.type_boxes(states)  # (B, n_types, m)
-        nb, np_ = self.system.hypotheses.belief_dim, self.physical_dim
-        (mask,) = _outputs(self._plausible(states[..., np_:np_ + nb], self._thresholds(thresholds)))
+        plausible = self.plausible_types(states, thresholds)
         u = opponent_actions[:, None, :]
         nearest = torch.minimum(torch.maximum(u, low), high)
         dist = ((nearest - u) ** 2).sum(-1)
-        dist = torch.where(mask > 0.5, dist, torch.full_like(dist, float("inf")))
+        dist = torch.where(plausible, dist, torch.full_like(dist, float("inf")))
         best = dist.argmin(dim=1)
         return nearest[torch.arange(states.shape[0], device=states.device), best]
 
@@ -545,68 +483,3 @@ class InteractionScenario(abc.ABC):
         """(B,) a measure of task progress at this state (e.g. metres along the road), for the
         permissiveness figures; None (the default) if the scenario has none."""
         return None
-
-
-class InferredBound(OpponentBound):
-    """Û(z) = ∪ of U_θ(x) over types θ with b(θ_f) ≥ ε_f in every family (paper eq. 5)."""
-
-    def __init__(self, scenario: InteractionScenario, thresholds: tuple[float, ...]) -> None:
-        self.scenario = scenario
-        self.thresholds = scenario.resolve_thresholds(thresholds)  # validated; a mapping by family name too
-
-    def candidates(self, states):
-        return self.scenario.opponent_candidates(states, self.thresholds)
-
-    def contains(self, states, actions):
-        return self.scenario.in_inferred_bound(states, actions, self.thresholds, check=False)
-
-    def boxes(self, states):
-        """The type boxes U_θ(x) (B, n_types, m_o) and the plausibility mask b(θ_f) ≥ ε_f (B, n_types)."""
-        low, high = self.scenario.type_boxes(states)
-        nb, np_ = self.scenario.system.hypotheses.belief_dim, self.scenario.physical_dim
-        (mask,) = _outputs(self.scenario._plausible(states[..., np_:np_ + nb],
-                                                    self.scenario._thresholds(self.thresholds)))
-        return low, high, mask > 0.5
-
-    def bounding_box(self, states):
-        """The box of the union of the plausible type boxes: the box of the candidates, without them."""
-        return self.scenario.inferred_bounding_box(states, self.thresholds)
-
-    def describe(self) -> str:
-        return f"inferred bound, thresholds={self.thresholds}"
-
-
-class FullBound(OpponentBound):
-    """The whole opponent control box D at every state."""
-
-    def __init__(self, scenario: InteractionScenario) -> None:
-        self.scenario = scenario
-        low, high = (torch.as_tensor(np.asarray(b, dtype=np.float64)) for b in
-                     (scenario.system.opponent.control_low, scenario.system.opponent.control_high))
-        self._points = box_vertices_and_centre(low, high).to(dtype=scenario.dtype, device=scenario.device)
-
-    def candidates(self, states):
-        B = states.shape[0]
-        pts = self._points.to(states.dtype)
-        return pts.expand(B, *pts.shape), torch.ones(B, pts.shape[0], dtype=torch.bool, device=states.device)
-
-    def bounding_box(self, states):
-        B = states.shape[0]
-        pts = self._points.to(states.dtype)
-        low, high = pts.amin(dim=0).expand(B, -1), pts.amax(dim=0).expand(B, -1)
-        return low, high, torch.ones(B, dtype=torch.bool, device=states.device)
-
-    def contains(self, states, actions):
-        low = self.scenario.opponent_control_low.to(actions.dtype)
-        high = self.scenario.opponent_control_high.to(actions.dtype)
-        return ((actions >= low) & (actions <= high)).all(dim=-1)
-
-    def boxes(self, states):
-        """D itself, one box per state."""
-        B = states.shape[0]
-        low = self.scenario.opponent_control_low.to(states.dtype).expand(B, 1, -1)
-        high = self.scenario.opponent_control_high.to(states.dtype).expand(B, 1, -1)
-        return low, high, torch.ones(B, 1, dtype=torch.bool, device=states.device)
-
-    def describe(self) -> str:
-        return "full opponent box D"
