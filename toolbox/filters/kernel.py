@@ -179,43 +179,43 @@ def qp_decision(successors: Successors, task_actions: torch.Tensor, checked: tor
     status.masked_fill_(clipped, int(FilterStatus.TASK_CLIPPED))
     status.masked_fill_(worst.nan, int(FilterStatus.NAN_VALUE))
     status.masked_fill_(worst.empty, int(FilterStatus.EMPTY_BOUND))
-    value = worst.value.clone()
+    value = worst.value
     pending = ((worst.value < level) & ~worst.empty).nonzero(as_tuple=True)[0]  # NaN rows compare False
-    reference = worst if pending.numel() == B else worst.select(pending)  # where u_o* comes from
-    u_bar = _take(checked, pending)
-    low, high = box
-    step = inward_step(low, high, dtype) if pending.numel() else None
-    offset = level + margin
-    unsolved, solved_codes, checked_codes = _UNSOLVED.to(device), _SOLVED.to(device), _CHECKED.to(device)
     projected: list[tuple[torch.Tensor, torch.Tensor]] = []
-    for _ in range(1 + relinearisations):
-        if pending.numel() == 0:
-            break
-        u_lin = linearisation_point(u_bar, low, high, step)
-        v, a, u_used = successors.value_and_gradient(pending, u_lin, reference, differentiable=differentiable)
-        c = offset - v + (a * u_used).sum(1)
-        if not differentiable:
-            a, c = a.detach(), c.detach()
-        if a.dtype != dtype:  # the float64 linearisation
-            a, c = a.to(dtype), c.to(dtype)
-        solution = solve(_take(task_actions, pending), a, c)
-        outcome = unsolved[solution.status]  # (P,) the status of each row, for the solved ones a placeholder
-        solved = solved_codes[solution.status].nonzero(as_tuple=True)[0]
-        rows, u_star = _take(pending, solved), _take(solution.u, solved)
-        at_star = successors.worst(rows, u_star.detach(), level=level)  # the true check at u*
-        value.index_copy_(0, rows, at_star.value.to(value.dtype))
-        accepted = at_star.passes(level)
-        # 0: fails the check (QP_REJECTED unless a later round accepts it), 1: NaN, 2: passes
-        code = accepted.to(torch.long) * 2 + at_star.nan.to(torch.long)
-        outcome.index_copy_(0, solved, checked_codes[code])
-        status.index_copy_(0, pending, outcome)
-        kept = accepted.nonzero(as_tuple=True)[0]
-        projected.append((_take(rows, kept), _take(u_star, kept)))
-        retry = (code == 0).nonzero(as_tuple=True)[0]
-        if retry.numel() == 0:
-            break
-        pending, u_bar = _take(rows, retry), _take(u_star, retry)
-        reference = at_star if retry.numel() == rows.numel() else at_star.select(retry)
+    if pending.numel():
+        value = value.clone()
+        reference = worst if pending.numel() == B else worst.select(pending)  # where u_o* comes from
+        u_bar = _take(checked, pending)
+        low, high = box
+        step = inward_step(low, high, dtype)
+        offset = level + margin
+        unsolved, solved_codes, checked_codes = _UNSOLVED.to(device), _SOLVED.to(device), _CHECKED.to(device)
+        for _ in range(1 + relinearisations):
+            u_lin = linearisation_point(u_bar, low, high, step)
+            v, a, u_used = successors.value_and_gradient(pending, u_lin, reference, differentiable=differentiable)
+            c = offset - v + (a * u_used).sum(1)
+            if not differentiable:
+                a, c = a.detach(), c.detach()
+            if a.dtype != dtype:  # the float64 linearisation
+                a, c = a.to(dtype), c.to(dtype)
+            solution = solve(_take(task_actions, pending), a, c)
+            outcome = unsolved[solution.status]  # (P,) the status of each row, for the solved ones a placeholder
+            solved = solved_codes[solution.status].nonzero(as_tuple=True)[0]
+            rows, u_star = _take(pending, solved), _take(solution.u, solved)
+            at_star = successors.worst(rows, u_star.detach(), level=level)  # the true check at u*
+            value.index_copy_(0, rows, at_star.value.to(value.dtype))
+            accepted = at_star.passes(level)
+            # 0: fails the check (QP_REJECTED unless a later round accepts it), 1: NaN, 2: passes
+            code = accepted.to(torch.long) * 2 + at_star.nan.to(torch.long)
+            outcome.index_copy_(0, solved, checked_codes[code])
+            status.index_copy_(0, pending, outcome)
+            kept = accepted.nonzero(as_tuple=True)[0]
+            projected.append((_take(rows, kept), _take(u_star, kept)))
+            retry = (code == 0).nonzero(as_tuple=True)[0]
+            if retry.numel() == 0:
+                break
+            pending, u_bar = _take(rows, retry), _take(u_star, retry)
+            reference = at_star if retry.numel() == rows.numel() else at_star.select(retry)
 
     index = status.to(torch.long)
     intervened = _INTERVENED.to(device)[index]
