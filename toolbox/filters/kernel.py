@@ -153,7 +153,7 @@ _OVERRIDDEN[int(FilterStatus.PROJECTED)] = False
 def qp_decision(successors: Successors, task_actions: torch.Tensor, checked: torch.Tensor, clipped: torch.Tensor,
                 level: float, *, box: tuple[torch.Tensor, torch.Tensor], margin: float, relinearisations: int,
                 solve: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], QPSolution],
-                differentiable: bool = False) -> FilterOutput:
+                differentiable: bool = False, step: torch.Tensor | None = None) -> FilterOutput:
     """Project u_task onto the linearised constraint V(F(z, u, u_o*)) ≥ δ where it fails the check (the QP filter).
 
     Per row: check clip(u_task); where it fails, linearise at ū = clip(u_task) (at the worst candidate
@@ -172,6 +172,7 @@ def qp_decision(successors: Successors, task_actions: torch.Tensor, checked: tor
         relinearisations: extra rounds for rows whose u* fails the true check.
         solve: the projection QP, ``(u_ref, a, c) -> QPSolution``.
         differentiable: keep the autograd graph through the linearisation and the projection.
+        step: :func:`inward_step` of the box, if the caller keeps it (computed here otherwise).
     """
     B, dtype, device = checked.shape[0], checked.dtype, checked.device
     worst = successors.worst(None, checked, level=level)
@@ -187,7 +188,7 @@ def qp_decision(successors: Successors, task_actions: torch.Tensor, checked: tor
         reference = worst if pending.numel() == B else worst.select(pending)  # where u_o* comes from
         u_bar = _take(checked, pending)
         low, high = box
-        step = inward_step(low, high, dtype)
+        step = inward_step(low, high, dtype) if step is None else step
         offset = level + margin
         unsolved, solved_codes, checked_codes = _UNSOLVED.to(device), _SOLVED.to(device), _CHECKED.to(device)
         for _ in range(1 + relinearisations):
@@ -201,6 +202,9 @@ def qp_decision(successors: Successors, task_actions: torch.Tensor, checked: tor
             solution = solve(_take(task_actions, pending), a, c)
             outcome = unsolved[solution.status]  # (P,) the status of each row, for the solved ones a placeholder
             solved = solved_codes[solution.status].nonzero(as_tuple=True)[0]
+            if solved.numel() == 0:  # no action to check: every pending row keeps its QP status
+                status.index_copy_(0, pending, outcome)
+                break
             rows, u_star = _take(pending, solved), _take(solution.u, solved)
             at_star = successors.worst(rows, u_star.detach(), level=level)  # the true check at u*
             value.index_copy_(0, rows, at_star.value.to(value.dtype))

@@ -27,7 +27,7 @@ from typing import Any
 
 import torch
 
-from toolbox.filters.kernel import bind_successors, clip_to_box, linearisation_point, qp_decision
+from toolbox.filters.kernel import bind_successors, clip_to_box, inward_step, linearisation_point, qp_decision
 from toolbox.filters.numerics import BatchedSuccessors, float64_copy
 from toolbox.filters.online import LazyOnlineEvaluator
 from toolbox.filters.protocol import FilterOutput, SafetyFilter, check_filter_inputs, check_level
@@ -273,6 +273,7 @@ class QPFilter(SafetyFilter):
         self.refine_steps = check_refine_steps(refine_steps)
         self.float64_linearisation = bool(float64_linearisation)
         self._value64: tuple | None = None
+        self._box_cache: dict[torch.dtype, tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
         self._online_evaluator = LazyOnlineEvaluator()
 
     # ---- the protocol ---------------------------------------------------------------------------
@@ -322,7 +323,7 @@ class QPFilter(SafetyFilter):
             raise ValueError("differentiable filtering with float64_linearisation needs float64 states")
         if states.shape[0] == 0:
             return FilterOutput.empty(states, task_actions)
-        checked, clipped = clip_to_box((self._lo, self._hi), task_actions)
+        checked, clipped = clip_to_box(self._box(task_actions.dtype), task_actions)
         if differentiable:
             return self._decide(states, task_actions, checked, clipped, differentiable=True)
         with torch.no_grad():
@@ -334,7 +335,7 @@ class QPFilter(SafetyFilter):
         return qp_decision(successors, task_actions, checked, clipped, self.level, box=self._box(checked.dtype),
                            margin=self._margin(states.dtype), relinearisations=self.relinearisations,
                            solve=lambda u_ref, a, c: self._solve(u_ref, a, c, differentiable=differentiable),
-                           differentiable=differentiable)
+                           differentiable=differentiable, step=self._boxes(checked.dtype)[2])
 
     def _successors(self, states, actions, *, differentiable: bool):
         return bind_successors(self.scenario, self.value, self.bound, self.fallback, states, actions,
@@ -395,7 +396,17 @@ class QPFilter(SafetyFilter):
 
     # ---- internals ------------------------------------------------------------------------------
     def _box(self, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
-        return self._lo.to(dtype), self._hi.to(dtype)
+        low, high, _ = self._boxes(dtype)
+        return low, high
+
+    def _boxes(self, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The control box in ``dtype`` and its linearisation step (:func:`~toolbox.filters.kernel.inward_step`),
+        made once per dtype."""
+        cached = self._box_cache.get(dtype)
+        if cached is None:
+            low, high = self._lo.to(dtype), self._hi.to(dtype)
+            cached = self._box_cache[dtype] = (low, high, inward_step(low, high, dtype))
+        return cached
 
     def _margin(self, dtype: torch.dtype) -> float:
         if self.margin is not None:
