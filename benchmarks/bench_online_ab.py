@@ -1,11 +1,11 @@
-"""One-state filter latency of this checkout against another commit, measured side by side in one run.
+"""One-state filter latency (and batch time) of this checkout against another commit, measured side by side in one run.
 
 Run: ``python benchmarks/bench_online_ab.py --against f506c77`` (any commit of this repository).
 
 The other commit is checked out into a temporary git worktree. Both trees are then measured in fresh
 subprocesses, alternately, ``--rounds`` times each. The measurement is the median of ``--calls`` one-state
 calls of the shipped switch and QP filters (δ = ``--level``) at the first P_0 state whose task action is kept
-and at the first where the filter intervenes. The table gives, per case, the median over rounds of each
+and at the first where the filter intervenes, and the median of 3 calls on a batch of 4000 P_0 states. The table gives, per case, the median over rounds of each
 tree's median, and the ratio this/other. Alternating the trees spreads the machine's noise over both.
 """
 
@@ -47,6 +47,15 @@ for name, cls in (("switch", SwitchFilter), ("QP exact", QPFilter)):
             f(z, u)
             times.append(time.perf_counter() - start)
         result[f"{name}, {case}"] = statistics.median(times) * 1e3
+    big = sc.sample_initial_states(4000, np.random.default_rng(1)).states
+    big_task = sc.task_policy(big)
+    f(big, big_task)
+    times = []
+    for _ in range(3):
+        start = time.perf_counter()
+        f(big, big_task)
+        times.append(time.perf_counter() - start)
+    result[f"{name}, batch of 4000"] = statistics.median(times) * 1e3
 print(json.dumps(result))
 """
 

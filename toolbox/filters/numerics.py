@@ -125,10 +125,13 @@ def successor_value_table(scenario, value, bound, states, ego_actions, *, candid
     """V(F(z, u_e, u_o^k)) for the bound's valid candidates, evaluated as one flat batch of the valid pairs.
 
     Args:
-        scenario, value, bound: the system, V and the opponent set.
+        scenario: the system whose F is evaluated.
+        value: V, (P, n) -> (P,).
+        bound: the opponent set.
         states: (B, n).
         ego_actions: (B, m_e).
-        candidates, mask: the bound's candidates at ``states`` if already computed (else computed here).
+        candidates: (B, K, m_o) the bound's candidates at ``states``, if already computed (else computed here).
+        mask: (B, K) their mask, with ``candidates``.
 
     Returns:
         (table (B, K) with +inf where candidate k is invalid, candidates (B, K, m_o), mask (B, K),
