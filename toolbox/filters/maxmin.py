@@ -9,21 +9,28 @@ re-exports it from :mod:`toolbox.synthesis.minimax`.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Protocol, cast
 
 import torch
 
 from toolbox.scenarios.base import InteractionScenario, OpponentBound
 from toolbox.scenarios.capabilities import CustomEgoCandidates, supports
 
-__all__ = ["MinimaxGrid", "minimax_grid", "ego_candidates", "task_candidate_index"]
+__all__ = ["MinimaxGrid", "minimax_grid", "ego_candidates", "task_candidate_index", "PartsHead"]
+
+
+class PartsHead(Protocol):
+    """A value whose head takes the features in the two parts of a separable feature map
+    (:meth:`toolbox.networks.ValueNetwork.head_from_parts`)."""
+
+    def head_from_parts(self, pair: torch.Tensor, opponent: torch.Tensor, separable) -> torch.Tensor: ...
 
 
 def ego_candidates(scenario: InteractionScenario, states: torch.Tensor) -> torch.Tensor:
     """E(z), (B, I, m_e): the scenario's ``ego_action_candidates`` if it declares them, else a 3^m_e grid
     over the ego control box with the task action appended."""
     if supports(scenario, CustomEgoCandidates):
-        return scenario.ego_action_candidates(states)  # type: ignore[attr-defined]
+        return cast(CustomEgoCandidates, scenario).ego_action_candidates(states)
     low, high = scenario.ego_control_low, scenario.ego_control_high
     grid = torch.stack(torch.meshgrid(*[torch.linspace(float(a), float(b), 3) for a, b in zip(low, high)],
                                       indexing="ij"), -1).reshape(-1, low.numel()).to(states)
@@ -35,7 +42,7 @@ def task_candidate_index(scenario: InteractionScenario, n_candidates: int) -> in
     """Column of the task action in :func:`ego_candidates`: the scenario's ``task_candidate_index`` when it
     declares ``ego_action_candidates``, else the last column (the default grid appends it)."""
     if supports(scenario, CustomEgoCandidates):
-        return int(scenario.task_candidate_index)  # type: ignore[attr-defined]
+        return int(cast(CustomEgoCandidates, scenario).task_candidate_index)
     return n_candidates - 1
 
 
@@ -126,8 +133,9 @@ def minimax_grid(
             values[start:start + step] = value(torch.cat([e, o], dim=-1).reshape(-1, states.shape[1])).reshape(-1, I)
         else:
             pair = separable.pair(torch.cat([e, o], dim=-1))  # (p, I, d_p)
-            values[start:start + step] = value.head_from_parts(pair, opp_features[start:start + step],  # type: ignore[attr-defined]
-                                                               separable).to(states.dtype)
+            head = cast(PartsHead, value)  # documented: ``value`` must then have head_from_parts
+            values[start:start + step] = head.head_from_parts(pair, opp_features[start:start + step],
+                                                              separable).to(states.dtype)
     table = torch.full((B, K, I), float("inf"), dtype=states.dtype, device=states.device)
     table[rows, cols] = values
     return MinimaxGrid(table=table.transpose(1, 2), ego_candidates=ego_candidates, opponent_candidates=cands,

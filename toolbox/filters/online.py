@@ -269,7 +269,8 @@ class OnlineEvaluator:
             raise ValueError(f"no online evaluator: {reason}")
         self.scenario, self.value, self.bound = scenario, value, bound
         features = _feature_function(value)
-        self.functions = successor_functions(scenario, features, full_box=isinstance(bound, FullBound))  # type: ignore[arg-type]
+        assert features is not None  # unsupported_reason checked it
+        self.functions = successor_functions(scenario, features, full_box=isinstance(bound, FullBound))
         self._candidates = _NumericFunction(self.functions.candidates)
         self._jacobian = _NumericFunction(self.functions.feature_jacobian)
         self._mapped: dict[int, tuple[_NumericFunction, _NumericFunction]] = {}
@@ -301,7 +302,8 @@ class OnlineEvaluator:
         """The opponent and ego parts mapped over k candidates (built on first use of each k)."""
         if k not in self._mapped:
             with self._mapped_lock:
-                self._mapped[k] = tuple(_NumericFunction(f) for f in self.functions.mapped(k))  # type: ignore[assignment]
+                opponent, ego = self.functions.mapped(k)
+                self._mapped[k] = (_NumericFunction(opponent), _NumericFunction(ego))
         return self._mapped[k]
 
     def _mlp(self, phi: np.ndarray, *, requires_grad: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
