@@ -29,7 +29,7 @@ import toolbox.scenarios as scenarios
 from toolbox.filters import (FilterStatus, GameplayFilter, GameplaySettings, MaxMinFallback, QPFilter,
                              QPSolverSettings, SwitchFilter)
 from toolbox.filters.online import OnlineEvaluator
-from toolbox.filters.qp import solve_projection_small
+from toolbox.filters.qp_solvers import solve_projection_small
 from toolbox.filters.qp_solvers import solve_projection_cvxpy, solve_projection_exact, solve_projection_osqp
 from toolbox.networks import NetworkSpec, PolicyNetwork, ValueNetwork
 

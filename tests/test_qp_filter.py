@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from toolbox.filters import QP, FilterStatus, QPFilter, QPSolverSettings, QPStatus, solve_projection_exact
-from toolbox.filters.qp import SMALL_BATCH_ROWS, solve_projection_small
+from toolbox.filters.qp_solvers import SMALL_BATCH_ROWS, solve_projection_small
 from toolbox.scenarios.corridor import CorridorScenario
 
 F64 = torch.float64
