@@ -151,6 +151,7 @@ class _NumericFunction:
         self._buffer, self._evaluate = function.buffer()
         self._inputs = [np.zeros(function.nnz_in(i)) for i in range(function.n_in())]
         self._outputs = [np.zeros(function.nnz_out(i)) for i in range(function.n_out())]
+        # CasADi's bundled stubs declare set_arg / set_res for its own buffer type, not a memoryview
         for i, array in enumerate(self._inputs):
             self._buffer.set_arg(i, memoryview(array))  # type: ignore[arg-type, call-arg]
         for i, array in enumerate(self._outputs):

@@ -253,7 +253,7 @@ class VerifiedFilter(SafetyFilter):
 
     # ---- what the verified filter is ------------------------------------------------------------
     @property
-    def level(self) -> float:  # type: ignore[override]
+    def level(self) -> float:  # type: ignore[override]  # the protocol's attribute, read-only here
         """δ of the verified filter."""
         return self.safety_filter.level
 
