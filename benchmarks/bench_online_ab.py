@@ -5,7 +5,8 @@ Run: ``python benchmarks/bench_online_ab.py --against f506c77`` (any commit of t
 The other commit is checked out into a temporary git worktree. Both trees are then measured in fresh
 subprocesses, alternately, ``--rounds`` times each. The measurement is the median of ``--calls`` one-state
 calls of the shipped switch and QP filters (δ = ``--level``) at the first P_0 state whose task action is kept
-and at the first where the filter intervenes, and the median of 3 calls on a batch of 4000 P_0 states. The table gives, per case, the median over rounds of each
+and at the first where the filter intervenes (for the QP filter also the first whose projected action is
+accepted), and the median of 3 calls on a batch of 4000 P_0 states. The table gives, per case, the median over rounds of each
 tree's median, and the ratio this/other. Alternating the trees spreads the machine's noise over both.
 """
 
@@ -35,8 +36,10 @@ result = {}
 for name, cls in (("switch", SwitchFilter), ("QP exact", QPFilter)):
     f = cls(sc, sc.value, sc.fallback, level=level)
     out = f(states, task)
-    cases = (("task kept", int((out.status == 0).nonzero()[0][0])),
-             ("intervenes", int((out.status != 0).nonzero()[0][0])))
+    cases = [("task kept", int((out.status == 0).nonzero()[0][0])),
+             ("intervenes", int((out.status != 0).nonzero()[0][0]))]
+    if bool((out.status == 2).any()):  # FilterStatus.PROJECTED: the QP's action passed the true check
+        cases.append(("projected", int((out.status == 2).nonzero()[0][0])))
     for case, i in cases:
         z, u = states[i], task[i]
         for _ in range(20):

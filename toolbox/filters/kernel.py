@@ -20,7 +20,7 @@ from typing import Callable
 
 import torch
 
-from toolbox.filters.numerics import BatchedSuccessors, Successors
+from toolbox.filters.numerics import BatchedSuccessors, Successors, TorchArrays
 from toolbox.filters.online import LazyOnlineEvaluator
 from toolbox.filters.protocol import FilterOutput, FilterStatus
 from toolbox.filters.qp_solvers import QPSolution, QPStatus
@@ -65,10 +65,14 @@ def linearisation_point(u_bar: torch.Tensor, low: torch.Tensor, high: torch.Tens
     average of its one-sided slopes, and only the slope from inside the box matters to the QP.
     ``step`` is :func:`inward_step` of the box, if already computed.
     """
-    u = torch.clamp(u_bar, low, high)
     step = inward_step(low, high, u_bar.dtype) if step is None else step
-    inward = torch.where(u >= high, -step, torch.where(u <= low, step, 0.0))
-    return u + inward.detach()
+    return _linearisation_point(TorchArrays, u_bar, low, high, step)
+
+
+def _linearisation_point(arrays, u_bar, low, high, step):
+    u = arrays.clamp(u_bar, low, high)
+    inward = arrays.where(u >= high, -step, arrays.where(u <= low, step, 0.0))
+    return u + arrays.detach(inward)
 
 
 def bind_successors(scenario, value, bound, fallback, states: torch.Tensor, task_actions: torch.Tensor, *,
@@ -92,12 +96,6 @@ def bind_successors(scenario, value, bound, fallback, states: torch.Tensor, task
                              refine_steps=refine_steps, value64=value64, differentiable=differentiable)
 
 
-def _take(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-    """x[index] for an ascending index from ``nonzero``: x itself when the index holds every row (the usual case
-    of a one-state call, where it saves the copy)."""
-    return x if index.numel() == x.shape[0] else x.index_select(0, index)
-
-
 def switch_decision(successors: Successors, actions: torch.Tensor, clipped: torch.Tensor, level: float, *,
                     game: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None) -> FilterOutput:
     """Keep u where min_k V(F(z, u, u_o^k)) ≥ δ, else π^shield (the switch filter).
@@ -113,22 +111,25 @@ def switch_decision(successors: Successors, actions: torch.Tensor, clipped: torc
     Returns:
         The :class:`~toolbox.filters.protocol.FilterOutput`; ``value`` is the worst case the decision used.
     """
-    worst = successors.worst(None, actions, level=level)
+    xp = successors.arrays
+    checked = xp.array(actions)
+    worst = successors.worst(None, checked, level=level)
     passed = worst.passes(level)
-    failed = game(worst.value, passed) if game is not None else None
+    failed = xp.array(game(xp.tensor(worst.value), xp.tensor(passed))) if game is not None else None
     keep = passed if failed is None else passed & ~failed
-    out = actions.clone()
-    override = (~keep).nonzero(as_tuple=True)[0]
-    if override.numel():
-        out.index_copy_(0, override, successors.fallback(override).to(out.dtype))
-    status = torch.full(keep.shape, int(FilterStatus.TASK), dtype=torch.int8, device=keep.device)
-    status.masked_fill_(~passed, int(FilterStatus.FALLBACK))
-    status.masked_fill_(worst.nan, int(FilterStatus.NAN_VALUE))
+    out = xp.copy(checked)
+    override = xp.nonzero(~keep)
+    if override.shape[0]:
+        xp.put(out, override, xp.cast(successors.fallback(override), out))
+    status = xp.codes(keep.shape[0], int(FilterStatus.TASK), keep)
+    xp.fill(status, ~passed, int(FilterStatus.FALLBACK))
+    xp.fill(status, worst.nan, int(FilterStatus.NAN_VALUE))
     if failed is not None:
-        status.masked_fill_(failed, int(FilterStatus.GAME_FAILED))
-    status.masked_fill_(worst.empty, int(FilterStatus.EMPTY_BOUND))
-    status.masked_fill_(keep & clipped, int(FilterStatus.TASK_CLIPPED))
-    return FilterOutput(actions=out, intervened=~keep, value=worst.value, status=status)
+        xp.fill(status, failed, int(FilterStatus.GAME_FAILED))
+    xp.fill(status, worst.empty, int(FilterStatus.EMPTY_BOUND))
+    xp.fill(status, keep & xp.array(clipped), int(FilterStatus.TASK_CLIPPED))
+    return FilterOutput(actions=xp.tensor(out), intervened=xp.tensor(~keep), value=xp.tensor(worst.value),
+                        status=xp.tensor(status))
 
 
 _UNSOLVED = torch.tensor([int(FilterStatus.PROJECTED), int(FilterStatus.QP_INFEASIBLE), int(FilterStatus.QP_REJECTED),
@@ -148,6 +149,13 @@ _INTERVENED[[int(FilterStatus.TASK), int(FilterStatus.TASK_CLIPPED)]] = False
 _OVERRIDDEN = _INTERVENED.clone()
 _OVERRIDDEN[int(FilterStatus.PROJECTED)] = False
 """Whether π^shield acts on a filter status (an intervention that is not a projection), indexed by the status."""
+_TABLES: dict[str, tuple] = {"torch": (_UNSOLVED, _SOLVED, _CHECKED, _INTERVENED, _OVERRIDDEN)}
+_TABLES["numpy"] = tuple(table.numpy() for table in _TABLES["torch"])
+
+
+def _tables(arrays, like):
+    tables = _TABLES[arrays.name]
+    return tables if arrays.name == "numpy" else tuple(table.to(like.device) for table in tables)
 
 
 def qp_decision(successors: Successors, task_actions: torch.Tensor, checked: torch.Tensor, clipped: torch.Tensor,
@@ -174,64 +182,67 @@ def qp_decision(successors: Successors, task_actions: torch.Tensor, checked: tor
         differentiable: keep the autograd graph through the linearisation and the projection.
         step: :func:`inward_step` of the box, if the caller keeps it (computed here otherwise).
     """
-    B, dtype, device = checked.shape[0], checked.dtype, checked.device
+    xp = successors.arrays
+    checked, task = xp.array(checked), xp.array(task_actions)
+    B, dtype = checked.shape[0], checked.dtype
+    unsolved, solved_codes, checked_codes, intervention, overridden = _tables(xp, checked)
     worst = successors.worst(None, checked, level=level)
-    status = torch.full((B,), int(FilterStatus.TASK), dtype=torch.int8, device=device)
-    status.masked_fill_(clipped, int(FilterStatus.TASK_CLIPPED))
-    status.masked_fill_(worst.nan, int(FilterStatus.NAN_VALUE))
-    status.masked_fill_(worst.empty, int(FilterStatus.EMPTY_BOUND))
+    status = xp.codes(B, int(FilterStatus.TASK), checked)
+    xp.fill(status, xp.array(clipped), int(FilterStatus.TASK_CLIPPED))
+    xp.fill(status, worst.nan, int(FilterStatus.NAN_VALUE))
+    xp.fill(status, worst.empty, int(FilterStatus.EMPTY_BOUND))
     value = worst.value
-    pending = ((worst.value < level) & ~worst.empty).nonzero(as_tuple=True)[0]  # NaN rows compare False
-    projected: list[tuple[torch.Tensor, torch.Tensor]] = []
-    if pending.numel():
-        value = value.clone()
-        reference = worst if pending.numel() == B else worst.select(pending)  # where u_o* comes from
-        u_bar = _take(checked, pending)
+    pending = xp.nonzero((worst.value < level) & ~worst.empty)  # NaN rows compare False
+    projected = []
+    if pending.shape[0]:
+        value = xp.copy(value)
+        reference = worst if pending.shape[0] == B else worst.select(pending)  # where u_o* comes from
+        u_bar = xp.take(checked, pending)
         low, high = box
-        step = inward_step(low, high, dtype) if step is None else step
+        step = inward_step(low, high, low.dtype) if step is None else step
+        low, high, step = xp.array(low), xp.array(high), xp.array(step)
         offset = level + margin
-        unsolved, solved_codes, checked_codes = _UNSOLVED.to(device), _SOLVED.to(device), _CHECKED.to(device)
         for _ in range(1 + relinearisations):
-            u_lin = linearisation_point(u_bar, low, high, step)
+            u_lin = _linearisation_point(xp, u_bar, low, high, step)
             v, a, u_used = successors.value_and_gradient(pending, u_lin, reference, differentiable=differentiable)
             c = offset - v + (a * u_used).sum(1)
             if not differentiable:
-                a, c = a.detach(), c.detach()
+                a, c = xp.detach(a), xp.detach(c)
             if a.dtype != dtype:  # the float64 linearisation
-                a, c = a.to(dtype), c.to(dtype)
-            solution = solve(_take(task_actions, pending), a, c)
-            outcome = unsolved[solution.status]  # (P,) the status of each row, for the solved ones a placeholder
-            solved = solved_codes[solution.status].nonzero(as_tuple=True)[0]
-            if solved.numel() == 0:  # no action to check: every pending row keeps its QP status
-                status.index_copy_(0, pending, outcome)
+                a, c = xp.cast(a, checked), xp.cast(c, checked)
+            solution = solve(xp.tensor(xp.take(task, pending)), xp.tensor(a), xp.tensor(c))
+            qp_status, u_solved = xp.array(solution.status), solution.u if differentiable else xp.array(solution.u)
+            outcome = unsolved[qp_status]  # (P,) the status of each row, for the solved ones a placeholder
+            solved = xp.nonzero(solved_codes[qp_status])
+            if solved.shape[0] == 0:  # no action to check: every pending row keeps its QP status
+                xp.put(status, pending, outcome)
                 break
-            rows, u_star = _take(pending, solved), _take(solution.u, solved)
-            at_star = successors.worst(rows, u_star.detach(), level=level)  # the true check at u*
-            value.index_copy_(0, rows, at_star.value.to(value.dtype))
+            rows, u_star = xp.take(pending, solved), xp.take(u_solved, solved)
+            at_star = successors.worst(rows, xp.detach(u_star), level=level)  # the true check at u*
+            xp.put(value, rows, xp.cast(at_star.value, value))
             accepted = at_star.passes(level)
             # 0: fails the check (QP_REJECTED unless a later round accepts it), 1: NaN, 2: passes
-            code = accepted.to(torch.long) * 2 + at_star.nan.to(torch.long)
-            outcome.index_copy_(0, solved, checked_codes[code])
-            status.index_copy_(0, pending, outcome)
-            kept = accepted.nonzero(as_tuple=True)[0]
-            projected.append((_take(rows, kept), _take(u_star, kept)))
-            retry = (code == 0).nonzero(as_tuple=True)[0]
-            if retry.numel() == 0:
+            code = xp.as_index(accepted) * 2 + xp.as_index(at_star.nan)
+            xp.put(outcome, solved, checked_codes[code])
+            xp.put(status, pending, outcome)
+            kept = xp.nonzero(accepted)
+            projected.append((xp.take(rows, kept), xp.take(u_star, kept)))
+            retry = xp.nonzero(code == 0)
+            if retry.shape[0] == 0:
                 break
-            pending, u_bar = _take(rows, retry), _take(u_star, retry)
-            reference = at_star if retry.numel() == rows.numel() else at_star.select(retry)
+            pending, u_bar = xp.take(rows, retry), xp.take(u_star, retry)
+            reference = at_star if retry.shape[0] == rows.shape[0] else at_star.select(retry)
 
-    index = status.to(torch.long)
-    intervened = _INTERVENED.to(device)[index]
-    override_rows = _OVERRIDDEN.to(device)[index].nonzero(as_tuple=True)[0]
-    actions = checked if differentiable else (checked.detach() if checked.requires_grad else checked).clone()
-    pieces = [(rows, u) for rows, u in projected if rows.numel()]
-    if override_rows.numel():
-        pieces.append((override_rows, successors.fallback(override_rows).to(dtype)))
+    index = xp.as_index(status)
+    override_rows = xp.nonzero(overridden[index])
+    actions = checked if differentiable else xp.copy(checked)
+    pieces = [(rows, u) for rows, u in projected if rows.shape[0]]
+    if override_rows.shape[0]:
+        pieces.append((override_rows, xp.cast(successors.fallback(override_rows), checked)))
     for rows, u in pieces:
         if differentiable:
             actions = actions.index_put((rows,), u)
         else:
-            actions.index_copy_(0, rows, u.detach() if u.requires_grad else u)
-    return FilterOutput(actions=actions, intervened=intervened, value=value.detach() if value.requires_grad else value,
-                        status=status)
+            xp.put(actions, rows, xp.detach(u))
+    return FilterOutput(actions=xp.tensor(actions), intervened=xp.tensor(intervention[index]),
+                        value=xp.tensor(xp.detach(value)), status=xp.tensor(status))

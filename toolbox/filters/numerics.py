@@ -28,14 +28,16 @@ import abc
 import copy
 import math
 from dataclasses import dataclass
+from typing import Any
 
+import numpy as np
 import torch
 
 from toolbox.filters.early_exit import early_exit_rows, supports_early_exit
 from toolbox.filters.refinement import check_refine_steps, refine_worst
 from toolbox.scenarios.base import InteractionScenario, OpponentBound
 
-__all__ = ["BATCHED_BACKEND", "ONLINE_BACKEND", "WorstCase", "Successors", "BatchedSuccessors", "batched_numerics",
+__all__ = ["BATCHED_BACKEND", "ONLINE_BACKEND", "TorchArrays", "NumpyArrays", "WorstCase", "Successors", "BatchedSuccessors", "batched_numerics",
            "successor_value_table", "enumerate_worst"]
 
 BATCHED_BACKEND = "torch-batched"
@@ -47,6 +49,116 @@ ONLINE_BACKEND = "casadi-online"
 def batched_numerics(scenario) -> tuple[str, str]:
     """(backend, dtype) of a filter's batch path: ``("torch-batched", "float32")`` for a float32 scenario."""
     return BATCHED_BACKEND, str(getattr(scenario, "dtype", torch.float32)).replace("torch.", "")
+
+
+class TorchArrays:
+    """The array operations of the decision kernels, on torch tensors (the batched backend's arrays)."""
+
+    name = "torch"
+
+    @staticmethod
+    def array(x: torch.Tensor) -> torch.Tensor:
+        """A tensor of the filter's call as this namespace's array (itself)."""
+        return x
+
+    @staticmethod
+    def tensor(x: torch.Tensor) -> torch.Tensor:
+        """An array of this namespace as a tensor (itself)."""
+        return x
+
+    @staticmethod
+    def nonzero(mask: torch.Tensor) -> torch.Tensor:
+        return mask.nonzero(as_tuple=True)[0]
+
+    @staticmethod
+    def take(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        """x[index] for an ascending index from :meth:`nonzero`; x itself when the index holds every row."""
+        return x if index.numel() == x.shape[0] else x.index_select(0, index)
+
+    @staticmethod
+    def put(x: torch.Tensor, index: torch.Tensor, values: torch.Tensor) -> None:
+        x.index_copy_(0, index, values)
+
+    @staticmethod
+    def fill(x: torch.Tensor, mask: torch.Tensor, value: int) -> None:
+        x.masked_fill_(mask, value)
+
+    @staticmethod
+    def codes(n: int, value: int, like: torch.Tensor) -> torch.Tensor:
+        """(n,) int8 filled with ``value``."""
+        return torch.full((n,), value, dtype=torch.int8, device=like.device)
+
+    @staticmethod
+    def copy(x: torch.Tensor) -> torch.Tensor:
+        return (x.detach() if x.requires_grad else x).clone()
+
+    @staticmethod
+    def detach(x: torch.Tensor) -> torch.Tensor:
+        return x.detach() if x.requires_grad else x
+
+    @staticmethod
+    def cast(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+        return x.to(like.dtype)
+
+    @staticmethod
+    def as_index(x: torch.Tensor) -> torch.Tensor:
+        return x.to(torch.long)
+
+    where = staticmethod(torch.where)
+    clamp = staticmethod(torch.clamp)
+
+
+class NumpyArrays:
+    """The same operations on numpy arrays: the one-state backend's, where a numpy operation on a one-row array
+    costs a fraction of a torch operation. Inputs come in as tensors (:meth:`array`) and the kernel's results
+    go out as tensors (:meth:`tensor`), so the filters' outputs are the same type on both backends."""
+
+    name = "numpy"
+
+    @staticmethod
+    def array(x: torch.Tensor) -> np.ndarray:
+        return x.detach().numpy()
+
+    @staticmethod
+    def tensor(x: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(x))
+
+    nonzero = staticmethod(np.flatnonzero)
+
+    @staticmethod
+    def take(x: np.ndarray, index: np.ndarray) -> np.ndarray:
+        return x if index.size == x.shape[0] else x[index]
+
+    @staticmethod
+    def put(x: np.ndarray, index: np.ndarray, values: np.ndarray) -> None:
+        x[index] = values
+
+    @staticmethod
+    def fill(x: np.ndarray, mask: np.ndarray, value: int) -> None:
+        x[mask] = value
+
+    @staticmethod
+    def codes(n: int, value: int, like: np.ndarray) -> np.ndarray:
+        return np.full(n, value, dtype=np.int8)
+
+    @staticmethod
+    def copy(x: np.ndarray) -> np.ndarray:
+        return x.copy()
+
+    @staticmethod
+    def detach(x: np.ndarray) -> np.ndarray:
+        return x
+
+    @staticmethod
+    def cast(x: np.ndarray, like: np.ndarray) -> np.ndarray:
+        return x.astype(like.dtype, copy=False)
+
+    @staticmethod
+    def as_index(x: np.ndarray) -> np.ndarray:
+        return x.astype(np.int64)
+
+    where = staticmethod(np.where)
+    clamp = staticmethod(np.clip)
 
 
 @dataclass(frozen=True, eq=False)
@@ -77,11 +189,9 @@ class WorstCase:
         """(R,) bool: the check V ≥ δ holds (False on NaN rows, whose value is NaN, and on empty rows)."""
         return (self.value >= level) & ~self.empty
 
-    def select(self, index: torch.Tensor) -> "WorstCase":
-        """The rows ``index``, a long tensor (or a bool mask)."""
-        if index.dtype == torch.bool:
-            index = index.nonzero(as_tuple=True)[0]
-        pick = lambda x: x.index_select(0, index)  # noqa: E731
+    def select(self, index) -> "WorstCase":
+        """The rows ``index``: an integer index (or a bool mask), of the same array type as the fields."""
+        pick = lambda x: x[index]  # noqa: E731
         return WorstCase(value=pick(self.value), argmin=pick(self.argmin), nan=pick(self.nan), empty=pick(self.empty),
                          certified=None if self.certified is None else pick(self.certified),
                          refinement=None if self.refinement is None else tuple(map(pick, self.refinement)))
@@ -90,15 +200,20 @@ class WorstCase:
 class Successors(abc.ABC):
     """A backend bound to the states of one filter call.
 
+    Its results are arrays of ``arrays`` (:class:`TorchArrays` or :class:`NumpyArrays`), the namespace the
+    kernels then compute in; row indices passed to it are of that namespace too.
+
     Attributes:
         states: (B, n) the call's states.
         backend: the numerics' name, e.g. ``"torch-batched"``.
         dtype: the numerics' float type, e.g. ``"float32"``.
+        arrays: the array namespace of its results.
     """
 
     states: torch.Tensor
     backend: str
     dtype: str
+    arrays: Any = TorchArrays  # TorchArrays or NumpyArrays: the same static methods
 
     @abc.abstractmethod
     def worst(self, rows: torch.Tensor | None, actions: torch.Tensor, *, level: float) -> WorstCase:

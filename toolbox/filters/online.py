@@ -39,7 +39,8 @@ import casadi as ca
 import numpy as np
 import torch
 
-from toolbox.filters.numerics import BATCHED_BACKEND, ONLINE_BACKEND, Successors, WorstCase, batched_numerics
+from toolbox.filters.numerics import (BATCHED_BACKEND, ONLINE_BACKEND, NumpyArrays, Successors, WorstCase,
+                                      batched_numerics)
 from toolbox.networks.modules import PolicyNetwork, ValueNetwork
 from toolbox.scenarios.base import FullBound, InferredBound, InteractionScenario, box_vertices_and_centre
 
@@ -373,8 +374,9 @@ class SuccessorSet:
 class OnlineSuccessors(Successors):
     """The CasADi backend of the decision kernel (:mod:`toolbox.filters.numerics`), bound to one state.
 
-    F, φ and their Jacobian are evaluated by CasADi in float64, V's MLP in torch; the results are
-    returned as tensors of the states' dtype, so that the kernel's arithmetic is the batched backend's.
+    F, φ and their Jacobian are evaluated by CasADi in float64, V's MLP in torch; the results are numpy
+    arrays of the states' dtype (:class:`~toolbox.filters.numerics.NumpyArrays`), so that the kernel's
+    arithmetic is the batched backend's, in the same dtype, without torch's per-operation overhead.
 
     Args:
         evaluator: the :class:`OnlineEvaluator` of the filter's scenario, V, bound and π^shield.
@@ -383,6 +385,7 @@ class OnlineSuccessors(Successors):
 
     backend = ONLINE_BACKEND
     dtype = "float64"
+    arrays = NumpyArrays
 
     def __init__(self, evaluator: OnlineEvaluator, states: torch.Tensor) -> None:
         if states.ndim != 2 or states.shape[0] != 1:
@@ -390,28 +393,27 @@ class OnlineSuccessors(Successors):
         self.states = states
         self._evaluator = evaluator
         self._set = evaluator.at(states[0])
+        self._dtype = _NUMPY_DTYPES.get(states.dtype, np.float64)
 
     def worst(self, rows, actions, *, level):
         """The kernel's worst case at the state's one row (``rows`` None or one index; ``level`` unused:
         this backend enumerates every call)."""
         if actions.shape[0] == 0:
-            none = torch.zeros(0, dtype=torch.bool)
-            return WorstCase(value=torch.zeros(0, dtype=self.states.dtype), argmin=torch.zeros(0, dtype=torch.long),
-                             nan=none, empty=none)
+            none = np.zeros(0, dtype=bool)
+            return WorstCase(value=np.zeros(0, dtype=self._dtype), argmin=np.zeros(0, dtype=np.int64), nan=none,
+                             empty=none)
         value, k = self._set.worst_case(actions[0])  # NaN if one V is NaN, +inf if no candidate is valid
-        flags = torch.tensor([math.isnan(value), self._set.valid.size == 0])
-        return WorstCase(value=torch.tensor([value], dtype=self.states.dtype), argmin=torch.tensor([k]),
-                         nan=flags[:1], empty=flags[1:])
+        return WorstCase(value=np.array([value], dtype=self._dtype), argmin=np.array([k]),
+                         nan=np.array([math.isnan(value)]), empty=np.array([self._set.valid.size == 0]))
 
     def value_and_gradient(self, rows, actions, worst, *, differentiable):
         if differentiable:
             raise ValueError("the CasADi backend is not differentiable; differentiable calls take the batched one")
         v, gradient = self._set.value_and_gradient(actions[0], int(worst.argmin[0]))
-        a = torch.from_numpy(gradient.astype(_NUMPY_DTYPES.get(actions.dtype, np.float64))).to(actions.dtype)
-        return torch.tensor([v], dtype=actions.dtype), a[None], actions
+        return np.array([v], dtype=actions.dtype), gradient.astype(actions.dtype)[None], actions
 
     def fallback(self, rows):
-        return self._evaluator.fallback(self.states[rows])
+        return self._evaluator.fallback(self.states[torch.as_tensor(rows)]).detach().numpy()
 
 
 class LazyOnlineEvaluator:
