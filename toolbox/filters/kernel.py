@@ -3,7 +3,10 @@
 Each filter's logic, which rows keep the task action, which are projected, which fall back and with
 which status, is one function here. It reads the quantities a backend computes
 (:class:`~toolbox.filters.numerics.Successors`: the worst case over the opponent bound, the value and
-slope at the worst candidate, π^shield) and does its own arithmetic in torch, in the states' dtype:
+slope at the worst candidate, π^shield) and does its own arithmetic on the backend's arrays, in the states'
+dtype, through the few operations of the backend's array namespace (``successors.arrays``: torch tensors for
+the batched backend, numpy arrays for the one-state backend, where a numpy operation on one row costs a
+fraction of a torch one):
 
 * :func:`switch_decision`: the switch filter (paper Sec. 3), and the gameplay filter with its game as a veto;
 * :func:`qp_decision`: the QP filter's check, linearise, project and re-check rounds.
@@ -12,6 +15,7 @@ A call runs on one backend, chosen by :func:`bind_successors`: the batched torch
 numerics that certificates record) or, for one CPU state, CasADi's float64 evaluation
 (:mod:`toolbox.filters.online`). The decision code is the same for both; only the numbers they are fed
 differ, by the rounding of each backend's dtype (``tests/test_numerics.py`` bounds the effect on decisions).
+The outputs are tensors on both.
 """
 
 from __future__ import annotations
