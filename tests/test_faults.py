@@ -247,23 +247,13 @@ class _PlainBreaksOnSubmit(_BreaksAtSubmission, ProcessPoolExecutor):
 
 
 @pytest.mark.slow
-def test_a_pool_that_breaks_at_submission_is_replaced_and_loses_no_shard(corridor, corridor_filter):
+@pytest.mark.parametrize("make_pool", [lambda: _BreaksOnSubmit(breaks_at=3), lambda: _PlainBreaksOnSubmit(breaks_at=2)],
+                         ids=["with a recipe", "a caller's plain pool that stays broken"])
+def test_a_pool_that_breaks_at_submission_is_replaced_and_loses_no_shard(corridor, corridor_filter, make_pool):
+    """A pool with its recipe, and a ProcessPoolExecutor made by the caller (no recipe: rebuilt from the
+    arguments the standard library recorded for it, even when it stays broken), lose no shard."""
     reference = _corridor_run(corridor, corridor_filter)
-    pool = _BreaksOnSubmit(breaks_at=3)
-    try:
-        with pytest.warns(RuntimeWarning, match="resubmitting"):
-            recovered = _corridor_run(corridor, corridor_filter, pool)
-    finally:
-        pool.shutdown(wait=True)
-    _same(recovered, reference)
-
-
-@pytest.mark.slow
-def test_a_callers_plain_pool_that_breaks_is_rebuilt_like_it(corridor, corridor_filter):
-    """A ProcessPoolExecutor made by the caller (no recipe) is replaced by one with the arguments the standard
-    library recorded for it, and no shard is lost, even when it stays broken."""
-    reference = _corridor_run(corridor, corridor_filter)
-    pool = _PlainBreaksOnSubmit(breaks_at=2)
+    pool = make_pool()
     try:
         with pytest.warns(RuntimeWarning, match="resubmitting"):
             recovered = _corridor_run(corridor, corridor_filter, pool)

@@ -29,7 +29,7 @@ import torch
 from toolbox.filters.fallback import MaxMinFallback
 from toolbox.filters.kernel import clip_to_box, control_box, switch_decision
 from toolbox.filters.numerics import BatchedSuccessors, successor_value_table
-from toolbox.filters.protocol import FilterOutput, SafetyFilter, check_filter_inputs, check_level
+from toolbox.filters.protocol import FilterOutput, SafetyFilter, check_level, run_filter
 from toolbox.scenarios.base import InteractionScenario, OpponentBound
 
 __all__ = ["GameplaySettings", "GameplayFilter", "greedy_opponent"]
@@ -123,13 +123,9 @@ class GameplayFilter(SafetyFilter):
 
     @torch.no_grad()
     def filter(self, states: torch.Tensor, task_actions: torch.Tensor) -> FilterOutput:
-        states, task_actions, single = check_filter_inputs(self.scenario, states, task_actions)
-        out = self._filter(states, task_actions)
-        return out.row(0) if single else out
+        return run_filter(self.scenario, states, task_actions, self._filter)
 
     def _filter(self, states: torch.Tensor, task_actions: torch.Tensor) -> FilterOutput:
-        if states.shape[0] == 0:
-            return FilterOutput.empty(states, task_actions)
         # out-of-box task actions are clipped (F applies the clip anyway) and counted, as in the switch filter
         checked, clipped = clip_to_box(self._box, task_actions)
         successors = BatchedSuccessors(self.scenario, self.value, self.bound, self.fallback, states)

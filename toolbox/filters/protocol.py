@@ -11,7 +11,7 @@ import torch
 from toolbox.checks import check_level
 from toolbox.scenarios.validation import BELIEF_TOLERANCE
 
-__all__ = ["FilterStatus", "FilterOutput", "SafetyFilter", "Policy", "check_level", "check_filter_inputs",
+__all__ = ["FilterStatus", "FilterOutput", "SafetyFilter", "Policy", "check_level", "check_filter_inputs", "run_filter",
            "BELIEF_TOLERANCE"]
 
 
@@ -159,6 +159,15 @@ def check_filter_inputs(scenario, states, task_actions) -> tuple[torch.Tensor, t
     if callable(getattr(scenario, "check_states", None)) and states.shape[0]:
         scenario.check_states(states.detach(), "states")
     return states, task_actions, single
+
+
+def run_filter(scenario, states, task_actions, decide) -> FilterOutput:
+    """What every filter's ``filter`` does around its decision: check the inputs (:func:`check_filter_inputs`,
+    the same for one state and a batch), answer a batch of 0 states with an empty output, run
+    ``decide(states (B, n), task_actions (B, m_e)) -> FilterOutput``, and squeeze a one-state call's output."""
+    states, task_actions, single = check_filter_inputs(scenario, states, task_actions)
+    out = FilterOutput.empty(states, task_actions) if states.shape[0] == 0 else decide(states, task_actions)
+    return out.row(0) if single else out
 
 
 _SMALL_BATCH = 8

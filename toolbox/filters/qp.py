@@ -29,7 +29,7 @@ import torch
 from toolbox.filters.kernel import bind_successors, clip_to_box, inward_step, linearisation_point, qp_decision
 from toolbox.filters.numerics import BatchedSuccessors, float64_copy
 from toolbox.filters.online import LazyOnlineEvaluator
-from toolbox.filters.protocol import FilterOutput, SafetyFilter, check_filter_inputs, check_level
+from toolbox.filters.protocol import FilterOutput, SafetyFilter, check_filter_inputs, check_level, run_filter
 from toolbox.filters.qp_solvers import (SMALL_BATCH_ROWS, QPSolution, QPSolverSettings, _solve_small, project,
                                         solve_projection, solve_projection_small)
 from toolbox.filters.refinement import check_refine_steps
@@ -188,17 +188,14 @@ class QPFilter(SafetyFilter):
             ValueError: on a NaN / infinite state or task action, wrong shapes, or ``differentiable``
                 with an iterative backend.
         """
-        states, task_actions, single = check_filter_inputs(self.scenario, states, task_actions)
-        out = self._dispatch(states, task_actions, differentiable=differentiable)
-        return out.row(0) if single else out
-
-    def _dispatch(self, states, task_actions, *, differentiable: bool) -> FilterOutput:
         if differentiable and self.solver.backend != "exact":
             raise ValueError(f"differentiable filtering needs the 'exact' solver backend, got {self.solver.backend!r}")
+        return run_filter(self.scenario, states, task_actions,
+                          lambda z, u: self._dispatch(z, u, differentiable=differentiable))
+
+    def _dispatch(self, states, task_actions, *, differentiable: bool) -> FilterOutput:
         if differentiable and self.float64_linearisation and states.dtype != torch.float64:
             raise ValueError("differentiable filtering with float64_linearisation needs float64 states")
-        if states.shape[0] == 0:
-            return FilterOutput.empty(states, task_actions)
         checked, clipped = clip_to_box(self._box(task_actions.dtype), task_actions)
         if differentiable:
             return self._decide(states, task_actions, checked, clipped, differentiable=True)

@@ -9,7 +9,7 @@ import torch
 from toolbox.filters.kernel import bind_successors, clip_to_box, control_box, switch_decision
 from toolbox.filters.numerics import enumerate_worst, successor_value_table
 from toolbox.filters.online import LazyOnlineEvaluator
-from toolbox.filters.protocol import FilterOutput, SafetyFilter, check_filter_inputs, check_level
+from toolbox.filters.protocol import FilterOutput, SafetyFilter, check_level, run_filter
 from toolbox.filters.refinement import check_refine_steps, refine_worst
 from toolbox.scenarios.base import InteractionScenario, OpponentBound
 
@@ -101,13 +101,9 @@ class SwitchFilter(SafetyFilter):
         return f"switch filter, δ={self.level:g}{refine}, V: {name}, bound: {self.bound.describe()}{shield}"
 
     def filter(self, states: torch.Tensor, task_actions: torch.Tensor) -> FilterOutput:
-        states, task_actions, single = check_filter_inputs(self.scenario, states, task_actions)
-        out = self._filter(states, task_actions)
-        return out.row(0) if single else out
+        return run_filter(self.scenario, states, task_actions, self._filter)
 
     def _filter(self, states: torch.Tensor, task_actions: torch.Tensor) -> FilterOutput:
-        if states.shape[0] == 0:
-            return FilterOutput.empty(states, task_actions)
         checked, clipped = clip_to_box(self._box, task_actions)
         successors = bind_successors(self.scenario, self.value, self.bound, self.fallback, states, checked,
                                      online=self._online_evaluator if self.online else None,
