@@ -19,7 +19,6 @@ median worst-case value at the task action, so that about half of the states go 
 """
 
 import argparse
-import statistics
 import time
 
 import numpy as np
@@ -32,15 +31,7 @@ from toolbox.filters.online import OnlineEvaluator
 from toolbox.filters.qp_solvers import solve_projection_small
 from toolbox.filters.qp_solvers import solve_projection_cvxpy, solve_projection_exact, solve_projection_osqp
 from toolbox.networks import NetworkSpec, PolicyNetwork, ValueNetwork
-
-
-def median_seconds(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+from timing import median_seconds
 
 
 def networks(sc, seed: int):

@@ -7,8 +7,6 @@ latency of the exact solver, the median over many calls.
 """
 
 import argparse
-import statistics
-import time
 
 import numpy as np
 import torch
@@ -19,6 +17,7 @@ from toolbox.filters.qp_solvers import (
     solve_projection_exact,
     solve_projection_osqp,
 )
+from timing import median_seconds
 
 
 def random_instances(rng: np.random.Generator, B: int, m: int = 2):
@@ -31,15 +30,6 @@ def random_instances(rng: np.random.Generator, B: int, m: int = 2):
     phi_max = torch.where(a > 0, a * hi, a * lo).sum(1)
     c = phi_0 + torch.tensor(rng.uniform(-0.5, 1.2, B)) * (phi_max - phi_0)
     return u_ref, a, c, lo, hi
-
-
-def median_seconds(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 def main():

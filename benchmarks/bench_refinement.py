@@ -23,7 +23,6 @@ Times are the median of ``--repeats`` calls on all states at once, on ``--thread
 """
 
 import argparse
-import statistics
 import time
 
 import numpy as np
@@ -32,15 +31,7 @@ import torch
 import toolbox.scenarios as scenarios
 from toolbox.filters import FilterStatus, QPFilter, SwitchFilter, worst_successor_value
 from toolbox.rollout import rollout
-
-
-def median_seconds(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+from timing import median_seconds
 
 
 def rollout_states(sc, level: float, starts: int, stride: int, seed: int) -> torch.Tensor:
