@@ -31,6 +31,34 @@ def test_filters_report_their_numerics(sc):
     assert single_state_numerics(flt) == ("casadi-online", "float64")
     flt.online = False
     assert single_state_numerics(flt) == ("torch-batched", "float32")
+    # refinement runs on the batch path only, so a refining filter's one-state calls are batched too
+    refining = make_filter(sc, "switch", level=0.1, refine_steps=2)
+    assert single_state_numerics(refining) == ("torch-batched", "float32")
+    seen = []
+    import toolbox.filters.switch as switch_module
+
+    original = switch_module.switch_decision
+    try:
+        switch_module.switch_decision = lambda successors, *a, **k: (seen.append(successors.backend),
+                                                                     original(successors, *a, **k))[1]
+        z = sc.sample_initial_states(1, np.random.default_rng(0)).states[0]
+        refining(z, sc.task_policy(z[None])[0])
+    finally:
+        switch_module.switch_decision = original
+    assert seen == ["torch-batched"]
+
+
+def test_switch_filter_keeps_the_graph_of_kept_task_actions(sc):
+    """Kept rows return the task action itself (clip(u_task)), so gradients reach u_task there, as before the
+    decision kernel; overridden rows carry π^shield's action."""
+    flt = make_filter(sc, "switch", level=0.1, fallback="network")
+    z = sc.sample_initial_states(64, np.random.default_rng(1)).states
+    u = sc.task_policy(z).clone().requires_grad_(True)
+    out = flt.filter(z, u)
+    kept = ~out.intervened
+    assert bool(kept.any()) and out.actions.requires_grad
+    (grad,) = torch.autograd.grad(out.actions[kept].sum(), u)
+    assert torch.equal(grad[kept], torch.ones_like(grad[kept])) and not bool(grad[~kept].any())
 
 
 def test_verify_records_the_numerics_and_deployment_is_checked(sc):

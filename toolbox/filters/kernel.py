@@ -29,7 +29,7 @@ from toolbox.filters.online import LazyOnlineEvaluator
 from toolbox.filters.protocol import FilterOutput, FilterStatus
 from toolbox.filters.qp_solvers import QPSolution, QPStatus
 
-__all__ = ["control_box", "clip_to_box", "inward_step", "linearisation_point", "bind_successors", "switch_decision", "qp_decision"]
+__all__ = ["control_box", "clip_to_box", "inward_step", "linearisation_point", "linearised_constraint", "bind_successors", "switch_decision", "qp_decision"]
 
 
 def control_box(scenario) -> tuple[torch.Tensor, torch.Tensor] | None:
@@ -98,6 +98,28 @@ def bind_successors(scenario, value, bound, fallback, states: torch.Tensor, task
             return evaluator.bind(states)
     return BatchedSuccessors(scenario, value, bound, fallback, states, early_exit=early_exit,
                              refine_steps=refine_steps, value64=value64, differentiable=differentiable)
+
+
+def linearised_constraint(successors: Successors, rows, u_bar, worst, box: tuple, offset: float, *,
+                          differentiable: bool = False):
+    """The QP's halfspace a·u ≥ c at ``states[rows]``, linearised at ū (``u_bar``, moved inside the box) at the
+    worst candidate ``worst`` found there: a = ∇_u V(F(z, ū, u_o*)), c = ``offset`` − V + a·ū, with ``offset``
+    = δ + margin. In the dtype of ``u_bar``, as the backend's arrays; ``box`` is (low, high, inward step)."""
+    u = successors.arrays.array(u_bar)
+    return _constraint(successors, rows, u, worst, box, offset, u, differentiable=differentiable)
+
+
+def _constraint(successors, rows, u_bar, worst, box, offset, like, *, differentiable):
+    xp = successors.arrays
+    low, high, step = (xp.array(x) for x in box)
+    u_lin = _linearisation_point(xp, u_bar, low, high, step)
+    v, a, u_used = successors.value_and_gradient(rows, u_lin, worst, differentiable=differentiable)
+    c = offset - v + (a * u_used).sum(1)
+    if not differentiable:
+        a, c = xp.detach(a), xp.detach(c)
+    if a.dtype != like.dtype:  # the float64 linearisation
+        a, c = xp.cast(a, like), xp.cast(c, like)
+    return a, c
 
 
 def switch_decision(successors: Successors, actions: torch.Tensor, clipped: torch.Tensor, level: float, *,
@@ -188,7 +210,7 @@ def qp_decision(successors: Successors, task_actions: torch.Tensor, checked: tor
     """
     xp = successors.arrays
     checked, task = xp.array(checked), xp.array(task_actions)
-    B, dtype = checked.shape[0], checked.dtype
+    B = checked.shape[0]
     unsolved, solved_codes, checked_codes, intervention, overridden = _tables(xp, checked)
     worst = successors.worst(None, checked, level=level)
     status = xp.codes(B, int(FilterStatus.TASK), checked)
@@ -204,16 +226,10 @@ def qp_decision(successors: Successors, task_actions: torch.Tensor, checked: tor
         u_bar = xp.take(checked, pending)
         low, high = box
         step = inward_step(low, high, low.dtype) if step is None else step
-        low, high, step = xp.array(low), xp.array(high), xp.array(step)
         offset = level + margin
         for _ in range(1 + relinearisations):
-            u_lin = _linearisation_point(xp, u_bar, low, high, step)
-            v, a, u_used = successors.value_and_gradient(pending, u_lin, reference, differentiable=differentiable)
-            c = offset - v + (a * u_used).sum(1)
-            if not differentiable:
-                a, c = xp.detach(a), xp.detach(c)
-            if a.dtype != dtype:  # the float64 linearisation
-                a, c = xp.cast(a, checked), xp.cast(c, checked)
+            a, c = _constraint(successors, pending, u_bar, reference, (low, high, step), offset, checked,
+                               differentiable=differentiable)
             solution = solve(xp.tensor(xp.take(task, pending)), xp.tensor(a), xp.tensor(c))
             qp_status, u_solved = xp.array(solution.status), solution.u if differentiable else xp.array(solution.u)
             outcome = unsolved[qp_status]  # (P,) the status of each row, for the solved ones a placeholder
@@ -239,7 +255,7 @@ def qp_decision(successors: Successors, task_actions: torch.Tensor, checked: tor
 
     index = xp.as_index(status)
     override_rows = xp.nonzero(overridden[index])
-    actions = checked if differentiable else xp.copy(checked)
+    actions = checked if differentiable else xp.copy(xp.detach(checked))
     pieces = [(rows, u) for rows, u in projected if rows.shape[0]]
     if override_rows.shape[0]:
         pieces.append((override_rows, xp.cast(successors.fallback(override_rows), checked)))

@@ -90,7 +90,8 @@ class TorchArrays:
 
     @staticmethod
     def copy(x: torch.Tensor) -> torch.Tensor:
-        return (x.detach() if x.requires_grad else x).clone()
+        """A copy that keeps x's autograd graph (:meth:`detach` first to drop it)."""
+        return x.clone()
 
     @staticmethod
     def detach(x: torch.Tensor) -> torch.Tensor:

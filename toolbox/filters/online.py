@@ -206,10 +206,11 @@ def unsupported_reason(scenario, value, bound) -> str | None:
 
 def single_state_numerics(safety_filter) -> tuple[str, str]:
     """(backend, dtype) a one-state call of ``safety_filter`` runs on: the CasADi fast path
-    (``("casadi-online", "float64")``) when the filter has ``online`` set and the fast path serves its
-    scenario, V and bound; else the batch path's (see :func:`batched_numerics`)."""
+    (``("casadi-online", "float64")``) when the filter has ``online`` set, does not refine the opponent set
+    (refinement runs on the batch path only, as :func:`~toolbox.filters.kernel.bind_successors` decides) and
+    the fast path serves its scenario, V and bound; else the batch path's (see :func:`batched_numerics`)."""
     scenario = getattr(safety_filter, "scenario", None)
-    if getattr(safety_filter, "online", False) and unsupported_reason(
+    if getattr(safety_filter, "online", False) and not getattr(safety_filter, "refine_steps", 0) and unsupported_reason(
             scenario, getattr(safety_filter, "value", None), getattr(safety_filter, "bound", None)) is None:
         return ONLINE_BACKEND, "float64"
     return batched_numerics(scenario)

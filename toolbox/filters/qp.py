@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import torch
 
-from toolbox.filters.kernel import bind_successors, clip_to_box, inward_step, linearisation_point, qp_decision
+from toolbox.filters.kernel import bind_successors, clip_to_box, inward_step, linearised_constraint, qp_decision
 from toolbox.filters.numerics import BatchedSuccessors, float64_copy
 from toolbox.filters.online import LazyOnlineEvaluator
 from toolbox.filters.protocol import FilterOutput, SafetyFilter, check_filter_inputs, check_level, run_filter
@@ -205,10 +205,11 @@ class QPFilter(SafetyFilter):
     def _decide(self, states, task_actions, checked, clipped, *, differentiable: bool) -> FilterOutput:
         """The QP kernel (:func:`toolbox.filters.kernel.qp_decision`) on this call's backend."""
         successors = self._successors(states, checked, differentiable=differentiable)
-        return qp_decision(successors, task_actions, checked, clipped, self.level, box=self._box(checked.dtype),
+        low, high, step = self._boxes(checked.dtype)
+        return qp_decision(successors, task_actions, checked, clipped, self.level, box=(low, high),
                            margin=self._margin(states.dtype), relinearisations=self.relinearisations,
                            solve=lambda u_ref, a, c: self._solve(u_ref, a, c, differentiable=differentiable),
-                           differentiable=differentiable, step=self._boxes(checked.dtype)[2])
+                           differentiable=differentiable, step=step)
 
     def _successors(self, states, actions, *, differentiable: bool):
         return bind_successors(self.scenario, self.value, self.bound, self.fallback, states, actions,
@@ -260,12 +261,10 @@ class QPFilter(SafetyFilter):
             worst = successors.worst(None, checked, level=self.level)
             rows = ((worst.value < self.level) & ~worst.nan & ~worst.empty).nonzero(as_tuple=True)[0]
             selected = worst.select(rows)
-            v, a, u = successors.value_and_gradient(rows, linearisation_point(checked[rows], lo, hi), selected,
-                                                    differentiable=False)
-            c = self.level + self._margin(states.dtype) - v + (a * u).sum(1)
+            a, c = linearised_constraint(successors, rows, checked[rows], selected, self._boxes(states.dtype),
+                                         self.level + self._margin(states.dtype))
             u_o = successors.opponent(rows, selected)
-        return ProjectionProblem(rows=rows, u_ref=task_actions[rows], a=a.to(states.dtype), c=c.to(states.dtype),
-                                 lo=lo, hi=hi, worst_opponent=u_o)
+        return ProjectionProblem(rows=rows, u_ref=task_actions[rows], a=a, c=c, lo=lo, hi=hi, worst_opponent=u_o)
 
     # ---- internals ------------------------------------------------------------------------------
     def _box(self, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
