@@ -4,9 +4,8 @@
   uninterrupted run and recomputes nothing it had finished (the finished files are not rewritten, and the
   restored certificate keeps its first run's wall time).
 * A worker process that dies (``os._exit`` through the test hook `FAULT_SHARD_ENV`) is retried, and one that
-  always dies is reported by `ShardFailedError`, in a process pool and on Ray. A broken pool is replaced from
-  its recipe (`toolbox.checks.PoolRecipe`), a caller's plain ProcessPoolExecutor from the arguments the
-  standard library recorded; an executor whose arguments are unknown is reported, not rebuilt.
+  always dies is reported by `ShardFailedError`, in a process pool and on Ray. A broken ProcessPoolExecutor is
+  replaced by one with the same arguments; an executor whose arguments are unknown is reported, not rebuilt.
 """
 
 import concurrent.futures
@@ -25,7 +24,6 @@ import torch
 
 import toolbox
 from toolbox import scenarios
-from toolbox.checks import PoolRecipe, RecordedProcessPool
 from toolbox.conformal import Certificate, verify
 from toolbox.conformal.verify import FAULT_ONCE_ENV, FAULT_SHARD_ENV, ShardFailedError
 from toolbox.filters import make_filter
@@ -149,13 +147,9 @@ def _same(first, second):
         assert torch.equal(getattr(first.rollouts, name), getattr(second.rollouts, name))
 
 
-def _recipe() -> PoolRecipe:
-    return PoolRecipe(2, mp_context=multiprocessing.get_context("spawn"), initializer=torch.set_num_threads,
-                      initargs=(1,))
-
-
 def _pool():
-    return _recipe().create()
+    return ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn"), initializer=torch.set_num_threads,
+                               initargs=(1,))
 
 
 @pytest.mark.slow
@@ -227,33 +221,23 @@ class _BreaksAtSubmission:
         return super().submit(fn, *args, **kwargs)
 
 
-class _BreaksOnSubmit(_BreaksAtSubmission, RecordedProcessPool):
-    """A pool with a recipe (as `toolbox.checks.spawn_pool` makes) that breaks on a submission."""
+class _BreaksOnSubmit(_BreaksAtSubmission, ProcessPoolExecutor):
+    """A ``ProcessPoolExecutor`` that breaks on a submission (with ``stays_broken``, for good)."""
 
-    def __init__(self, breaks_at: int):
-        super().__init__(_recipe())
-        self.breaks_at, self.submitted = breaks_at, 0
-
-
-class _PlainBreaksOnSubmit(_BreaksAtSubmission, ProcessPoolExecutor):
-    """A ``ProcessPoolExecutor`` made directly (no recipe) that breaks on a submission, for good."""
-
-    stays_broken = True
-
-    def __init__(self, breaks_at: int):
+    def __init__(self, breaks_at: int, stays_broken: bool = False):
         super().__init__(2, mp_context=multiprocessing.get_context("spawn"), initializer=torch.set_num_threads,
                          initargs=(1,))
-        self.breaks_at, self.submitted = breaks_at, 0
+        self.breaks_at, self.submitted, self.stays_broken = breaks_at, 0, stays_broken
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("make_pool", [lambda: _BreaksOnSubmit(breaks_at=3), lambda: _PlainBreaksOnSubmit(breaks_at=2)],
-                         ids=["with a recipe", "a caller's plain pool that stays broken"])
-def test_a_pool_that_breaks_at_submission_is_replaced_and_loses_no_shard(corridor, corridor_filter, make_pool):
-    """A pool with its recipe, and a ProcessPoolExecutor made by the caller (no recipe: rebuilt from the
-    arguments the standard library recorded for it, even when it stays broken), lose no shard."""
+@pytest.mark.parametrize("breaks_at, stays_broken", [(3, False), (2, True)], ids=["breaks once", "stays broken"])
+def test_a_pool_that_breaks_at_submission_is_replaced_and_loses_no_shard(corridor, corridor_filter, breaks_at,
+                                                                         stays_broken):
+    """A broken ProcessPoolExecutor is replaced by one with its arguments (even one that stays broken), and no
+    shard is lost."""
     reference = _corridor_run(corridor, corridor_filter)
-    pool = make_pool()
+    pool = _BreaksOnSubmit(breaks_at, stays_broken)
     try:
         with pytest.warns(RuntimeWarning, match="resubmitting"):
             recovered = _corridor_run(corridor, corridor_filter, pool)
@@ -273,5 +257,5 @@ class _ForeignBreaks(_BreaksAtSubmission, concurrent.futures.Executor):
 
 def test_a_broken_executor_of_unknown_arguments_is_reported_not_rebuilt(corridor, corridor_filter):
     with pytest.warns(RuntimeWarning, match="resubmitting"), \
-            pytest.raises(ShardFailedError, match="cannot be rebuilt.*PoolRecipe"):
+            pytest.raises(ShardFailedError, match="cannot be rebuilt.*not a ProcessPoolExecutor"):
         _corridor_run(corridor, corridor_filter, _ForeignBreaks())

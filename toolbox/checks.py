@@ -2,8 +2,7 @@
 
 Each check returns the normalised value or raises a ValueError naming the argument; the ``*_argument``
 variants are ``argparse`` types (they raise ``argparse.ArgumentTypeError``). :func:`spawn_pool` is the
-process pool that the CLI and the studies run rollout shards in; it keeps the :class:`PoolRecipe` it was made
-from, so that a broken one can be replaced by another like it.
+process pool that the CLI and the studies run rollout shards in.
 """
 
 from __future__ import annotations
@@ -13,13 +12,12 @@ import math
 import numbers
 import warnings
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 __all__ = ["renamed_keyword", "n_samples_keyword", "check_positive_int", "check_nonnegative_int", "check_level", "positive_int_argument",
-           "nonnegative_int_argument", "one_torch_thread", "spawn_pool", "PoolRecipe", "RecordedProcessPool"]
+           "nonnegative_int_argument", "one_torch_thread", "spawn_pool"]
 
 
 def _is_integer(value: object) -> bool:
@@ -76,56 +74,13 @@ def one_torch_thread() -> None:
     torch.set_num_threads(1)
 
 
-@dataclass(frozen=True)
-class PoolRecipe:
-    """The arguments a process pool is made with, kept so that another like it can be made.
-
-    ``toolbox.conformal.verify`` sizes its window of shards in flight by ``workers`` and replaces a broken pool
-    by ``recipe.create()``; it can do so only for a pool that keeps its recipe (:class:`RecordedProcessPool`:
-    :func:`spawn_pool`, or ``PoolRecipe(...).create()``), as the standard library keeps no public record of
-    the arguments of a ``ProcessPoolExecutor``.
-
-    Attributes:
-        workers: the number of worker processes (a positive integer).
-        mp_context: the multiprocessing context (None: the default start method).
-        initializer: called in every worker when it starts (None: nothing).
-        initargs: the initializer's arguments.
-    """
-
-    workers: int
-    mp_context: Any = None
-    initializer: Callable[..., object] | None = None
-    initargs: tuple[Any, ...] = ()
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "workers", check_positive_int(self.workers, "workers"))
-        object.__setattr__(self, "initargs", tuple(self.initargs))
-
-    def create(self) -> RecordedProcessPool:
-        """A new pool made from this recipe (no process starts before its first submission)."""
-        return RecordedProcessPool(self)
-
-
-class RecordedProcessPool(ProcessPoolExecutor):
-    """A ``ProcessPoolExecutor`` that keeps the :class:`PoolRecipe` it was made from.
-
-    Attributes:
-        recipe: the recipe (``recipe.create()`` makes another pool like this one).
-    """
-
-    def __init__(self, recipe: PoolRecipe) -> None:
-        super().__init__(recipe.workers, mp_context=recipe.mp_context, initializer=recipe.initializer,
-                         initargs=recipe.initargs)
-        self.recipe = recipe
-
-
-def spawn_pool(workers: int) -> RecordedProcessPool:
+def spawn_pool(workers: int) -> ProcessPoolExecutor:
     """A ``ProcessPoolExecutor`` of ``workers`` spawned processes (not forked: torch and CasADi state is not
-    fork-safe), each with one torch thread; it keeps its :class:`PoolRecipe`."""
+    fork-safe), each with one torch thread."""
     import multiprocessing
 
-    return PoolRecipe(check_positive_int(workers, "workers"), multiprocessing.get_context("spawn"),
-                      one_torch_thread).create()
+    return ProcessPoolExecutor(check_positive_int(workers, "workers"), mp_context=multiprocessing.get_context("spawn"),
+                               initializer=one_torch_thread)
 
 
 def renamed_keyword(function: str, options: dict, old: str, new: str, value: Any) -> Any:

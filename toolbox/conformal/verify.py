@@ -46,7 +46,7 @@ from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Optional, U
 
 import numpy as np
 
-from toolbox.checks import PoolRecipe, RecordedProcessPool, renamed_keyword
+from toolbox.checks import renamed_keyword
 from toolbox.conformal.bounds import _check_open_unit
 from toolbox.conformal.certificate import METHODS, Certificate, certify
 
@@ -210,10 +210,10 @@ def verify(
         checkpoint_dir: save every finished shard and the certificate under this directory
             (`toolbox.conformal.checkpoint.CheckpointStore`); a rerun with the same arguments reuses them.
         retries: how many times a shard whose worker process died is resubmitted (a non-negative integer).
-            A broken process pool is replaced by a new one if it keeps its recipe (`toolbox.checks.spawn_pool`,
-            ``toolbox.checks.PoolRecipe(...).create()``); otherwise its shards fail with `ShardFailedError`.
+            A broken ``ProcessPoolExecutor`` is replaced by a new one with its arguments; the shards of any other
+            broken executor fail with `ShardFailedError`.
         max_in_flight: shards submitted to ``executor`` ahead of the one being gathered; defaults to twice
-            the workers of a pool that keeps its recipe (at least 4), else 4.
+            the executor's workers (at least 4; 4 for an executor of unknown size).
         **deprecated: ``n`` (now ``n_samples``) and ``return_rollouts`` (the rollouts are always in the
             result with ``keep_trials``), accepted with a DeprecationWarning.
 
@@ -546,8 +546,7 @@ def _run_shards(scenario, safety_filter, opponent, shards: Iterable[tuple[int, n
 
     threads = isinstance(executor, ThreadPoolExecutor)
     payload = None if threads else _Payload.of(scenario, safety_filter, opponent, executor)
-    recipe = _recipe(executor)
-    limit = window or max(4, 2 * (recipe.workers if recipe is not None else _thread_workers(executor)))
+    limit = window or max(4, 2 * _workers(executor))
     current, owned = executor, None
 
     def submit(index: int, states: np.ndarray, types: np.ndarray):
@@ -648,38 +647,34 @@ def _returned(future) -> bool:
     return future.done() and future.exception() is None
 
 
-def _recipe(executor) -> Optional[PoolRecipe]:
-    """The recipe of a pool: its own for a pool made by toolbox (`toolbox.checks.spawn_pool`,
-    ``PoolRecipe(...).create()``, or a replacement made here); for a caller's plain ``ProcessPoolExecutor``,
-    the arguments it was made with as the standard library stores them; None for any other executor."""
-    if isinstance(executor, RecordedProcessPool):
-        return executor.recipe
-    if isinstance(executor, ProcessPoolExecutor):
-        # The one place that reads the standard library's record of a pool's arguments (CPython 3.10–3.13 keep
-        # them as these attributes); if a Python version does not, the pool is treated as any other executor.
-        workers = getattr(executor, "_max_workers", None)
-        if isinstance(workers, int) and workers > 0:
-            return PoolRecipe(workers, getattr(executor, "_mp_context", None), getattr(executor, "_initializer", None),
-                              tuple(getattr(executor, "_initargs", ())))
-    return None
+def _pool_arguments(executor) -> Optional[tuple]:
+    """(workers, mp_context, initializer, initargs) of a ``ProcessPoolExecutor``, as the standard library records
+    them, or None for any other executor (or a Python that does not record them). The one place that reads
+    that record: the standard library keeps it only as private attributes."""
+    if not isinstance(executor, ProcessPoolExecutor):
+        return None
+    workers = getattr(executor, "_max_workers", None)
+    if not (isinstance(workers, int) and workers > 0):
+        return None
+    return (workers, getattr(executor, "_mp_context", None), getattr(executor, "_initializer", None),
+            tuple(getattr(executor, "_initargs", ())))
 
 
-def _thread_workers(executor) -> int:
-    """The threads of a ``ThreadPoolExecutor`` as the standard library stores them (2 if unknown, and for any
-    other executor): only the number of shards kept in flight depends on it."""
-    workers = getattr(executor, "_max_workers", None) if isinstance(executor, ThreadPoolExecutor) else None
+def _workers(executor) -> int:
+    """The workers of a process or thread pool (2 if unknown): only the number of shards in flight depends on it."""
+    workers = getattr(executor, "_max_workers", None) if isinstance(executor, (ProcessPoolExecutor,
+                                                                               ThreadPoolExecutor)) else None
     return workers if isinstance(workers, int) and workers > 0 else 2
 
 
-def _fresh_pool(pool, error: BaseException) -> RecordedProcessPool:
-    """A new pool like the broken ``pool`` (same size, start method and initializer), from its recipe."""
-    recipe = _recipe(pool)
-    if recipe is None:
-        raise ShardFailedError(f"the process pool broke ({error}) and cannot be rebuilt: {type(pool).__name__} "
-                               f"does not keep the arguments it was made with (make it with "
-                               f"toolbox.checks.spawn_pool or PoolRecipe(...).create()); pass a fresh executor"
-                               ) from error
-    return recipe.create()
+def _fresh_pool(pool, error: BaseException) -> ProcessPoolExecutor:
+    """A new ProcessPoolExecutor like the broken ``pool`` (same size, start method and initializer)."""
+    arguments = _pool_arguments(pool)
+    if arguments is None:
+        raise ShardFailedError(f"the process pool broke ({error}) and cannot be rebuilt: {type(pool).__name__} is not "
+                               f"a ProcessPoolExecutor whose arguments are known; pass a fresh executor") from error
+    workers, context, initializer, initargs = arguments
+    return ProcessPoolExecutor(workers, mp_context=context, initializer=initializer, initargs=initargs)
 
 
 def _shard_arrays(initial: InitialStates, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
