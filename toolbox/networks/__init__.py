@@ -2,6 +2,7 @@
 
 from toolbox.networks.artifacts import ARTIFACT_ROOT, artifact_metadata, load_artifact, load_network, save_network
 from toolbox.networks.bounds import mlp_interval, network_interval, supports_interval
+from toolbox.networks.export import mlp_to_casadi, to_casadi
 from toolbox.networks.modules import (
     BLOCK_ROWS,
     MLP,
@@ -15,4 +16,4 @@ from toolbox.networks.modules import (
 
 __all__ = ["ARTIFACT_ROOT", "BLOCK_ROWS", "artifact_metadata", "load_artifact", "load_network", "save_network", "MLP",
            "NetworkSpec", "OpponentPolicyNetwork", "PolicyNetwork", "ScoreNetwork", "ValueNetwork", "build_network",
-           "mlp_interval", "network_interval", "supports_interval"]
+           "mlp_interval", "network_interval", "supports_interval", "to_casadi", "mlp_to_casadi"]
