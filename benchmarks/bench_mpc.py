@@ -1,0 +1,104 @@
+"""The MPC filter with the neural safety constraint next to the switch and QP filters, on the paper scenario.
+
+Run: ``OMP_NUM_THREADS=1 python benchmarks/bench_mpc.py --n-samples 300`` (from the clone, with the package
+on the path).
+
+For each filter at δ = 0.1 (switch, QP, MPC; π^shield the exact max–min fallback), one DirectCP certificate
+(``toolbox.conformal.verify``) on the same N initial states (same seed) against the shipped adversary: the
+safe rate 1 − k/N, the certified 1 − ε at β, the completion rate, the interventions and the solver failures.
+For the MPC, every IPOPT solve of the closed loop is recorded (the filter's ``solve`` is what ``filter``
+returns): the median and 90th-percentile solve time, the iterations and the return statuses. Because this
+machine is shared and noisy, the same states are also timed through the switch filter's one-state call,
+interleaved with the solves, and the ratio is printed next to the absolute times.
+"""
+
+import argparse
+import collections
+import os
+import statistics
+import time
+
+import numpy as np
+import torch
+
+import toolbox.scenarios as scenarios
+from toolbox.conformal import verify
+from toolbox.deploy.mpc import MPCSettings, make_mpc_filter
+from toolbox.filters import SafetyFilter, make_filter
+
+
+class RecordingMPC(SafetyFilter):
+    """The MPC filter, keeping every call's solver record (the certificate names the MPC filter itself)."""
+
+    def __init__(self, mpc, switch):
+        self.mpc, self.switch = mpc, switch
+        self.scenario, self.value, self.fallback, self.bound, self.level = (mpc.scenario, mpc.value, mpc.fallback,
+                                                                             mpc.bound, mpc.level)
+        self.times, self.iterations, self.statuses, self.switch_times = [], [], [], []
+
+    def describe(self):
+        return self.mpc.describe()
+
+    def filter(self, states, task_actions):
+        decision = self.mpc.solve(states, task_actions)
+        solved = np.flatnonzero(decision.solved)
+        self.times += decision.solve_time_s[solved].tolist()
+        self.iterations += decision.iterations[solved].tolist()
+        self.statuses += [decision.solver_status[i] for i in solved]
+        for i in solved:  # the same state through the switch filter's one-state call, for the ratio
+            start = time.perf_counter()
+            self.switch.filter(states[i], task_actions[i])
+            self.switch_times.append(time.perf_counter() - start)
+        return decision.output
+
+
+def summary(name, verification, seconds):
+    c, r = verification.certificate, verification.rollouts
+    n = c.n_samples
+    return (f"{name:7s} safe {1 - c.n_failures / n:7.2%} (k = {c.n_failures:3d}), 1−ε = {c.coverage:7.2%}, "
+            f"completion {float(r.completed.double().mean()):7.2%}, interventions {r.intervention_rate:6.2%} of "
+            f"steps, solver failures {c.n_solver_failures}, inference failures {c.n_inference_failures}, "
+            f"{seconds:6.1f} s")
+
+
+def main(n_samples: int, seed: int, level: float, confidence: float, settings: MPCSettings) -> None:
+    torch.set_num_threads(1)
+    sc = scenarios.get("vehicle_pedestrian")
+    switch = make_filter(sc, "switch", level=level)
+    filters = {"switch": switch, "qp": make_filter(sc, "qp", level=level),
+               "mpc": RecordingMPC(make_mpc_filter(sc, level=level, settings=settings), switch)}
+    print(f"vehicle_pedestrian, δ = {level}, DirectCP, N = {n_samples}, β = {confidence}, seed {seed}, "
+          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
+    print(f"MPC: {filters['mpc'].describe()}")
+    certificates = {}
+    for name, flt in filters.items():
+        start = time.perf_counter()
+        verification = verify(sc, flt, method="directcp", n_samples=n_samples, confidence=confidence, seed=seed,
+                              progress=False)
+        certificates[name] = verification.certificate
+        print(summary(name, verification, time.perf_counter() - start), flush=True)
+    mpc = filters["mpc"]
+    times = np.asarray(mpc.times)
+    if times.size:
+        ratio = statistics.median(times) / statistics.median(mpc.switch_times)
+        print(f"MPC solves: {times.size}, solve time median {np.median(times) * 1e3:.1f} ms, 90th percentile "
+              f"{np.percentile(times, 90) * 1e3:.1f} ms, max {times.max() * 1e3:.1f} ms; iterations median "
+              f"{np.median(mpc.iterations):.0f}; statuses {dict(collections.Counter(mpc.statuses))}")
+        print(f"switch one-state call on the same states: median {statistics.median(mpc.switch_times) * 1e3:.2f} ms; "
+              f"MPC solve / switch call = {ratio:.0f}×")
+    else:
+        print("MPC solves: none (no state needed one)")
+    print(f"load average at the end {os.getloadavg()[0]:.1f}")
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--n-samples", type=int, default=300)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--level", type=float, default=0.1)
+    parser.add_argument("--confidence", type=float, default=1e-3)
+    parser.add_argument("--horizon", type=int, default=1)
+    parser.add_argument("--state-weight", type=float, default=0.0)
+    args = parser.parse_args()
+    main(args.n_samples, args.seed, args.level, args.confidence,
+         MPCSettings(horizon=args.horizon, state_weight=args.state_weight))
