@@ -189,3 +189,68 @@ def test_fresh_networks_on_corridor_features_equal_torch(corridor, corridor_stat
     function = to_casadi(network)
     inputs = (states.numpy(), types.double().numpy()) if opponent else (states.numpy(),)
     assert np.abs(_casadi_rows(function, *inputs) - expected).max() <= TOLERANCE
+
+
+# ---- the switch decision as one CasADi Function (its VM; the compiled code: tests/test_codegen.py) ------------
+def _decide(functions):
+    def run(states, task_actions):
+        mapped = functions.decision.map(states.shape[0])
+        u, status, worst = mapped(states.to(torch.float64).numpy().T, task_actions.to(torch.float64).numpy().T)
+        return np.asarray(u).T, np.asarray(status).ravel().astype(np.int64), np.asarray(worst).ravel()
+    return run
+
+
+@pytest.mark.parametrize("name, n, dtype", [("vehicle_pedestrian", 200, torch.float32),
+                                            ("vehicle_pedestrian", 200, torch.float64),
+                                            ("corridor", 2000, torch.float32),
+                                            ("corridor", 2000, torch.float64)])
+def test_casadi_switch_decides_as_the_certified_filter(name, n, dtype):
+    from test_codegen import _check, _gap, _inputs, agreement
+
+    from toolbox.deploy.casadi_filter import casadi_switch
+    from toolbox.filters import make_filter
+
+    certified = make_filter(scenarios.get(name), "switch", level=0.1)
+    functions = casadi_switch(certified)  # built from the certified (float32) filter
+    reference = certified if dtype == torch.float32 else make_filter(scenarios.get(name, dtype=dtype), "switch",
+                                                                      level=0.1)
+    states, task_actions = _inputs(reference.scenario, n, seed=7)
+    counts = agreement(_decide(functions), reference, states, task_actions, fallback_gap=_gap(reference))
+    _check(counts)
+    assert counts["statuses"][0] > 0 and counts["statuses"][1] > 0  # kept and fallback rows both compared
+
+
+def test_the_linearised_constraint_equals_torch_autograd(vehicle_pedestrian, vp_states):
+    from toolbox.deploy.casadi_filter import casadi_switch
+    from toolbox.filters import make_filter
+
+    functions = casadi_switch(make_filter(vehicle_pedestrian, "switch", level=0.1))
+    sc64 = scenarios.get("vehicle_pedestrian", dtype=torch.float64)
+    value64 = sc64.value
+    states = vp_states[0][:20]
+    u = sc64.task_policy(states)
+    candidates, mask = sc64.inferred_bound().candidates(states)
+    for row in range(states.shape[0]):
+        u_o = candidates[row, int(mask[row].nonzero()[0, 0])]
+        u_row = u[row].clone().requires_grad_(True)
+        v = value64(sc64.step(states[row][None], u_row[None], u_o[None]))[0]
+        (gradient,) = torch.autograd.grad(v, u_row)
+        v_c, g_c = functions.constraint(states[row].numpy(), u_row.detach().numpy(), u_o.numpy())
+        assert abs(float(v_c) - float(v)) <= TOLERANCE
+        assert np.abs(np.asarray(g_c).ravel() - gradient.numpy()).max() <= 1e-8
+        a, c = functions.halfspace(states[row].numpy(), u_row.detach().numpy(), u_o.numpy(), 0.1)
+        expected_c = 0.1 - float(v) + float(gradient @ u_row.detach())
+        assert abs(float(c) - expected_c) <= 1e-8 and np.allclose(np.asarray(a).ravel(), gradient.numpy())
+
+
+def test_ego_candidates_function_is_checked_against_torch(vehicle_pedestrian):
+    from toolbox.deploy.casadi_filter import ego_candidates_function
+
+    good = ego_candidates_function(vehicle_pedestrian)
+    assert good.size_out(0) == (2, 12)
+    z = ca.SX.sym("z", 18)
+    wrong = ca.Function("wrong", [z], [ca.DM.zeros(2, 12) + z[0]])
+    with pytest.raises(ValueError, match="differs from the scenario's torch E"):
+        ego_candidates_function(vehicle_pedestrian, wrong)
+    with pytest.raises(ValueError, match=r"z \(18\) -> \(2 × 12\)"):
+        ego_candidates_function(vehicle_pedestrian, ca.Function("short", [z], [ca.DM.zeros(2, 3)]))

@@ -33,12 +33,15 @@ import casadi as ca
 import numpy as np
 import torch
 
+from toolbox.deploy.casadi_intervals import UnsupportedOperation, interval_function, mlp_interval_expression
 from toolbox.filters import FilterStatus, MaxMinFallback, SwitchFilter
+from toolbox.filters.early_exit import DEFAULT_RTOL
 from toolbox.filters.fallback import FallbackChoice
-from toolbox.networks import to_casadi
+from toolbox.networks import ValueNetwork, to_casadi
 from toolbox.scenarios.base import InteractionScenario
 from toolbox.scenarios.bounds import FullBound, InferredBound
 from toolbox.scenarios.capabilities import CustomEgoCandidates, supports
+from toolbox.symbolic.adapters import LoweredModule
 from toolbox.symbolic.boxes import box_vertices_and_centre
 
 __all__ = ["SwitchFunctions", "casadi_switch", "ego_candidates_function", "unsupported_reason",
@@ -61,8 +64,10 @@ class SwitchFunctions:
             :class:`~toolbox.filters.FilterStatus` code (as a float) and the worst case the decision used
             (min over Û's valid candidates of V(F(z, clip(u_task), u_o)); NaN if one is NaN, +inf if Û(z) = ∅).
         worst_case: (z, u) -> (worst, nan, empty): the check at an action u (not clipped).
-        fallback: z -> (u (m_e), choice, worst): π^shield, its :class:`~toolbox.filters.fallback.FallbackChoice`
-            code and the chosen candidate's worst case (NaN on fail-closed rows).
+        fallback: z -> (u (m_e), choice, worst, gap): π^shield, its :class:`~toolbox.filters.fallback.FallbackChoice`
+            code, the chosen candidate's worst case (NaN on fail-closed rows) and its lead over the runner-up
+            candidate (a near-tie, gap ≈ 0, may be broken otherwise by another dtype's rounding; +inf for the
+            network fallback).
         candidates: z -> (candidates (m_o × K), keep (K)): Û's candidates and the mask of the distinct valid ones.
         successor_value: (z, u_e, u_o) -> V(F(z, u_e, u_o)).
         constraint: (z, u_e, u_o) -> (V(F(z, u_e, u_o)), ∂V(F(z, u_e, u_o))/∂u_e (1 × m_e)): the QP's
@@ -279,8 +284,8 @@ def _fallback_function(scenario: InteractionScenario, fallback, worst_given: ca.
     if not isinstance(fallback, MaxMinFallback):
         (u,) = to_casadi(fallback).call([z])
         network_choice = float(FallbackChoice.NETWORK)
-        return ca.Function("fallback", [z], [u, ca.MX(network_choice), ca.MX(_NAN)],
-                           ["z"], ["u", "choice", "worst"]), 0
+        return ca.Function("fallback", [z], [u, ca.MX(network_choice), ca.MX(_NAN), ca.MX(ca.inf)],
+                           ["z"], ["u", "choice", "worst", "gap"]), 0
     E = ego_candidates_function(scenario, ego_candidates)
     (grid,) = E.call([z])
     (network_action,) = to_casadi(fallback.network).call([z])
@@ -303,10 +308,63 @@ def _fallback_function(scenario: InteractionScenario, fallback, worst_given: ca.
     choice = ca.if_else(all_nan, float(FallbackChoice.ALL_NAN), choice)
     choice = ca.if_else(empty, float(FallbackChoice.EMPTY_BOUND), choice)
     chosen = ca.if_else(fail_closed, _NAN, chosen)
-    return ca.Function("fallback", [z], [action, choice, chosen], ["z"], ["u", "choice", "worst"]), I - 1
+    runner_up = ca.MX(-ca.inf)
+    for i in range(I):
+        runner_up = ca.fmax(runner_up, ca.if_else(best == i, -ca.inf, ranked[i]))
+    gap = ca.if_else(fail_closed, _NAN, _ranked_at(ranked, best) - runner_up)
+    return ca.Function("fallback", [z], [action, choice, chosen, gap], ["z"], ["u", "choice", "worst", "gap"]), I - 1
 
 
-def casadi_switch(safety_filter, *, ego_candidates: ca.Function | None = None) -> SwitchFunctions:
+def _ranked_at(values: list, index: ca.MX) -> ca.MX:
+    """values[index] for a symbolic index."""
+    out = values[0]
+    for i, v in enumerate(values[1:], start=1):
+        out = ca.if_else(index == i, v, out)
+    return out
+
+
+def _lower_bound_function(scenario: InteractionScenario, value, K: int) -> ca.Function | None:
+    """(z, u, candidates, keep) -> a lower bound of V(F(z, u, u_o)) over the box of the kept candidates (NaN
+    where none is kept or there is no bound), as :func:`toolbox.filters.early_exit.successor_value_lower_bound`
+    bounds it: the ego part of F a point, the opponent's step by its interval extension, the belief by
+    ``belief_step_bounds``, then φ's interval extension and IBP through V's MLP. None if a part has no rule."""
+    system = scenario.system
+    if not callable(getattr(system, "belief_step_bounds", None)):
+        return None
+    try:
+        opponent_step = interval_function(system.opponent.step)
+        features = getattr(value, "casadi_features", None)
+        if isinstance(value, ValueNetwork) and features is not None:
+            feature_bounds = interval_function(features)
+        elif isinstance(value, LoweredModule):
+            value_bounds = interval_function(value.function)
+        else:
+            return None
+        n, n_e, n_p = system.state_dim, system.ego.state_dim, system.physical_dim
+        m_e, m_o = system.ego.control_dim, system.opponent.control_dim
+        z, u = ca.MX.sym("z", n), ca.MX.sym("u", m_e)
+        candidates, keep = ca.MX.sym("candidates", m_o, K), ca.MX.sym("keep", K)
+        low = ca.vertcat(*[ca.mmin(ca.if_else(keep.T, candidates[j, :], ca.inf)) for j in range(m_o)])
+        high = ca.vertcat(*[ca.mmax(ca.if_else(keep.T, candidates[j, :], -ca.inf)) for j in range(m_o)])
+        (ego_next,) = system.ego_step().call([z, u])
+        x_o = z[n_e:n_p]
+        o_lo, o_hi = opponent_step.call([x_o, x_o, low, high])
+        b_lo, b_hi = system.belief_step_bounds().call([z, low, high])
+        s_lo, s_hi = ca.vertcat(ego_next, o_lo, b_lo), ca.vertcat(ego_next, o_hi, b_hi)
+        if isinstance(value, LoweredModule):
+            v_lo = value_bounds.call([s_lo, s_hi])[0]
+        else:
+            phi_lo, phi_hi = feature_bounds.call([s_lo, s_hi])[:2]
+            v_lo = mlp_interval_expression(value.body, phi_lo, phi_hi)[0]
+    except UnsupportedOperation:
+        return None
+    lower = ca.if_else(ca.mmax(keep), v_lo[0], _NAN)
+    return ca.Function("successor_value_lower_bound", [z, u, candidates, keep], [lower],
+                       ["z", "u", "candidates", "keep"], ["lower"])
+
+
+def casadi_switch(safety_filter, *, ego_candidates: ca.Function | None = None, early_exit: bool = True
+                  ) -> SwitchFunctions:
     """The switch filter ``safety_filter`` (with its exact fallback) as CasADi Functions.
 
     Args:
@@ -315,6 +373,11 @@ def casadi_switch(safety_filter, *, ego_candidates: ca.Function | None = None) -
             and Û(z) by its CasADi Functions.
         ego_candidates: E(z) as a CasADi Function, for a scenario whose ``ego_action_candidates`` exist in
             torch only (see :func:`ego_candidates_function`).
+        early_exit: in ``decision``, keep u without enumerating Û(z) where a certified lower bound of V over the
+            successor box (interval extensions and IBP, :func:`_lower_bound_function`) clears
+            δ + rtol·(1 + |δ|) (rtol = ``toolbox.filters.early_exit.DEFAULT_RTOL``): the full check keeps u
+            there too, so the decisions are those of the enumeration; ``worst`` is then that lower bound, as
+            on the certified filter's early-exit rows. Ignored where no bound can be built.
 
     Returns:
         The :class:`SwitchFunctions`.
@@ -364,7 +427,18 @@ def casadi_switch(safety_filter, *, ego_candidates: ca.Function | None = None) -
     high = ca.DM(torch.tensor(np.asarray(high).ravel(), dtype=scenario.dtype).to(torch.float64).numpy())
     clipped = ca.mmax(ca.logic_or(u_task < low, u_task > high))  # clip_to_box
     checked = ca.fmin(ca.fmax(u_task, low), high)
-    worst, nan, empty = worst_given.call([z, checked, candidates, keep])
+    lower_bound = _lower_bound_function(scenario, safety_filter.value, K) if early_exit else None
+    if lower_bound is None:
+        worst, nan, empty = worst_given.call([z, checked, candidates, keep])
+    else:
+        threshold = level + DEFAULT_RTOL * (1.0 + abs(level))
+        (lower,) = lower_bound.call([z, checked, candidates, keep])
+        args = [ca.MX.sym("z", n), ca.MX.sym("u", m_e), ca.MX.sym("candidates", m_o, K), ca.MX.sym("keep", K),
+                ca.MX.sym("lower")]
+        by_bound = ca.Function("certified_by_bound", args, [args[4], ca.MX(0), ca.MX(0)])
+        enumerated = ca.Function("enumerated", args, worst_given.call(args[:4]))
+        check = ca.Function.if_else("early_exit_check", by_bound, enumerated)
+        worst, nan, empty = check.call([lower >= threshold, z, checked, candidates, keep, lower])  # NaN: enumerate
     passed = ca.logic_and(worst >= level, ca.logic_not(empty))  # NaN compares False
     shield_call = ca.Function.if_else("shield_if_failed", ca.Function(
         "keep_checked", [z, u], [u]), ca.Function("apply_shield", [z, u], [shield.call([z])[0]]))

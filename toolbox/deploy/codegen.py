@@ -47,6 +47,7 @@ HEADER = "toolbox_switch.h"
 WRAPPER = "toolbox_switch.c"
 IDENTITY_FILE = "identity.json"
 LIBRARY = "libtoolbox_switch.so"
+BUILD_STAMP = "build.sha256"
 
 DEFAULT_CFLAGS = ("-O3", "-march=native", "-ffp-contract=off")
 """Compiler flags: optimised for the machine that compiles (the deployment target); no fused multiply–add
@@ -316,6 +317,9 @@ def compile_library(directory: str | os.PathLike, *, compiler: str | None = None
                     cflags: tuple[str, ...] = DEFAULT_CFLAGS) -> Path:
     """Compile an exported directory into ``libtoolbox_switch.so`` (``cc <cflags> -shared -fPIC … -lm``).
 
+    The library is rebuilt only when the sources or the command changed (``build.sha256`` records the
+    SHA-256 of both).
+
     Args:
         directory: what :func:`export_switch` wrote.
         compiler: the C compiler (default: ``$CC`` or ``cc``).
@@ -338,9 +342,16 @@ def compile_library(directory: str | os.PathLike, *, compiler: str | None = None
         raise FileNotFoundError(f"no C compiler {cc!r} on PATH (set CC or pass compiler=)")
     library = d / LIBRARY
     command = [cc, *cflags, "-shared", "-fPIC", *map(str, sources), "-o", str(library), "-lm"]
+    digest = hashlib.sha256(" ".join(command).encode())
+    for path in sources + [d / HEADER, d / (CASADI_SOURCE[:-2] + ".h")]:
+        digest.update(path.read_bytes())
+    stamp = d / BUILD_STAMP
+    if library.exists() and stamp.exists() and stamp.read_text() == digest.hexdigest():
+        return library  # built from these very sources with this very command
     done = subprocess.run(command, capture_output=True, text=True)
     if done.returncode != 0:
         raise RuntimeError(f"compiling {d} failed ({' '.join(command)}):\n{done.stderr[-4000:]}")
+    stamp.write_text(digest.hexdigest())
     return library
 
 
@@ -356,7 +367,13 @@ class CompiledSwitch:
 
     def __init__(self, path: Path, state_dim: int, control_dim: int) -> None:
         self.path = Path(path)
-        self._lib = ctypes.CDLL(str(self.path))
+        # dlopen returns the library already loaded under a path: load a copy named by the build's digest
+        stamp = self.path.parent / BUILD_STAMP
+        digest = stamp.read_text()[:16] if stamp.exists() else hashlib.sha256(self.path.read_bytes()).hexdigest()[:16]
+        loaded = self.path.with_name(f"{self.path.stem}.{digest}.so")
+        if not loaded.exists():
+            shutil.copyfile(self.path, loaded)
+        self._lib = ctypes.CDLL(str(loaded))
         self._lib.toolbox_switch_identity.restype = ctypes.c_char_p
         double_p = ctypes.POINTER(ctypes.c_double)
         self._lib.toolbox_switch_decide.argtypes = [double_p] * 5
@@ -403,9 +420,14 @@ class CompiledSwitch:
 
     @property
     def raw_decide(self):
-        """The C function ``toolbox_switch_decide`` and its bound argument pointers (z, u_task, u, status,
-        worst buffers), for latency measurements without the Python-side checks."""
-        return self._lib.toolbox_switch_decide, self._pointers, (self._z, self._u_task, self._u)
+        """(the C function ``toolbox_switch_decide``, its argument pointers, the numpy buffers they point to:
+        z, u_task, u, status, worst), for latency measurements without the Python-side checks."""
+        return self._lib.toolbox_switch_decide, self._pointers, (self._z, self._u_task, self._u, self._status,
+                                                                 self._worst)
+
+    def identity_call(self) -> bytes:
+        """The raw ``toolbox_switch_identity()`` call (the ctypes overhead of a trivial C call)."""
+        return self._lib.toolbox_switch_identity()
 
 
 def _checked(name: str, x, size: int, *, batch: bool = False) -> np.ndarray:
