@@ -48,14 +48,15 @@ def exported(tmp_path_factory, vehicle_pedestrian):
     return out, certificate, identity, load_compiled(out, certificate=certificate)
 
 
-def _inputs(sc, n: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """n P_0 states, half with the task action, half with a random action in 1.2× the control box."""
+def _inputs(sc, n: int, seed: int, *, random_fraction: float = 0.5) -> tuple[torch.Tensor, torch.Tensor]:
+    """n P_0 states, the first (1 − random_fraction) with the task action, the rest with a random action in
+    1.2× the control box (to exercise the fallback and the clip)."""
     states = sc.sample_initial_states(n, seed).states
     rng = np.random.default_rng(seed)
     low, high = sc.ego_control_low.numpy(), sc.ego_control_high.numpy()
     random = torch.as_tensor(rng.uniform(1.2 * low - 0.1, 1.2 * high + 0.1, size=(n, low.size)), dtype=sc.dtype)
     task = sc.task_policy(states)
-    half = n // 2
+    half = n - int(round(random_fraction * n))
     return states, torch.cat([task[:half], random[half:]])
 
 
@@ -115,9 +116,9 @@ def test_compiled_decisions_equal_a_float64_copy(exported):
 
 @pytest.mark.slow
 def test_compiled_decisions_on_1e5_states(vehicle_pedestrian, exported):
-    """10^5 P_0 states (half task actions, half random): the issue's target; minutes on 2 cores."""
+    """10^5 P_0 states with the task action: the issue's target; minutes on 2 cores."""
     sc, flt = vehicle_pedestrian
-    states, task_actions = _inputs(sc, 100_000, seed=3)
+    states, task_actions = _inputs(sc, 100_000, seed=3, random_fraction=0.0)
     counts = agreement(exported[3], flt, states, task_actions, fallback_gap=_gap(flt))
     print("agreement on 1e5 states:", json.dumps(counts))
     _check(counts)

@@ -254,3 +254,56 @@ def test_ego_candidates_function_is_checked_against_torch(vehicle_pedestrian):
         ego_candidates_function(vehicle_pedestrian, wrong)
     with pytest.raises(ValueError, match=r"z \(18\) -> \(2 × 12\)"):
         ego_candidates_function(vehicle_pedestrian, ca.Function("short", [z], [ca.DM.zeros(2, 3)]))
+
+
+# ---- interval extensions (the exported early exit) ---------------------------------------------------------------
+def test_interval_extension_holds_the_point_values(vehicle_pedestrian, vp_states):
+    from toolbox.deploy.casadi_intervals import interval_function
+
+    features = vehicle_pedestrian.value.casadi_features
+    bounds = interval_function(features)
+    rng = np.random.default_rng(8)
+    for z in vp_states[0][:100].numpy():
+        width = rng.uniform(0.0, 0.05, size=z.size)
+        lo, hi = (np.asarray(b).ravel() for b in bounds(z - width, z + width))
+        points = (z - width) + 2 * width * rng.uniform(size=(64, z.size))
+        values = np.asarray(features.map(64)(points.T)).T
+        assert np.isfinite(lo).all() and (values >= lo[None] - 1e-12).all() and (values <= hi[None] + 1e-12).all()
+        point_lo, point_hi = (np.asarray(b).ravel() for b in bounds(z, z))
+        assert np.array_equal(point_lo, point_hi)
+        assert np.allclose(point_lo, np.asarray(features(z)).ravel(), rtol=0, atol=1e-12)
+
+
+def test_interval_rules_give_no_bound_at_poles_and_nan():
+    from toolbox.deploy.casadi_intervals import UnsupportedOperation, interval_function
+
+    x, y = ca.SX.sym("x"), ca.SX.sym("y")
+    quotient = interval_function(ca.Function("q", [x, y], [x / y]))
+    assert np.isnan(float(quotient(1, 2, -1, 1)[0]))  # the divisor's box holds 0
+    assert [float(b) for b in quotient(1, 2, 1, 2)] == [0.5, 2.0]
+    root = interval_function(ca.Function("r", [x], [ca.sqrt(x)]))
+    assert np.isnan(float(root(-1, 4)[0]))
+    smallest = interval_function(ca.Function("m", [x, y], [ca.fmin(x, y)]))
+    assert np.isnan(float(smallest(np.nan, 1, 0, 1)[0]))  # fmin would swallow the NaN
+    with pytest.raises(UnsupportedOperation, match="OP_ATAN2"):
+        interval_function(ca.Function("a", [x, y], [ca.atan2(x, y)]))
+
+
+@pytest.mark.parametrize("name", ["vehicle_pedestrian", "corridor"])
+def test_the_early_exit_bound_is_below_the_enumerated_worst_case(name):
+    from toolbox.deploy.casadi_filter import lower_bound_function, casadi_switch
+    from toolbox.filters import make_filter
+
+    sc = scenarios.get(name)
+    flt = make_filter(sc, "switch", level=0.1)
+    functions = casadi_switch(flt, early_exit=False)
+    lower_bound = lower_bound_function(sc, flt.value, functions.n_candidates)
+    states = sc.sample_initial_states(200, 9).states
+    task = sc.task_policy(states)
+    certified = 0
+    for z, u in zip(states.to(torch.float64).numpy(), task.to(torch.float64).numpy()):
+        candidates, keep = functions.candidates(z)
+        lower, worst = float(lower_bound(z, u, candidates, keep)), float(functions.worst_case(z, u)[0])
+        assert not lower > worst + 1e-9
+        certified += lower >= 0.1 + 1e-4 * 1.1
+    assert certified > 50  # the bound does decide states (61 % and 74 % of P_0 when measured)

@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 from toolbox.deploy.casadi_intervals import UnsupportedOperation, interval_function, mlp_interval_expression
+from toolbox.dynamics.joint import BeliefStepBounds
 from toolbox.filters import FilterStatus, MaxMinFallback, SwitchFilter
 from toolbox.filters.early_exit import DEFAULT_RTOL
 from toolbox.filters.fallback import FallbackChoice
@@ -44,7 +45,7 @@ from toolbox.scenarios.capabilities import CustomEgoCandidates, supports
 from toolbox.symbolic.adapters import LoweredModule
 from toolbox.symbolic.boxes import box_vertices_and_centre
 
-__all__ = ["SwitchFunctions", "casadi_switch", "ego_candidates_function", "unsupported_reason",
+__all__ = ["SwitchFunctions", "casadi_switch", "ego_candidates_function", "lower_bound_function", "unsupported_reason",
            "TORCH_NUMERICS_METHODS"]
 
 TORCH_NUMERICS_METHODS = ("step", "successors", "successors_grid", "ego_successors", "opponent_successors",
@@ -323,13 +324,13 @@ def _ranked_at(values: list, index: ca.MX) -> ca.MX:
     return out
 
 
-def _lower_bound_function(scenario: InteractionScenario, value, K: int) -> ca.Function | None:
+def lower_bound_function(scenario: InteractionScenario, value, K: int) -> ca.Function | None:
     """(z, u, candidates, keep) -> a lower bound of V(F(z, u, u_o)) over the box of the kept candidates (NaN
     where none is kept or there is no bound), as :func:`toolbox.filters.early_exit.successor_value_lower_bound`
     bounds it: the ego part of F a point, the opponent's step by its interval extension, the belief by
     ``belief_step_bounds``, then φ's interval extension and IBP through V's MLP. None if a part has no rule."""
     system = scenario.system
-    if not callable(getattr(system, "belief_step_bounds", None)):
+    if not isinstance(system, BeliefStepBounds):
         return None
     try:
         opponent_step = interval_function(system.opponent.step)
@@ -374,7 +375,7 @@ def casadi_switch(safety_filter, *, ego_candidates: ca.Function | None = None, e
         ego_candidates: E(z) as a CasADi Function, for a scenario whose ``ego_action_candidates`` exist in
             torch only (see :func:`ego_candidates_function`).
         early_exit: in ``decision``, keep u without enumerating Û(z) where a certified lower bound of V over the
-            successor box (interval extensions and IBP, :func:`_lower_bound_function`) clears
+            successor box (interval extensions and IBP, :func:`lower_bound_function`) clears
             δ + rtol·(1 + |δ|) (rtol = ``toolbox.filters.early_exit.DEFAULT_RTOL``): the full check keeps u
             there too, so the decisions are those of the enumeration; ``worst`` is then that lower bound, as
             on the certified filter's early-exit rows. Ignored where no bound can be built.
@@ -427,7 +428,7 @@ def casadi_switch(safety_filter, *, ego_candidates: ca.Function | None = None, e
     high = ca.DM(torch.tensor(np.asarray(high).ravel(), dtype=scenario.dtype).to(torch.float64).numpy())
     clipped = ca.mmax(ca.logic_or(u_task < low, u_task > high))  # clip_to_box
     checked = ca.fmin(ca.fmax(u_task, low), high)
-    lower_bound = _lower_bound_function(scenario, safety_filter.value, K) if early_exit else None
+    lower_bound = lower_bound_function(scenario, safety_filter.value, K) if early_exit else None
     if lower_bound is None:
         worst, nan, empty = worst_given.call([z, checked, candidates, keep])
     else:

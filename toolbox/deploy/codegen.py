@@ -114,7 +114,7 @@ class ExportIdentity:
     filter: str
     certificate_sha256: str = ""
     exported_numerics: str = "casadi-codegen float64"
-    casadi_version: str = ca.__version__
+    casadi_version: str = ca.CasadiMeta.version()
 
     def to_json(self) -> str:
         """Canonical JSON (sorted keys, no spaces): the string the C code returns."""
@@ -140,25 +140,25 @@ class ExportIdentity:
         network = fallback.network if isinstance(fallback, MaxMinFallback) else fallback
         thresholds = tuple(getattr(safety_filter.bound, "thresholds", ()))
         backend, dtype = batched_numerics(safety_filter.scenario)
-        own = dict(scenario=str(safety_filter.scenario.name), level=float(safety_filter.level),
-                   value_hash=object_hash(safety_filter.value), bound_thresholds=tuple(float(t) for t in thresholds))
+        scenario, level = str(safety_filter.scenario.name), float(safety_filter.level)
+        value_hash, bound_thresholds = object_hash(safety_filter.value), tuple(float(t) for t in thresholds)
+        kind = "exact" if isinstance(fallback, MaxMinFallback) else "network"
         if certificate is None:
-            return cls(**own, inference_score_hash="", opponent_hash="", inference_threshold=None, backend=backend,
-                       dtype=dtype, fallback_hash=object_hash(network),
-                       fallback="exact" if isinstance(fallback, MaxMinFallback) else "network",
-                       filter=safety_filter.describe())
-        certified = {"scenario": certificate.scenario, "level": float(certificate.level),
-                     "value_hash": certificate.value_hash,
-                     "bound_thresholds": tuple(float(t) for t in certificate.bound_thresholds)}
-        different = {k: (certified[k], own[k]) for k in own if certified[k] != own[k]}
+            return cls(scenario=scenario, level=level, value_hash=value_hash, inference_score_hash="",
+                       opponent_hash="", inference_threshold=None, bound_thresholds=bound_thresholds, backend=backend,
+                       dtype=dtype, fallback_hash=object_hash(network), fallback=kind, filter=safety_filter.describe())
+        certified = {"scenario": (certificate.scenario, scenario), "level": (float(certificate.level), level),
+                     "value_hash": (certificate.value_hash, value_hash),
+                     "bound_thresholds": (tuple(float(t) for t in certificate.bound_thresholds), bound_thresholds)}
+        different = {k: pair for k, pair in certified.items() if pair[0] != pair[1]}
         if different:
             raise ValueError("the certificate is not about this filter: " + "; ".join(
                 f"{k}: certificate {a!r}, filter {b!r}" for k, (a, b) in different.items()))
-        return cls(**own, inference_score_hash=certificate.inference_score_hash,
-                   opponent_hash=certificate.opponent_hash, inference_threshold=certificate.inference_threshold,
+        return cls(scenario=scenario, level=level, value_hash=value_hash,
+                   inference_score_hash=certificate.inference_score_hash, opponent_hash=certificate.opponent_hash,
+                   inference_threshold=certificate.inference_threshold, bound_thresholds=bound_thresholds,
                    backend=certificate.backend, dtype=certificate.dtype, fallback_hash=object_hash(network),
-                   fallback="exact" if isinstance(fallback, MaxMinFallback) else "network",
-                   filter=safety_filter.describe(),
+                   fallback=kind, filter=safety_filter.describe(),
                    certificate_sha256=hashlib.sha256(certificate.to_json().encode()).hexdigest())
 
     def differences(self, certificate) -> dict[str, tuple]:
