@@ -263,6 +263,11 @@ def test_wrapper_deploys_a_verified_filter(corridor_verification):
 
     with pytest.raises(Rejected):
         env.step(np.ones(1, dtype=np.float32))
+    quiet = VerifiedFilter.from_verification(corridor_verification, numerics="ignore", raise_on_reject=False)
+    env = SafetyFilterWrapper(ScenarioEnv(sc, "adversary"), quiet)
+    env.reset(options={"initial_state": outside, "true_type": 0})
+    with pytest.raises(Rejected, match="no action"):  # NaN is never applied
+        env.step(np.ones(1, dtype=np.float32))
     other = VerifiedFilter(dataclasses.replace(corridor_verification.certificate, bound_thresholds=(0.3,)),
                            corridor_verification.region, corridor_verification.safety_filter, numerics="ignore")
     with pytest.raises(ValueError, match="bound_thresholds"):

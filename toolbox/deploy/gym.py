@@ -30,7 +30,7 @@ except ImportError as error:  # pragma: no cover - exercised in a subprocess wit
         "pip install 'toolbox[deploy]' (or pip install gymnasium)") from error
 
 from toolbox.filters.protocol import FilterStatus
-from toolbox.filters.verified import REJECTED_STATUS, VerifiedFilter
+from toolbox.filters.verified import REJECTED_STATUS, Rejected, VerifiedFilter
 from toolbox.identity import describe, object_hash
 from toolbox.rollout.league import ModelPredictiveSearch
 from toolbox.rollout.opponents import NominalOpponent, confine, opponent_model_of
@@ -422,7 +422,7 @@ class SafetyFilterWrapper(gymnasium.Wrapper[np.ndarray, np.ndarray, np.ndarray, 
     A `VerifiedFilter` (Algorithm 2) is checked against its own certificate when ``certificate`` is not
     given, and each `reset` starts its episode at z_0 (reset ``info["verified_action"]``: ``"filter"``,
     ``"fallback"`` or ``"reject"``). A rejected start raises `toolbox.filters.verified.Rejected` at the
-    first step if the guard raises on reject; otherwise its NaN action is refused by the env's action check.
+    first step (also from a guard built with ``raise_on_reject=False``: there is no action to apply).
 
     Args:
         env: a `ScenarioEnv`, or a wrapper whose ``unwrapped`` is one (observations need not be z: the
@@ -484,14 +484,18 @@ class SafetyFilterWrapper(gymnasium.Wrapper[np.ndarray, np.ndarray, np.ndarray, 
 
         Raises:
             ValueError: on an action of the wrong shape or with NaN or inf, as the env.
-            toolbox.filters.verified.Rejected: a `VerifiedFilter` rejected z_0 and raises on reject.
+            toolbox.filters.verified.Rejected: a `VerifiedFilter` rejected z_0.
         """
         u_task = self.base_env.action_tensor(action)
         with torch.no_grad():
             out = self.safety_filter.filter(self.base_env.state, u_task)
+        status = int(out.status)
+        if status == REJECTED_STATUS:  # Algorithm 2 gave no action (a guard that does not raise on reject)
+            raise Rejected("the VerifiedFilter rejected this episode's z_0 (outside the certified region) and gives no "
+                           "action; reset() for another start, or deploy it with on_reject='fallback'",
+                           rejected=torch.ones(1, dtype=torch.bool))
         applied = out.actions.detach().cpu().numpy().copy()
         observation, reward, terminated, truncated, info = self.env.step(applied)
-        status = int(out.status)
         info["task_action"] = u_task.cpu().numpy().copy()
         info["filter_action"] = applied
         info["filter_intervened"] = bool(out.intervened)
