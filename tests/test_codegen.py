@@ -77,7 +77,8 @@ def agreement(compiled_or_function, flt, states, task_actions, *, fallback_gap=N
     status_mismatch = (status != ref_status) & ~near
     action_mismatch = (np.abs(u - ref_u).max(axis=1) > ACTION_TOLERANCE) & ~near & ~status_mismatch
     near_ties = 0
-    for row in np.flatnonzero(action_mismatch):
+    overridden = ~np.isin(ref_status, [int(FilterStatus.TASK), int(FilterStatus.TASK_CLIPPED)])
+    for row in np.flatnonzero(action_mismatch & overridden):  # only π^shield's choice can be a near-tie
         if fallback_gap is not None and fallback_gap(states[row]) < NEAR_TIE:
             near_ties += 1
     return {"compared": int((~near).sum()), "near_level": int(near.sum()),

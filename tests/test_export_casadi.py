@@ -236,10 +236,10 @@ def test_the_linearised_constraint_equals_torch_autograd(vehicle_pedestrian, vp_
         v = value64(sc64.step(states[row][None], u_row[None], u_o[None]))[0]
         (gradient,) = torch.autograd.grad(v, u_row)
         v_c, g_c = functions.constraint(states[row].numpy(), u_row.detach().numpy(), u_o.numpy())
-        assert abs(float(v_c) - float(v)) <= TOLERANCE
+        assert abs(float(v_c) - float(v.detach())) <= TOLERANCE
         assert np.abs(np.asarray(g_c).ravel() - gradient.numpy()).max() <= 1e-8
         a, c = functions.halfspace(states[row].numpy(), u_row.detach().numpy(), u_o.numpy(), 0.1)
-        expected_c = 0.1 - float(v) + float(gradient @ u_row.detach())
+        expected_c = 0.1 - float(v.detach()) + float(gradient @ u_row.detach())
         assert abs(float(c) - expected_c) <= 1e-8 and np.allclose(np.asarray(a).ravel(), gradient.numpy())
 
 

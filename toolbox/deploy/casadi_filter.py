@@ -66,9 +66,9 @@ class SwitchFunctions:
             (min over Û's valid candidates of V(F(z, clip(u_task), u_o)); NaN if one is NaN, +inf if Û(z) = ∅).
         worst_case: (z, u) -> (worst, nan, empty): the check at an action u (not clipped).
         fallback: z -> (u (m_e), choice, worst, gap): π^shield, its :class:`~toolbox.filters.fallback.FallbackChoice`
-            code, the chosen candidate's worst case (NaN on fail-closed rows) and its lead over the runner-up
-            candidate (a near-tie, gap ≈ 0, may be broken otherwise by another dtype's rounding; +inf for the
-            network fallback).
+            code, the chosen candidate's worst case (NaN on fail-closed rows) and its lead over the best candidate
+            with another action (a near-tie, gap ≈ 0, may be broken otherwise by another dtype's rounding; +inf
+            for the network fallback or when every candidate is the chosen action).
         candidates: z -> (candidates (m_o × K), keep (K)): Û's candidates and the mask of the distinct valid ones.
         successor_value: (z, u_e, u_o) -> V(F(z, u_e, u_o)).
         constraint: (z, u_e, u_o) -> (V(F(z, u_e, u_o)), ∂V(F(z, u_e, u_o))/∂u_e (1 × m_e)): the QP's
@@ -309,9 +309,10 @@ def _fallback_function(scenario: InteractionScenario, fallback, worst_given: ca.
     choice = ca.if_else(all_nan, float(FallbackChoice.ALL_NAN), choice)
     choice = ca.if_else(empty, float(FallbackChoice.EMPTY_BOUND), choice)
     chosen = ca.if_else(fail_closed, _NAN, chosen)
-    runner_up = ca.MX(-ca.inf)
+    runner_up = ca.MX(-ca.inf)  # the best candidate with another action than the chosen one
     for i in range(I):
-        runner_up = ca.fmax(runner_up, ca.if_else(best == i, -ca.inf, ranked[i]))
+        other = ca.mmax(ca.fabs(columns[:, i] - action)) > 0
+        runner_up = ca.fmax(runner_up, ca.if_else(other, ranked[i], -ca.inf))
     gap = ca.if_else(fail_closed, _NAN, _ranked_at(ranked, best) - runner_up)
     return ca.Function("fallback", [z], [action, choice, chosen, gap], ["z"], ["u", "choice", "worst", "gap"]), I - 1
 

@@ -181,8 +181,17 @@ def _c_string(text: str) -> str:
     return json.dumps(text, ensure_ascii=True)  # a valid C string literal for ASCII JSON
 
 
+def _define_text(value) -> str:
+    """A field as its #define string: numbers by repr, tuples comma-separated, None as ""."""
+    if value is None:
+        return ""
+    if isinstance(value, (tuple, list)):
+        return ",".join(repr(float(v)) for v in value)
+    return repr(value) if isinstance(value, float) else str(value)
+
+
 def _header(identity: ExportIdentity, functions: SwitchFunctions, n: int, m_e: int) -> str:
-    defines = "\n".join(f"#define TOOLBOX_SWITCH_{name.upper()} {_c_string(str(value))}"
+    defines = "\n".join(f"#define TOOLBOX_SWITCH_{name.upper()} {_c_string(_define_text(value))}"
                         for name, value in asdict(identity).items())
     return f"""/* The certified switch filter, exported by toolbox (toolbox.deploy.codegen). Do not edit. */
 #ifndef TOOLBOX_SWITCH_H
