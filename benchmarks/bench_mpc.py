@@ -9,7 +9,8 @@ safe rate 1 − k/N, the certified 1 − ε at β, the completion rate, the inte
 For the MPC, every IPOPT solve of the closed loop is recorded (the filter's ``solve`` is what ``filter``
 returns): the median and 90th-percentile solve time, the iterations and the return statuses. Because this
 machine is shared and noisy, the same states are also timed through the switch filter's one-state call,
-interleaved with the solves, and the ratio is printed next to the absolute times.
+interleaved with the solves (warm: the median of 5 calls each), and the ratio is printed next to the absolute
+times.
 """
 
 import argparse
@@ -24,7 +25,8 @@ import torch
 import toolbox.scenarios as scenarios
 from toolbox.conformal import verify
 from toolbox.deploy.mpc import MPCSettings, make_mpc_filter
-from toolbox.filters import SafetyFilter, make_filter
+from toolbox.filters import FilterStatus, SafetyFilter, make_filter
+from timing import median_seconds
 
 
 class RecordingMPC(SafetyFilter):
@@ -34,7 +36,7 @@ class RecordingMPC(SafetyFilter):
         self.mpc, self.switch = mpc, switch
         self.scenario, self.value, self.fallback, self.bound, self.level = (mpc.scenario, mpc.value, mpc.fallback,
                                                                              mpc.bound, mpc.level)
-        self.times, self.iterations, self.statuses, self.switch_times = [], [], [], []
+        self.times, self.iterations, self.statuses, self.switch_times, self.outcomes = [], [], [], [], []
 
     def describe(self):
         return self.mpc.describe()
@@ -45,10 +47,10 @@ class RecordingMPC(SafetyFilter):
         self.times += decision.solve_time_s[solved].tolist()
         self.iterations += decision.iterations[solved].tolist()
         self.statuses += [decision.solver_status[i] for i in solved]
-        for i in solved:  # the same state through the switch filter's one-state call, for the ratio
-            start = time.perf_counter()
+        self.outcomes += [FilterStatus(int(decision.output.status[i])).name for i in solved]
+        for i in solved:  # the same state through the switch filter's one-state call (warm), for the ratio
             self.switch.filter(states[i], task_actions[i])
-            self.switch_times.append(time.perf_counter() - start)
+            self.switch_times.append(median_seconds(lambda: self.switch.filter(states[i], task_actions[i]), 5))
         return decision.output
 
 
@@ -83,8 +85,10 @@ def main(n_samples: int, seed: int, level: float, confidence: float, settings: M
         ratio = statistics.median(times) / statistics.median(mpc.switch_times)
         print(f"MPC solves: {times.size}, solve time median {np.median(times) * 1e3:.1f} ms, 90th percentile "
               f"{np.percentile(times, 90) * 1e3:.1f} ms, max {times.max() * 1e3:.1f} ms; iterations median "
-              f"{np.median(mpc.iterations):.0f}; statuses {dict(collections.Counter(mpc.statuses))}")
-        print(f"switch one-state call on the same states: median {statistics.median(mpc.switch_times) * 1e3:.2f} ms; "
+              f"{np.median(mpc.iterations):.0f}; IPOPT statuses {dict(collections.Counter(mpc.statuses))}; "
+              f"outcomes {dict(collections.Counter(mpc.outcomes))}")
+        print(f"switch one-state call on the same states (warm, median of 5 each): median "
+              f"{statistics.median(mpc.switch_times) * 1e3:.2f} ms; "
               f"MPC solve / switch call = {ratio:.0f}×")
     else:
         print("MPC solves: none (no state needed one)")

@@ -59,8 +59,8 @@ def vehicle_fallback_states(vehicle):
     rows = torch.nonzero(out.status == FilterStatus.FALLBACK)[:, 0]
     worst = worst_successor_value(vehicle, vehicle.value, vehicle.inferred_bound(), states[rows], out.actions[rows])
     states = states[rows[worst >= LEVEL + MPCSettings().margin]]
-    assert len(states) >= 4, "the closed loop gave too few states for the MPC to solve"
-    return states[:4]
+    assert len(states) >= 12, "the closed loop gave too few states for the MPC to solve"
+    return states[:12]
 
 
 def corridor_projection(sc, states, level):
@@ -102,25 +102,28 @@ def test_corridor_value_exports_as_its_closed_form(corridor):
 
 
 # ---- the solution ----------------------------------------------------------------------------------
-def test_corridor_solution_is_the_closed_form_projection(corridor, corridor_mpc):
+@pytest.mark.parametrize("initial_active", [1, 100])
+def test_corridor_solution_is_the_closed_form_projection(corridor, initial_active):
+    mpc = make_mpc_filter(corridor, level=LEVEL, settings=MPCSettings(initial_active=initial_active))
     states = corridor.sample_initial_states(300, 2).states
     task = corridor.task_policy(states)
-    decision = corridor_mpc.solve(states, task)
+    decision = mpc.solve(states, task)
     out = decision.output
     projected = out.status == FilterStatus.PROJECTED
     assert int(projected.sum()) >= 10, "too few projected rows to test"
-    expected, low, high = corridor_projection(corridor, states, LEVEL + corridor_mpc.settings.margin)
+    expected, low, high = corridor_projection(corridor, states, LEVEL + mpc.settings.margin)
     assert bool((low[projected] <= high[projected]).all())  # feasible where the MPC projected
     np.testing.assert_allclose(out.actions[projected, 0].double().numpy(), expected[projected].numpy(), atol=2e-4)
     assert (decision.n_constrained[decision.solved] <= decision.n_candidates[decision.solved]).all()
 
 
 def test_vehicle_solution_satisfies_every_valid_candidate(vehicle, vehicle_fallback_states):
-    mpc = make_mpc_filter(vehicle, level=LEVEL)
+    mpc = make_mpc_filter(vehicle, level=LEVEL, settings=MPCSettings(initial_active=1))
     states = vehicle_fallback_states
     decision = mpc.solve(states, vehicle.task_policy(states))
     out = decision.output
     assert decision.solved.all() and bool((out.status == FilterStatus.PROJECTED).all()), decision.solver_status
+    assert (decision.n_constrained > 1).any()  # constraint generation added candidates to the first NLP
     V = to_casadi(vehicle.value)
     F = vehicle.system.joint_step()
     candidates, mask = vehicle.inferred_bound().candidates(states)
