@@ -77,7 +77,8 @@ def main(n_episodes: int = FULL_EPISODES, *, scenario: str = "vehicle_pedestrian
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--episodes", type=positive_int_argument, default=None, help=f"episodes per run (default {FULL_EPISODES})")
+    parser.add_argument("--episodes", type=positive_int_argument, default=None,
+                        help=f"episodes per run (default {FULL_EPISODES})")
     parser.add_argument("--smoke", action="store_true", help=f"{SMOKE_EPISODES} episodes, for CI")
     parser.add_argument("--scenario", default="vehicle_pedestrian")
     parser.add_argument("--level", type=float, default=0.1, help="δ of the switch filter")

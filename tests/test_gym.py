@@ -26,7 +26,8 @@ from toolbox.conformal import verify  # noqa: E402
 from toolbox.deploy.gym import SafetyFilterWrapper, ScenarioEnv, deployment_identity  # noqa: E402
 from toolbox.filters import SwitchFilter, VerifiedFilter, make_filter  # noqa: E402
 from toolbox.rollout import rollout  # noqa: E402
-from toolbox.rollout.league import ModelPredictiveSearch, NominalMember  # noqa: E402
+from toolbox.rollout.opponents import free_adversary  # noqa: E402
+from toolbox.rollout.league import DeceiveThenStrike, ModelPredictiveSearch, NominalMember  # noqa: E402
 from toolbox.scenarios import InitialStates  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -115,22 +116,17 @@ def test_episodes_are_deterministic():
                                     for x, y in zip(a, b))
 
 
-# the seeds cover both branches: the corridor's task policy fails from every start unfiltered, the filter saves five
-# of six; vehicle_pedestrian seed 2 fails unfiltered and is saved by 3 interventions, seed 1 is safe either way
-@pytest.mark.parametrize("name, seeds", [("corridor", range(6)), ("vehicle_pedestrian", (1, 2))])
-@pytest.mark.parametrize("filtered", [False, True])
-def test_env_matches_rollout(name, seeds, filtered):
-    """Run to T (no stop at completion), the env's episode is the rollout's trial: same J, completion, inference."""
-    sc = scenarios.get(name)
-    flt = make_filter(sc, "switch", level=0.1) if filtered else None
-    env = ScenarioEnv(sc, "adversary", terminate_on_completion=False, failure_penalty=0.0)
+def _matches_rollout(sc, flt, opponent, seeds) -> set[bool]:
+    """Run to T (no stop at completion), each episode is the rollout's trial: same J, completion, inference,
+    interventions. Returns the set of the episodes' failed flags."""
+    env = ScenarioEnv(sc, opponent, terminate_on_completion=False, failure_penalty=0.0)
     if flt is not None:
         env = SafetyFilterWrapper(env, flt)
     outcomes: set[bool] = set()
     for seed in seeds:
         infos, z0, theta = _play(env, _task(sc), seed)
         start = InitialStates(z0[None], torch.tensor([theta]), 1)
-        reference = rollout(sc, flt, sc.adversary, start)  # one row: the same numerics as the env's one-state calls
+        reference = rollout(sc, flt, env.unwrapped.opponent, start)  # one row: the numerics of one-state calls
         last = infos[-1]
         assert last["failed"] == bool(reference.unsafe[0])
         if not last["failed"]:  # ran to T: every quantity of the trial
@@ -143,7 +139,29 @@ def test_env_matches_rollout(name, seeds, filtered):
         else:  # stopped at the first g < 0: J so far is ≥ the rollout's min over [0, T]
             assert float(reference.safety_score[0]) <= last["safety_score"] < 0
         outcomes.add(last["failed"])
+    return outcomes
+
+
+# the seeds cover both branches: the corridor's task policy fails from every start unfiltered, the filter saves five
+# of six; vehicle_pedestrian seed 2 fails unfiltered and is saved by 3 interventions, seed 1 is safe either way
+@pytest.mark.parametrize("name, seeds", [("corridor", range(6)), ("vehicle_pedestrian", (1, 2))])
+@pytest.mark.parametrize("filtered", [False, True])
+def test_env_matches_rollout(name, seeds, filtered):
+    sc = scenarios.get(name)
+    flt = make_filter(sc, "switch", level=0.1) if filtered else None
+    outcomes = _matches_rollout(sc, flt, "adversary", seeds)
     assert False in outcomes or (name, filtered) == ("corridor", False)  # the full comparison ran (see the seeds)
+
+
+@pytest.mark.parametrize("member", ["nominal", "deceive_strike", "free_adversary"])
+def test_env_matches_rollout_against_other_opponents(member):
+    """League members and a free opponent (clipped to D, not projected into A*(x)) act in the env as in rollout."""
+    sc = scenarios.get("corridor")
+    flt = make_filter(sc, "switch", level=0.1)
+    opponent = {"nominal": lambda: NominalMember(sc), "deceive_strike": lambda: DeceiveThenStrike(sc, flt),
+                "free_adversary": lambda: free_adversary(sc, flt)}[member]()
+    assert ScenarioEnv(sc, opponent).opponent_model == ("free" if member == "free_adversary" else "typed")
+    _matches_rollout(sc, flt, opponent, range(4))
 
 
 def test_reward_and_termination():

@@ -81,8 +81,8 @@ class ScenarioEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         scenario: the system (any `toolbox.scenarios.InteractionScenario`).
         opponent: ``"adversary"`` (the scenario's shipped adversary; needs the networks capability),
             ``"nominal"`` (the centre of A*(x)), or a callable (states (B, n), true_types (B,)) -> (B, m_o),
-            e.g. a `toolbox.rollout.league` member or `toolbox.rollout.free_adversary`. It should be a
-            deterministic state feedback (the env does not reset it).
+            e.g. a `toolbox.rollout.league` member or `toolbox.rollout.opponents.free_adversary`. It should
+            be a deterministic state feedback (the env does not reset it).
         horizon: T in steps (defaults to ``scenario.horizon``).
         failure_penalty: subtracted from the reward on the failing step (≥ 0).
         completion_reward: added on the step the task is first completed (≥ 0).
@@ -508,9 +508,9 @@ def _check_same_scenario(scenario: InteractionScenario, filter_scenario) -> None
     if filter_scenario is None:
         return
     for attribute in ("state_dim", "ego_control_dim"):
-        if getattr(filter_scenario, attribute, None) != getattr(scenario, attribute):
-            raise ValueError(f"safety_filter is for a scenario with {attribute} {getattr(filter_scenario, attribute, None)}, "
-                             f"the env's has {getattr(scenario, attribute)}")
+        theirs, ours = getattr(filter_scenario, attribute, None), getattr(scenario, attribute)
+        if theirs != ours:
+            raise ValueError(f"safety_filter is for a scenario with {attribute} {theirs}, the env's has {ours}")
     name, env_name = getattr(filter_scenario, "name", None), getattr(scenario, "name", None)
     if name != env_name:
         raise ValueError(f"safety_filter is for scenario {name!r}, the env runs {env_name!r}")
