@@ -213,6 +213,9 @@ class ScenarioEnv(gymnasium.Env[np.ndarray, np.ndarray]):
     def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
         """One step of the closed loop with the ego action ``action``.
 
+        Args:
+            action: u_e, m_e numbers (saturated to the control box by F).
+
         Returns:
             (z_{t+1}, reward, terminated, truncated, info).
 
@@ -481,6 +484,12 @@ class SafetyFilterWrapper(gymnasium.Wrapper[np.ndarray, np.ndarray, np.ndarray, 
 
     def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
         """Apply φ(z_t, ``action``) to the env.
+
+        Args:
+            action: u_task, the agent's proposed ego action (m_e numbers).
+
+        Returns:
+            (observation, reward, terminated, truncated, info) of the env, ``info`` with the filter's fields.
 
         Raises:
             ValueError: on an action of the wrong shape or with NaN or inf, as the env.
