@@ -140,7 +140,9 @@ class MPCDecision:
         solver_status: one IPOPT return status per row ("" where no NLP was solved).
         iterations: (B,) IPOPT iterations (−1 where no NLP was solved).
         slack: (B,) the optimal slack s (NaN where no NLP was solved).
-        solve_time_s: (B,) wall time of the IPOPT solve (NaN where no NLP was solved).
+        solve_time_s: (B,) wall time of the row's solve, every round of constraint generation included (NaN where
+            no NLP was solved).
+        solve_cpu_s: (B,) the same in this thread's CPU time (less sensitive than wall time to a loaded machine).
         n_candidates: (B,) the distinct valid candidates of Û(z) (0 where no NLP was solved); the solution
             is checked at all of them.
         n_constrained: (B,) how many of them the last NLP carried (all of them without ``active_set``).
@@ -152,6 +154,7 @@ class MPCDecision:
     iterations: np.ndarray
     slack: np.ndarray
     solve_time_s: np.ndarray
+    solve_cpu_s: np.ndarray
     n_candidates: np.ndarray
     n_constrained: np.ndarray
 
@@ -377,6 +380,7 @@ class MPCFilter(SafetyFilter):
             record["iterations"][i] = solution.iterations
             record["slack"][i] = solution.slack
             record["solve_time_s"][i] = solution.seconds
+            record["solve_cpu_s"][i] = solution.cpu_seconds
             record["n_candidates"][i] = valid.shape[0]
             record["n_constrained"][i] = solution.n_constrained
             if solution.usable(self.settings.slack_tolerance):
@@ -426,7 +430,7 @@ class MPCFilter(SafetyFilter):
         guess = np.repeat(checked[:, None], H, axis=1)
         guess[:, 0] = guess_u0
         with self._lock:  # the Opti objects are not re-entrant
-            start = time.perf_counter()
+            start, start_cpu = time.perf_counter(), time.thread_time()
             if settings.active_set:
                 at_guess = self._candidate_values(z, guess_u0, rest)
                 active = np.sort(np.argsort(at_guess, kind="stable")[:settings.initial_active])
@@ -447,9 +451,9 @@ class MPCFilter(SafetyFilter):
                 active, guess = np.union1d(active, violated), U
             else:
                 status = "Active_Set_Not_Converged"
-            seconds = time.perf_counter() - start
+            seconds, cpu_seconds = time.perf_counter() - start, time.thread_time() - start_cpu
         return _RowSolution(u0=u0, slack=slack, status=status, iterations=iterations, seconds=seconds,
-                            n_constrained=int(active.size))
+                            cpu_seconds=cpu_seconds, n_constrained=int(active.size))
 
 
 @dataclass(frozen=True)
@@ -459,6 +463,7 @@ class _RowSolution:
     status: str
     iterations: int
     seconds: float
+    cpu_seconds: float
     n_constrained: int
 
     def usable(self, slack_tolerance: float) -> bool:
@@ -467,7 +472,8 @@ class _RowSolution:
 
 def _empty_record(B: int) -> dict:
     return {"solved": np.zeros(B, dtype=bool), "solver_status": [""] * B, "iterations": np.full(B, -1),
-            "slack": np.full(B, np.nan), "solve_time_s": np.full(B, np.nan), "n_candidates": np.zeros(B, dtype=int),
+            "slack": np.full(B, np.nan), "solve_time_s": np.full(B, np.nan),
+            "solve_cpu_s": np.full(B, np.nan), "n_candidates": np.zeros(B, dtype=int),
             "n_constrained": np.zeros(B, dtype=int)}
 
 
