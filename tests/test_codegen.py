@@ -116,12 +116,17 @@ def test_compiled_decisions_equal_a_float64_copy(exported):
 
 
 @pytest.mark.slow
-def test_compiled_decisions_on_1e5_states(vehicle_pedestrian, exported):
-    """10^5 P_0 states with the task action: the issue's target; minutes on 2 cores."""
+@pytest.mark.parametrize("numerics", ["certified", "float64"])
+def test_compiled_decisions_on_1e5_states(vehicle_pedestrian, exported, numerics):
+    """10^5 P_0 states with the task action, against the certified filter as it is (float32) and against a
+    float64 copy of the scenario: the issue's target; minutes on 2 cores each."""
     sc, flt = vehicle_pedestrian
+    if numerics == "float64":
+        sc = scenarios.get("vehicle_pedestrian", dtype=torch.float64)
+        flt = make_filter(sc, "switch", level=LEVEL)
     states, task_actions = _inputs(sc, 100_000, seed=3, random_fraction=0.0)
     counts = agreement(exported[3], flt, states, task_actions, fallback_gap=_gap(flt))
-    print("agreement on 1e5 states:", json.dumps(counts))
+    print(f"agreement on 1e5 states ({numerics}):", json.dumps(counts))
     _check(counts)
 
 
