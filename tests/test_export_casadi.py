@@ -307,3 +307,30 @@ def test_the_early_exit_bound_is_below_the_enumerated_worst_case(name):
         assert not lower > worst + 1e-9
         certified += lower >= 0.1 + 1e-4 * 1.1
     assert certified > 50  # the bound does decide states (61 % and 74 % of P_0 when measured)
+
+
+def test_nan_values_fail_closed_as_in_the_certified_filter():
+    """A V that is NaN outside |r| ≤ 1 (sqrt(1 − |r|)) on the corridor: the NAN_VALUE status, and the exact
+    fallback never choosing a NaN candidate (π_net where all are NaN), exactly as the torch filter."""
+    from test_codegen import _check, _gap, _inputs, agreement
+
+    from toolbox.deploy.casadi_filter import casadi_switch
+    from toolbox.filters import FilterStatus, make_filter
+    from toolbox.symbolic.adapters import LoweredModule
+
+    class SqrtValue(LoweredModule):
+        def forward(self, states):
+            return self._evaluate(states)[..., 0]
+
+    z = ca.SX.sym("z", 4)
+    value = SqrtValue(ca.Function("sqrt_value", [z], [ca.sqrt(1 - ca.fabs(z[0] - z[1]))], ["z"], ["V"]),
+                      "sqrt(1 - |r|)")
+    sc = scenarios.get("corridor")
+    flt = make_filter(sc, "switch", level=0.1, value=value)
+    functions = casadi_switch(flt)
+    states, task_actions = _inputs(sc, 2000, seed=11)
+    states = states.clone()
+    states[:, 0] = states[:, 1] + 1.5 * (states[:, 0] - states[:, 1])  # |r| up to 1.5: NaN successors
+    counts = agreement(_decide(functions), flt, states, task_actions, fallback_gap=_gap(flt))
+    _check(counts)
+    assert counts["statuses"][FilterStatus.NAN_VALUE] > 0 and counts["statuses"][FilterStatus.TASK] > 0
