@@ -5,7 +5,7 @@ V(F(z, u, u_o)) ≥ δ for every valid candidate u_o of the inferred bound Û(z)
 exported to CasADi (``toolbox.networks.to_casadi``). It is a ``SafetyFilter``, so ``verify`` certifies it; here
 next to the switch filter, on the same initial states (same seed).
 
-Run: ``python examples/mpc_neural_constraint.py`` (N = 50 trials; a few minutes on one core).
+Run: ``python examples/mpc_neural_constraint.py`` (N = 50 trials; about 30 s of CPU time).
 """
 
 import collections
@@ -41,13 +41,19 @@ def main(n_samples: int = 50, steps: int | None = None, seed: int = 0) -> dict:
         print(f"{name:6s} safe {1 - c.n_failures / c.n_samples:.2%}, certified 1−ε = {c.coverage:.2%}, completion "
               f"{float(r.completed.double().mean()):.2%}, interventions {r.intervention_rate:.2%} of steps, "
               f"solver failures {c.n_solver_failures}")
-    # what the MPC does at one state where the task action fails the check: the solver's record
-    states = sc.sample_initial_states(200, seed).states
+    # the solver's record on the states the MPC's closed loop visits (the first trials, re-run with their states)
+    trials = verification.initial_states.subset(slice(0, min(10, n_samples)))
+    visited = tb.rollout.rollout(sc, mpc, sc.adversary, trials, horizon=steps, record=True).states
+    states = visited[:, :-1].reshape(-1, sc.state_dim)
     decision = mpc.solve(states, sc.task_policy(states))
     solved = np.flatnonzero(decision.solved)
-    statuses = collections.Counter(tb.filters.FilterStatus(int(s)).name for s in decision.output.status[solved])
-    print(f"on 200 P_0 states: {decision.n_solves} NLPs solved ({dict(statuses)}), "
+    outcomes = collections.Counter(tb.filters.FilterStatus(int(s)).name for s in decision.output.status[solved])
+    print(f"{len(states)} visited states: {decision.n_solves} NLPs solved ({dict(outcomes)}), "
           f"{decision.n_solver_failures} solver failures")
+    if solved.size:
+        print(f"  IPOPT iterations median {np.median(decision.iterations[solved]):.0f}, solve CPU time median "
+              f"{np.median(decision.solve_cpu_s[solved]) * 1e3:.1f} ms, candidates constrained / valid (median) "
+              f"{np.median(decision.n_constrained[solved]):.0f} / {np.median(decision.n_candidates[solved]):.0f}")
     return certificates
 
 

@@ -323,9 +323,12 @@ class MPCFilter(SafetyFilter):
         name = getattr(self.value, "describe", lambda: type(self.value).__name__)()
         shield = getattr(self.fallback, "describe", None)
         shield = f", π^shield: {shield()}" if callable(shield) else ""
+        generation = (f"constraint generation ({s.initial_active} first, ≤ {s.max_rounds} rounds)" if s.active_set
+                      else "every candidate")
         return (f"MPC filter (IPOPT), δ={self.level:g}, H={s.horizon}, q={s.state_weight:g}, ρ={s.penalty:g}, "
-                f"margin={s.margin:g}, hessian={s.hessian}, guess={s.initial_guess}, V: {name}, "
-                f"bound: {self.bound.describe()}{shield}")
+                f"margin={s.margin:g}, slack ≤ {s.slack_tolerance:g}, tol={s.tolerance:g}, max_iter={s.max_iterations}, "
+                f"hessian={s.hessian}, guess={s.initial_guess}, {'screened, ' if s.screen else ''}{generation}, "
+                f"V: {name}, bound: {self.bound.describe()}{shield}")
 
     def filter(self, states: torch.Tensor, task_actions: torch.Tensor) -> FilterOutput:
         """Filter a batch (B, n), (B, m_e) or one state (n,), (m_e,); see :meth:`solve` for the solver's record."""
