@@ -35,9 +35,10 @@ def _isnan(x):
 
 def _guard(bounds: list[tuple], lo, hi):
     """(lo, hi), or NaN where an operand bound is NaN (for rules built from min, max or comparisons)."""
-    bad = ca.SX(0)
+    total = ca.SX(0)
     for a, b in bounds:
-        bad = ca.logic_or(bad, ca.logic_or(_isnan(a), _isnan(b)))
+        total = total + a + b  # NaN if a bound is NaN (or +inf meets −inf: no bound, conservatively)
+    bad = _isnan(total)
     return ca.if_else(bad, _NAN, lo), ca.if_else(bad, _NAN, hi)
 
 
