@@ -220,6 +220,31 @@ def test_verify_is_identical_for_any_shard_size(corridor_verifications):
     assert a.certificate.filter.startswith("MPC filter")
 
 
+class _CountingMPC(MPCFilter):
+    """The MPC filter, counting the NLPs its calls solve."""
+
+    n_solves = 0
+
+    def filter(self, states, task_actions):
+        decision = self.solve(states, task_actions)
+        self.n_solves += decision.n_solves
+        return decision.output
+
+
+@pytest.mark.slow
+def test_verify_on_the_paper_scenario_is_identical_for_any_shard_size(vehicle):
+    mpc = make_mpc_filter(vehicle, level=LEVEL)
+    counting = _CountingMPC(vehicle, mpc.value, mpc.fallback, level=LEVEL, value_function=mpc.value_function)
+    runs = {shard: verify(vehicle, counting, method="directcp", n_samples=16, confidence=1e-3, seed=1,
+                          horizon=40, shard_size=shard, progress=False) for shard in (5, 16)}
+    assert counting.n_solves > 0  # the closed loop went through the NLP (35 solves over the two runs)
+    a, b = runs[5], runs[16]
+    assert a.certificate.n_failures == b.certificate.n_failures
+    assert a.certificate.n_solver_failures == b.certificate.n_solver_failures
+    for field in ("safety_score", "completed", "interventions", "solver_failures", "progress"):
+        assert torch.equal(getattr(a.rollouts, field), getattr(b.rollouts, field))
+
+
 def test_corridor_failures_are_exactly_the_rogue_trials(corridor_verifications):
     """Closed form (toolbox.scenarios.corridor): a calm trial never fails (every applied action keeps the worst
     successor in Ω_δ), a rogue one always does; so k is the number of rogue trials, whatever the filter."""
