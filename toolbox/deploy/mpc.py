@@ -19,8 +19,11 @@ Each call, per row (:meth:`MPCFilter.solve`):
 1. clip(u_task) is checked as the switch filter checks it (``toolbox.filters.SwitchFilter``, the same V, π^shield,
    bound and δ). Where it passes it is kept: u_t = clip(u_task) with s = 0 has zero cost, so it *is* the MPC's
    optimum, and no NLP is solved.
-2. Where it fails, the NLP is solved from a guess that depends only on the row: u_0 = π^shield(z), u_t =
-   clip(u_task) for t ≥ 1, s = the violation at u_0.
+2. Where it fails and π^shield's action passes the constraint (``screen``: the NLP has a known feasible point),
+   the NLP is solved from a guess that depends only on the row: u_0 = π^shield(z), u_t = clip(u_task) for
+   t ≥ 1, s = the violation at u_0. With ``active_set`` (constraint generation) the NLP first carries the
+   candidates of lowest value at the guess and is re-solved with every candidate the solution violates, until
+   none does. Rows that the screen leaves out get π^shield (status ``FALLBACK``), as in the switch filter.
 3. A solution with s ≤ ``slack_tolerance`` is re-checked with the certified batched check (min over the same
    candidates of V(F(z, u_0*, u_o^k)) ≥ δ, :func:`toolbox.filters.worst_successor_value`) and applied if it
    passes (status ``PROJECTED``). π^shield acts otherwise, and the row says why: IPOPT failed or the problem
@@ -206,7 +209,7 @@ class _Problem:
         for t in range(H):
             opti.subject_to(opti.bounded(low, self.U[:, t], high))
         # Solved by IPOPT's nlpsol on Opti's own canonical form (x, p, f, g, lbg, ubg): the same NLP and iterates,
-        # a failed solve returns its status instead of raising, and no per-solve Opti bookkeeping (4 % faster).
+        # a failed solve returns its status instead of raising, and there is no per-solve Opti bookkeeping.
         self.opti = opti
         self.solver = ca.nlpsol("mpc_ipopt", "ipopt", {"x": opti.x, "p": opti.p, "f": opti.f, "g": opti.g},
                                 {"print_time": False, "error_on_fail": False,
