@@ -228,3 +228,41 @@ def test_cli_export(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "toolbox_switch.h" in printed and '"level":0.2' in printed and "compiled:" in printed
     assert json.loads((tmp_path / "identity.json").read_text())["scenario"] == "corridor"
+
+
+def test_the_loop_order_patch_is_bit_identical(tmp_path, vehicle_pedestrian):
+    """MTIMES_PATCH reorders CasADi's dense product loops; V's MLP in C gives the same bits either way (and
+    as CasADi's own evaluation) on 200 inputs."""
+    import ctypes
+    import subprocess
+
+    import casadi as ca
+
+    from toolbox.deploy.codegen import DEFAULT_CFLAGS, MTIMES_PATCH
+    from toolbox.networks import mlp_to_casadi
+
+    sc = vehicle_pedestrian[0]
+    mlp = mlp_to_casadi(sc.value.body, name="value_mlp")
+    generator = ca.CodeGenerator("value_mlp.c", {"casadi_int": "long long int"})
+    generator.add(mlp)
+    generator.generate(str(tmp_path) + "/")
+    source = (tmp_path / "value_mlp.c").read_text()
+    assert MTIMES_PATCH[0] in source
+    xs = np.random.default_rng(0).uniform(-3, 3, size=(200, mlp.nnz_in(0)))
+    results = []
+    for tag, text in (("casadi", source), ("patched", source.replace(*MTIMES_PATCH))):
+        (tmp_path / f"{tag}.c").write_text(text)
+        subprocess.run(["cc", *DEFAULT_CFLAGS, "-shared", "-fPIC", str(tmp_path / f"{tag}.c"), "-o",
+                        str(tmp_path / f"{tag}.so"), "-lm"], check=True)
+        call = ctypes.CDLL(str(tmp_path / f"{tag}.so")).value_mlp
+        call.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int]
+        iw, w, out = np.zeros(max(mlp.sz_iw(), 1), dtype=np.int64), np.zeros(max(mlp.sz_w(), 1)), np.zeros(1)
+        values = []
+        for x in xs:
+            x = np.ascontiguousarray(x)
+            call((ctypes.c_void_p * 1)(x.ctypes.data), (ctypes.c_void_p * 1)(out.ctypes.data), iw.ctypes.data,
+                 w.ctypes.data, 0)
+            values.append(out[0])
+        results.append(np.array(values))
+    assert np.array_equal(results[0], results[1])
+    assert np.array_equal(results[1], np.asarray(mlp.map(200)(xs.T)).ravel())
