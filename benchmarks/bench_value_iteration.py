@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from toolbox import scenarios
-from toolbox.conformal.streams import generator
+from toolbox.streams import generator
 from toolbox.synthesis.value_iteration import ValueIterationSettings, collect_rollouts, bellman_targets
 
 

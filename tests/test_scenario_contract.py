@@ -278,7 +278,7 @@ def test_one_spawn_pool_helper():
     import toolbox.conformal.cli as conformal_cli
     import toolbox.study.case_study as case_study
     import toolbox.study.quality as quality
-    from toolbox.checks import one_torch_thread, spawn_pool
+    from toolbox.pools import one_torch_thread, spawn_pool
 
     for module in (conformal_cli, quality, case_study):
         assert not hasattr(module, "_one_thread") and not hasattr(module, "_worker_init")

@@ -1,4 +1,4 @@
-"""Random streams come from SeedSequence spawn keys, never from seed arithmetic (`toolbox.conformal.streams`)."""
+"""Random streams come from SeedSequence spawn keys, never from seed arithmetic (`toolbox.streams`)."""
 
 import re
 from pathlib import Path
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from toolbox.conformal import proposal_generator
-from toolbox.conformal.streams import (
+from toolbox.streams import (
     EVALUATION_STREAM,
     SEED_LIMIT,
     STREAMS,
@@ -137,4 +137,4 @@ def test_no_seed_arithmetic_in_the_toolbox():
             code = line.split("#", 1)[0]
             if SEED_ARITHMETIC.search(code) and "seed_" not in code.split("=")[0]:
                 offenders.append(f"{path.relative_to(TOOLBOX.parent)}:{number}: {line.strip()}")
-    assert not offenders, "seed arithmetic (use toolbox.conformal.streams):\n" + "\n".join(offenders)
+    assert not offenders, "seed arithmetic (use toolbox.streams):\n" + "\n".join(offenders)

@@ -14,7 +14,7 @@ import torch
 from dataclasses import replace
 
 from toolbox import scenarios
-from toolbox.conformal.streams import generator
+from toolbox.streams import generator
 from toolbox.filters.maxmin import ego_candidates, minimax_grid
 from toolbox.symbolic.separable import SeparableFeatures, separate
 from toolbox.synthesis.value_iteration import (ValueIterationSettings, collect_rollouts, _replay_sample,

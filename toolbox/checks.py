@@ -1,8 +1,8 @@
-"""Argument checks shared by every layer, and the one process-pool set-up.
+"""Argument checks shared by every layer.
 
 Each check returns the normalised value or raises a ValueError naming the argument; the ``*_argument``
-variants are ``argparse`` types (they raise ``argparse.ArgumentTypeError``). :func:`spawn_pool` is the
-process pool that the CLI and the studies run rollout shards in.
+variants are ``argparse`` types (they raise ``argparse.ArgumentTypeError``). The process pool that the CLI
+and the studies run rollout shards in is `toolbox.pools.spawn_pool`.
 """
 
 from __future__ import annotations
@@ -11,13 +11,12 @@ import argparse
 import math
 import numbers
 import warnings
-from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
 import numpy as np
 
 __all__ = ["renamed_keyword", "n_samples_keyword", "check_positive_int", "check_nonnegative_int", "check_level", "positive_int_argument",
-           "nonnegative_int_argument", "one_torch_thread", "spawn_pool"]
+           "nonnegative_int_argument"]
 
 
 def _is_integer(value: object) -> bool:
@@ -64,23 +63,6 @@ def nonnegative_int_argument(text: str) -> int:
     if value < 0:
         raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text}")
     return value
-
-
-def one_torch_thread() -> None:
-    """A pool worker's initializer: one torch thread per process (on a few shared cores, torch's intra-op
-    pool otherwise stalls)."""
-    import torch
-
-    torch.set_num_threads(1)
-
-
-def spawn_pool(workers: int) -> ProcessPoolExecutor:
-    """A ``ProcessPoolExecutor`` of ``workers`` spawned processes (not forked: torch and CasADi state is not
-    fork-safe), each with one torch thread."""
-    import multiprocessing
-
-    return ProcessPoolExecutor(check_positive_int(workers, "workers"), mp_context=multiprocessing.get_context("spawn"),
-                               initializer=one_torch_thread)
 
 
 def renamed_keyword(function: str, options: dict, old: str, new: str, value: Any) -> Any:

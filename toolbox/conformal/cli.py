@@ -10,7 +10,7 @@ import sys
 
 from toolbox.checks import nonnegative_int_argument as _nonnegative_int
 from toolbox.checks import positive_int_argument as _positive_int
-from toolbox.checks import spawn_pool
+from toolbox.pools import spawn_pool
 
 __all__ = ["Renamed", "add_verify_command", "run_verify"]
 

@@ -30,7 +30,7 @@ import torch
 
 from toolbox.checks import check_level as _check_level
 from toolbox.checks import check_positive_int as _check_positive_int
-from toolbox.conformal.streams import check_seed
+from toolbox.streams import check_seed
 from toolbox.scenarios.base import InitialStates, InteractionScenario
 
 __all__ = [

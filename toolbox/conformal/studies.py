@@ -29,7 +29,7 @@ import torch
 from toolbox.conformal.bounds import _check_open_unit
 from toolbox.conformal.certificate import METHODS, Certificate
 from toolbox.conformal.regions import _evaluate, sample_region
-from toolbox.conformal.streams import EVALUATION_STREAM, check_seed
+from toolbox.streams import EVALUATION_STREAM, check_seed
 from toolbox.checks import renamed_keyword
 from toolbox.conformal.verify import verify
 

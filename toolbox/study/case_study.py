@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from toolbox.checks import spawn_pool
+from toolbox.pools import spawn_pool
 from toolbox.conformal.certificate import Certificate, certify
 from toolbox.conformal.checkpoint import CheckpointStore, fingerprint
 from toolbox.conformal.regions import SafeSetRegion, TrustedInferenceRegion, sample_region
@@ -378,7 +378,7 @@ def compare_filters(sc, settings: StudySettings, *, executor=None, progress: boo
     Ω_0 = {V ≥ 0}: safe rate, completion, intervention rate, mean progress by T, time to complete, the
     inference failure rate; and the volume P_0(V ≥ 0).
     """
-    from toolbox.conformal.streams import generator
+    from toolbox.streams import generator
     from toolbox.filters import make_filter
     from toolbox.rollout.opponents import free_adversary
 

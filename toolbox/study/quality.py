@@ -17,9 +17,9 @@ from pathlib import Path
 
 import torch
 
-from toolbox.checks import spawn_pool
+from toolbox.pools import spawn_pool
 from toolbox.conformal.regions import SafeSetRegion, sample_region
-from toolbox.conformal.streams import generator, stream
+from toolbox.streams import generator, stream
 from toolbox.conformal.verify import rollout_in_shards
 from toolbox.identity import describe as _describe
 from toolbox.rollout.closed_loop import RolloutResult

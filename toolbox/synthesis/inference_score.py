@@ -1,7 +1,7 @@
 """The inference-score classifier h_L (paper Sec. 4.2): predicts from z_0 whether inference will hold.
 
 Labels come from closed-loop rollouts: 1 iff u_o,t ∈ Û(z_t) for every t ∈ [0, T]. The data is drawn
-from its own named streams (`toolbox.conformal.streams`), disjoint from any calibration set.
+from its own named streams (`toolbox.streams`), disjoint from any calibration set.
 
 The optional label cache is keyed by `label_cache_key`: a SHA-256 of everything that made the labels
 (seed, N, shard size, scenario and its parameters, the filter's description and network hashes, the
@@ -20,7 +20,7 @@ from typing import Callable
 
 import torch
 
-from toolbox.conformal.streams import generator, torch_seed
+from toolbox.streams import generator, torch_seed
 from toolbox.networks.artifacts import network_hash
 from toolbox.networks.modules import NetworkSpec, ScoreNetwork
 from toolbox.rollout.closed_loop import rollout

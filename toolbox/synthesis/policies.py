@@ -18,7 +18,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from toolbox.conformal.streams import generator, torch_seed
+from toolbox.streams import generator, torch_seed
 from toolbox.networks.modules import NetworkSpec, OpponentPolicyNetwork, PolicyNetwork, ValueNetwork
 from toolbox.scenarios.base import InteractionScenario, OpponentBound
 from toolbox.scenarios.capabilities import Trainable, require

@@ -21,7 +21,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from toolbox.conformal.streams import generator, torch_seed
+from toolbox.streams import generator, torch_seed
 from toolbox.filters.maxmin import ego_candidates, task_candidate_index
 from toolbox.networks.modules import NetworkSpec, ValueNetwork
 from toolbox.scenarios.base import InteractionScenario, OpponentBound, box_vertices_and_centre

@@ -24,7 +24,8 @@ namespaces differ from each other. A root stream (no key) is the seed's own 1–
 keyed stream's 5 or more. Seeds at or above 2**64 are refused (`check_seed`): with 5+
 words, ``SeedSequence(s + i · 2**128)`` would equal ``SeedSequence(s, spawn_key=(i,))``.
 
-This module is a leaf (numpy only), so every layer above ``conformal`` may draw from it.
+This module is outside the layers and imports none of them (numpy only), so every layer may draw from it
+(the conformal samplers, synthesis, the studies); the import-linter contract checks that.
 """
 
 from __future__ import annotations
