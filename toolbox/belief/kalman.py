@@ -11,12 +11,9 @@ import casadi as ca
 import numpy as np
 
 from toolbox.belief.gaussian import ContinuousFilter, GaussianPrediction, GaussianUpdate
+from toolbox.symbolic.linalg import as_sx
 
 __all__ = ["KalmanFilter", "ExtendedKalmanFilter"]
-
-
-def _as_sx(matrix) -> ca.SX:
-    return matrix if isinstance(matrix, ca.SX) else ca.SX(ca.DM(np.asarray(matrix, dtype=np.float64)))
 
 
 class _JacobianFilter(ContinuousFilter):
@@ -40,12 +37,12 @@ class _JacobianFilter(ContinuousFilter):
         (x_pred,) = self.step_function.call([mean, u])  # x⁻ = f(x, u)
         (F,) = F_of.call([mean, u])
         FL = F @ cholesky
-        P_pred, L_pred = self._refactor(FL @ FL.T + _as_sx(process_noise))  # P⁻ = F P Fᵀ + Q
+        P_pred, L_pred = self._refactor(FL @ FL.T + as_sx(process_noise))  # P⁻ = F P Fᵀ + Q
         return GaussianPrediction(mean=x_pred, covariance=P_pred, cholesky=L_pred)
 
     def update_moments(self, prediction, y, measurement_noise=None) -> GaussianUpdate:
         _, H_of = self._jacobians()
-        R = _as_sx(self.measurement_noise if measurement_noise is None else measurement_noise)
+        R = as_sx(self.measurement_noise if measurement_noise is None else measurement_noise)
         x, P = prediction.mean, prediction.covariance
         (H,) = H_of.call([x])
         (y_pred,) = self.observation_function.call([x])

@@ -16,7 +16,7 @@ import casadi as ca
 import numpy as np
 
 from toolbox.belief.gaussian import ContinuousFilter, GaussianPrediction, GaussianUpdate
-from toolbox.belief.kalman import _as_sx
+from toolbox.symbolic.linalg import as_sx
 
 __all__ = ["MerweSigmaPoints", "UnscentedKalmanFilter"]
 
@@ -98,12 +98,12 @@ class UnscentedKalmanFilter(ContinuousFilter):
     def predict_moments(self, mean, cholesky, u, process_noise) -> GaussianPrediction:
         points = [self.step_function.call([p, u])[0] for p in self.sigma_points.points(mean, cholesky)]  # χ_f = f(χ, u)
         x_pred, P, _ = _unscented_transform(points, self.weights_mean, self.weights_covariance,
-                                            _as_sx(process_noise))
+                                            as_sx(process_noise))
         P_pred, L_pred = self._refactor(P)
         return GaussianPrediction(mean=x_pred, covariance=P_pred, cholesky=L_pred)
 
     def update_moments(self, prediction, y, measurement_noise=None) -> GaussianUpdate:
-        R = _as_sx(self.measurement_noise if measurement_noise is None else measurement_noise)
+        R = as_sx(self.measurement_noise if measurement_noise is None else measurement_noise)
         x, P = prediction.mean, prediction.covariance
         points = self.sigma_points.points(x, prediction.cholesky)  # redrawn from N(x⁻, P⁻), as filterpy
         observed = [self.observation_function.call([p])[0] for p in points]  # χ_h = h(χ)

@@ -21,7 +21,7 @@ import torch
 from toolbox.checks import check_positive_int
 from toolbox.dynamics.joint import BeliefStepBounds, JointSystem
 from toolbox.scenarios.validation import check_batch, check_beliefs
-from toolbox.symbolic.adapters import outputs as _outputs
+from toolbox.symbolic.adapters import outputs
 from toolbox.scenarios.bounds import FullBound, InferredBound, OpponentBound, candidate_box, compact_candidates
 from toolbox.symbolic.boxes import box_vertices_and_centre
 from toolbox.symbolic.lowering import lower
@@ -239,7 +239,7 @@ class InteractionScenario(abc.ABC):
             self.check_states(states)
             check_batch("ego_actions", ego_actions, self.ego_control_dim)
             check_batch("opponent_actions", opponent_actions, self.opponent_control_dim)
-        return _outputs(self._joint_step(states, ego_actions, opponent_actions))[0]
+        return outputs(self._joint_step(states, ego_actions, opponent_actions))[0]
 
     def successors(self, states: torch.Tensor, ego_actions: torch.Tensor, opponent_actions: torch.Tensor,
                    *, check: bool = True) -> torch.Tensor:
@@ -256,8 +256,8 @@ class InteractionScenario(abc.ABC):
                 raise ValueError(f"ego_actions must be (B, m_e) and opponent_actions (B, K, m_o), got "
                                  f"{tuple(ego_actions.shape)} and {tuple(opponent_actions.shape)}")
         B, K = opponent_actions.shape[:2]
-        ego_next = _outputs(self._ego_step(states, ego_actions))[0]
-        opp_next = _outputs(self._opponent_step(states[:, None, :], opponent_actions))[0]
+        ego_next = outputs(self._ego_step(states, ego_actions))[0]
+        opp_next = outputs(self._opponent_step(states[:, None, :], opponent_actions))[0]
         return torch.cat([ego_next[:, None, :].expand(B, K, ego_next.shape[-1]), opp_next], dim=-1)
 
     def successor_box(self, states: torch.Tensor, ego_actions: torch.Tensor, opponent_low: torch.Tensor,
@@ -276,20 +276,20 @@ class InteractionScenario(abc.ABC):
             self._box_twins = (lower(self.system.opponent.step), lower(self.system.belief_step_bounds()))
         opponent_step, belief_bounds = self._box_twins
         ne, np_ = self.system.ego.state_dim, self.physical_dim
-        ego_next = _outputs(self._ego_step(states, ego_actions))[0]
+        ego_next = outputs(self._ego_step(states, ego_actions))[0]
         opp_lo, opp_hi = opponent_step.interval(states[..., ne:np_], (opponent_low, opponent_high))
-        b_lo, b_hi = _outputs(belief_bounds(states, opponent_low, opponent_high))
+        b_lo, b_hi = outputs(belief_bounds(states, opponent_low, opponent_high))
         return torch.cat([ego_next, opp_lo, b_lo], dim=-1), torch.cat([ego_next, opp_hi, b_hi], dim=-1)
 
     def ego_successors(self, states: torch.Tensor, ego_actions: torch.Tensor) -> torch.Tensor:
         """The ego block of F(z, u_e, ·): (…, n) and (…, m_e) -> (…, n_e); it does not depend on u_o.
         No input checks (a kernel for the layers above, e.g. the max–min grid)."""
-        return _outputs(self._ego_step(states, ego_actions))[0]
+        return outputs(self._ego_step(states, ego_actions))[0]
 
     def opponent_successors(self, states: torch.Tensor, opponent_actions: torch.Tensor) -> torch.Tensor:
         """The rest of F(z, ·, u_o), the human and the belief: (…, n) and (…, m_o) -> (…, n − n_e); it does
         not depend on u_e. No input checks."""
-        return _outputs(self._opponent_step(states, opponent_actions))[0]
+        return outputs(self._opponent_step(states, opponent_actions))[0]
 
     def opponent_successor_interval(self, states: torch.Tensor, opponent_low: torch.Tensor,
                                     opponent_high: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -304,8 +304,8 @@ class InteractionScenario(abc.ABC):
         """F for every (u_e^i, u_o^k) pair: (B, n), (B, I, m_e), (B, K, m_o) -> (B, I, K, n)."""
         B, I = ego_actions.shape[:2]
         K = opponent_actions.shape[1]
-        ego_next = _outputs(self._ego_step(states[:, None, :], ego_actions))[0]  # (B, I, ne)
-        opp_next = _outputs(self._opponent_step(states[:, None, :], opponent_actions))[0]  # (B, K, n - ne)
+        ego_next = outputs(self._ego_step(states[:, None, :], ego_actions))[0]  # (B, I, ne)
+        opp_next = outputs(self._opponent_step(states[:, None, :], opponent_actions))[0]  # (B, K, n - ne)
         return torch.cat(
             [ego_next[:, :, None, :].expand(B, I, K, ego_next.shape[-1]),
              opp_next[:, None, :, :].expand(B, I, K, opp_next.shape[-1])],
@@ -316,19 +316,19 @@ class InteractionScenario(abc.ABC):
         """g(z), (…, n) -> (…); g ≥ 0 is safe."""
         if check:
             self.check_states(states)
-        return _outputs(self._margin(states))[0][..., 0]
+        return outputs(self._margin(states))[0][..., 0]
 
     def margin_parts(self, states: torch.Tensor) -> dict[str, torch.Tensor]:
         """Every output of the margin Function, by name (e.g. g_road, g_col, g_yaw)."""
         check_batch("states", states, self.state_dim)
-        outs = _outputs(self._margin(states))
+        outs = outputs(self._margin(states))
         return {n: o[..., 0] for n, o in zip(self.margin_function.name_out(), outs)}
 
     def task_policy(self, states: torch.Tensor, *, check: bool = True) -> torch.Tensor:
         """π_task(z), (B, n) -> (B, m_e)."""
         if check:
             self.check_states(states)
-        return _outputs(self._task(states))[0]
+        return outputs(self._task(states))[0]
 
     # ---- the inferred bound ---------------------------------------------------------------------
     def inferred_bound(self, thresholds=None, *, class_threshold: float | None = None,
@@ -354,7 +354,7 @@ class InteractionScenario(abc.ABC):
                             ) -> tuple[torch.Tensor, torch.Tensor]:
         """Vertices and centres of the plausible type boxes: (B, K, m_o) and a (B, K) bool mask."""
         nb, np_ = self.system.hypotheses.belief_dim, self.physical_dim
-        cands, mask = _outputs(self._candidates(states[..., np_:np_ + nb], states[..., :np_],
+        cands, mask = outputs(self._candidates(states[..., np_:np_ + nb], states[..., :np_],
                                                 self._thresholds(thresholds)))
         K, m = mask.shape[-1], self.opponent_control_dim
         cands = cands.reshape(*cands.shape[:-1], m, K).transpose(-1, -2)  # column-major K × m
@@ -383,19 +383,19 @@ class InteractionScenario(abc.ABC):
             self.check_states(states, beliefs=False)
             check_batch("opponent_actions", opponent_actions, self.opponent_control_dim)
         nb, np_ = self.system.hypotheses.belief_dim, self.physical_dim
-        (inside,) = _outputs(self._contains(states[..., np_:np_ + nb], states[..., :np_], opponent_actions,
+        (inside,) = outputs(self._contains(states[..., np_:np_ + nb], states[..., :np_], opponent_actions,
                                             self._thresholds(thresholds)))
         return inside[..., 0] > 0.5
 
     def plausible_types(self, states: torch.Tensor, thresholds=None) -> torch.Tensor:
         """(B, n_types) bool: the joint types inside Û(z), i.e. b(θ_f) ≥ ε_f in every family."""
         nb, np_ = self.system.hypotheses.belief_dim, self.physical_dim
-        (mask,) = _outputs(self._plausible(states[..., np_:np_ + nb], self._thresholds(thresholds)))
+        (mask,) = outputs(self._plausible(states[..., np_:np_ + nb], self._thresholds(thresholds)))
         return mask > 0.5
 
     def type_boxes(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, n_types, m_o) low and high corners of every U_θ(x)."""
-        low, high = _outputs(self._type_box(states[..., :self.physical_dim]))
+        low, high = outputs(self._type_box(states[..., :self.physical_dim]))
         m, n = self.opponent_control_dim, self.n_types
         return (low.reshape(*low.shape[:-1], m, n).transpose(-1, -2),
                 high.reshape(*high.shape[:-1], m, n).transpose(-1, -2))
@@ -413,13 +413,13 @@ class InteractionScenario(abc.ABC):
 
     def true_type_box(self, states: torch.Tensor, true_types: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """A*(x) = U_θ*(x): (B, m_o) low and high."""
-        low, high = _outputs(self._true_box(states[..., :self.physical_dim], self.true_type_onehot(true_types)))
+        low, high = outputs(self._true_box(states[..., :self.physical_dim], self.true_type_onehot(true_types)))
         return low, high
 
     def project_to_true_type(self, states: torch.Tensor, true_types: torch.Tensor, opponent_actions: torch.Tensor
                              ) -> torch.Tensor:
         """clip(u_o, A*(x)): every opponent's output is confined to its true type's box."""
-        return _outputs(self._project(states[..., :self.physical_dim], self.true_type_onehot(true_types),
+        return outputs(self._project(states[..., :self.physical_dim], self.true_type_onehot(true_types),
                                       opponent_actions))[0]
 
     def project_to_inferred_bound(self, states: torch.Tensor, opponent_actions: torch.Tensor, thresholds=None

@@ -9,8 +9,10 @@ diagonal.
 from __future__ import annotations
 
 import casadi as ca
+import numpy as np
 
 __all__ = [
+    "as_sx",
     "cholesky_lower",
     "solve_lower",
     "solve_upper",
@@ -20,6 +22,11 @@ __all__ = [
     "tril_size",
     "symmetrize",
 ]
+
+
+def as_sx(matrix) -> ca.SX:
+    """A matrix as SX: itself if it is one, else a constant (its entries as float64)."""
+    return matrix if isinstance(matrix, ca.SX) else ca.SX(ca.DM(np.asarray(matrix, dtype=np.float64)))
 
 
 def tril_size(n: int) -> int:
