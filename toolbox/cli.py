@@ -8,7 +8,8 @@ import sys
 
 from toolbox.checks import nonnegative_int_argument as _nonnegative_int
 from toolbox.checks import positive_int_argument as _positive_int
-from toolbox.conformal.cli import Renamed
+from toolbox.conformal.cli import add_verify_command
+from toolbox.pools import available_cores
 
 __all__ = ["main"]
 
@@ -45,7 +46,7 @@ def _cmd_certify(args: argparse.Namespace) -> int:
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from toolbox.simulate import simulate
 
-    summary = simulate(n_samples=args.n, seed=args.seed, filter_name=args.filter, level=args.level,
+    summary = simulate(n_samples=args.n_samples, seed=args.seed, filter_name=args.filter, level=args.level,
                        opponent_name=args.opponent, physical=args.physical, progress=not args.no_progress,
                        fallback=args.fallback, scenario=args.scenario, opponent_model=args.opponent_model)
     print(summary.report())
@@ -74,24 +75,23 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_study(args: argparse.Namespace) -> int:
+def _study_settings(preset, args: argparse.Namespace, **fixed):
+    """``preset`` (a `toolbox.study.StudySettings`) with the options ``study`` and ``regimes`` share, and
+    ``fixed``; an option left out keeps the preset's value, ``--workers`` left out is one per available core."""
     from dataclasses import replace
 
+    given = {"n": args.n_samples, "seed": args.seed, "levels": args.levels, "comparison_n": args.comparison_n,
+             "baseline_max_steps": args.baseline_max_steps}
+    workers = available_cores() if args.workers is None else args.workers
+    return replace(preset, filter=args.filter, fallback=args.fallback, baseline_search=args.baseline_search,
+                   workers=workers, **{k: v for k, v in given.items() if v is not None}, **fixed)
+
+
+def _cmd_study(args: argparse.Namespace) -> int:
     from toolbox.study import FULL, QUICK, run_study
 
-    settings = replace(QUICK if args.quick else FULL, filter=args.filter, workers=args.workers,
-                       baseline_search=args.baseline_search, fallback=args.fallback, scenario=args.scenario,
-                       opponent_model=args.opponent_model)
-    if args.n is not None:
-        settings = replace(settings, n=args.n)
-    if args.seed is not None:
-        settings = replace(settings, seed=args.seed)
-    if args.levels is not None:
-        settings = replace(settings, levels=args.levels)
-    if args.comparison_n is not None:
-        settings = replace(settings, comparison_n=args.comparison_n)
-    if args.baseline_max_steps is not None:
-        settings = replace(settings, baseline_max_steps=args.baseline_max_steps)
+    settings = _study_settings(QUICK if args.quick else FULL, args, scenario=args.scenario,
+                               opponent_model=args.opponent_model)
     result = run_study(settings, args.out, progress=not args.no_progress, checkpoint_dir=args.checkpoint_dir)
     print(result.table())
     print(f"figures: {', '.join(result.figures)}")
@@ -100,16 +100,10 @@ def _cmd_study(args: argparse.Namespace) -> int:
 
 
 def _cmd_regimes(args: argparse.Namespace) -> int:
-    from dataclasses import replace
-
     from toolbox.study.case_study import QUICK
     from toolbox.study.regimes import DEMO, parse_regimes, run_regimes
 
-    settings = replace(QUICK if args.quick else DEMO, filter=args.filter, workers=args.workers,
-                       baseline_search=args.baseline_search, fallback=args.fallback)
-    for name in ("n", "seed", "levels", "comparison_n", "baseline_max_steps"):
-        if getattr(args, name) is not None:
-            settings = replace(settings, **{name: getattr(args, name)})
+    settings = _study_settings(QUICK if args.quick else DEMO, args)
     result = run_regimes(settings, args.out, regimes=parse_regimes(args.regimes), reference_level=args.reference_level,
                          progress=not args.no_progress)
     print(result.table())
@@ -120,7 +114,7 @@ def _cmd_regimes(args: argparse.Namespace) -> int:
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from toolbox.study.quality import evaluate_quality
 
-    report = evaluate_quality(n_samples=args.n, seed=args.seed, workers=args.workers, out=args.json,
+    report = evaluate_quality(n_samples=args.n_samples, seed=args.seed, workers=args.workers, out=args.json,
                               progress=not args.no_progress, filter_name=args.filter, fallback=args.fallback,
                               physical=not args.no_physical, task_only=not args.no_task_only,
                               scenario=args.scenario, opponent_model=args.opponent_model)
@@ -143,10 +137,11 @@ def _cmd_attack(args: argparse.Namespace) -> int:
         features = require(sc, Trainable, purpose="attack --adversary").feature_function("belief_features")
         adversary = load_network(args.adversary, features)
     members = tuple(m for m in args.members.split(",") if m) if args.members else None
-    report = run_attack(filter_name=args.filter, physical=args.physical, n_samples=args.n, seed=args.seed, members=members,
-                        mpc_plans=args.mpc_plans, mpc_pieces=args.mpc_pieces, adversary=adversary, out=args.json,
-                        progress=not args.no_progress, log=None if args.no_progress else print,
-                        fallback=args.fallback, scenario=args.scenario, opponent_model=args.opponent_model)
+    report = run_attack(filter_name=args.filter, physical=args.physical, n_samples=args.n_samples, seed=args.seed,
+                        members=members, mpc_plans=args.mpc_plans, mpc_pieces=args.mpc_pieces, adversary=adversary,
+                        out=args.json, progress=not args.no_progress, log=None if args.no_progress else print,
+                        fallback=args.fallback, scenario=args.scenario, opponent_model=args.opponent_model,
+                        workers=args.workers)
     print(report.report())
     if args.json:
         print(f"wrote {args.json}")
@@ -172,25 +167,46 @@ def _add_scenario_argument(p: argparse.ArgumentParser) -> None:
                         "is vehicle_pedestrian_narrow)")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="toolbox", description="Build, script and certify belief-space "
-                                     "safety filters.")
-    parser.add_argument("--threads", type=_positive_int, default=1,
-                        help="torch intra-op threads (default 1: torch's elementwise threading stalls when "
-                             "other processes share the cores; run one process per core instead)")
-    sub = parser.add_subparsers(dest="command", required=True)
+def _add_n_samples_argument(p: argparse.ArgumentParser, default: int | None, help: str) -> None:
+    p.add_argument("--n-samples", metavar="N", type=_positive_int, default=default, help=help)
 
+
+def _add_workers_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--workers", type=_nonnegative_int, default=None,
+                   help=f"worker processes for the rollout shards, one torch thread each (default: one per available "
+                        f"core, {available_cores()} here; 0: in this process); the results are the same bit for bit")
+
+
+def _add_study_arguments(p: argparse.ArgumentParser) -> None:
+    """The options ``study`` and ``regimes`` share: the filter, N, the seed, the δ grid and δ_baseline's search."""
+    p.add_argument("--quick", action="store_true", help="N = 2000 and a short δ grid (minutes)")
+    p.add_argument("--filter", choices=("switch", "qp", "gameplay"), default="switch")
+    _add_fallback_argument(p)
+    _add_n_samples_argument(p, None, "override N, the rollouts per certificate")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--levels", type=_levels, default=None, help="the δ grid, comma-separated (e.g. 0,0.1,0.2)")
+    p.add_argument("--baseline-search", choices=("bisection", "grid"), default="bisection",
+                   help="δ_baseline: bisect between the bracketing grid levels with extra DirectCP certificates "
+                        "(default), or report the two grid levels")
+    p.add_argument("--baseline-max-steps", type=_nonnegative_int, default=None,
+                   help="at most this many extra DirectCP certificates per JIST level in the bisection")
+    p.add_argument("--comparison-n", type=_nonnegative_int, default=None,
+                   help="P_0 starts of the BeliefSF-vs-physical comparison at δ = 0 (0 skips it)")
+    _add_workers_argument(p)
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _add_certify_command(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("certify", help="ε and 1−ε from N, k and β (exact binomial tail inversion)")
-    p.add_argument("--n-samples", "--n", dest="n_samples", type=_positive_int, required=True, action=Renamed,
-                   help="N, number of rollouts (--n: deprecated)")
+    p.add_argument("--n-samples", type=_positive_int, required=True, help="N, number of rollouts")
     p.add_argument("--k", type=int, required=True, help="k, number of unsafe rollouts")
-    p.add_argument("--confidence", "--beta", dest="confidence", type=_unit_interval, required=True, action=Renamed,
-                   help="β, confidence parameter (--beta: deprecated)")
+    p.add_argument("--confidence", type=_unit_interval, required=True, help="β, confidence parameter")
     p.set_defaults(run=_cmd_certify)
 
+
+def _add_simulate_command(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("simulate", help="N batched closed-loop trials of the 18-D scenario")
-    p.add_argument("--n-samples", "--n", dest="n", metavar="N", type=_positive_int, default=1000, action=Renamed,
-                   help="trials (default 1000)")
+    _add_n_samples_argument(p, 1000, "trials (default 1000)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--filter", choices=("none", "switch", "qp", "gameplay"), default="none")
     _add_fallback_argument(p)
@@ -205,6 +221,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=_cmd_simulate)
 
+
+def _add_train_command(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="retrain every network of the 18-D scenario from a seed (resumable)")
     p.add_argument("--preset", choices=("full", "smoke", "short"), default="full",
                    help="full: the shipped networks (about 75 min on 2 cores); smoke: every stage in minutes; "
@@ -222,58 +240,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=_cmd_train)
 
+
+def _add_study_command(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("study", help="the paper's case study: DirectCP vs JIST over a δ grid, table and figures")
-    p.add_argument("--quick", action="store_true", help="N = 2000 and a short δ grid (minutes)")
-    p.add_argument("--filter", choices=("switch", "qp", "gameplay"), default="switch")
-    _add_fallback_argument(p)
     p.add_argument("--out", required=True, help="directory for study.json and the figures")
-    p.add_argument("--n-samples", "--n", dest="n", metavar="N", type=_positive_int, default=None, action=Renamed,
-                   help="override N, the rollouts per certificate")
-    p.add_argument("--seed", type=int, default=None)
-    p.add_argument("--workers", type=_positive_int, default=2, help="rollout processes (one torch thread each)")
-    p.add_argument("--baseline-search", choices=("bisection", "grid"), default="bisection",
-                   help="δ_baseline: bisect between the bracketing grid levels with extra DirectCP certificates "
-                        "(default), or report the two grid levels")
+    _add_study_arguments(p)
     p.add_argument("--checkpoint-dir", default=None,
                    help="where finished certificates and shards are saved, so a killed run resumes "
                         "(default: OUT/checkpoints)")
-    p.add_argument("--levels", type=_levels, default=None, help="the δ grid, comma-separated (e.g. 0,0.1,0.2)")
-    p.add_argument("--baseline-max-steps", type=_nonnegative_int, default=None,
-                   help="at most this many extra DirectCP certificates per JIST level in the bisection (default 4)")
-    p.add_argument("--comparison-n", type=_nonnegative_int, default=None,
-                   help="P_0 starts of the BeliefSF-vs-physical comparison (default 2000, --quick 500; 0 skips it)")
     _add_scenario_argument(p)
     add_opponent_model_argument(p)
-    p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=_cmd_study)
 
+
+def _add_regimes_command(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("regimes", help="the paper's two comparisons in every regime: scenario variant × opponent model "
                        "(make demo)")
     p.add_argument("--out", required=True, help="directory for regimes.md, regimes.json and one study per regime")
     p.add_argument("--regimes", default="all",
                    help="comma-separated SCENARIO:MODEL pairs (default all: vehicle_pedestrian and "
                         "vehicle_pedestrian_narrow, each typed and free)")
-    p.add_argument("--quick", action="store_true", help="N = 2000 and a short δ grid (minutes)")
-    p.add_argument("--filter", choices=("switch", "qp", "gameplay"), default="switch")
-    _add_fallback_argument(p)
-    p.add_argument("--n-samples", "--n", dest="n", metavar="N", type=_positive_int, default=None, action=Renamed,
-                   help="override N, the rollouts per certificate")
-    p.add_argument("--seed", type=int, default=None)
-    p.add_argument("--levels", type=_levels, default=None, help="the δ grid (default 0,0.1,0.2)")
+    _add_study_arguments(p)
     p.add_argument("--reference-level", type=float, default=0.1, help="δ of the JIST-vs-DirectCP row (default 0.1)")
-    p.add_argument("--baseline-search", choices=("bisection", "grid"), default="bisection")
-    p.add_argument("--baseline-max-steps", type=_nonnegative_int, default=None,
-                   help="extra DirectCP certificates per JIST level (default 1)")
-    p.add_argument("--comparison-n", type=_nonnegative_int, default=None, help="P_0 starts of the filter comparison")
-    p.add_argument("--workers", type=_positive_int, default=2)
-    p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=_cmd_regimes)
 
+
+def _add_evaluate_command(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("evaluate", help="quality of the shipped filters: safe rate, completion, volume")
-    p.add_argument("--n-samples", "--n", dest="n", metavar="N", type=_positive_int, default=20000, action=Renamed,
-                   help="starts per filter (default 20000)")
+    _add_n_samples_argument(p, 20000, "starts per filter (default 20000)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=_positive_int, default=2)
+    _add_workers_argument(p)
     p.add_argument("--filter", choices=("switch", "qp", "gameplay"), default="switch",
                    help="the filter measured for BeliefSF and the physical baseline (default: switch)")
     _add_fallback_argument(p)
@@ -285,13 +281,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=_cmd_evaluate)
 
+
+def _add_attack_command(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("attack", help="a shipped filter vs the opponent league on the same N starts in Ω_0")
-    # gameplay arrives with the gameplay filter; make_filter raises for a name it does not know
     p.add_argument("--filter", choices=("switch", "qp", "gameplay"), default="switch")
     p.add_argument("--physical", action="store_true", help="the physical-space baseline filter")
-    p.add_argument("--n-samples", "--n", dest="n", metavar="N", type=_positive_int, default=2000, action=Renamed,
-                   help="starts, the same for every member (default 2000)")
+    _add_n_samples_argument(p, 2000, "starts, the same for every member (default 2000)")
     p.add_argument("--seed", type=int, default=0)
+    _add_workers_argument(p)
     p.add_argument("--members", default=None,
                    help="comma-separated member names or groups (constant, lead_pursuit, scripted, all); default all")
     _add_fallback_argument(p)
@@ -305,16 +302,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=_cmd_attack)
 
-    from toolbox.conformal.cli import add_verify_command
 
+def build_parser() -> argparse.ArgumentParser:
+    """The ``toolbox`` parser: one line per sub-command below, each adding its own sub-parser."""
+    parser = argparse.ArgumentParser(prog="toolbox", description="Build, script and certify belief-space "
+                                     "safety filters.", allow_abbrev=False)
+    parser.add_argument("--threads", type=_positive_int, default=1,
+                        help="torch intra-op threads (default 1: torch's elementwise threading stalls when "
+                             "other processes share the cores; run one process per core instead)")
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_certify_command(sub)
+    _add_simulate_command(sub)
+    _add_train_command(sub)
+    _add_study_command(sub)
+    _add_regimes_command(sub)
+    _add_evaluate_command(sub)
+    _add_attack_command(sub)
     add_verify_command(sub)
-
-    for register in _EXTRA_COMMANDS:
-        register(sub)
+    for command in sub.choices.values():  # an option is its full name: a prefix such as --n is an error
+        command.allow_abbrev = False
     return parser
-
-
-_EXTRA_COMMANDS: list = []
 
 
 def main(argv: list[str] | None = None) -> int:

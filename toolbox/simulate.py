@@ -52,24 +52,26 @@ class SimulationSummary:
         ])
 
 
-def simulate(*, n_samples: int | None = None, seed: int, filter_name: str = "none", level: float = 0.0,
+def simulate(*, n_samples: int, seed: int, filter_name: str = "none", level: float = 0.0,
              opponent_name: str = "nominal", physical: bool = False, progress: bool = True,
              fallback: str = "exact", scenario: str = "vehicle_pedestrian",
-             opponent_model: str = "typed", **deprecated) -> SimulationSummary:
+             opponent_model: str = "typed") -> SimulationSummary:
     """Closed-loop trials from P_0 of the registered ``scenario``'s task policy (optionally filtered)
     against an opponent (as :meth:`~toolbox.scenarios.InteractionScenario.sampled_opponent` makes it act).
 
-    ``n_samples`` is N, the number of trials (``n=`` is its deprecated name). ``fallback`` selects π^shield
-    of the filter: "exact" (max–min over E(z) plus the network) or "network".
-    """
-    from toolbox.checks import n_samples_keyword
+    ``n_samples`` is N, the number of trials. ``fallback`` selects π^shield of the filter: "exact" (max–min
+    over E(z) plus the network) or "network".
 
-    n = n_samples_keyword("simulate", n_samples, deprecated)
+    Raises:
+        ValueError: if ``n_samples`` is not a positive integer, or on an unknown name.
+    """
     from tqdm.auto import tqdm
 
     from toolbox import scenarios
+    from toolbox.checks import check_positive_int
     from toolbox.rollout.opponents import FreeOpponent, check_opponent_model, free_adversary
 
+    n = check_positive_int(n_samples, "n_samples")
     check_opponent_model(opponent_model)
     free = opponent_model == "free"
     sc = scenarios.get(scenario)
@@ -87,12 +89,10 @@ def simulate(*, n_samples: int | None = None, seed: int, filter_name: str = "non
         otext = opp.describe() + (" (scripted)" if free else " (scripted; projected into A*)")
     elif opponent_name == "greedy":
         from toolbox.rollout import GreedyOpponent
+        from toolbox.rollout.league import filtered_task_policy
 
-        anticipated = flt if flt is not None else None
-        ego = (lambda s: anticipated.filter(s, sc.task_policy(s, check=False)).actions) if anticipated is not None \
-            else (lambda s: sc.task_policy(s, check=False))
         value = require(sc, FilterNetworks, purpose="the greedy opponent").value
-        opp = sc.sampled_opponent(GreedyOpponent(sc, value, ego, opponent_model=opponent_model))
+        opp = sc.sampled_opponent(GreedyOpponent(sc, value, filtered_task_policy(sc, flt), opponent_model=opponent_model))
         otext = opp.describe() + ", anticipating the filtered ego action"
     elif opponent_name == "adversary" and free:
         from toolbox.filters import make_filter

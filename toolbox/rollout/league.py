@@ -388,11 +388,15 @@ class ModelPredictiveSearch(LeagueMember):
             picks.append(best)
         return RolloutResult.concatenate(parts), torch.cat(picks)
 
-    def evaluate(self, safety_filter, initial, horizon):
-        result, best = self.search(safety_filter, initial, horizon)
+    def first_actions(self, initial: InitialStates, best: torch.Tensor) -> torch.Tensor:
+        """(N, m_o) the first action of each start's best plan (``best`` from `search`), confined."""
         low, high = self.box(initial.states, initial.true_types)
         first = low + self.coordinates[best, 0].to(low.dtype) * (high - low)
-        return result, confine(self.scenario, self.opponent_model, initial.states, initial.true_types, first)
+        return confine(self.scenario, self.opponent_model, initial.states, initial.true_types, first)
+
+    def evaluate(self, safety_filter, initial, horizon):
+        result, best = self.search(safety_filter, initial, horizon)
+        return result, self.first_actions(initial, best)
 
     def describe(self) -> str:
         return (f"model-predictive search: the worst of {self.plans} piecewise-constant plans ({self.pieces} pieces, "
@@ -534,11 +538,25 @@ class League:
         self.scenario, self.safety_filter, self.members, self.horizon = scenario, safety_filter, members, T
 
     @torch.no_grad()
-    def run(self, initial: InitialStates, *, log: Callable[[str], None] | None = None) -> LeagueResult:
-        """Every member from ``initial``; ``log`` gets one line per finished member."""
+    def run(self, initial: InitialStates, *, log: Callable[[str], None] | None = None,
+            evaluate: Callable[[LeagueMember], tuple[RolloutResult, torch.Tensor]] | None = None) -> LeagueResult:
+        """Every member from ``initial``.
+
+        Args:
+            initial: the starts, the same for every member.
+            log: gets one line per finished member (None: silent).
+            evaluate: ``evaluate(member)`` is (the member's rollouts from ``initial``, its (N, m_o) first
+                actions there), the outcomes of ``member.evaluate(safety_filter, initial, horizon)`` computed
+                elsewhere, e.g. in shards on a process pool (`toolbox.study.attack`); None calls
+                `LeagueMember.evaluate`.
+
+        Returns:
+            The `LeagueResult`.
+        """
         rollouts, firsts = [], []
         for member in self.members:
-            r, first = member.evaluate(self.safety_filter, initial, self.horizon)
+            r, first = (member.evaluate(self.safety_filter, initial, self.horizon) if evaluate is None
+                        else evaluate(member))
             rollouts.append(r)
             firsts.append(first)
             if log is not None:

@@ -10,18 +10,26 @@ inference, and the share of failures with failed inference.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
 
+from toolbox.checks import check_nonnegative_int, check_positive_int
 from toolbox.conformal.regions import SafeSetRegion, sample_region
-from toolbox.rollout.league import League, LeagueMember, MemberResult, default_members
+from toolbox.conformal.verify import rollout_in_shards
+from toolbox.pools import available_cores, spawn_pool
+from toolbox.rollout.closed_loop import RolloutResult
+from toolbox.rollout.league import League, LeagueMember, MemberResult, ModelPredictiveSearch, default_members
+from toolbox.scenarios.base import InitialStates
 
-__all__ = ["ATTACK_STREAM", "AttackReport", "MEMBER_GROUPS", "attack_stream", "run_attack", "select_members"]
+__all__ = ["ATTACK_STREAM", "AttackReport", "MEMBER_GROUPS", "attack_stream", "member_outcomes", "run_attack",
+           "select_members"]
 
 ATTACK_STREAM = 0xA77AC
 """The spawn key under which every ``toolbox attack`` stream lives (apart from calibration and evaluate)."""
@@ -120,17 +128,75 @@ class AttackReport:
         raise KeyError(name)
 
 
-def run_attack(*, filter_name: str = "switch", physical: bool = False, n_samples: int | None = None, seed: int = 0,
+def _search_chunk(member: ModelPredictiveSearch, safety_filter, states: np.ndarray, true_types: np.ndarray,
+                  horizon: int) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """`ModelPredictiveSearch.search` on one chunk of starts, its outcomes as numpy arrays (what a worker
+    process returns: exact, and picklable without torch's shared memory)."""
+    sc = member.scenario
+    initial = InitialStates(torch.tensor(states, dtype=sc.dtype, device=sc.device),
+                            torch.tensor(true_types, dtype=torch.long, device=sc.device), len(states))
+    with torch.no_grad():
+        result, picks = member.search(safety_filter, initial, horizon)
+    arrays = {f.name: getattr(result, f.name).cpu().numpy() for f in dataclasses.fields(RolloutResult)
+              if isinstance(getattr(result, f.name), torch.Tensor)}
+    return arrays, picks.cpu().numpy()
+
+
+def _search(member: ModelPredictiveSearch, safety_filter, initial: InitialStates, executor,
+            horizon: int) -> tuple[RolloutResult, torch.Tensor]:
+    """The search's (rollouts, best plan per start), in the chunks of starts its own batches hold (so on
+    ``executor`` or in this process, every batch and so every outcome is the same)."""
+    per = max(1, member.max_rows // member.plans)
+    chunks = [(initial.states[i:i + per].cpu().numpy(), initial.true_types[i:i + per].cpu().numpy())
+              for i in range(0, len(initial), per)]
+    if executor is None:
+        done = [_search_chunk(member, safety_filter, s, t, horizon) for s, t in chunks]
+    else:
+        futures = [executor.submit(_search_chunk, member, safety_filter, s, t, horizon) for s, t in chunks]
+        done = [f.result() for f in futures]
+    parts = [RolloutResult(**{k: torch.from_numpy(v) for k, v in arrays.items()}, horizon=horizon)
+             for arrays, _ in done]
+    return RolloutResult.concatenate(parts), torch.from_numpy(np.concatenate([p for _, p in done]))
+
+
+def member_outcomes(sc, safety_filter, initial: InitialStates, *, executor=None, shard_size: int = 500
+                    ) -> Callable[[LeagueMember], tuple[RolloutResult, torch.Tensor]]:
+    """``evaluate(member)`` for `League.run`: a member's rollouts from ``initial`` and its first actions, in
+    fixed shards on ``executor`` (None: in this process); the outcomes are the same bit for bit either way.
+
+    Feedback members roll out with `rollout_in_shards` (shard i is ``initial[i·S:(i+1)·S]``); the
+    model-predictive search runs its batches of starts as separate tasks.
+
+    Args:
+        sc: the scenario.
+        safety_filter: the filter under attack.
+        initial: the league's starts.
+        executor: a process pool (`toolbox.pools.spawn_pool`) or None.
+        shard_size: S, starts per shard of a feedback member.
+    """
+    def evaluate(member: LeagueMember) -> tuple[RolloutResult, torch.Tensor]:
+        if isinstance(member, ModelPredictiveSearch):
+            result, best = _search(member, safety_filter, initial, executor, sc.horizon)
+            return result, member.first_actions(initial, best)
+        result = rollout_in_shards(sc, safety_filter, member, initial, horizon=sc.horizon, shard_size=shard_size,
+                                   executor=executor, progress=False)
+        with torch.no_grad():
+            return result, member(initial.states, initial.true_types)
+
+    return evaluate
+
+
+def run_attack(*, filter_name: str = "switch", physical: bool = False, n_samples: int = 2000, seed: int = 0,
                members: list[str] | tuple[str, ...] | None = None, mpc_plans: int = 32, mpc_pieces: int = 4,
                adversary=None, out: str | Path | None = None, progress: bool = True, log=print,
-               fallback: str = "exact", scenario: str = "vehicle_pedestrian",
-               opponent_model: str = "typed", **deprecated) -> AttackReport:
+               fallback: str = "exact", scenario: str = "vehicle_pedestrian", opponent_model: str = "typed",
+               workers: int | None = None, shard_size: int = 500) -> AttackReport:
     """Run the league against the shipped ``filter_name`` filter (see the module docstring).
 
     Args:
         filter_name: any name `toolbox.filters.make_filter` accepts ("switch", "qp", …).
         physical: the physical-space baseline networks instead of BeliefSF.
-        n_samples: N, the number of starts (default 2000; ``n=`` is its deprecated name).
+        n_samples: N, the number of starts.
         seed: the user's seed (streams are spawned from it, see `attack_stream`).
         members: member names or groups (`MEMBER_GROUPS`); None runs the whole league.
         mpc_plans: M, plans of the model-predictive search.
@@ -142,16 +208,26 @@ def run_attack(*, filter_name: str = "switch", physical: bool = False, n_samples
         fallback: the filter's π^shield, "exact" (default) or "network" (see `toolbox.filters.make_filter`).
         scenario: a registered scenario with shipped networks.
         opponent_model: ``"typed"`` (members confined to A*(x)) or ``"free"`` (to D).
-    """
-    from toolbox.checks import n_samples_keyword
-    from toolbox.rollout.opponents import check_opponent_model
+        workers: rollout processes; 0 rolls out in this process, None (the default) starts one per available
+            core (`toolbox.pools.available_cores`). The report is the same bit for bit (wall time aside).
+        shard_size: starts per shard of a feedback member (`member_outcomes`).
 
-    check_opponent_model(opponent_model)
+    Returns:
+        The measured `AttackReport`.
+
+    Raises:
+        ValueError: on a bad ``n_samples``, ``workers`` or ``shard_size``, an unknown name, or ``members``
+            that select no member.
+    """
     from toolbox import scenarios
     from toolbox.filters import make_filter
+    from toolbox.rollout.opponents import check_opponent_model
     from toolbox.scenarios.capabilities import FilterNetworks, PhysicalBaseline, ProvidesNetworks, require
 
-    n = n_samples_keyword("run_attack", n_samples, deprecated, default=2000)
+    n = check_positive_int(n_samples, "n_samples")
+    workers = available_cores() if workers is None else check_nonnegative_int(workers, "workers")
+    check_positive_int(shard_size, "shard_size")
+    check_opponent_model(opponent_model)
     start = time.perf_counter()
     sc = scenarios.get(scenario)
     flt = make_filter(sc, filter_name, level=0.0, physical=physical, fallback=fallback)
@@ -169,9 +245,14 @@ def run_attack(*, filter_name: str = "switch", physical: bool = False, n_samples
     if not chosen:
         raise ValueError(f"members: {members!r} selects no league member")
     initial = sample_region(sc, SafeSetRegion(value, 0.0), n, attack_stream(seed, 0), progress=progress).initial
-    with torch.no_grad():
-        result = League(sc, flt, chosen).run(initial, log=log)
-    report = AttackReport(filter=filter_name, physical=bool(physical), n=int(n), seed=int(seed), horizon=sc.horizon,
+    executor = spawn_pool(workers) if workers > 0 else None
+    try:
+        evaluate = member_outcomes(sc, flt, initial, executor=executor, shard_size=shard_size)
+        result = League(sc, flt, chosen).run(initial, log=log, evaluate=evaluate)
+    finally:
+        if executor is not None:
+            executor.shutdown()
+    report = AttackReport(filter=filter_name, physical=bool(physical), n=n, seed=int(seed), horizon=sc.horizon,
                           mpc_plans=int(mpc_plans), mpc_pieces=int(mpc_pieces), members=result.members,
                           best_response=result.best_response, wins=result.wins, failure_wins=result.failure_wins,
                           wall_time_s=round(time.perf_counter() - start, 1), scenario=scenario,

@@ -14,15 +14,18 @@ import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 
-from toolbox.pools import spawn_pool
+from toolbox.checks import check_nonnegative_int, check_positive_int
 from toolbox.conformal.regions import SafeSetRegion, sample_region
-from toolbox.streams import generator, stream
 from toolbox.conformal.verify import rollout_in_shards
 from toolbox.identity import describe as _describe
+from toolbox.pools import available_cores, spawn_pool
 from toolbox.rollout.closed_loop import RolloutResult
+from toolbox.scenarios.base import InitialStates
+from toolbox.streams import generator, stream
 
 __all__ = ["QualityReport", "evaluate_quality"]
 
@@ -98,17 +101,122 @@ class QualityReport:
         ])
 
 
-def evaluate_quality(*, n_samples: int | None = None, seed: int = 0, workers: int = 2, shard_size: int = 2500,
+@dataclass(frozen=True)
+class _Contenders:
+    """The two δ = 0 filters, what each one's starts are drawn from, and the opponent each one plays."""
+
+    belief: Any
+    physical: Any
+    belief_value: Any
+    physical_value: Any
+    belief_adversary: Any
+    physical_adversary: Any
+
+
+def _contenders(sc, filter_name: str, fallback: str, opponent_model: str) -> _Contenders:
+    """BeliefSF and the physical baseline at δ = 0 and their opponents (the shipped adversary, or each
+    filter's own free adversary)."""
+    from toolbox.filters import make_filter
+    from toolbox.rollout.opponents import free_adversary
+    from toolbox.scenarios.capabilities import FilterNetworks, PhysicalBaseline, ProvidesNetworks, require
+
+    belief = make_filter(sc, filter_name, level=0.0, fallback=fallback)
+    physical = make_filter(sc, filter_name, level=0.0, physical=True, fallback=fallback)
+    # both make_filter calls have checked the filter networks and the physical baseline
+    networks: FilterNetworks = require(sc, FilterNetworks)
+    baseline: PhysicalBaseline = require(sc, PhysicalBaseline)
+    if opponent_model == "typed":
+        adversary_b = adversary_p = require(sc, ProvidesNetworks, purpose="the typed opponent model").adversary
+    else:
+        adversary_b, adversary_p = free_adversary(sc, belief), free_adversary(sc, physical)
+    return _Contenders(belief, physical, networks.value, baseline.physical_value, adversary_b, adversary_p)
+
+
+@dataclass(frozen=True)
+class _Rollouts:
+    """The measured rollouts (None: skipped) and the rollout seconds per step of N trials."""
+
+    belief: RolloutResult
+    confined: RolloutResult
+    physical: RolloutResult | None
+    task_only: RolloutResult | None
+    belief_step_s: float
+    physical_step_s: float
+
+
+def _roll_out(sc, c: _Contenders, init_b: InitialStates, init_p: InitialStates | None, *, workers: int,
+              shard_size: int, task_only: bool, progress: bool, log) -> _Rollouts:
+    """BeliefSF (free and confined to Û), the physical baseline and the task policy alone, in fixed shards on
+    ``workers`` processes (0: in this process; the outcomes are the same bit for bit)."""
+    executor = spawn_pool(workers) if workers > 0 else None
+
+    def run(flt, initial, adversary, *, confine: bool = False) -> tuple[RolloutResult, float]:
+        t0 = time.perf_counter()
+        result = rollout_in_shards(sc, flt, adversary, initial, horizon=sc.horizon, shard_size=shard_size,
+                                   executor=executor, progress=progress, confine_to_inferred_bound=confine)
+        return result, (time.perf_counter() - t0) / sc.horizon
+
+    nan = float("nan")
+    try:
+        rb, step_b = run(c.belief, init_b, c.belief_adversary)
+        log(f"BeliefSF: safe {rb.safe_rate:.4f}, completion {rb.completion_rate:.4f}")
+        rc, _ = run(c.belief, init_b, c.belief_adversary, confine=True)
+        log(f"BeliefSF, confined to Û: safe {rc.safe_rate:.4f}")
+        rp, step_p = run(c.physical, init_p, c.physical_adversary) if init_p is not None else (None, nan)
+        if rp is not None:
+            log(f"physical: safe {rp.safe_rate:.4f}, completion {rp.completion_rate:.4f}")
+        rt = run(None, init_b, c.belief_adversary)[0] if task_only else None
+    finally:
+        if executor is not None:
+            executor.shutdown()
+    return _Rollouts(rb, rc, rp, rt, step_b, step_p)
+
+
+def _report(sc, c: _Contenders, r: _Rollouts, *, n: int, seed: int, filter_name: str, fallback: str,
+            scenario: str, opponent_model: str, wall_time_s: float) -> QualityReport:
+    """The report of the measured rollouts, with the volumes P_0(V ≥ 0) from fresh P_0 states."""
+    fresh = sc.sample_initial_states(n, generator(seed, "quality_volume"))
+    with torch.no_grad():
+        vol_b = float((c.belief_value(fresh.states) >= 0).float().mean())
+        vol_p = float((c.physical_value(fresh.states) >= 0).float().mean())
+    nan = float("nan")
+    rb, rp, rt = r.belief, r.physical, r.task_only
+    held, unsafe = ~rb.inference_failed, rb.unsafe
+    return QualityReport(
+        n=n, seed=seed, belief_safe_rate=rb.safe_rate, belief_completion_rate=rb.completion_rate,
+        belief_inference_failure_rate=rb.inference_failure_rate,
+        belief_safe_rate_inference_held=float((~unsafe[held]).float().mean()),
+        belief_safe_rate_inference_failed=float((~unsafe[~held]).float().mean()) if bool((~held).any()) else nan,
+        belief_failures_inference_held=int((unsafe & held).sum()),
+        belief_failures_inference_failed=int((unsafe & ~held).sum()),
+        belief_confined_safe_rate=r.confined.safe_rate, belief_confined_completion_rate=r.confined.completion_rate,
+        physical_safe_rate=rp.safe_rate if rp is not None else nan,
+        physical_completion_rate=rp.completion_rate if rp is not None else nan,
+        belief_volume=vol_b, physical_volume=vol_p,
+        task_only_safe_rate=rt.safe_rate if rt is not None else nan,
+        task_only_completion_rate=rt.completion_rate if rt is not None else nan,
+        wall_time_s=wall_time_s, filter=filter_name, fallback=fallback,
+        belief_intervention_rate=float(rb.interventions.float().mean()) / sc.horizon,
+        physical_intervention_rate=float(rp.interventions.float().mean()) / sc.horizon if rp is not None else nan,
+        belief_seconds_per_step=r.belief_step_s, physical_seconds_per_step=r.physical_step_s,
+        scenario=scenario, opponent_model=opponent_model, opponent=_describe(c.belief_adversary),
+        belief_mean_progress=rb.mean_progress, physical_mean_progress=rp.mean_progress if rp is not None else nan,
+        task_only_mean_progress=rt.mean_progress if rt is not None else nan,
+        belief_time_to_complete_s=rb.mean_completion_step() * sc.dt_s,
+        physical_time_to_complete_s=rp.mean_completion_step() * sc.dt_s if rp is not None else nan)
+
+
+def evaluate_quality(*, n_samples: int = 20000, seed: int = 0, workers: int | None = None, shard_size: int = 2500,
                      out: str | Path | None = None, progress: bool = True, log=print, filter_name: str = "switch",
                      fallback: str = "exact", physical: bool = True, task_only: bool = True,
-                     scenario: str = "vehicle_pedestrian", opponent_model: str = "typed", **deprecated
-                     ) -> QualityReport:
+                     scenario: str = "vehicle_pedestrian", opponent_model: str = "typed") -> QualityReport:
     """Measure the shipped BeliefSF and physical baseline (see the module docstring).
 
     Args:
-        n_samples: N, starts per filter (default 20000; ``n=`` is its deprecated name).
+        n_samples: N, starts per filter.
         seed: the seed (the starts use their own stream derived from it).
-        workers: rollout processes.
+        workers: rollout processes; 0 rolls out in this process, None (the default) starts one per available
+            core (`toolbox.pools.available_cores`). The report is the same bit for bit (wall times aside).
         shard_size: rollouts per shard.
         out: also write the report as JSON here.
         progress: show progress bars.
@@ -121,83 +229,31 @@ def evaluate_quality(*, n_samples: int | None = None, seed: int = 0, workers: in
         opponent_model: ``"typed"``: every filter plays the shipped adversary, confined to A*(x);
             ``"free"``: each filter plays `toolbox.rollout.opponents.free_adversary` of its own V,
             anywhere in D (the unfiltered task policy plays BeliefSF's).
+
+    Returns:
+        The measured `QualityReport`.
+
+    Raises:
+        ValueError: on a bad ``n_samples``, ``workers`` or ``shard_size``, or an unknown name.
     """
-    from toolbox.checks import n_samples_keyword
-    from toolbox.rollout.opponents import check_opponent_model, free_adversary
-
-    n = n_samples_keyword("evaluate_quality", n_samples, deprecated, default=20000)
-    check_opponent_model(opponent_model)
     from toolbox import scenarios
-    from toolbox.filters import make_filter
-    from toolbox.scenarios.capabilities import FilterNetworks, PhysicalBaseline, ProvidesNetworks, require
+    from toolbox.rollout.opponents import check_opponent_model
 
+    n = check_positive_int(n_samples, "n_samples")
+    workers = available_cores() if workers is None else check_nonnegative_int(workers, "workers")
+    check_positive_int(shard_size, "shard_size")
+    check_opponent_model(opponent_model)
     start = time.perf_counter()
     sc = scenarios.get(scenario)
     quality_seed = stream(seed, "quality")  # its children are the proposal blocks; never a calibration stream
-    belief = make_filter(sc, filter_name, level=0.0, fallback=fallback)
-    physical_filter = make_filter(sc, filter_name, level=0.0, physical=True, fallback=fallback)
-    # both make_filter calls have checked the filter networks and the physical baseline
-    networks: FilterNetworks = require(sc, FilterNetworks)
-    baseline: PhysicalBaseline = require(sc, PhysicalBaseline)
-    if opponent_model == "typed":
-        adversary_b = adversary_p = require(sc, ProvidesNetworks, purpose="the typed opponent model").adversary
-    else:
-        adversary_b, adversary_p = free_adversary(sc, belief), free_adversary(sc, physical_filter)
-    init_b = sample_region(sc, SafeSetRegion(networks.value, 0.0), n, quality_seed, progress=progress).initial
-    init_p = (sample_region(sc, SafeSetRegion(baseline.physical_value, 0.0), n, quality_seed, progress=progress).initial
-              if physical else None)
-    executor = spawn_pool(workers) if workers > 1 else None
-    def _run(flt, initial, *, confine: bool, adversary) -> RolloutResult:
-        return rollout_in_shards(sc, flt, adversary, initial, horizon=sc.horizon, shard_size=shard_size,
-                                 executor=executor, progress=progress, confine_to_inferred_bound=confine)
-
-    def _timed(flt, initial, *, confine: bool, adversary) -> tuple[RolloutResult, float]:
-        t0 = time.perf_counter()
-        result = _run(flt, initial, confine=confine, adversary=adversary)
-        return result, (time.perf_counter() - t0) / sc.horizon
-
-    nan = float("nan")
-    try:
-        rb, step_b = _timed(belief, init_b, confine=False, adversary=adversary_b)
-        log(f"BeliefSF: safe {rb.safe_rate:.4f}, completion {rb.completion_rate:.4f}")
-        rc = _run(belief, init_b, confine=True, adversary=adversary_b)
-        log(f"BeliefSF, confined to Û: safe {rc.safe_rate:.4f}")
-        rp, step_p = _timed(physical_filter, init_p, confine=False, adversary=adversary_p) if physical else (None, nan)
-        if rp is not None:
-            log(f"physical: safe {rp.safe_rate:.4f}, completion {rp.completion_rate:.4f}")
-        rt = _run(None, init_b, confine=False, adversary=adversary_b) if task_only else None
-    finally:
-        if executor is not None:
-            executor.shutdown()
-    fresh = sc.sample_initial_states(n, generator(seed, "quality_volume"))
-    with torch.no_grad():
-        vol_b = float((networks.value(fresh.states) >= 0).float().mean())
-        vol_p = float((baseline.physical_value(fresh.states) >= 0).float().mean())
-    held = ~rb.inference_failed
-    unsafe = rb.unsafe
-    report = QualityReport(
-        n=n, seed=seed, belief_safe_rate=rb.safe_rate, belief_completion_rate=rb.completion_rate,
-        belief_inference_failure_rate=rb.inference_failure_rate,
-        belief_safe_rate_inference_held=float((~unsafe[held]).float().mean()),
-        belief_safe_rate_inference_failed=float((~unsafe[~held]).float().mean()) if bool((~held).any()) else float("nan"),
-        belief_failures_inference_held=int((unsafe & held).sum()),
-        belief_failures_inference_failed=int((unsafe & ~held).sum()),
-        belief_confined_safe_rate=rc.safe_rate, belief_confined_completion_rate=rc.completion_rate,
-        physical_safe_rate=rp.safe_rate if rp is not None else nan,
-        physical_completion_rate=rp.completion_rate if rp is not None else nan,
-        belief_volume=vol_b, physical_volume=vol_p,
-        task_only_safe_rate=rt.safe_rate if rt is not None else nan,
-        task_only_completion_rate=rt.completion_rate if rt is not None else nan,
-        wall_time_s=time.perf_counter() - start, filter=filter_name, fallback=fallback,
-        belief_intervention_rate=float(rb.interventions.float().mean()) / sc.horizon,
-        physical_intervention_rate=float(rp.interventions.float().mean()) / sc.horizon if rp is not None else nan,
-        belief_seconds_per_step=step_b, physical_seconds_per_step=step_p,
-        scenario=scenario, opponent_model=opponent_model,
-        opponent=_describe(adversary_b),
-        belief_mean_progress=rb.mean_progress, physical_mean_progress=rp.mean_progress if rp is not None else nan,
-        task_only_mean_progress=rt.mean_progress if rt is not None else nan,
-        belief_time_to_complete_s=rb.mean_completion_step() * sc.dt_s,
-        physical_time_to_complete_s=rp.mean_completion_step() * sc.dt_s if rp is not None else nan)
+    contenders = _contenders(sc, filter_name, fallback, opponent_model)
+    init_b = sample_region(sc, SafeSetRegion(contenders.belief_value, 0.0), n, quality_seed, progress=progress).initial
+    init_p = (sample_region(sc, SafeSetRegion(contenders.physical_value, 0.0), n, quality_seed,
+                            progress=progress).initial if physical else None)
+    rollouts = _roll_out(sc, contenders, init_b, init_p, workers=workers, shard_size=shard_size,
+                         task_only=task_only, progress=progress, log=log)
+    report = _report(sc, contenders, rollouts, n=n, seed=seed, filter_name=filter_name, fallback=fallback,
+                     scenario=scenario, opponent_model=opponent_model, wall_time_s=time.perf_counter() - start)
     if out is not None:
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         Path(out).write_text(json.dumps(report.to_dict(), indent=2) + "\n")
