@@ -130,7 +130,6 @@ nav:
           - toolbox.conformal.streams: api/conformal-streams.md
       - Synthesis:
           - toolbox.synthesis.value_iteration: api/synthesis-value_iteration.md
-          - toolbox.synthesis.minimax: api/synthesis-minimax.md
           - toolbox.synthesis.policies: api/synthesis-policies.md
           - toolbox.synthesis.best_response: api/synthesis-best_response.md
           - toolbox.synthesis.inference_score: api/synthesis-inference_score.md

@@ -8,10 +8,10 @@ run so that they share the machine's load; the median of ``--repeats`` is report
 1. **targets on a batch** (``bellman_targets`` on P_0 states): the whole feature map per (ego, opponent) pair
    ("before") against the features that read only the opponent/belief part evaluated once per opponent
    candidate ("separable");
-2. **collected rollouts** (``collect_rollouts``, the on-policy data of each iteration): every trajectory
-   stepped for the whole horizon ("before") against only the live rows, with separable features ("after").
-   Targets/s counts the targets the iteration keeps (states of live trajectories), the same in both modes
-   by construction.
+2. **collected rollouts** (``collect_rollouts``, the on-policy data of each iteration, which steps only the
+   live rows): the whole feature map per pair ("before") against separable features ("after"). Targets/s
+   counts the targets the iteration keeps (states of live trajectories). (Issue 9's other speed-up, stepping
+   only the live rows, is no longer an option; its measurement is in docs/results.md.)
 
 With ``--threads 1,2`` each mode also runs with 2 torch threads. Times are wall seconds.
 """
@@ -52,8 +52,7 @@ def main() -> None:
     modes = {
         "batch/before": lambda: bellman_targets(sc, target, bound, states, 0.99, base.chunk_rows),
         "batch/separable": lambda: bellman_targets(sc, target, bound, states, 0.99, base.chunk_rows, separable),
-        "rollouts/before": lambda: collect_rollouts(sc, target, bound, replace(base, live_rows_only=False,
-                                                                                 league_fraction=0.0),
+        "rollouts/before": lambda: collect_rollouts(sc, target, bound, replace(base, league_fraction=0.0),
                                                      generator(0, "value_data"), 0.99, torch.Generator().manual_seed(0)),
         "rollouts/after": lambda: collect_rollouts(sc, target, bound, replace(base, league_fraction=0.0),
                                                     generator(0, "value_data"), 0.99, torch.Generator().manual_seed(0),

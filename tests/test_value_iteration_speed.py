@@ -3,7 +3,7 @@
 - the separable split of φ (``toolbox.symbolic.separable``) reassembles φ, and its opponent part does not read
   the ego block;
 - the max–min grid with separable features equals the plain one;
-- collecting only live rollout rows keeps exactly the targets of the full collection;
+- the collected rollouts' targets are the Bellman targets of the states they return;
 - the deployed-filter score and the boundary-first replay behave as documented.
 """
 
@@ -17,8 +17,8 @@ from toolbox import scenarios
 from toolbox.streams import generator
 from toolbox.filters.maxmin import ego_candidates, minimax_grid
 from toolbox.symbolic.separable import SeparableFeatures, separate
-from toolbox.synthesis.value_iteration import (ValueIterationSettings, collect_rollouts, _replay_sample,
-                                               evaluate_deployed)
+from toolbox.synthesis.value_iteration import (ValueIterationSettings, bellman_targets, collect_rollouts,
+                                               evaluate_deployed, sample_replay)
 
 
 @pytest.fixture(scope="module")
@@ -93,19 +93,16 @@ def test_separable_grid_refuses_a_mismatched_split(sc, states):
 
 
 @pytest.mark.parametrize("league_fraction", [0.0, 0.5])
-def test_live_rows_keep_exactly_the_targets_of_the_full_collection(sc, league_fraction):
+def test_collected_targets_are_the_bellman_targets_of_the_collected_states(sc, league_fraction):
+    """Only live rows are stepped: each returned state comes with its own Bellman target, and trajectories stop
+    (deep in the failure set, or complete) instead of padding the data."""
     settings = ValueIterationSettings(rollouts=6, rollout_horizon=60, league_fraction=league_fraction)
-    out = {}
     with torch.no_grad():
-        for live in (False, True):
-            out[live] = collect_rollouts(sc, sc.value, sc.inferred_bound(), replace(settings, live_rows_only=live),
-                                          generator(0, "value_data"), 0.99, torch.Generator().manual_seed(0))
-    (z0, y0), (z1, y1) = out[False], out[True]
-    assert z0.shape == z1.shape and z0.shape[0] > 6
-    # same arithmetic on the live rows (the separable features are compared on the grid above: their
-    # rounding may flip a near-tie argmax and so a trajectory, which is not what this test is about)
-    torch.testing.assert_close(z1, z0, rtol=0, atol=0)
-    torch.testing.assert_close(y1, y0, rtol=0, atol=0)
+        z, y = collect_rollouts(sc, sc.value, sc.inferred_bound(), settings, generator(0, "value_data"), 0.99,
+                                torch.Generator().manual_seed(0))
+        again, _ = bellman_targets(sc, sc.value, sc.inferred_bound(), z, 0.99, settings.chunk_rows)
+    assert z.shape[0] == y.shape[0] and 6 < z.shape[0] < 6 * 60
+    torch.testing.assert_close(y, again, rtol=0, atol=1e-6)
 
 
 def test_settings_refuse_bad_values():
@@ -124,13 +121,13 @@ def test_replay_sample_keeps_boundary_states_first():
         return z[:, 0]
 
     settings = ValueIterationSettings(replay_states=50, boundary_oversampling=4.0, boundary_band=0.25)
-    picked = _replay_sample(replay, target, settings, np.random.default_rng(0))
+    picked = sample_replay(replay, target, settings, np.random.default_rng(0))
     assert picked.shape == (50, 1)
     draws = replay[torch.as_tensor(np.random.default_rng(0).integers(0, 601, 200))]
     n_near = int((draws[:, 0].abs() < 0.25).sum())
     assert n_near > 0
     assert bool((picked[:min(n_near, 50), 0].abs() < 0.25).all())
-    uniform = _replay_sample(replay, target, replace(settings, boundary_oversampling=1.0), np.random.default_rng(0))
+    uniform = sample_replay(replay, target, replace(settings, boundary_oversampling=1.0), np.random.default_rng(0))
     torch.testing.assert_close(uniform, draws[:50])
 
 

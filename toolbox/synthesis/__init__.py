@@ -2,12 +2,11 @@
 
 from toolbox.synthesis.best_response import BestResponseSettings, train_best_response
 from toolbox.synthesis.inference_score import InferenceScoreSettings, train_inference_score
-from toolbox.synthesis.minimax import MinimaxGrid, minimax_grid, shaped_margin
-from toolbox.synthesis.pipeline import PRESETS, STAGES, TrainingPreset, train_all
+from toolbox.synthesis.pipeline import OPTIONAL_STAGES, PRESETS, STAGES, Stage, TrainingPreset, stage_table, train_all
 from toolbox.synthesis.policies import AdversarySettings, FallbackSettings, train_adversary, train_fallback
-from toolbox.synthesis.value_iteration import ValueIterationSettings, train_value
+from toolbox.synthesis.value_iteration import ValueIterationSettings, shaped_margin, train_value
 
-__all__ = ["InferenceScoreSettings", "train_inference_score", "MinimaxGrid", "minimax_grid", "shaped_margin",
-           "PRESETS", "STAGES", "TrainingPreset", "train_all", "AdversarySettings", "FallbackSettings",
-           "train_adversary", "train_fallback", "ValueIterationSettings", "train_value", "BestResponseSettings",
-           "train_best_response"]
+__all__ = ["ValueIterationSettings", "train_value", "shaped_margin", "FallbackSettings", "train_fallback",
+           "AdversarySettings", "train_adversary", "BestResponseSettings", "train_best_response",
+           "InferenceScoreSettings", "train_inference_score", "TrainingPreset", "PRESETS", "Stage", "stage_table",
+           "STAGES", "OPTIONAL_STAGES", "train_all"]

@@ -19,10 +19,11 @@ import numpy as np
 import torch
 
 from toolbox.streams import generator, torch_seed
+from toolbox.filters.maxmin import ego_candidates, minimax_grid
 from toolbox.networks.modules import NetworkSpec, OpponentPolicyNetwork, PolicyNetwork, ValueNetwork
 from toolbox.scenarios.base import InteractionScenario, OpponentBound
 from toolbox.scenarios.capabilities import Trainable, require
-from toolbox.synthesis.minimax import minimax_grid, shaped_margin
+from toolbox.synthesis.value_iteration import shaped_margin
 
 __all__ = ["FallbackSettings", "AdversarySettings", "train_fallback", "train_adversary"]
 
@@ -65,7 +66,6 @@ def train_fallback(scenario: InteractionScenario, value, bound: OpponentBound, f
     """Learn π^shield(z) ≈ argmax_{u_e} min_{u_o ∈ bound(z)} V(F(z, u_e, u_o))."""
     from tqdm.auto import tqdm
 
-    from toolbox.synthesis.value_iteration import _ego_candidates
 
     torch.manual_seed(torch_seed(settings.seed, "fallback_init"))
     rng = generator(settings.seed, "fallback_data")
@@ -92,7 +92,7 @@ def train_fallback(scenario: InteractionScenario, value, bound: OpponentBound, f
         z = pool[idx]
         if step < settings.imitation_steps:
             with torch.no_grad():
-                grid = minimax_grid(scenario, value, bound, z, _ego_candidates(scenario, z), separable=separable)
+                grid = minimax_grid(scenario, value, bound, z, ego_candidates(scenario, z), separable=separable)
                 target = grid.best_ego_action
             span = (scenario.ego_control_high - scenario.ego_control_low).to(z.dtype)
             loss = (((actor(z) - target) / span) ** 2).mean()
@@ -116,7 +116,7 @@ def train_fallback(scenario: InteractionScenario, value, bound: OpponentBound, f
     # quality: how often the actor's worst-case successor value is at least the grid's
     with torch.no_grad():
         z = _state_pool(scenario, value, 2048, rng)[:2048]
-        grid = minimax_grid(scenario, value, bound, z, _ego_candidates(scenario, z))
+        grid = minimax_grid(scenario, value, bound, z, ego_candidates(scenario, z))
         cands, mask = bound.candidates(z)
         v = value(scenario.successors(z, actor(z), cands, check=False).reshape(-1, z.shape[1])).reshape(z.shape[0], -1)
         v_actor = torch.where(mask, v, torch.full_like(v, float("inf"))).amin(1)

@@ -22,14 +22,13 @@ import numpy as np
 import torch
 
 from toolbox.streams import generator, torch_seed
-from toolbox.filters.maxmin import ego_candidates, task_candidate_index
+from toolbox.filters.maxmin import ego_candidates, minimax_grid, task_candidate_index
 from toolbox.networks.modules import NetworkSpec, ValueNetwork
-from toolbox.scenarios.base import InteractionScenario, OpponentBound, box_vertices_and_centre
+from toolbox.scenarios.base import InteractionScenario, box_vertices_and_centre
 from toolbox.scenarios.capabilities import Trainable, require
-from toolbox.synthesis.minimax import minimax_grid, shaped_margin
 
-__all__ = ["ValueIterationSettings", "ValueIterationResult", "train_value", "bellman_targets", "evaluate_deployed",
-           "collect_rollouts"]
+__all__ = ["ValueIterationSettings", "ValueIterationResult", "train_value", "shaped_margin", "bellman_targets",
+           "evaluate_deployed", "collect_rollouts", "sample_replay"]
 
 
 @dataclass(frozen=True)
@@ -64,9 +63,6 @@ class ValueIterationSettings:
         evaluation_trials: held-out P_0 starts per evaluation of the deployed filter.
         separable_features: evaluate the features that read only the opponent/belief part once per
             opponent candidate (``scenario.separable_features``; ignored where the scenario has none).
-        live_rows_only: collected rollouts compute Bellman targets and step only the trajectories still
-            alive (not deep in the failure set and not complete); ``False`` is the old behaviour, kept
-            for the benchmark.
         league_fraction: share of collected trajectories whose opponent is a scripted league member
             (lead pursuit, constant plans at A*(x)'s corners) instead of the greedy/nominal/random mix.
         boundary_oversampling: replay states are drawn as this many times ``replay_states`` candidates,
@@ -101,7 +97,6 @@ class ValueIterationSettings:
     evaluate_every: int = 25
     evaluation_trials: int = 512
     separable_features: bool = True
-    live_rows_only: bool = True
     league_fraction: float = 0.2
     boundary_oversampling: float = 2.0
     boundary_band: float = 0.25
@@ -139,27 +134,19 @@ class ValueIterationResult:
     history: list = field(default_factory=list)
 
 
-def _bound(scenario: InteractionScenario, settings: ValueIterationSettings) -> OpponentBound:
-    return scenario.inferred_bound() if settings.bound == "inferred" else scenario.full_bound()
+def shaped_margin(g: torch.Tensor) -> torch.Tensor:
+    """g_s: capped at 1 on the safe side, offset into [−2, −1) on the failure side.
 
-
-def _ego_candidates(scenario, states):
-    return ego_candidates(scenario, states)
-
-
-def _task_index(scenario, n_candidates: int) -> int:
-    return task_candidate_index(scenario, n_candidates)
-
-
-def _separable(scenario, settings: ValueIterationSettings):
-    return scenario.separable_features(settings.features) if settings.separable_features else None
+    The offset lets a discounted value at γ ≈ 0.99 see a shallow failure a few steps ahead.
+    """
+    return torch.where(g >= 0, g.clamp(max=1.0), -1.0 + g.clamp(min=-1.0))
 
 
 def bellman_targets(scenario, value_target, bound, states, gamma: float, chunk_rows: int, separable=None):
     """y = (1 − γ) g_s + γ min{g_s, max min V_target(F)}, and the grid (for the fallback action).
 
     ``separable``: the split features of V (:meth:`InteractionScenario.separable_features`), or None."""
-    grid = minimax_grid(scenario, value_target, bound, states, _ego_candidates(scenario, states),
+    grid = minimax_grid(scenario, value_target, bound, states, ego_candidates(scenario, states),
                         chunk_rows=chunk_rows, separable=separable)
     g_s = shaped_margin(scenario.margin(states, check=False))
     y = (1.0 - gamma) * g_s + gamma * torch.minimum(g_s, grid.maxmin)
@@ -186,8 +173,8 @@ def collect_rollouts(scenario, value_target, bound, settings, rng: np.random.Gen
     Ego modes per trajectory: filter 50 %, fallback only 25 %, task with random grid actions 25 %.
     Opponents: a scripted league member (share ``league_fraction``: lead pursuit or a constant plan),
     else greedy on Û (then projected into A*), greedy on A*, nominal, random vertex.
-    With ``live_rows_only``, only trajectories still alive are stepped and get Bellman targets.
-    Returns the visited states and their Bellman targets (the grid is computed anyway).
+    Only the trajectories still alive (not deep in the failure set, not complete) are stepped and get
+    Bellman targets. Returns the visited states and their Bellman targets (the grid is computed anyway).
     """
     n = settings.rollouts
     init = scenario.sample_initial_states(n, rng)
@@ -201,16 +188,15 @@ def collect_rollouts(scenario, value_target, bound, settings, rng: np.random.Gen
     visited, targets = [], []
     alive = torch.ones(n, dtype=torch.bool, device=z.device)
     for t in range(settings.rollout_horizon):
-        live = alive.nonzero(as_tuple=True)[0] if settings.live_rows_only else torch.arange(n, device=z.device)
+        live = alive.nonzero(as_tuple=True)[0]
         zl, tl = z[live], theta[live]
         m = live.shape[0]
         y, grid = bellman_targets(scenario, value_target, bound, zl, gamma, settings.chunk_rows, separable)
-        keep = alive[live]
-        visited.append(zl[keep])
-        targets.append(y[keep])
+        visited.append(zl)
+        targets.append(y)
         worst = grid.worst_case  # (m, I)
         I = worst.shape[1]
-        task_index = _task_index(scenario, I)  # the task action's column in the candidate list
+        task_index = task_candidate_index(scenario, I)  # the task action's column in the candidate list
         best = worst.argmax(dim=1)
         keep_task = worst[:, task_index] >= 0
         filt = torch.where(keep_task, torch.full_like(best, task_index), best)
@@ -249,15 +235,15 @@ def collect_rollouts(scenario, value_target, bound, settings, rng: np.random.Gen
 
 @torch.no_grad()
 def evaluate_deployed(scenario, value, bound, initial) -> dict:
-    """Held-out score of V as it is deployed: the δ = 0 switch filter (:class:`~toolbox.filters.switch.SwitchFilter`,
-    early exit on) with the exact max–min fallback (:class:`~toolbox.filters.fallback.MaxMinFallback`) over
-    ``bound``, against the league's one-step greedy member, from the held-out starts with V(z_0) ≥ 0.
+    """Held-out score of V as it is deployed: the δ = 0 switch filter of :func:`~toolbox.filters.make_filter`
+    (:class:`~toolbox.filters.switch.SwitchFilter`, early exit on) with the exact max–min fallback
+    (:class:`~toolbox.filters.fallback.MaxMinFallback`) over ``bound``, against the league's one-step greedy
+    member, from the held-out starts with V(z_0) ≥ 0.
     The rates are over those starts (in Ω_0); ``score`` = safe rate + 0.1 × completion rate.
 
     The fallback network is trained after V, so its extra candidate is the task action here (already in E(z)).
     """
-    from toolbox.filters.fallback import MaxMinFallback
-    from toolbox.filters.switch import SwitchFilter
+    from toolbox.filters import make_filter
     from toolbox.rollout.closed_loop import rollout
     from toolbox.rollout.league import GreedyMember
     from toolbox.rollout.opponents import TaskActionPolicy
@@ -267,8 +253,8 @@ def evaluate_deployed(scenario, value, bound, initial) -> dict:
     try:
         inside = value(initial.states) >= 0
         starts = initial.subset(inside.nonzero(as_tuple=True)[0])
-        flt = SwitchFilter(scenario, value, MaxMinFallback(scenario, value, bound, TaskActionPolicy(scenario)),
-                           level=0.0, bound=bound)
+        flt = make_filter(scenario, "switch", level=0.0, value=value, fallback_network=TaskActionPolicy(scenario),
+                          bound=bound)
         result = rollout(scenario, flt, GreedyMember(scenario, flt), starts, horizon=scenario.horizon)
     finally:
         value.train(was_training)
@@ -290,8 +276,8 @@ def evaluate_deployed(scenario, value, bound, initial) -> dict:
     }
 
 
-def _replay_sample(replay: torch.Tensor, target, settings: ValueIterationSettings,
-                   rng: np.random.Generator) -> torch.Tensor:
+def sample_replay(replay: torch.Tensor, target, settings: ValueIterationSettings,
+                  rng: np.random.Generator) -> torch.Tensor:
     """``replay_states`` rows of the buffer, boundary first: draw ``boundary_oversampling`` × as many
     candidates uniformly, keep those with |V_target| < ``boundary_band`` (in draw order), fill up with the rest."""
     n = settings.replay_states
@@ -304,10 +290,104 @@ def _replay_sample(replay: torch.Tensor, target, settings: ValueIterationSetting
     return replay[pick[order]]
 
 
-def _save_checkpoint(path: Path, state: dict) -> None:
-    tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
-    tmp.replace(path)
+# ---- one run of value iteration -------------------------------------------------------------------------------
+@dataclass
+class _Learner:
+    """What one run of :func:`train_value` updates: V, the target network, Adam, the replay buffer, the best
+    weights so far, the counters (JSON in the checkpoint) and the two data generators."""
+
+    value: ValueNetwork
+    target: ValueNetwork
+    optimizer: torch.optim.Optimizer
+    replay: torch.Tensor
+    data_rng: np.random.Generator
+    torch_gen: torch.Generator
+    best_weights: dict | None = None
+    counters: dict[str, Any] = field(default_factory=lambda: {
+        "iteration": 0, "elapsed_s": 0.0, "adam_steps": 0, "targets": 0, "best_score": -math.inf, "history": []})
+
+    def fit(self, states: torch.Tensor, y: torch.Tensor, steps: int, settings: ValueIterationSettings) -> float:
+        """``steps`` Adam steps of the squared error on minibatches; the target is copied every
+        ``target_sync_steps``. Returns the last minibatch loss (NaN without a step)."""
+        loss = torch.tensor(math.nan)
+        for _ in range(steps):
+            idx = torch.randint(0, states.shape[0], (min(settings.batch_size, states.shape[0]),),
+                                generator=self.torch_gen)
+            loss = torch.nn.functional.mse_loss(self.value(states[idx]), y[idx])
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            self.optimizer.step()
+            self.counters["adam_steps"] += 1
+            if self.counters["adam_steps"] % settings.target_sync_steps == 0:
+                self.target.load_state_dict(self.value.state_dict())
+        return float(loss.detach())
+
+    def keep_best(self) -> None:
+        self.best_weights = {k: v.clone() for k, v in self.value.state_dict().items()}
+
+    def save(self, path: Path) -> None:
+        """Write the checkpoint atomically (a temporary file, then a rename)."""
+        tmp = path.with_suffix(".tmp")
+        torch.save({"value": self.value.state_dict(), "target": self.target.state_dict(),
+                    "optimizer": self.optimizer.state_dict(), "replay": self.replay, "best_value": self.best_weights,
+                    "state_json": json.dumps(self.counters)}, tmp)
+        tmp.replace(path)
+
+    def resume(self, path: Path, settings: ValueIterationSettings) -> None:
+        """Load the checkpoint at ``path``; the generators are reseeded from (seed, iteration)."""
+        saved = torch.load(path, weights_only=True)
+        self.value.load_state_dict(saved["value"])
+        self.target.load_state_dict(saved["target"])
+        self.optimizer.load_state_dict(saved["optimizer"])
+        self.replay = saved["replay"]
+        self.best_weights = saved.get("best_value")
+        self.counters = json.loads(saved["state_json"])
+        self.data_rng = generator(settings.seed, "value_resume", self.counters["iteration"], 0)
+        self.torch_gen.manual_seed(torch_seed(settings.seed, "value_resume", self.counters["iteration"], 1))
+
+
+def _new_learner(scenario: InteractionScenario, trainable: Trainable, settings: ValueIterationSettings) -> _Learner:
+    """A fresh V (seeded), its target copy, Adam, an empty buffer and the data generators."""
+    torch.manual_seed(torch_seed(settings.seed, "value_init"))
+    features = trainable.feature_function(settings.features)
+    in_dim = int(features(torch.zeros(1, scenario.state_dim, dtype=scenario.dtype)).shape[-1])
+    spec = NetworkSpec(kind="value", features=settings.features, input_dim=in_dim, output_dim=1,
+                       width=settings.width, depth=settings.depth, activation="relu")
+    value = ValueNetwork(spec, features)
+    return _Learner(value=value, target=copy.deepcopy(value).requires_grad_(False),
+                    optimizer=torch.optim.Adam(value.parameters(), lr=settings.learning_rate),
+                    replay=torch.empty(0, scenario.state_dim, dtype=scenario.dtype),
+                    data_rng=generator(settings.seed, "value_data"),
+                    torch_gen=torch.Generator().manual_seed(torch_seed(settings.seed, "value_torch")))
+
+
+@torch.no_grad()
+def _iteration_data(learner: _Learner, scenario, trainable: Trainable, bound, separable,
+                    settings: ValueIterationSettings, gamma: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """One iteration's states and Bellman targets: collected rollouts, fresh P_0 and wide-box states, and
+    replayed states (boundary first); the rollout states join the replay buffer."""
+    rng, target = learner.data_rng, learner.target
+    roll_z, roll_y = collect_rollouts(scenario, target, bound, settings, rng, gamma, learner.torch_gen, separable)
+    fresh = torch.cat([scenario.sample_initial_states(settings.fresh_states, rng).states,
+                       trainable.draw_training_states(settings.broad_states, rng)])
+    if learner.replay.shape[0]:
+        fresh = torch.cat([fresh, sample_replay(learner.replay, target, settings, rng)])
+    fresh_y, _ = bellman_targets(scenario, target, bound, fresh, gamma, settings.chunk_rows, separable)
+    learner.replay = torch.cat([learner.replay, roll_z])[-settings.replay_capacity:]
+    return torch.cat([roll_z, fresh]), torch.cat([roll_y, fresh_y])
+
+
+def _evaluate(learner: _Learner, scenario, bound, held_out, log: Callable[[str], None], **fields) -> None:
+    """Score V on the held-out starts, log it into the history, and keep V's weights if they score best
+    (at the ``final`` evaluation also if nothing was kept yet)."""
+    counters = learner.counters
+    metrics = evaluate_deployed(scenario, learner.value, bound, held_out)
+    metrics.update(iteration=counters["iteration"], elapsed_s=round(counters["elapsed_s"], 1), **fields)
+    counters["history"].append(metrics)
+    log(json.dumps(metrics))
+    if metrics["score"] > counters["best_score"] or (fields.get("final") and learner.best_weights is None):
+        counters["best_score"] = metrics["score"]
+        learner.keep_best()
 
 
 def train_value(
@@ -325,110 +405,52 @@ def train_value(
     """
     from tqdm.auto import tqdm
 
-    torch.manual_seed(torch_seed(settings.seed, "value_init"))
     trainable: Trainable = require(scenario, Trainable, purpose="train_value")
-    features = trainable.feature_function(settings.features)
-    in_dim = int(features(torch.zeros(1, scenario.state_dim, dtype=scenario.dtype)).shape[-1])
-    spec = NetworkSpec(kind="value", features=settings.features, input_dim=in_dim, output_dim=1,
-                       width=settings.width, depth=settings.depth, activation="relu")
-    value = ValueNetwork(spec, features)
-    target = copy.deepcopy(value).requires_grad_(False)
-    opt = torch.optim.Adam(value.parameters(), lr=settings.learning_rate)
-    bound = _bound(scenario, settings)
-    separable = _separable(scenario, settings)
-    data_rng = generator(settings.seed, "value_data")
-    torch_gen = torch.Generator().manual_seed(torch_seed(settings.seed, "value_torch"))
+    learner = _new_learner(scenario, trainable, settings)
+    bound = scenario.inferred_bound() if settings.bound == "inferred" else scenario.full_bound()
+    separable = scenario.separable_features(settings.features) if settings.separable_features else None
     held_out = scenario.sample_initial_states(settings.evaluation_trials, generator(settings.seed, "value_heldout"))
-    replay = torch.empty(0, scenario.state_dim, dtype=scenario.dtype)
-    state: dict[str, Any] = {"iteration": 0, "elapsed_s": 0.0, "adam_steps": 0, "targets": 0, "best_score": -math.inf,
-             "history": []}
-    best_weights = None
     ckpt = Path(checkpoint) if checkpoint else None
     if ckpt is not None and ckpt.exists():
-        saved = torch.load(ckpt, weights_only=True)
-        value.load_state_dict(saved["value"])
-        target.load_state_dict(saved["target"])
-        opt.load_state_dict(saved["optimizer"])
-        replay = saved["replay"]
-        best_weights = saved.get("best_value")
-        state = json.loads(saved["state_json"])
-        data_rng = generator(settings.seed, "value_resume", state["iteration"], 0)
-        torch_gen.manual_seed(torch_seed(settings.seed, "value_resume", state["iteration"], 1))
-        log(f"resumed from {ckpt} at iteration {state['iteration']} ({state['elapsed_s']:.0f} s)")
-
-    def fit(states, y, steps):
-        for _ in range(steps):
-            idx = torch.randint(0, states.shape[0], (min(settings.batch_size, states.shape[0]),), generator=torch_gen)
-            loss = torch.nn.functional.mse_loss(value(states[idx]), y[idx])
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            state["adam_steps"] += 1
-            if state["adam_steps"] % settings.target_sync_steps == 0:
-                target.load_state_dict(value.state_dict())
-        return float(loss.detach())
-
-    start = time.perf_counter() - state["elapsed_s"]
+        learner.resume(ckpt, settings)
+        log(f"resumed from {ckpt} at iteration {learner.counters['iteration']} "
+            f"({learner.counters['elapsed_s']:.0f} s)")
+    counters = learner.counters
+    start = time.perf_counter() - counters["elapsed_s"]
     last_ckpt = time.perf_counter()
-    if state["iteration"] == 0 and state["adam_steps"] == 0:
-        z = torch.cat([scenario.sample_initial_states(4096, data_rng).states,
-                       trainable.draw_training_states(4096, data_rng)])
-        g_s = shaped_margin(scenario.margin(z, check=False))
-        fit(z, g_s, settings.warmup_steps)
-        target.load_state_dict(value.state_dict())
+    if counters["iteration"] == 0 and counters["adam_steps"] == 0:  # warm-up: fit V = g_s
+        z = torch.cat([scenario.sample_initial_states(4096, learner.data_rng).states,
+                       trainable.draw_training_states(4096, learner.data_rng)])
+        learner.fit(z, shaped_margin(scenario.margin(z, check=False)), settings.warmup_steps, settings)
+        learner.target.load_state_dict(learner.value.state_dict())
     bar = tqdm(total=int(settings.time_budget_s), desc=f"value iteration ({settings.features})", unit="s",
-               disable=not progress, initial=int(state["elapsed_s"]))
-    while state["iteration"] < settings.max_iterations:
+               disable=not progress, initial=int(counters["elapsed_s"]))
+    while counters["iteration"] < settings.max_iterations:
         elapsed = time.perf_counter() - start
         if elapsed >= settings.time_budget_s:
             break
         gamma = settings.gamma(elapsed / settings.time_budget_s)
-        with torch.no_grad():
-            roll_z, roll_y = collect_rollouts(scenario, target, bound, settings, data_rng, gamma, torch_gen,
-                                               separable)
-            fresh = torch.cat([scenario.sample_initial_states(settings.fresh_states, data_rng).states,
-                               trainable.draw_training_states(settings.broad_states, data_rng)])
-            if replay.shape[0]:
-                fresh = torch.cat([fresh, _replay_sample(replay, target, settings, data_rng)])
-            fresh_y, _ = bellman_targets(scenario, target, bound, fresh, gamma, settings.chunk_rows, separable)
-        states = torch.cat([roll_z, fresh])
-        y = torch.cat([roll_y, fresh_y])
-        replay = torch.cat([replay, roll_z])[-settings.replay_capacity:]
-        loss = fit(states, y, settings.fit_steps)
-        state["iteration"] += 1
-        state["targets"] += int(states.shape[0])
+        states, y = _iteration_data(learner, scenario, trainable, bound, separable, settings, gamma)
+        loss = learner.fit(states, y, settings.fit_steps, settings)
+        counters["iteration"] += 1
+        counters["targets"] += int(states.shape[0])
         now = time.perf_counter()
-        state["elapsed_s"] = now - start
-        bar.n = min(int(state["elapsed_s"]), int(settings.time_budget_s))
-        bar.set_postfix(it=state["iteration"], loss=f"{loss:.4f}", gamma=f"{gamma:.3f}", refresh=False)
+        counters["elapsed_s"] = now - start
+        bar.n = min(int(counters["elapsed_s"]), int(settings.time_budget_s))
+        bar.set_postfix(it=counters["iteration"], loss=f"{loss:.4f}", gamma=f"{gamma:.3f}", refresh=False)
         bar.refresh()
-        if state["iteration"] % settings.evaluate_every == 0:
-            metrics = evaluate_deployed(scenario, value, bound, held_out)
-            metrics.update(iteration=state["iteration"], elapsed_s=round(state["elapsed_s"], 1), gamma=gamma,
-                           loss=loss)
-            state["history"].append(metrics)
-            log(json.dumps(metrics))
-            if metrics["score"] > state["best_score"]:
-                state["best_score"] = metrics["score"]
-                best_weights = {k: v.clone() for k, v in value.state_dict().items()}
+        if counters["iteration"] % settings.evaluate_every == 0:
+            _evaluate(learner, scenario, bound, held_out, log, gamma=gamma, loss=loss)
         if ckpt is not None and now - last_ckpt > settings.checkpoint_every_s:
-            _save_checkpoint(ckpt, {"value": value.state_dict(), "target": target.state_dict(),
-                                    "optimizer": opt.state_dict(), "replay": replay, "best_value": best_weights,
-                                    "state_json": json.dumps(state)})
+            learner.save(ckpt)
             last_ckpt = now
     bar.close()
-    metrics = evaluate_deployed(scenario, value, bound, held_out)
-    metrics.update(iteration=state["iteration"], elapsed_s=round(state["elapsed_s"], 1), final=True)
-    state["history"].append(metrics)
-    log(json.dumps(metrics))
-    if metrics["score"] > state["best_score"] or best_weights is None:
-        state["best_score"] = metrics["score"]
-        best_weights = {k: v.clone() for k, v in value.state_dict().items()}
+    _evaluate(learner, scenario, bound, held_out, log, final=True)
     if ckpt is not None:
-        _save_checkpoint(ckpt, {"value": value.state_dict(), "target": target.state_dict(),
-                                "optimizer": opt.state_dict(), "replay": replay, "best_value": best_weights,
-                                "state_json": json.dumps(state)})
-    value.load_state_dict(best_weights)
-    value.eval().requires_grad_(False)
-    return ValueIterationResult(value=value, best_score=state["best_score"], iterations=state["iteration"],
-                                targets=state["targets"], history=state["history"])
+        learner.save(ckpt)
+    assert learner.best_weights is not None  # kept by the final evaluation at the latest
+    learner.value.load_state_dict(learner.best_weights)
+    learner.value.eval().requires_grad_(False)
+    return ValueIterationResult(value=learner.value, best_score=counters["best_score"],
+                                iterations=counters["iteration"], targets=counters["targets"],
+                                history=counters["history"])
