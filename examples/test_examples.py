@@ -13,15 +13,11 @@ import re
 import sys
 from pathlib import Path
 
-import pytest
-
 from toolbox import scenarios
 from toolbox.conformal import violation_bound
 from toolbox.networks.artifacts import network_hash
 
-HERE = Path(__file__).parent
-# the examples show the current API: a deprecated name or pattern (toolbox warns on each) fails them
-pytestmark = pytest.mark.filterwarnings("error::DeprecationWarning")
+HERE = Path(__file__).parent  # that the examples use the current names is tests/test_docs_api.py's check
 SHIPPED = ("value", "fallback", "adversary", "inference_score", "physical_value", "physical_fallback")
 
 

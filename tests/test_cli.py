@@ -94,7 +94,7 @@ def test_the_parser_is_one_short_function_per_command():
     tree = ast.parse(inspect.getsource(cli))
     for node in ast.walk(tree):
         if isinstance(node, ast.FunctionDef):
-            body = node.body[1:] if isinstance(node.body[0], ast.Expr) else node.body
+            body = node.body[1:] if isinstance(node.body[0], ast.Expr) and len(node.body) > 1 else node.body
             assert node.end_lineno - body[0].lineno + 1 <= 60, node.name
     assert not hasattr(cli, "_EXTRA_COMMANDS")
     assert set(cli.build_parser()._subparsers._group_actions[0].choices) == {

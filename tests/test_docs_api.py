@@ -1,21 +1,22 @@
-"""The notebooks, examples, benchmarks, docs and README use the current API: no deprecated name or pattern.
+"""The notebooks, examples, benchmarks, docs and README use the current API, read from the code.
 
-A static check, so it is fast: the Python of ``examples/*.py``, ``benchmarks/*.py``, the notebooks' code cells
-and the ```` ```python ```` blocks of ``docs/**/*.md`` and ``README.md`` is parsed (string constants that are
-themselves code, such as a notebook's test template, too), and every ``toolbox`` command line in them and in
-the Markdown (fenced blocks and inline code) is read for its options. It flags
+Before 1.0 there are no compatibility shims: an old name is simply invalid, so this check holds every user-facing
+file to the names the code has now. It is static, so it is fast: the Python of ``examples/*.py``,
+``benchmarks/*.py``, the notebooks' code cells and the ```` ```python ```` blocks of ``docs/**/*.md`` and
+``README.md`` is parsed (string constants that are themselves code, such as a notebook's test template, too),
+and every ``toolbox`` command line in them and in the Markdown (fenced blocks and inline code) is read for its
+options. It flags
 
-* a keyword argument under its deprecated name (``verify(n=...)``, ``verify(return_rollouts=...)``,
-  ``sample_region(n=...)``, …), with the list read from the toolbox's sources: every
-  ``renamed_keyword(function, ..., old, new, ...)`` call, and every ``deprecated.pop("old")`` in a function
-  whose ``**deprecated`` collects the old names;
+* a keyword argument that the called toolbox function or class does not take (``verify(n=...)``,
+  ``sample_region(n=...)``, ``simulate(n=...)``, …): the keywords are read from the signatures of every name in
+  a toolbox module's ``__all__`` (a name defined several times takes the union; one that takes ``**kwargs`` is
+  not checked);
 * unpacking `verify`'s result (``certificate, rollouts = verify(...)``, or a name bound to it);
 * a certificate attribute read off a `Verification` (``verify(...).coverage``, or ``v = verify(...)`` then
-  ``v.violation``; also ``d[key] = verify(...)`` then ``d[key].violation``), which only works through the
-  deprecated forwarding;
-* an old spelling of a ``toolbox`` command-line option (``--n``, ``--beta``, ``--delta``), read from the
-  parser: the first spelling of an option is its name, any other is an old one (which ``verify`` and
-  ``certify`` warn about).
+  ``v.violation``; also ``d[key] = verify(...)`` then ``d[key].violation``): only ``Verification``'s own fields
+  and methods exist;
+* an option of a ``toolbox`` command line that its sub-command's parser does not have (an old spelling such as
+  ``--n``, ``--beta`` or ``--delta``; the parser takes no prefix of a longer option either).
 """
 
 from __future__ import annotations
@@ -23,7 +24,10 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
+import importlib
+import inspect
 import json
+import pkgutil
 import re
 import textwrap
 from functools import lru_cache
@@ -31,62 +35,73 @@ from pathlib import Path
 
 import pytest
 
+import toolbox
 from toolbox.conformal import Verification
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGE = ROOT / "toolbox"
 FENCE = re.compile(r"^(?P<indent>[ \t]*)```(?P<lang>[\w-]*)[^\n]*\n(?P<body>.*?)^(?P=indent)```", re.S | re.M)
 PYTHON_FENCES = ("python", "py", "pycon")
+OPTIONAL_DEPENDENCIES = ("ray", "gymnasium", "cloudpickle")
 
 
-# ---- what is deprecated, read from the code -----------------------------------------------------------
+# ---- the current names, read from the code --------------------------------------------------------------
+def _parameters(value: object) -> frozenset[str] | None:
+    """The keywords ``value`` accepts (None: any, it takes ``**kwargs``, or it has no signature)."""
+    try:
+        signature = inspect.signature(value)  # a class: its constructor's
+    except (TypeError, ValueError):
+        return None
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in signature.parameters.values()):
+        return None
+    return frozenset(name for name, p in signature.parameters.items()
+                     if p.kind in (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY))
+
+
 @lru_cache(maxsize=None)
-def deprecated_keywords() -> dict[str, frozenset[str]]:
-    """{function name: its deprecated keyword names}, from the toolbox's sources."""
-    found: dict[str, set[str]] = {}
-    for path in PACKAGE.rglob("*.py"):
-        tree = ast.parse(path.read_text(encoding="utf-8"))
-        for node in ast.walk(tree):
-            if isinstance(node, ast.Call) and _called_name(node) == "renamed_keyword" and len(node.args) >= 3:
-                function, old = node.args[0], node.args[2]
-                if isinstance(function, ast.Constant) and isinstance(old, ast.Constant):
-                    found.setdefault(function.value, set()).add(old.value)
-            if isinstance(node, ast.Call) and _called_name(node) == "n_samples_keyword" and node.args:
-                function = node.args[0]  # n_samples_keyword(function, ...) renames n to n_samples
-                if isinstance(function, ast.Constant):
-                    found.setdefault(function.value, set()).add("n")
-            if isinstance(node, ast.FunctionDef) and node.args.kwarg is not None and node.args.kwarg.arg == "deprecated":
-                for inner in ast.walk(node):
-                    if (isinstance(inner, ast.Call) and isinstance(inner.func, ast.Attribute)
-                            and inner.func.attr == "pop" and isinstance(inner.func.value, ast.Name)
-                            and inner.func.value.id == "deprecated" and inner.args
-                            and isinstance(inner.args[0], ast.Constant)):
-                        found.setdefault(node.name, set()).add(inner.args[0].value)
-    return {function: frozenset(names) for function, names in found.items()}
+def current_keywords() -> dict[str, frozenset[str]]:
+    """{public toolbox function or class name: the keywords it takes}, for every name in a module's ``__all__``
+    whose every definition has a fixed set of keywords."""
+    found: dict[str, set[str] | None] = {}
+    for module_info in pkgutil.walk_packages(toolbox.__path__, "toolbox."):
+        try:
+            module = importlib.import_module(module_info.name)
+        except ImportError as error:  # only an optional backend that is not installed may be missing
+            if (error.name or "").partition(".")[0] not in OPTIONAL_DEPENDENCIES:
+                raise
+            continue
+        for name in getattr(module, "__all__", ()):
+            value = getattr(module, name, None)
+            if not callable(value):
+                continue
+            keywords = _parameters(value)
+            if name in found and found[name] is None:
+                continue
+            found[name] = None if keywords is None else (found.get(name) or set()) | keywords
+    return {name: frozenset(keywords) for name, keywords in found.items() if keywords is not None}
 
 
 @lru_cache(maxsize=None)
 def verification_attributes() -> frozenset[str]:
-    """What a Verification answers without the deprecated forwarding to its certificate."""
+    """What a Verification answers: its fields and public methods and properties."""
     return frozenset({field.name for field in dataclasses.fields(Verification)}
                      | {name for name in dir(Verification) if not name.startswith("_")})
 
 
 @lru_cache(maxsize=None)
-def cli_spellings() -> tuple[frozenset[str], dict[str, dict[str, str]]]:
-    """The ``toolbox`` subcommands, and per subcommand {old option spelling: its name}."""
+def cli_options() -> dict[str, frozenset[str]]:
+    """{``toolbox`` sub-command: every option string it accepts, the top-level parser's included}."""
     from toolbox.cli import build_parser
 
-    commands, old = set(), {}
-    for action in build_parser()._actions:
+    parser = build_parser()
+    top = {spelling for action in parser._actions for spelling in action.option_strings}
+    options = {}
+    for action in parser._actions:
         if isinstance(action, argparse._SubParsersAction):
-            for command, parser in action.choices.items():
-                commands.add(command)
-                for option in parser._actions:
-                    if len(option.option_strings) > 1 and not isinstance(option, argparse._HelpAction):
-                        name, *others = option.option_strings
-                        old.setdefault(command, {}).update({spelling: name for spelling in others})
-    return frozenset(commands), old
+            for command, sub in action.choices.items():
+                options[command] = frozenset(top | {spelling for option in sub._actions
+                                                    for spelling in option.option_strings})
+    return options
 
 
 # ---- the checks -----------------------------------------------------------------------------------------
@@ -110,16 +125,51 @@ class _PythonChecker(ast.NodeVisitor):
         self.findings: list[str] = []
         self.verifications: set[str] = set()   # names bound to a Verification
         self.containers: set[str] = set()      # names with name[...] = a Verification
+        self.toolbox_modules: set[str] = {"toolbox", "tb"}  # names bound to toolbox modules
+        self.local_names: set[str] = set()     # functions and classes defined here or imported from elsewhere
+
+    def visit(self, node: ast.AST):
+        if isinstance(node, ast.Module):  # bind the names first: a function may be called above its definition
+            for inner in ast.walk(node):
+                self._bind(inner)
+        return super().visit(node)
+
+    def _bind(self, node: ast.AST) -> None:
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            self.local_names.add(node.name)
+        elif isinstance(node, ast.Import):
+            for alias in node.names:
+                if alias.name.partition(".")[0] == "toolbox":
+                    self.toolbox_modules.add(alias.asname or "toolbox")
+        elif isinstance(node, ast.ImportFrom):
+            from_toolbox = (node.module or "").partition(".")[0] == "toolbox"
+            for alias in node.names:
+                bound = alias.asname or alias.name
+                if not from_toolbox:
+                    self.local_names.add(bound)
+                elif inspect.ismodule(getattr(importlib.import_module(node.module), alias.name, None)):
+                    self.toolbox_modules.add(bound)
 
     def _report(self, node: ast.AST, message: str) -> None:
         self.findings.append(f"{self.where}:{getattr(node, 'lineno', '?')}: {message}")
 
+    def _is_toolbox_call(self, call: ast.Call) -> bool:
+        """``name(...)`` with ``name`` not defined here nor imported from elsewhere, or ``tb.a.name(...)`` on a
+        toolbox module; not a method of some other object (``league.run(...)``, ``_load(...).main(...)``)."""
+        if isinstance(call.func, ast.Name):
+            return call.func.id not in self.local_names
+        node = call.func
+        while isinstance(node, ast.Attribute):
+            node = node.value
+        return isinstance(node, ast.Name) and node.id in self.toolbox_modules
+
     def visit_Call(self, node: ast.Call) -> None:
         name = _called_name(node)
-        old = deprecated_keywords().get(name or "", frozenset())
+        known = current_keywords().get(name or "") if self._is_toolbox_call(node) else None
         for keyword in node.keywords:
-            if keyword.arg in old:
-                self._report(node, f"{name}({keyword.arg}=...) is a deprecated keyword")
+            if known is not None and keyword.arg is not None and keyword.arg not in known:
+                self._report(node, f"{name}({keyword.arg}=...) is not a keyword of {name}; it takes "
+                                   f"{', '.join(sorted(known))}")
         self.generic_visit(node)
 
     def _is_verification(self, node: ast.AST) -> bool:
@@ -166,18 +216,18 @@ def check_python(source: str, where: str) -> list[str]:
 
 
 def check_commands(text: str) -> list[tuple[int, str]]:
-    """Deprecated option spellings in the ``toolbox`` command lines of ``text``: (offset in ``text``, message)."""
-    commands, old = cli_spellings()
-    pattern = re.compile(r"(?:^|[\s`'\"(/])toolbox(?:\s+--threads[=\s]\S+)?\s+(?P<command>" + "|".join(
-        sorted(commands)) + r")\b(?P<args>(?:[^`\n\\]|\\\n|\\)*)")
+    """Options that no parser has in the ``toolbox`` command lines of ``text``: (offset in ``text``, message)."""
+    options = cli_options()
+    pattern = re.compile(r"(?:^|[\s`'\"(/])toolbox(?:\.cli)?(?:\s+--threads[=\s]\S+)?\s+(?P<command>" + "|".join(
+        sorted(options)) + r")\b(?P<args>(?:[^`\n\\]|\\\n|\\)*)")
     findings = []
     for match in pattern.finditer(text):
-        renamed = old.get(match["command"], {})
+        known = options[match["command"]]
         for token in match["args"].replace("\\\n", " ").split():
-            spelling = token.split("=", 1)[0]
-            if spelling in renamed:
-                findings.append((match.start("command"), f"`toolbox {match['command']} {spelling}` is an old "
-                                                            f"spelling; use {renamed[spelling]}"))
+            spelling = token.strip("[]").split("=", 1)[0]
+            if spelling.startswith("--") and spelling != "--" and spelling not in known:
+                findings.append((match.start("command"), f"`toolbox {match['command']} {spelling}` is not an option "
+                                                            f"of toolbox {match['command']}"))
     return findings
 
 
@@ -222,14 +272,15 @@ def check_file(path: Path) -> list[str]:
 
 
 # ---- tests ----------------------------------------------------------------------------------------------
-def test_the_deprecated_names_are_read_from_the_code():
-    keywords = deprecated_keywords()
-    assert {"n", "return_rollouts"} <= keywords["verify"]
-    for function in ("sample_region", "sweep_levels", "directcp_certifier", "rejection_rates", "simulate",
-                     "evaluate_quality", "run_attack"):
-        assert "n" in keywords[function], function
-    _, old = cli_spellings()
-    assert old["verify"] == {"--n": "--n-samples", "--beta": "--confidence", "--delta": "--level"}
+def test_the_current_names_are_read_from_the_code():
+    keywords = current_keywords()
+    for function in ("verify", "sample_region", "simulate", "evaluate_quality", "run_attack"):
+        assert "n_samples" in keywords[function] and "n" not in keywords[function], function
+    assert "return_rollouts" not in keywords["verify"]
+    options = cli_options()
+    assert {"--n-samples", "--confidence", "--level", "--seed"} <= options["verify"]
+    for command in ("certify", "simulate", "evaluate", "attack", "study", "regimes", "verify"):
+        assert "--n-samples" in options[command] and not {"--n", "--beta", "--delta"} & options[command], command
     assert {"certificate", "region", "rollouts", "initial_states"} <= verification_attributes()
     assert not {"violation", "coverage", "to_json"} & verification_attributes()
 
@@ -249,16 +300,18 @@ def test_the_checks_find_old_usage():
         alias = runs["a"]
         alias.n_failures
         first, second = alias
+        simulate(n=5, seed=0), evaluate_quality(n=5), run_attack(n=5)
     ''')
     findings = check_python(old, "old.py")
     for expected in ("verify(n=...)", ".coverage", "unpacks", "verify(return_rollouts=...)", ".violation",
-                     ".to_json", "sample_region(n=...)", "--delta", "--n` ", "--beta", ".n_failures"):
+                     ".to_json", "sample_region(n=...)", "--delta", "--n` ", "--beta", ".n_failures", "simulate(n=...)",
+                     "evaluate_quality(n=...)", "run_attack(n=...)"):
         assert any(expected in finding for finding in findings), (expected, findings)
-    assert len(findings) == 12 and sum("unpacks" in finding for finding in findings) == 2, findings
+    assert len(findings) == 15 and sum("unpacks" in finding for finding in findings) == 2, findings
     page = ("Run `toolbox --threads 1 simulate\n--n 500 --seed 0` or\n\n```bash\n.venv/bin/toolbox certify --n 20 "
             "\\\n    --k 1 --beta 0.1\n```\n\n```python\nv = verify(sc, f, method='jist', n_samples=5, confidence=0.1,"
-            " seed=0)\nv.n_failures\n```\n")
-    assert len(check_markdown(page, "page.md")) == 4, check_markdown(page, "page.md")
+            " seed=0)\nv.n_failures\n```\n`python -m toolbox.cli evaluate --n-sample 5`\n")
+    assert len(check_markdown(page, "page.md")) == 5, check_markdown(page, "page.md")
 
 
 def test_the_checks_accept_the_current_api():
@@ -269,8 +322,10 @@ def test_the_checks_accept_the_current_api():
         verification = something_else()
         verification.violation
         sample_region(sc, None, 5, seed=0)
+        simulate(n_samples=5, seed=0), evaluate_quality(n_samples=5, workers=0), run_attack(n_samples=5, workers=0)
         subprocess.run("toolbox verify --method jist --level 0.1 --n-samples 50 --confidence 1e-3 --seed 0")
         "python benchmarks/bench_verify.py --n 2000"
+        "toolbox evaluate [--workers 0] --n-samples 20"
     ''')
     assert check_python(new, "new.py") == []
 
@@ -279,3 +334,21 @@ def test_the_checks_accept_the_current_api():
 def test_user_facing_files_use_the_current_api(path):
     findings = check_file(path)
     assert not findings, "old API in use:\n" + "\n".join(findings)
+
+
+def test_a_stale_spelling_injected_into_a_shipped_file_is_caught():
+    """The README, a notebook and an example, each with one current name put back to its old spelling."""
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    assert check_markdown(readme, "README.md") == []
+    for current, stale in (("--n-samples", "--n"), ("--confidence", "--beta"), ("n_samples=", "n=")):
+        assert current in readme
+        assert check_markdown(readme.replace(current, stale, 1), "README.md"), stale
+    notebook = json.loads((ROOT / "notebooks" / "01_quickstart.ipynb").read_text(encoding="utf-8"))
+    code = "\n".join("".join(c["source"]) for c in notebook["cells"] if c["cell_type"] == "code")
+    assert "n_samples=" in code and check_python(code, "01_quickstart.ipynb") == []
+    assert any("verify(n=...)" in finding for finding in check_python(code.replace("n_samples=", "n="),
+                                                                       "01_quickstart.ipynb"))
+    example = (ROOT / "examples" / "quickstart.py").read_text(encoding="utf-8")
+    assert "n_samples=n_samples" in example and check_python(example, "quickstart.py") == []
+    assert any("verify(n=...)" in finding for finding in check_python(example.replace("n_samples=n_samples",
+                                                                                       "n=n_samples"), "quickstart.py"))

@@ -10,12 +10,11 @@ from __future__ import annotations
 import argparse
 import math
 import numbers
-import warnings
 from typing import Any
 
 import numpy as np
 
-__all__ = ["renamed_keyword", "n_samples_keyword", "check_positive_int", "check_nonnegative_int", "check_level", "positive_int_argument",
+__all__ = ["check_positive_int", "check_nonnegative_int", "check_level", "positive_int_argument",
            "nonnegative_int_argument"]
 
 
@@ -63,37 +62,3 @@ def nonnegative_int_argument(text: str) -> int:
     if value < 0:
         raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text}")
     return value
-
-
-def renamed_keyword(function: str, options: dict, old: str, new: str, value: Any) -> Any:
-    """The value of keyword ``new``, also accepting its deprecated name ``old`` from ``options`` (popped; warns
-    with a DeprecationWarning).
-
-    Raises:
-        TypeError: if both names are given.
-    """
-    if old not in options:
-        return value
-    old_value = options.pop(old)
-    if value is not None:
-        raise TypeError(f"{function}() got both {new}= and its deprecated name {old}=; pass only {new}=")
-    warnings.warn(f"{function}({old}=...) is deprecated; use {new}=", DeprecationWarning, stacklevel=3)
-    return old_value
-
-
-def n_samples_keyword(function: str, n_samples: Any, deprecated: dict, default: int | None = None) -> int:
-    """N from the keyword ``n_samples``, or from its deprecated name ``n`` in ``deprecated`` (warns); ``default``
-    when neither is given. The one name for N across the API (and ``--n-samples`` across the CLI).
-
-    Raises:
-        TypeError: on both names, on another unknown keyword, or on no N and no default.
-        ValueError: if N is not a positive integer.
-    """
-    n_samples = renamed_keyword(function, deprecated, "n", "n_samples", n_samples)
-    if deprecated:
-        raise TypeError(f"{function}() got unexpected keyword arguments {sorted(deprecated)}")
-    if n_samples is None:
-        if default is None:
-            raise TypeError(f"{function}() needs n_samples (N)")
-        n_samples = default
-    return check_positive_int(n_samples, "n_samples")
