@@ -27,7 +27,7 @@ import torch
 import toolbox.scenarios as scenarios
 from toolbox.filters import (FilterStatus, GameplayFilter, GameplaySettings, MaxMinFallback, QPFilter,
                              QPSolverSettings, SwitchFilter)
-from toolbox.filters.online import OnlineEvaluator
+from toolbox.filters.online import OnlineBackendCache
 from toolbox.filters.qp_solvers import solve_projection_small
 from toolbox.filters.qp_solvers import solve_projection_cvxpy, solve_projection_exact, solve_projection_osqp
 from toolbox.networks import NetworkSpec, PolicyNetwork, ValueNetwork
@@ -161,19 +161,22 @@ def main():
               f"{row[3] * 1e3:9.3f} ms")
 
     z1, u1 = states[projected:projected + 1], task[projected:projected + 1]
-    online = OnlineEvaluator(sc, value, filters["QP exact"].bound, fallback=fallback)
-    successor_set = online.at(z1[0])
-    worst, k = successor_set.worst_case(u1[0])
+    cache = OnlineBackendCache()
+
+    def bind():
+        return cache.bind(sc, value, filters["QP exact"].bound, fallback, z1, u1)
+
+    backend = bind()
+    worst, k = backend.worst_case(u1[0])
     print("  where one fast-path QP-filter call goes (successors once per state; V's check at u_task and u*,")
-    print(f"  its gradient at ū; K = {online.n_candidates} candidates, {int(successor_set.mask.sum())} valid, "
-          f"{successor_set.valid.size} distinct here):")
+    print(f"  its gradient at ū; K = {backend.candidates.shape[0]} candidates, {int(backend.mask.sum())} valid, "
+          f"{backend.valid.size} distinct here):")
     parts = {
-        "F, φ: opponent part, once per state": median_seconds(lambda: online.at(z1[0]), repeats=500),
-        "F, φ: ego part + MLP, per check": median_seconds(lambda: successor_set.worst_case(u1[0]), repeats=500),
-        "∇_u V∘F (CasADi J, autograd MLP)": median_seconds(
-            lambda: successor_set.value_and_gradient(u1[0], k), repeats=500),
+        "F, φ: opponent part, once per state": median_seconds(bind, repeats=500),
+        "F, φ: ego part + MLP, per check": median_seconds(lambda: backend.worst_case(u1[0]), repeats=500),
+        "∇_u V∘F (CasADi J, autograd MLP)": median_seconds(lambda: backend.value_and_slope(u1[0], k), repeats=500),
         "projection QP (closed form)": small_s,
-        "π^shield (when it acts)": median_seconds(lambda: online.fallback(z1), repeats=500),
+        "π^shield (when it acts)": median_seconds(lambda: backend.fallback(np.array([0])), repeats=500),
     }
     for name, seconds in parts.items():
         print(f"    {name:<38} {seconds * 1e3:7.3f} ms")

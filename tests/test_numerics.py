@@ -14,7 +14,8 @@ import torch
 from toolbox import scenarios
 from toolbox.conformal import Certificate, verify
 from toolbox.filters import make_filter
-from toolbox.filters.online import batched_numerics, single_state_numerics
+from toolbox.filters.numerics import batched_numerics
+from toolbox.filters.online import single_state_numerics
 from toolbox.filters.verified import VerifiedFilter
 
 BAND = 1e-4  # the documented band around δ within which the two numerics may decide differently

@@ -13,7 +13,7 @@ import torch
 
 from toolbox import scenarios
 from toolbox.filters import FilterStatus, QPFilter, SwitchFilter, worst_successor_value
-from toolbox.filters.online import LazyOnlineEvaluator, OnlineEvaluator, OnlinePolicy, unsupported_reason
+from toolbox.filters.online import OnlineBackendCache, OnlineCasadiBackend, OnlinePolicy, unsupported_reason
 from toolbox.filters.kernel import linearisation_point
 from toolbox.networks import NetworkSpec, PolicyNetwork, ValueNetwork
 
@@ -128,15 +128,14 @@ def test_nan_value_gives_the_same_status_on_both_paths(sc, networks, batch):
         assert intervened.all() and torch.isnan(v).all()
 
 
-# ---- the evaluator's pieces against the torch twins ------------------------------------------------------------
+# ---- the CasADi backend's pieces against the torch twins ------------------------------------------------------------
 def test_candidates_successors_and_features_match_the_twins(sc, networks, batch):
     value, _ = networks
     states, task = batch
-    online = OnlineEvaluator(sc, value, sc.inferred_bound())
     candidates, mask = sc.opponent_candidates(states, compact=False)
     features = sc.feature_function("belief_features")
     for i in range(10):
-        successors = online.at(states[i])
+        successors = OnlineCasadiBackend.at(sc, value, sc.inferred_bound(), states[i])
         assert np.array_equal(successors.mask, mask[i].numpy())
         np.testing.assert_allclose(successors.candidates, candidates[i].numpy(), rtol=0, atol=1e-5)
         z_next, phi = successors.successors(task[i])
@@ -149,13 +148,12 @@ def test_gradient_matches_autograd_on_the_torch_twin(sc, networks, batch):
     """∇_u V(F(z, ū, u_o*)): CasADi ∂φ/∂u chained with the MLP's autograd, vs autograd through the twins."""
     value, _ = networks
     states, task = batch
-    online = OnlineEvaluator(sc, value, sc.inferred_bound())
     lo, hi = sc.ego_control_low, sc.ego_control_high
     for i in range(N_STATES):
-        successors = online.at(states[i])
+        successors = OnlineCasadiBackend.at(sc, value, sc.inferred_bound(), states[i])
         _, k = successors.worst_case(task[i])
         u_bar = linearisation_point(task[i:i + 1], lo, hi)[0].numpy()
-        v, gradient = successors.value_and_gradient(u_bar, k)
+        v, gradient = successors.value_and_slope(u_bar, k)
         u = torch.tensor(u_bar[None], requires_grad=True)
         u_o = torch.tensor(successors.candidates[k][None, None], dtype=sc.dtype)
         v_twin = value(sc.successors(states[i:i + 1], u, u_o, check=False)[:, 0])
@@ -190,7 +188,7 @@ def test_one_kernel_serves_both_backends(sc, networks, batch, monkeypatch, name)
     f = (SwitchFilter if name == "switch" else QPFilter)(sc, value, fallback, level=0.1)
     f(states[0], task[0])
     f(states[:3], task[:3])
-    assert seen == ["OnlineSuccessors", "BatchedSuccessors"]
+    assert seen == ["OnlineCasadiBackend", "BatchedTorchBackend"]
 
 
 # ---- when the fast path is taken ----------------------------------------------------------------------------
@@ -221,17 +219,17 @@ def test_single_rows_skip_the_twins_and_batches_use_them(sc, networks, batch, mo
 def test_unsupported_values_and_bounds_keep_the_batched_path(sc, networks, batch):
     value, fallback = networks
     states, task = batch
-    slot = LazyOnlineEvaluator()
+    slot = OnlineBackendCache()
     corridor = scenarios.get("corridor")
     assert "ValueNetwork" in unsupported_reason(corridor, corridor.value, corridor.inferred_bound())
     assert "bound" in unsupported_reason(sc, value, corridor.inferred_bound())
     assert unsupported_reason(sc, value, sc.full_bound()) is None
-    assert slot.get(sc, value, sc.inferred_bound(), fallback, states[:2], task[:2]) is None  # a batch
-    assert slot.get(sc, value, sc.inferred_bound(), fallback, states[:1], task[:1], enabled=False) is None
-    assert slot.get(corridor, corridor.value, corridor.inferred_bound(), corridor.fallback,
+    assert slot.bind(sc, value, sc.inferred_bound(), fallback, states[:2], task[:2]) is None  # a batch
+    assert slot.bind(sc, value, sc.inferred_bound(), fallback, states[:1], task[:1], enabled=False) is None
+    assert slot.bind(corridor, corridor.value, corridor.inferred_bound(), corridor.fallback,
                     torch.zeros(1, 4, dtype=corridor.dtype), torch.zeros(1, 1, dtype=corridor.dtype)) is None
-    with pytest.raises(ValueError, match="no online evaluator"):
-        OnlineEvaluator(corridor, corridor.value, corridor.inferred_bound())
+    with pytest.raises(ValueError, match="no one-state CasADi backend"):
+        OnlineCasadiBackend.at(corridor, corridor.value, corridor.inferred_bound(), torch.zeros(1, 4, dtype=corridor.dtype))
 
 
 def test_filters_pickle_after_an_online_call(sc, networks, batch):

@@ -267,9 +267,9 @@ def test_one_module_of_argument_checks():
     import toolbox.cli as cli
     import toolbox.conformal.cli as conformal_cli
     import toolbox.conformal.regions as regions
-    import toolbox.filters.protocol as protocol
+    import toolbox.filters.switch as switch
 
-    assert protocol.check_level is check_level and regions._check_level is check_level
+    assert switch.check_level is check_level and regions._check_level is check_level
     assert regions._check_positive_int is check_positive_int
     assert cli._positive_int is positive_int_argument and conformal_cli._positive_int is positive_int_argument
 

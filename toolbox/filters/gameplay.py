@@ -28,9 +28,11 @@ import torch
 
 from toolbox.filters.fallback import MaxMinFallback
 from toolbox.filters.kernel import clip_to_box, control_box, switch_decision
-from toolbox.filters.numerics import BatchedSuccessors, successor_value_table
-from toolbox.filters.protocol import FilterOutput, SafetyFilter, check_level, run_filter
-from toolbox.scenarios.base import InteractionScenario, OpponentBound
+from toolbox.checks import check_level
+from toolbox.filters.numerics import BatchedTorchBackend, successor_value_table
+from toolbox.filters.protocol import FilterOutput, SafetyFilter, run_filter
+from toolbox.scenarios.base import InteractionScenario
+from toolbox.scenarios.bounds import OpponentBound
 
 __all__ = ["GameplaySettings", "GameplayFilter", "greedy_opponent"]
 
@@ -128,7 +130,7 @@ class GameplayFilter(SafetyFilter):
     def _filter(self, states: torch.Tensor, task_actions: torch.Tensor) -> FilterOutput:
         # out-of-box task actions are clipped (F applies the clip anyway) and counted, as in the switch filter
         checked, clipped = clip_to_box(self._box, task_actions)
-        successors = BatchedSuccessors(self.scenario, self.value, self.bound, self.fallback, states)
+        backend = BatchedTorchBackend(self.scenario, self.value, self.bound, self.fallback, states)
 
         def game(worst: torch.Tensor, passed: torch.Tensor) -> torch.Tensor:
             """The veto: the gated rows whose imagined game fails."""
@@ -139,7 +141,7 @@ class GameplayFilter(SafetyFilter):
                 failed[rows] = ~self.imagined_game(states[rows], checked[rows])
             return failed
 
-        return switch_decision(successors, checked, clipped, self.level, game=game)
+        return switch_decision(backend, checked, clipped, self.level, game=game)
 
     @torch.no_grad()
     def imagined_game(self, states: torch.Tensor, task_actions: torch.Tensor) -> torch.Tensor:

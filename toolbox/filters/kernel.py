@@ -1,21 +1,27 @@
 """The filters' decision kernels: one per filter, written once over a numerics backend.
 
-Each filter's logic, which rows keep the task action, which are projected, which fall back and with
-which status, is one function here. It reads the quantities a backend computes
-(:class:`~toolbox.filters.numerics.Successors`: the worst case over the opponent bound, the value and
-slope at the worst candidate, π^shield) and does its own arithmetic on the backend's arrays, in the states'
-dtype, through the few operations of the backend's array namespace (``successors.arrays``: torch tensors for
-the batched backend, numpy arrays for the one-state backend, where a numpy operation on one row costs a
-fraction of a torch one):
+Each kernel is the filter's rule read step by step. The switch rule of the paper (Sec. 3, the equation
+after "we deploy φ as a value-based, switch-type safety filter"; it is the filter that Algorithm 1 rolls out
+and Algorithm 2 deploys) is
 
-* :func:`switch_decision`: the switch filter (paper Sec. 3), and the gameplay filter with its game as a veto;
+    u = π_task(z)     if min over u_o in Û(z) of V(F(z, π_task(z), u_o)) ≥ δ      (Û(z): eq. 5, F: eq. 3)
+    u = π^shield(z)   otherwise,
+
+and the QP filter replaces the second branch by a projection of π_task(z) onto the linearised constraint
+before it falls back. The quantities the steps read (the worst case over the bound, the value and slope at
+the worst candidate, π^shield) come from a numerics backend
+(:class:`~toolbox.filters.numerics.NumericsBackend`); the kernels do their own arithmetic on the backend's
+arrays, in the states' dtype, with the few operations of its array namespace (``backend.arrays``: torch
+tensors for the batched backend, numpy arrays for the one-state backend, where an operation on one row costs
+a fraction of a torch one) and ordinary indexing:
+
+* :func:`switch_decision`: the switch filter, and the gameplay filter with its imagined game as a veto;
 * :func:`qp_decision`: the QP filter's check, linearise, project and re-check rounds.
 
-A call runs on one backend, chosen by :func:`bind_successors`: the batched torch twins (any batch; the
-numerics that certificates record) or, for one CPU state, CasADi's float64 evaluation
-(:mod:`toolbox.filters.online`). The decision code is the same for both; only the numbers they are fed
-differ, by the rounding of each backend's dtype (``tests/test_numerics.py`` bounds the effect on decisions).
-The outputs are tensors on both.
+A call runs on one backend, chosen by :func:`bind_backend`: the batched torch twins (any batch; the numerics
+that certificates record) or, for one CPU state, CasADi's float64 evaluation (:mod:`toolbox.filters.online`).
+The decision code is the same for both; only the numbers they are fed differ, by the rounding of each
+backend's dtype (``tests/test_numerics.py`` bounds the effect on decisions). The outputs are tensors on both.
 """
 
 from __future__ import annotations
@@ -24,12 +30,13 @@ from typing import Callable
 
 import torch
 
-from toolbox.filters.numerics import BatchedSuccessors, Successors, TorchArrays
-from toolbox.filters.online import LazyOnlineEvaluator
+from toolbox.filters.numerics import BatchedTorchBackend, NumericsBackend, TorchArrays, WorstCase
+from toolbox.filters.online import OnlineBackendCache
 from toolbox.filters.protocol import FilterOutput, FilterStatus
 from toolbox.filters.qp_solvers import QPSolution, QPStatus
 
-__all__ = ["control_box", "clip_to_box", "inward_step", "linearisation_point", "linearised_constraint", "bind_successors", "switch_decision", "qp_decision"]
+__all__ = ["control_box", "clip_to_box", "inward_step", "linearisation_point", "linearised_constraint",
+           "bind_backend", "switch_decision", "qp_decision"]
 
 
 def control_box(scenario) -> tuple[torch.Tensor, torch.Tensor] | None:
@@ -61,73 +68,65 @@ def inward_step(low: torch.Tensor, high: torch.Tensor, dtype: torch.dtype) -> to
     return max(1e-6, 32.0 * torch.finfo(dtype).eps) * width
 
 
-def linearisation_point(u_bar: torch.Tensor, low: torch.Tensor, high: torch.Tensor,
-                        step: torch.Tensor | None = None) -> torch.Tensor:
+def linearisation_point(u_bar, low, high, step=None, *, arrays=TorchArrays):
     """clip(ū) to the control box [low, high], moved inward by a tiny step on coordinates at a bound.
 
     F clips the control, so V(F(z, ū)) = V(F(z, clip(ū))); at a bound the clip's subgradient is the
     average of its one-sided slopes, and only the slope from inside the box matters to the QP.
-    ``step`` is :func:`inward_step` of the box, if already computed.
+    ``step`` is :func:`inward_step` of the box, if already computed; all arrays are of ``arrays``
+    (tensors by default).
     """
     step = inward_step(low, high, u_bar.dtype) if step is None else step
-    return _linearisation_point(TorchArrays, u_bar, low, high, step)
-
-
-def _linearisation_point(arrays, u_bar, low, high, step):
     u = arrays.clamp(u_bar, low, high)
     inward = arrays.where(u >= high, -step, arrays.where(u <= low, step, 0.0))
     return u + arrays.detach(inward)
 
 
-def bind_successors(scenario, value, bound, fallback, states: torch.Tensor, task_actions: torch.Tensor, *,
-                    online: LazyOnlineEvaluator | None, early_exit: bool = False, refine_steps: int = 0,
-                    value64=None, differentiable: bool = False) -> Successors:
+def bind_backend(scenario, value, bound, fallback, states: torch.Tensor, task_actions: torch.Tensor, *,
+                 online: OnlineBackendCache | None, early_exit: bool = False, refine_steps: int = 0,
+                 value64=None, differentiable: bool = False) -> NumericsBackend:
     """The backend of one filter call, bound to its states.
 
-    The CasADi backend (:class:`~toolbox.filters.online.OnlineSuccessors`) serves a call when ``online``
+    The CasADi backend (:class:`~toolbox.filters.online.OnlineCasadiBackend`) serves a call when ``online``
     (the filter's slot) is given, the call is one CPU row without autograd history, nothing asks for
     what only the batched backend does (refinement, gradients) and the scenario, V and bound are
     supported (:func:`~toolbox.filters.online.unsupported_reason`). Every other call takes the batched
-    backend (:class:`~toolbox.filters.numerics.BatchedSuccessors`), with the early exit, refinement and
+    backend (:class:`~toolbox.filters.numerics.BatchedTorchBackend`), with the early exit, refinement and
     float64 linearisation as asked.
     """
     if online is not None:
-        evaluator = online.get(scenario, value, bound, fallback, states, task_actions,
-                               enabled=not refine_steps and not differentiable)
-        if evaluator is not None:
-            return evaluator.bind(states)
-    return BatchedSuccessors(scenario, value, bound, fallback, states, early_exit=early_exit,
-                             refine_steps=refine_steps, value64=value64, differentiable=differentiable)
+        backend = online.bind(scenario, value, bound, fallback, states, task_actions,
+                              enabled=not refine_steps and not differentiable)
+        if backend is not None:
+            return backend
+    return BatchedTorchBackend(scenario, value, bound, fallback, states, early_exit=early_exit,
+                               refine_steps=refine_steps, value64=value64, differentiable=differentiable)
 
 
-def linearised_constraint(successors: Successors, rows, u_bar, worst, box: tuple, offset: float, *,
+def linearised_constraint(backend: NumericsBackend, rows, u_bar, worst: WorstCase, box: tuple, offset: float, *,
                           differentiable: bool = False):
     """The QP's halfspace a·u ≥ c at ``states[rows]``, linearised at ū (``u_bar``, moved inside the box) at the
-    worst candidate ``worst`` found there: a = ∇_u V(F(z, ū, u_o*)), c = ``offset`` − V + a·ū, with ``offset``
-    = δ + margin. In the dtype of ``u_bar``, as the backend's arrays; ``box`` is (low, high, inward step)."""
-    u = successors.arrays.array(u_bar)
-    return _constraint(successors, rows, u, worst, box, offset, u, differentiable=differentiable)
-
-
-def _constraint(successors, rows, u_bar, worst, box, offset, like, *, differentiable):
-    xp = successors.arrays
+    worst candidate u_o* that ``worst`` found there: a = ∇_u V(F(z, ū, u_o*)), c = ``offset`` − V + a·ū, with
+    ``offset`` = δ + margin. ``u_bar`` and the result are the backend's arrays, in the dtype of ``u_bar``;
+    ``box`` is (low, high, inward step) as tensors."""
+    xp = backend.arrays
     low, high, step = (xp.array(x) for x in box)
-    u_lin = _linearisation_point(xp, u_bar, low, high, step)
-    v, a, u_used = successors.value_and_gradient(rows, u_lin, worst, differentiable=differentiable)
+    u_lin = linearisation_point(u_bar, low, high, step, arrays=xp)
+    v, a, u_used = backend.value_and_gradient(rows, u_lin, worst, differentiable=differentiable)
     c = offset - v + (a * u_used).sum(1)
     if not differentiable:
         a, c = xp.detach(a), xp.detach(c)
-    if a.dtype != like.dtype:  # the float64 linearisation
-        a, c = xp.cast(a, like), xp.cast(c, like)
+    if a.dtype != u_bar.dtype:  # the float64 linearisation
+        a, c = xp.cast(a, u_bar), xp.cast(c, u_bar)
     return a, c
 
 
-def switch_decision(successors: Successors, actions: torch.Tensor, clipped: torch.Tensor, level: float, *,
+def switch_decision(backend: NumericsBackend, actions: torch.Tensor, clipped: torch.Tensor, level: float, *,
                     game: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None) -> FilterOutput:
     """Keep u where min_k V(F(z, u, u_o^k)) ≥ δ, else π^shield (the switch filter).
 
     Args:
-        successors: the call's backend.
+        backend: the call's numerics backend.
         actions: (B, m_e) the actions checked and kept: clip(u_task) (:func:`clip_to_box`).
         clipped: (B,) bool, the rows whose u_task was outside the box (kept as ``TASK_CLIPPED``).
         level: δ.
@@ -137,54 +136,30 @@ def switch_decision(successors: Successors, actions: torch.Tensor, clipped: torc
     Returns:
         The :class:`~toolbox.filters.protocol.FilterOutput`; ``value`` is the worst case the decision used.
     """
-    xp = successors.arrays
-    checked = xp.array(actions)
-    worst = successors.worst(None, checked, level=level)
-    passed = worst.passes(level)
-    failed = xp.array(game(xp.tensor(worst.value), xp.tensor(passed))) if game is not None else None
+    xp = backend.arrays
+    u = xp.array(actions)
+    # 1. the check: min over the bound's candidates u_o^k of V(F(z, u, u_o^k)) ≥ δ
+    worst = backend.worst(None, u, level=level)
+    passed = worst.passes(level)  # False where V is NaN or the bound is empty
+    # 2. (gameplay) the veto of the imagined game, on rows that pass
+    failed = None if game is None else xp.array(game(xp.tensor(worst.value), xp.tensor(passed)))
     keep = passed if failed is None else passed & ~failed
-    out = xp.copy(checked)
-    override = xp.nonzero(~keep)
-    if override.shape[0]:
-        xp.put(out, override, xp.cast(successors.fallback(override), out))
-    status = xp.codes(keep.shape[0], int(FilterStatus.TASK), keep)
-    xp.fill(status, ~passed, int(FilterStatus.FALLBACK))
-    xp.fill(status, worst.nan, int(FilterStatus.NAN_VALUE))
-    if failed is not None:
-        xp.fill(status, failed, int(FilterStatus.GAME_FAILED))
-    xp.fill(status, worst.empty, int(FilterStatus.EMPTY_BOUND))
-    xp.fill(status, keep & xp.array(clipped), int(FilterStatus.TASK_CLIPPED))
-    return FilterOutput(actions=xp.tensor(out), intervened=xp.tensor(~keep), value=xp.tensor(worst.value),
+    # 3. u where kept, π^shield(z) elsewhere
+    filtered = xp.copy(u)
+    override = xp.rows_where(~keep)
+    if len(override):
+        filtered[override] = xp.cast(backend.fallback(override), filtered)
+    # 4. each row's status: the first rule that holds
+    status = xp.statuses([(keep & xp.array(clipped), FilterStatus.TASK_CLIPPED),
+                          (worst.empty, FilterStatus.EMPTY_BOUND),
+                          (failed, FilterStatus.GAME_FAILED),
+                          (worst.nan, FilterStatus.NAN_VALUE),
+                          (~passed, FilterStatus.FALLBACK)], otherwise=FilterStatus.TASK, like=keep)
+    return FilterOutput(actions=xp.tensor(filtered), intervened=xp.tensor(~keep), value=xp.tensor(worst.value),
                         status=xp.tensor(status))
 
 
-_UNSOLVED = torch.tensor([int(FilterStatus.PROJECTED), int(FilterStatus.QP_INFEASIBLE), int(FilterStatus.QP_REJECTED),
-                          int(FilterStatus.NAN_VALUE), int(FilterStatus.PROJECTED)], dtype=torch.int8)
-"""The filter status of a row whose QP ended with each :class:`~toolbox.filters.qp_solvers.QPStatus` (indexed by
-it); OPTIMAL and INACCURATE rows are solved, and their status is decided by the true check at u*."""
-assert [int(s) for s in QPStatus] == [0, 1, 2, 3, 4] and QPStatus.INFEASIBLE == 1 and QPStatus.SOLVER_ERROR == 2 \
-    and QPStatus.NAN_INPUT == 3 and QPStatus.INACCURATE == 4
-_SOLVED = torch.tensor([True, False, False, False, True])
-"""Whether the QP returned an action, by :class:`~toolbox.filters.qp_solvers.QPStatus` (OPTIMAL, INACCURATE)."""
-_CHECKED = torch.tensor([int(FilterStatus.QP_REJECTED), int(FilterStatus.NAN_VALUE), int(FilterStatus.PROJECTED)],
-                        dtype=torch.int8)
-"""The status of a solved row by its true check at u*: index 0 fails (retried), 1 NaN, 2 passes."""
-_INTERVENED = torch.ones(max(int(s) for s in FilterStatus) + 1, dtype=torch.bool)
-_INTERVENED[[int(FilterStatus.TASK), int(FilterStatus.TASK_CLIPPED)]] = False
-"""Whether a filter status is an intervention (every status but TASK and TASK_CLIPPED), indexed by the status."""
-_OVERRIDDEN = _INTERVENED.clone()
-_OVERRIDDEN[int(FilterStatus.PROJECTED)] = False
-"""Whether π^shield acts on a filter status (an intervention that is not a projection), indexed by the status."""
-_TABLES: dict[str, tuple] = {"torch": (_UNSOLVED, _SOLVED, _CHECKED, _INTERVENED, _OVERRIDDEN)}
-_TABLES["numpy"] = tuple(table.numpy() for table in _TABLES["torch"])
-
-
-def _tables(arrays, like):
-    tables = _TABLES[arrays.name]
-    return tables if arrays.name == "numpy" else tuple(table.to(like.device) for table in tables)
-
-
-def qp_decision(successors: Successors, task_actions: torch.Tensor, checked: torch.Tensor, clipped: torch.Tensor,
+def qp_decision(backend: NumericsBackend, task_actions: torch.Tensor, checked: torch.Tensor, clipped: torch.Tensor,
                 level: float, *, box: tuple[torch.Tensor, torch.Tensor], margin: float, relinearisations: int,
                 solve: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], QPSolution],
                 differentiable: bool = False, step: torch.Tensor | None = None) -> FilterOutput:
@@ -196,7 +171,7 @@ def qp_decision(successors: Successors, task_actions: torch.Tensor, checked: tor
     more times. π^shield acts where the outcome is neither kept nor projected.
 
     Args:
-        successors: the call's backend.
+        backend: the call's numerics backend.
         task_actions: (B, m_e) u_task, the QP's reference.
         checked: (B, m_e) clip(u_task) (:func:`clip_to_box`).
         clipped: (B,) bool, rows whose u_task was outside the box.
@@ -208,61 +183,63 @@ def qp_decision(successors: Successors, task_actions: torch.Tensor, checked: tor
         differentiable: keep the autograd graph through the linearisation and the projection.
         step: :func:`inward_step` of the box, if the caller keeps it (computed here otherwise).
     """
-    xp = successors.arrays
-    checked, task = xp.array(checked), xp.array(task_actions)
-    B = checked.shape[0]
-    unsolved, solved_codes, checked_codes, intervention, overridden = _tables(xp, checked)
-    worst = successors.worst(None, checked, level=level)
-    status = xp.codes(B, int(FilterStatus.TASK), checked)
-    xp.fill(status, xp.array(clipped), int(FilterStatus.TASK_CLIPPED))
-    xp.fill(status, worst.nan, int(FilterStatus.NAN_VALUE))
-    xp.fill(status, worst.empty, int(FilterStatus.EMPTY_BOUND))
-    value = worst.value
-    pending = xp.nonzero((worst.value < level) & ~worst.empty)  # NaN rows compare False
-    projected = []
-    if pending.shape[0]:
-        value = xp.copy(value)
-        reference = worst if pending.shape[0] == B else worst.select(pending)  # where u_o* comes from
-        u_bar = xp.take(checked, pending)
-        low, high = box
-        step = inward_step(low, high, low.dtype) if step is None else step
-        offset = level + margin
-        for _ in range(1 + relinearisations):
-            a, c = _constraint(successors, pending, u_bar, reference, (low, high, step), offset, checked,
-                               differentiable=differentiable)
-            solution = solve(xp.tensor(xp.take(task, pending)), xp.tensor(a), xp.tensor(c))
-            qp_status, u_solved = xp.array(solution.status), solution.u if differentiable else xp.array(solution.u)
-            outcome = unsolved[qp_status]  # (P,) the status of each row, for the solved ones a placeholder
-            solved = xp.nonzero(solved_codes[qp_status])
-            if solved.shape[0] == 0:  # no action to check: every pending row keeps its QP status
-                xp.put(status, pending, outcome)
-                break
-            rows, u_star = xp.take(pending, solved), xp.take(u_solved, solved)
-            at_star = successors.worst(rows, xp.detach(u_star), level=level)  # the true check at u*
-            xp.put(value, rows, xp.cast(at_star.value, value))
-            accepted = at_star.passes(level)
-            # 0: fails the check (QP_REJECTED unless a later round accepts it), 1: NaN, 2: passes
-            code = xp.as_index(accepted) * 2 + xp.as_index(at_star.nan)
-            xp.put(outcome, solved, checked_codes[code])
-            xp.put(status, pending, outcome)
-            kept = xp.nonzero(accepted)
-            projected.append((xp.take(rows, kept), xp.take(u_star, kept)))
-            retry = xp.nonzero(code == 0)
-            if retry.shape[0] == 0:
-                break
-            pending, u_bar = xp.take(rows, retry), xp.take(u_star, retry)
-            reference = at_star if retry.shape[0] == rows.shape[0] else at_star.select(retry)
-
-    index = xp.as_index(status)
-    override_rows = xp.nonzero(overridden[index])
-    actions = checked if differentiable else xp.copy(xp.detach(checked))
-    pieces = [(rows, u) for rows, u in projected if rows.shape[0]]
-    if override_rows.shape[0]:
-        pieces.append((override_rows, xp.cast(successors.fallback(override_rows), checked)))
-    for rows, u in pieces:
-        if differentiable:
-            actions = actions.index_put((rows,), u)
-        else:
-            xp.put(actions, rows, xp.detach(u))
-    return FilterOutput(actions=xp.tensor(actions), intervened=xp.tensor(intervention[index]),
+    xp = backend.arrays
+    u_check, u_task = xp.array(checked), xp.array(task_actions)
+    # 1. the check at clip(u_task): min over the bound's candidates u_o^k of V(F(z, u, u_o^k)) ≥ δ
+    worst = backend.worst(None, u_check, level=level)
+    value = xp.copy(worst.value)  # per row, the worst case at the last action checked
+    status = xp.statuses([(worst.empty, FilterStatus.EMPTY_BOUND), (worst.nan, FilterStatus.NAN_VALUE),
+                          (xp.array(clipped), FilterStatus.TASK_CLIPPED)], otherwise=FilterStatus.TASK, like=value)
+    # 2. the rows that fail it are projected (NaN rows compare False: they fall back)
+    rows = xp.rows_where((worst.value < level) & ~worst.empty)
+    u_bar, at_u_bar = u_check[rows], worst.select(rows)  # the linearisation point and its worst candidate
+    low, high = box
+    box_and_step = (low, high, inward_step(low, high, low.dtype) if step is None else step)
+    projected = []  # (rows, u*) whose u* passed the true check
+    for _ in range(1 + relinearisations):
+        if not len(rows):
+            break
+        # 3. linearise V(F(z, u, u_o*)) ≥ δ + margin at ū: the halfspace a·u ≥ c
+        a, c = linearised_constraint(backend, rows, u_bar, at_u_bar, box_and_step, level + margin,
+                                     differentiable=differentiable)
+        # 4. project: u* = argmin ‖u − u_task‖² over the box ∩ {a·u ≥ c}
+        solution = solve(xp.tensor(u_task[rows]), xp.tensor(a), xp.tensor(c))
+        qp = xp.array(solution.status)
+        solved = (qp == QPStatus.OPTIMAL) | (qp == QPStatus.INACCURATE)  # the QP returned an action
+        status[rows] = xp.statuses([(qp == QPStatus.INFEASIBLE, FilterStatus.QP_INFEASIBLE),
+                                    (qp == QPStatus.NAN_INPUT, FilterStatus.NAN_VALUE),
+                                    (~solved, FilterStatus.QP_REJECTED)], otherwise=FilterStatus.PROJECTED, like=qp)
+        rows, u_star = rows[solved], (solution.u if differentiable else xp.array(solution.u))[solved]
+        if not len(rows):
+            break
+        # 5. the true check at u*: accept it, or re-linearise there (u_o* recomputed at u*)
+        at_u_star = backend.worst(rows, xp.detach(u_star), level=level)
+        value[rows] = xp.cast(at_u_star.value, value)
+        accepted = at_u_star.passes(level)
+        status[rows] = xp.statuses([(accepted, FilterStatus.PROJECTED), (at_u_star.nan, FilterStatus.NAN_VALUE)],
+                                   otherwise=FilterStatus.QP_REJECTED, like=accepted)
+        projected.append((rows[accepted], u_star[accepted]))
+        retry = ~accepted & ~at_u_star.nan
+        rows, u_bar, at_u_bar = rows[retry], u_star[retry], at_u_star.select(retry)
+    # 6. apply: clip(u_task) where kept, u* where projected, π^shield wherever else the filter intervened
+    intervened = (status != FilterStatus.TASK) & (status != FilterStatus.TASK_CLIPPED)
+    overridden = xp.rows_where(intervened & (status != FilterStatus.PROJECTED))
+    if len(overridden):
+        projected.append((overridden, xp.cast(backend.fallback(overridden), u_check)))
+    filtered = _replace_rows(xp, u_check, projected, differentiable=differentiable)
+    return FilterOutput(actions=xp.tensor(filtered), intervened=xp.tensor(intervened),
                         value=xp.tensor(xp.detach(value)), status=xp.tensor(status))
+
+
+def _replace_rows(xp, actions, replacements, *, differentiable: bool):
+    """``actions`` with the rows of each (rows, values) replaced: a copy without autograd history, or, with
+    ``differentiable``, out of place so that the graph reaches both the kept rows and the replacements."""
+    out = actions if differentiable else xp.copy(xp.detach(actions))
+    for rows, values in replacements:
+        if not len(rows):
+            continue
+        if differentiable:
+            out = out.index_put((rows,), values)
+        else:
+            out[rows] = xp.detach(values)
+    return out

@@ -7,19 +7,20 @@ A filter decides from three quantities at its states z, for actions u it checks:
     π^shield(z)        the fallback action
 
 A backend computes them; the kernel turns them into decisions, the same code for every backend. A call
-binds the backend to its states (:class:`Successors`), so that what does not depend on u (the bound's
-candidates, the opponent and belief part of F) is computed once per call.
+binds the backend to its states (:class:`NumericsBackend`, the interface), so that what does not depend on u
+(the bound's candidates, the opponent and belief part of F) is computed once per call.
 
 Two backends:
 
-* :class:`BatchedSuccessors` (``"torch-batched"``): the lowered torch twins of F and of V's features, on
+* :class:`BatchedTorchBackend` (``"torch-batched"``): the lowered torch twins of F and of V's features, on
   any batch; what verification certifies. It also runs the certified early exit
   (:mod:`toolbox.filters.early_exit`), opponent-set refinement (:mod:`toolbox.filters.refinement`), a
   float64 linearisation and the differentiable QP.
-* :class:`toolbox.filters.online.OnlineSuccessors` (``"casadi-online"``): one state, evaluated by
+* :class:`toolbox.filters.online.OnlineCasadiBackend` (``"casadi-online"``): one state, evaluated by
   CasADi's virtual machine in float64, then V's MLP in torch; the fast path of one-state calls.
 
-Which backend served a call, and so which numerics it ran, is :func:`call_numerics`.
+Which backend a filter's one-state calls run on, and so which numerics, is
+:func:`toolbox.filters.online.single_state_numerics`; a batch call's is :func:`batched_numerics`.
 """
 
 from __future__ import annotations
@@ -35,10 +36,11 @@ import torch
 
 from toolbox.filters.early_exit import early_exit_rows, supports_early_exit
 from toolbox.filters.refinement import check_refine_steps, refine_worst
-from toolbox.scenarios.base import InteractionScenario, OpponentBound
+from toolbox.scenarios.base import InteractionScenario
+from toolbox.scenarios.bounds import OpponentBound
 
-__all__ = ["BATCHED_BACKEND", "ONLINE_BACKEND", "TorchArrays", "NumpyArrays", "WorstCase", "Successors", "BatchedSuccessors", "batched_numerics",
-           "successor_value_table", "enumerate_worst"]
+__all__ = ["BATCHED_BACKEND", "ONLINE_BACKEND", "TorchArrays", "NumpyArrays", "WorstCase", "NumericsBackend",
+           "BatchedTorchBackend", "batched_numerics", "successor_value_table", "enumerate_worst", "float64_copy"]
 
 BATCHED_BACKEND = "torch-batched"
 """The numerics of every batch call (and so of every certificate): the lowered torch twins and the networks."""
@@ -52,7 +54,11 @@ def batched_numerics(scenario) -> tuple[str, str]:
 
 
 class TorchArrays:
-    """The array operations of the decision kernels, on torch tensors (the batched backend's arrays)."""
+    """The array operations of the decision kernels, on torch tensors (the batched backend's arrays).
+
+    Beside these, the kernels index (``x[rows]``, ``x[rows] = values``, ``rows[mask]``) and compare with the
+    operators numpy and torch share.
+    """
 
     name = "torch"
 
@@ -67,26 +73,19 @@ class TorchArrays:
         return x
 
     @staticmethod
-    def nonzero(mask: torch.Tensor) -> torch.Tensor:
+    def rows_where(mask: torch.Tensor) -> torch.Tensor:
+        """The ascending indices of the True rows of a (B,) mask."""
         return mask.nonzero(as_tuple=True)[0]
 
     @staticmethod
-    def take(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-        """x[index] for an ascending index from :meth:`nonzero`; x itself when the index holds every row."""
-        return x if index.numel() == x.shape[0] else x.index_select(0, index)
-
-    @staticmethod
-    def put(x: torch.Tensor, index: torch.Tensor, values: torch.Tensor) -> None:
-        x.index_copy_(0, index, values)
-
-    @staticmethod
-    def fill(x: torch.Tensor, mask: torch.Tensor, value: int) -> None:
-        x.masked_fill_(mask, value)
-
-    @staticmethod
-    def codes(n: int, value: int, like: torch.Tensor) -> torch.Tensor:
-        """(n,) int8 filled with ``value``."""
-        return torch.full((n,), value, dtype=torch.int8, device=like.device)
+    def statuses(rules, otherwise: int, like: torch.Tensor) -> torch.Tensor:
+        """(B,) int8 codes: per row, the status of the first rule ``(mask (B,), status)`` whose mask holds there
+        (a None mask never holds), else ``otherwise``; B and the device are those of ``like``."""
+        codes = torch.full((like.shape[0],), int(otherwise), dtype=torch.int8, device=like.device)
+        for mask, status in reversed(rules):
+            if mask is not None:
+                codes.masked_fill_(mask, int(status))
+        return codes
 
     @staticmethod
     def copy(x: torch.Tensor) -> torch.Tensor:
@@ -100,10 +99,6 @@ class TorchArrays:
     @staticmethod
     def cast(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
         return x.to(like.dtype)
-
-    @staticmethod
-    def as_index(x: torch.Tensor) -> torch.Tensor:
-        return x.to(torch.long)
 
     where = staticmethod(torch.where)
     clamp = staticmethod(torch.clamp)
@@ -124,23 +119,15 @@ class NumpyArrays:
     def tensor(x: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(np.ascontiguousarray(x))
 
-    nonzero = staticmethod(np.flatnonzero)
+    rows_where = staticmethod(np.flatnonzero)
 
     @staticmethod
-    def take(x: np.ndarray, index: np.ndarray) -> np.ndarray:
-        return x if index.size == x.shape[0] else x[index]
-
-    @staticmethod
-    def put(x: np.ndarray, index: np.ndarray, values: np.ndarray) -> None:
-        x[index] = values
-
-    @staticmethod
-    def fill(x: np.ndarray, mask: np.ndarray, value: int) -> None:
-        x[mask] = value
-
-    @staticmethod
-    def codes(n: int, value: int, like: np.ndarray) -> np.ndarray:
-        return np.full(n, value, dtype=np.int8)
+    def statuses(rules, otherwise: int, like: np.ndarray) -> np.ndarray:
+        codes = np.full(like.shape[0], int(otherwise), dtype=np.int8)
+        for mask, status in reversed(rules):
+            if mask is not None:
+                codes[mask] = int(status)
+        return codes
 
     @staticmethod
     def copy(x: np.ndarray) -> np.ndarray:
@@ -153,10 +140,6 @@ class NumpyArrays:
     @staticmethod
     def cast(x: np.ndarray, like: np.ndarray) -> np.ndarray:
         return x.astype(like.dtype, copy=False)
-
-    @staticmethod
-    def as_index(x: np.ndarray) -> np.ndarray:
-        return x.astype(np.int64)
 
     where = staticmethod(np.where)
     clamp = staticmethod(np.clip)
@@ -198,8 +181,8 @@ class WorstCase:
                          refinement=None if self.refinement is None else tuple(map(pick, self.refinement)))
 
 
-class Successors(abc.ABC):
-    """A backend bound to the states of one filter call.
+class NumericsBackend(abc.ABC):
+    """The interface of a numerics backend, bound to the states of one filter call.
 
     Its results are arrays of ``arrays`` (:class:`TorchArrays` or :class:`NumpyArrays`), the namespace the
     kernels then compute in; row indices passed to it are of that namespace too.
@@ -277,7 +260,7 @@ def enumerate_worst(scenario, value, bound, states: torch.Tensor, ego_actions: t
     return WorstCase(value=torch.where(nan, math.nan, worst), argmin=argmin, nan=nan, empty=~mask.any(dim=1))
 
 
-class BatchedSuccessors(Successors):
+class BatchedTorchBackend(NumericsBackend):
     """The batched torch backend: the lowered twins of F and of V's features, on any batch.
 
     Args:

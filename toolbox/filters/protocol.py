@@ -8,11 +8,9 @@ from dataclasses import dataclass
 
 import torch
 
-from toolbox.checks import check_level
 from toolbox.scenarios.validation import BELIEF_TOLERANCE
 
-__all__ = ["FilterStatus", "FilterOutput", "SafetyFilter", "Policy", "check_level", "check_filter_inputs", "run_filter",
-           "BELIEF_TOLERANCE"]
+__all__ = ["FilterStatus", "FilterOutput", "SafetyFilter", "Policy", "check_filter_inputs", "run_filter"]
 
 
 class FilterStatus(enum.IntEnum):
@@ -110,7 +108,7 @@ def check_filter_inputs(scenario, states, task_actions) -> tuple[torch.Tensor, t
     the widths ``scenario.state_dim`` and ``scenario.ego_control_dim``; the scenario's dtype and device
     (if it declares them) for the states and the states' dtype for the actions; as many action rows as
     states; finite values; and, if the scenario has ``check_states`` (an InteractionScenario), beliefs
-    on the simplex within :data:`BELIEF_TOLERANCE`.
+    on the simplex within :data:`~toolbox.scenarios.validation.BELIEF_TOLERANCE`.
 
     Args:
         scenario: the filter's system (``state_dim``, ``ego_control_dim``; optionally ``dtype``,

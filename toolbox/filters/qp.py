@@ -26,16 +26,19 @@ from dataclasses import dataclass
 
 import torch
 
-from toolbox.filters.kernel import bind_successors, clip_to_box, inward_step, linearised_constraint, qp_decision
-from toolbox.filters.numerics import BatchedSuccessors, float64_copy
-from toolbox.filters.online import LazyOnlineEvaluator
-from toolbox.filters.protocol import FilterOutput, SafetyFilter, check_filter_inputs, check_level, run_filter
-from toolbox.filters.qp_solvers import (SMALL_BATCH_ROWS, QPSolution, QPSolverSettings, _solve_small, project,
-                                        solve_projection, solve_projection_small)
+from toolbox.checks import check_level
+from toolbox.filters.kernel import bind_backend, clip_to_box, inward_step, linearised_constraint, qp_decision
+from toolbox.filters.numerics import BatchedTorchBackend, float64_copy
+from toolbox.filters.online import OnlineBackendCache
+from toolbox.filters.protocol import FilterOutput, SafetyFilter, check_filter_inputs, run_filter
+from toolbox.filters.qp_solvers import (SMALL_BATCH_ROWS, QPSolution, QPSolverSettings, project, solve_projection,
+                                        solve_projection_small_unchecked)
 from toolbox.filters.refinement import check_refine_steps
-from toolbox.scenarios.base import InteractionScenario, OpponentBound
+from toolbox.scenarios.base import InteractionScenario
+from toolbox.scenarios.bounds import OpponentBound
 
-__all__ = ["QPFilter", "ProjectionProblem", "solve_projection_small", "SMALL_BATCH_ROWS"]
+__all__ = ["QPFilter", "ProjectionProblem"]
+
 
 @dataclass(frozen=True, eq=False)
 class ProjectionProblem:
@@ -150,7 +153,7 @@ class QPFilter(SafetyFilter):
         self.float64_linearisation = bool(float64_linearisation)
         self._value64: tuple | None = None
         self._box_cache: dict[torch.dtype, tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
-        self._online_evaluator = LazyOnlineEvaluator()
+        self._online_backend = OnlineBackendCache()
 
     # ---- the protocol ---------------------------------------------------------------------------
     def with_level(self, level: float) -> "QPFilter":
@@ -204,18 +207,15 @@ class QPFilter(SafetyFilter):
 
     def _decide(self, states, task_actions, checked, clipped, *, differentiable: bool) -> FilterOutput:
         """The QP kernel (:func:`toolbox.filters.kernel.qp_decision`) on this call's backend."""
-        successors = self._successors(states, checked, differentiable=differentiable)
+        backend = bind_backend(self.scenario, self.value, self.bound, self.fallback, states, checked,
+                               online=self._online_backend if self.online else None,
+                               refine_steps=self.refine_steps, differentiable=differentiable,
+                               value64=self._float64_value())
         low, high, step = self._boxes(checked.dtype)
-        return qp_decision(successors, task_actions, checked, clipped, self.level, box=(low, high),
+        return qp_decision(backend, task_actions, checked, clipped, self.level, box=(low, high),
                            margin=self._margin(states.dtype), relinearisations=self.relinearisations,
                            solve=lambda u_ref, a, c: self._solve(u_ref, a, c, differentiable=differentiable),
                            differentiable=differentiable, step=step)
-
-    def _successors(self, states, actions, *, differentiable: bool):
-        return bind_successors(self.scenario, self.value, self.bound, self.fallback, states, actions,
-                               online=self._online_evaluator if self.online else None,
-                               refine_steps=self.refine_steps, differentiable=differentiable,
-                               value64=self._float64_value())
 
     def _float64_value(self):
         """V in float64 for ``float64_linearisation`` (a copy made once per V), else None."""
@@ -256,14 +256,14 @@ class QPFilter(SafetyFilter):
         lo, hi = self._box(states.dtype)
         with torch.no_grad():
             checked = torch.clamp(task_actions, lo, hi)  # the check is about clip(u_task), as in filter()
-            successors = BatchedSuccessors(self.scenario, self.value, self.bound, self.fallback, states,
-                                           refine_steps=self.refine_steps, value64=self._float64_value())
-            worst = successors.worst(None, checked, level=self.level)
+            backend = BatchedTorchBackend(self.scenario, self.value, self.bound, self.fallback, states,
+                                          refine_steps=self.refine_steps, value64=self._float64_value())
+            worst = backend.worst(None, checked, level=self.level)
             rows = ((worst.value < self.level) & ~worst.nan & ~worst.empty).nonzero(as_tuple=True)[0]
             selected = worst.select(rows)
-            a, c = linearised_constraint(successors, rows, checked[rows], selected, self._boxes(states.dtype),
+            a, c = linearised_constraint(backend, rows, checked[rows], selected, self._boxes(states.dtype),
                                          self.level + self._margin(states.dtype))
-            u_o = successors.opponent(rows, selected)
+            u_o = backend.opponent(rows, selected)
         return ProjectionProblem(rows=rows, u_ref=task_actions[rows], a=a, c=c, lo=lo, hi=hi, worst_opponent=u_o)
 
     # ---- internals ------------------------------------------------------------------------------
@@ -290,13 +290,10 @@ class QPFilter(SafetyFilter):
         if differentiable:
             return project(u_ref, a, c, lo, hi, residual_tol=self.solver.residual_tol)
         if self.solver.backend == "exact" and u_ref.shape[0] <= SMALL_BATCH_ROWS:  # shapes are the filter's own
-            return _solve_small(u_ref, a, c, lo.tolist(), hi.tolist(), self.solver.residual_tol)
+            return solve_projection_small_unchecked(u_ref, a, c, lo.tolist(), hi.tolist(), self.solver.residual_tol)
         solution = solve_projection(u_ref, a, c, lo, hi, self.solver)
         if self.solver.backend != "exact":  # iterative solutions may overshoot the box by their tolerance
             solution = QPSolution(u=torch.minimum(torch.maximum(solution.u, lo), hi), status=solution.status,
                                   multiplier=solution.multiplier, residual=solution.residual,
                                   backend=solution.backend)
         return solution
-
-
-QP = QPFilter

@@ -6,14 +6,16 @@ from typing import Callable
 
 import torch
 
-from toolbox.filters.kernel import bind_successors, clip_to_box, control_box, switch_decision
-from toolbox.filters.numerics import enumerate_worst, successor_value_table
-from toolbox.filters.online import LazyOnlineEvaluator
-from toolbox.filters.protocol import FilterOutput, SafetyFilter, check_level, run_filter
+from toolbox.checks import check_level
+from toolbox.filters.kernel import bind_backend, clip_to_box, control_box, switch_decision
+from toolbox.filters.numerics import enumerate_worst
+from toolbox.filters.online import OnlineBackendCache
+from toolbox.filters.protocol import FilterOutput, SafetyFilter, run_filter
 from toolbox.filters.refinement import check_refine_steps, refine_worst
-from toolbox.scenarios.base import InteractionScenario, OpponentBound
+from toolbox.scenarios.base import InteractionScenario
+from toolbox.scenarios.bounds import OpponentBound
 
-__all__ = ["SwitchFilter", "successor_value_table", "worst_successor_value"]
+__all__ = ["SwitchFilter", "worst_successor_value"]
 
 
 def worst_successor_value(
@@ -87,7 +89,7 @@ class SwitchFilter(SafetyFilter):
         self.refine_steps = check_refine_steps(refine_steps)
         self.early_exit = bool(early_exit)
         self._box = control_box(scenario)
-        self._online_evaluator = LazyOnlineEvaluator()
+        self._online_backend = OnlineBackendCache()
 
     def with_level(self, level: float) -> "SwitchFilter":
         return SwitchFilter(self.scenario, self.value, self.fallback, level=level, bound=self.bound,
@@ -105,7 +107,7 @@ class SwitchFilter(SafetyFilter):
 
     def _filter(self, states: torch.Tensor, task_actions: torch.Tensor) -> FilterOutput:
         checked, clipped = clip_to_box(self._box, task_actions)
-        successors = bind_successors(self.scenario, self.value, self.bound, self.fallback, states, checked,
-                                     online=self._online_evaluator if self.online else None,
-                                     early_exit=self.early_exit, refine_steps=self.refine_steps)
-        return switch_decision(successors, checked, clipped, self.level)
+        backend = bind_backend(self.scenario, self.value, self.bound, self.fallback, states, checked,
+                               online=self._online_backend if self.online else None,
+                               early_exit=self.early_exit, refine_steps=self.refine_steps)
+        return switch_decision(backend, checked, clipped, self.level)

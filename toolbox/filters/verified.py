@@ -109,7 +109,8 @@ def _deployed_numerics(certificate, filter, numerics: str):
     call's numerics with the certificate's."""
     import copy
 
-    from toolbox.filters.online import batched_numerics, single_state_numerics
+    from toolbox.filters.numerics import batched_numerics
+    from toolbox.filters.online import single_state_numerics
 
     certified = (getattr(certificate, "backend", ""), getattr(certificate, "dtype", ""))
     if not certified[0] or numerics == "ignore":
