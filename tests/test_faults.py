@@ -3,9 +3,10 @@
 * A study (and a `toolbox verify`) killed after its first checkpoint, restarted, gives the results of an
   uninterrupted run and recomputes nothing it had finished (the finished files are not rewritten, and the
   restored certificate keeps its first run's wall time).
-* A worker process that dies (``os._exit`` through the test hook `FAULT_SHARD_ENV`) is retried, and one that
-  always dies is reported by `ShardFailedError`, in a process pool and on Ray. A broken ProcessPoolExecutor is
-  replaced by one with the same arguments; an executor whose arguments are unknown is reported, not rebuilt.
+* A worker process that dies (``os._exit``, injected by the `kill_worker` fixture, which stands `DyingShard` in
+  for the worker's shard function; production code has no test hook) is retried, and one that always dies is
+  reported by `ShardFailedError`, in a process pool and on Ray. A broken ProcessPoolExecutor is replaced by one
+  with the same arguments; an executor whose arguments are unknown is reported, not rebuilt.
 """
 
 import concurrent.futures
@@ -24,8 +25,7 @@ import torch
 
 import toolbox
 from toolbox import scenarios
-from toolbox.conformal import Certificate, verify
-from toolbox.conformal.verify import FAULT_ONCE_ENV, FAULT_SHARD_ENV, ShardFailedError
+from toolbox.conformal import Certificate, ShardFailedError, shards, verify
 from toolbox.filters import make_filter
 
 ROOT = Path(toolbox.__file__).resolve().parents[1]
@@ -34,7 +34,7 @@ STUDY_SCRIPT = """
 import sys, torch
 torch.set_num_threads(1)
 from toolbox.study import StudySettings, run_study
-settings = StudySettings(n=6, levels=(0.0, 0.3), rejection_samples=256, shard_size=4, workers=1)
+settings = StudySettings(n=6, levels=(0.0, 0.3), rejection_samples=256, shard_size=4, workers=0)
 run_study(settings, sys.argv[1], progress=False, log=lambda line: print(line, flush=True))
 """
 
@@ -43,7 +43,6 @@ def _environment() -> dict:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
     env["MPLBACKEND"] = "Agg"
-    env.pop(FAULT_SHARD_ENV, None)
     return env
 
 
@@ -99,8 +98,9 @@ def test_killed_study_restarts_with_identical_results_and_redoes_no_finished_cer
     assert restarted["rows"] == reference["rows"] and restarted["baseline"] == reference["baseline"]
 
 
-VERIFY_ARGS = ["-m", "toolbox.cli", "verify", "--method", "jist", "--delta", "0.1", "--n", "24", "--beta", "1e-3",
-               "--seed", "2", "--horizon", "20", "--shard-size", "4", "--no-progress"]
+VERIFY_ARGS = ["-m", "toolbox.cli", "verify", "--method", "jist", "--level", "0.1", "--n-samples", "24",
+               "--confidence", "1e-3", "--seed", "2", "--horizon", "20", "--shard-size", "4", "--workers", "0",
+               "--no-progress"]
 
 
 @pytest.mark.slow
@@ -126,6 +126,41 @@ def test_killed_verify_restarts_from_its_finished_shards(tmp_path):
 
 
 # ---- workers that die ---------------------------------------------------------------------------------
+class DyingShard:
+    """Stands in for `toolbox.conformal.shards.rollout_shard_from_payload`, the function a worker process runs per
+    shard: the worker (never the test's own process) that starts shard ``index`` dies with ``os._exit(70)``; with
+    ``marker``, only if it can create that file, so only once. Pickled by reference (spawned workers import this
+    module from the parent's sys.path) or, for Ray, by value."""
+
+    def __init__(self, index: int, marker=None):
+        self.index, self.marker, self.caller = index, None if marker is None else str(marker), os.getpid()
+
+    def __call__(self, payload, index, *args):
+        if index == self.index and os.getpid() != self.caller and self._first_death():
+            os._exit(70)
+        return shards.rollout_shard_from_payload(payload, index, *args)  # the real one: nothing is patched here
+
+    def _first_death(self) -> bool:
+        if self.marker is None:
+            return True
+        try:
+            os.close(os.open(self.marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+        except FileExistsError:
+            return False
+        return True
+
+
+@pytest.fixture
+def kill_worker(monkeypatch):
+    """``kill_worker(index, marker=None)``: from now on in this test, the worker that starts shard ``index`` dies."""
+    def arm(index: int, marker=None) -> DyingShard:
+        dying = DyingShard(index, marker)
+        monkeypatch.setattr(shards, "rollout_shard_from_payload", dying)
+        return dying
+
+    return arm
+
+
 @pytest.fixture(scope="module")
 def corridor():
     return scenarios.get("corridor")
@@ -153,11 +188,10 @@ def _pool():
 
 
 @pytest.mark.slow
-def test_a_worker_killed_in_a_process_pool_is_retried(corridor, corridor_filter, tmp_path, monkeypatch):
+def test_a_worker_killed_in_a_process_pool_is_retried(corridor, corridor_filter, tmp_path, kill_worker):
     reference = _corridor_run(corridor, corridor_filter)
     marker = tmp_path / "died"
-    monkeypatch.setenv(FAULT_SHARD_ENV, "3")
-    monkeypatch.setenv(FAULT_ONCE_ENV, str(marker))
+    kill_worker(3, marker)
     with _pool() as pool, pytest.warns(RuntimeWarning, match="worker died running shard"):
         retried = _corridor_run(corridor, corridor_filter, pool)
     assert marker.exists()  # a worker really died on shard 3
@@ -165,8 +199,8 @@ def test_a_worker_killed_in_a_process_pool_is_retried(corridor, corridor_filter,
 
 
 @pytest.mark.slow
-def test_a_worker_that_always_dies_is_reported_not_lost(corridor, corridor_filter, monkeypatch):
-    monkeypatch.setenv(FAULT_SHARD_ENV, "2")
+def test_a_worker_that_always_dies_is_reported_not_lost(corridor, corridor_filter, kill_worker):
+    kill_worker(2)
     with _pool() as pool, pytest.warns(RuntimeWarning), pytest.raises(ShardFailedError, match=r"shards \[.*2.*\]"):
         _corridor_run(corridor, corridor_filter, pool, retries=1)
 
@@ -177,25 +211,24 @@ def test_checkpointed_shards_are_reused_by_a_later_run(corridor, corridor_filter
     assert len(list(run_directory.glob("shard-*.npz"))) == 6
     (run_directory / "certificate-certificate.json").unlink()
     calls = []
-    module = sys.modules["toolbox.conformal.verify"]  # toolbox.conformal.verify is also the function's name
-    original = module._rollout_shard
-    monkeypatch.setattr(module, "_rollout_shard", lambda *a, **k: calls.append(1) or original(*a, **k))
+    original = shards.rollout_shard
+    monkeypatch.setattr(shards, "rollout_shard", lambda *a, **k: calls.append(1) or original(*a, **k))
     again = _corridor_run(corridor, corridor_filter, checkpoint_dir=tmp_path)
     assert not calls  # every shard read back
     _same(reference, again)
 
 
 @pytest.mark.slow
-def test_a_ray_worker_killed_is_retried(corridor, corridor_filter, tmp_path, monkeypatch):
-    ray = pytest.importorskip("ray", reason="Ray is an optional extra (pip install 'toolbox[ray]')")
+def test_a_ray_worker_killed_is_retried(corridor, corridor_filter, tmp_path, kill_worker):
+    pytest.importorskip("ray", reason="Ray is an optional extra (pip install 'toolbox[ray]')")
+    from ray import cloudpickle
+
     from toolbox.conformal import RayExecutor
 
-    if ray.is_initialized():
-        pytest.skip("a Ray instance started elsewhere would not see the fault-injection environment")
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])  # Ray's workers need not find this module
     reference = _corridor_run(corridor, corridor_filter)
     marker = tmp_path / "died"
-    monkeypatch.setenv(FAULT_SHARD_ENV, "1")  # Ray's workers inherit the environment of ray.init
-    monkeypatch.setenv(FAULT_ONCE_ENV, str(marker))
+    kill_worker(1, marker)
     with RayExecutor(num_cpus=2, include_dashboard=False, log_to_driver=False) as executor, \
             pytest.warns(RuntimeWarning, match="worker died running shard"):
         retried = _corridor_run(corridor, corridor_filter, executor)

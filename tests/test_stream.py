@@ -10,7 +10,7 @@ import torch
 from toolbox import scenarios
 from toolbox.conformal import sample_region, verify
 from toolbox.conformal.regions import SafeSetRegion
-from toolbox.conformal.verify import _StreamingSampler
+from toolbox.conformal.sampler import StreamingSampler
 from toolbox.filters import make_filter
 
 
@@ -28,7 +28,7 @@ def switch(corridor):
 def test_streamed_shards_are_the_sampled_states_in_order(corridor, n, shard_size):
     region = SafeSetRegion(corridor.value, 0.1)
     reference = sample_region(corridor, region, n, 3)
-    sampler = _StreamingSampler(corridor, region, n, 3, shard_size, None)
+    sampler = StreamingSampler(corridor, region, n, 3, shard_size, None)
     shards = list(sampler)
     assert [index for index, _, _ in shards] == list(range(len(shards)))
     assert all(len(states) == shard_size for _, states, _ in shards[:-1]) and 0 < len(shards[-1][1]) <= shard_size
@@ -44,7 +44,7 @@ def test_counts_only_gives_the_same_certificate(corridor, switch):
     assert counts.certificate.same_result_as(full.certificate)
     assert full.certificate.n_failures == int(full.rollouts.unsafe.sum()) > 0
     assert counts.rollouts is None and counts.initial_states is None
-    with pytest.warns(DeprecationWarning, match="return_rollouts"), pytest.raises(ValueError, match="keep_trials"):
+    with pytest.raises(TypeError, match="return_rollouts"):  # the old keyword is gone, not silently ignored
         verify(corridor, switch, keep_trials=False, return_rollouts=True, **options)
 
 

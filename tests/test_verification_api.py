@@ -89,16 +89,21 @@ def test_counts_only_keeps_no_states(corridor, switch, directcp):
     assert isinstance(light.region, SafeSetRegion)
 
 
-def test_the_old_return_value_still_works_and_warns(corridor, switch, jist):
-    with pytest.warns(DeprecationWarning, match="certificate"):
-        assert jist.violation == jist.certificate.violation
-    with pytest.warns(DeprecationWarning, match="unpacking"):
+def test_a_verification_is_not_its_certificate(jist):
+    """No forwarding: the certificate's fields are read off ``verification.certificate``, and a Verification does
+    not unpack as the old ``(certificate, rollouts)``."""
+    with pytest.raises(AttributeError, match="violation"):
+        jist.violation  # noqa: B018
+    with pytest.raises(TypeError):
         certificate, rollouts = jist
-    assert certificate is jist.certificate and rollouts is jist.rollouts
-    with pytest.warns(DeprecationWarning, match="return_rollouts"):
-        old = verify(corridor, switch, method="jist", return_rollouts=True, **OPTIONS)
-    assert old.certificate.same_result_as(jist)  # a Verification is accepted where a certificate is compared
-    assert not hasattr(jist, "no_such_attribute")
+    assert jist.certificate.same_result_as(jist)  # a Verification is accepted where a certificate is compared
+    assert (jist.method, jist.level) == (jist.certificate.method, jist.certificate.level)
+
+
+def test_the_old_keywords_are_rejected(corridor, switch):
+    for old in (dict(return_rollouts=True), dict(n=N)):
+        with pytest.raises(TypeError, match=next(iter(old))):
+            verify(corridor, switch, method="jist", **old, **OPTIONS)
 
 
 def test_from_verification_deploys_algorithm_2(jist, corridor, switch):
@@ -229,15 +234,14 @@ def test_verify_accepts_the_filters_own_level_and_value(corridor, switch, direct
 
 
 # ---- D: consistent names ---------------------------------------------------------------------------------
-def test_n_is_a_deprecated_alias_of_n_samples(corridor, switch, directcp):
+def test_n_is_not_an_alias_of_n_samples(corridor, switch):
     options = {k: v for k, v in OPTIONS.items() if k != "n_samples"}
-    with pytest.warns(DeprecationWarning, match="n_samples"):
-        old = verify(corridor, switch, method="directcp", n=N, **options)
-    assert old.certificate.same_result_as(directcp.certificate)
-    with pytest.raises(TypeError, match="n_samples"):
-        verify(corridor, switch, method="directcp", n=N, **OPTIONS)
-    with pytest.warns(DeprecationWarning, match="n_samples"):
-        assert len(sample_region(corridor, None, n=5, seed=0, progress=False).initial) == 5
+    with pytest.raises(TypeError, match="'n'"):
+        verify(corridor, switch, method="directcp", n=N, **options)
+    for function, arguments in ((sample_region, (corridor, None)),
+                                (conformal.rejection_rates, (corridor, corridor.value, corridor.inference_score, [0.1]))):
+        with pytest.raises(TypeError, match="'n'"):
+            function(*arguments, n=5, seed=0)
 
 
 @pytest.mark.parametrize("level", [np.float64(LEVEL), np.float32(LEVEL), np.array(LEVEL), torch.tensor(LEVEL),
@@ -263,7 +267,7 @@ def test_progress_has_one_default_in_the_public_api():
         thing = getattr(conformal, name)
         if inspect.isfunction(thing) and "progress" in inspect.signature(thing).parameters:
             defaults[name] = inspect.signature(thing).parameters["progress"].default
-    from toolbox.conformal.verify import rollout_in_shards
+    from toolbox.conformal.shards import rollout_in_shards
 
     defaults["rollout_in_shards"] = inspect.signature(rollout_in_shards).parameters["progress"].default
     assert {"verify", "sample_region"} <= set(defaults)
@@ -283,28 +287,28 @@ def test_one_name_for_n_and_beta_in_api_and_cli():
     assert "--n-samples N" in help_text and "--confidence BETA" in help_text
 
 
-def test_the_old_cli_spellings_still_parse_and_warn(capsys):
+@pytest.mark.parametrize("old, new", [("--delta", "--level"), ("--n", "--n-samples"), ("--beta", "--confidence"),
+                                      ("--n-sam", "--n-samples"), ("--conf", "--confidence")])
+def test_old_and_abbreviated_cli_spellings_are_rejected(capsys, old, new):
     parser = argparse.ArgumentParser(prog="toolbox")
     add_verify_command(parser.add_subparsers(dest="command"))
-    new = parser.parse_args(["verify", "--method", "jist", "--level", "0.2", "--n-samples", "50", "--confidence",
-                             "0.1", "--seed", "1"])
-    assert capsys.readouterr().err == ""
-    old = parser.parse_args(["verify", "--method", "jist", "--delta", "0.2", "--n", "50", "--beta", "0.1",
-                             "--seed", "1"])
-    err = capsys.readouterr().err
-    assert vars(old) == vars(new)
-    for spelling, name in (("--delta", "--level"), ("--n", "--n-samples"), ("--beta", "--confidence")):
-        assert f"{spelling} is deprecated; use {name}" in err
+    arguments = {"--method": "jist", "--level": "0.2", "--n-samples": "50", "--confidence": "0.1", "--seed": "1"}
+    parsed = parser.parse_args(["verify", *(s for item in arguments.items() for s in item)])
+    assert (parsed.level, parsed.n_samples, parsed.confidence) == (0.2, 50, 0.1)
+    arguments[old] = arguments.pop(new)
+    with pytest.raises(SystemExit):
+        parser.parse_args(["verify", *(s for item in arguments.items() for s in item)])
+    err = capsys.readouterr().err  # argparse names the missing option (or the one it does not know)
+    assert "toolbox verify: error:" in err and (old in err or f"required: {new}" in err), err
 
 
 def test_certify_command_uses_the_same_names(capsys):
     from toolbox.cli import main
 
     assert main(["certify", "--n-samples", "20000", "--k", "438", "--confidence", "1e-5"]) == 0
-    new = capsys.readouterr()
-    assert main(["certify", "--n", "20000", "--k", "438", "--beta", "1e-5"]) == 0
-    old = capsys.readouterr()
-    assert old.out == new.out and "deprecated" in old.err and "deprecated" not in new.err
+    assert "deprecated" not in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["certify", "--n", "20000", "--k", "438", "--beta", "1e-5"])
 
 
 def test_notebook_03_imports_from_the_subpackages():

@@ -21,7 +21,7 @@ import numbers
 
 import numpy as np
 
-__all__ = ["confidence_for", "samples_needed", "violation_bound"]
+__all__ = ["check_open_unit", "confidence_for", "samples_needed", "violation_bound"]
 
 # Largest N handled by samples_needed: above 2**53 sample counts stop being exact floats.
 _MAX_SAMPLES = 2**53
@@ -49,7 +49,7 @@ def violation_bound(n_samples: int, n_failures: int, confidence: float) -> float
     """
     N = _check_n_samples(n_samples)
     k = _check_n_failures(n_failures, N)
-    beta = _check_open_unit(confidence, "confidence")
+    beta = check_open_unit(confidence, "confidence")
     if k == N:
         return 1.0
     from scipy.stats import beta as beta_distribution
@@ -75,7 +75,7 @@ def confidence_for(n_samples: int, n_failures: int, violation: float) -> float:
     """
     N = _check_n_samples(n_samples)
     k = _check_n_failures(n_failures, N)
-    epsilon = _check_open_unit(violation, "violation")
+    epsilon = check_open_unit(violation, "violation")
     from scipy.stats import binom
 
     return float(binom.cdf(k, N, epsilon))  # β = Σ_{i≤k} C(N,i) ε^i (1−ε)^(N−i)   (Prop. 1)
@@ -96,8 +96,8 @@ def samples_needed(violation: float, confidence: float, n_failures: int = 0) -> 
         ValueError: if an argument is outside its range, or if more than 2**53 samples
             would be needed.
     """
-    epsilon = _check_open_unit(violation, "violation")
-    beta = _check_open_unit(confidence, "confidence")
+    epsilon = check_open_unit(violation, "violation")
+    beta = check_open_unit(confidence, "confidence")
     k = _check_count(n_failures, "n_failures")
 
     def certifies(N: int) -> bool:
@@ -194,7 +194,8 @@ def _as_int(value: object, name: str) -> int:
     raise ValueError(f"{name} must be an integer, got {value!r}")
 
 
-def _check_open_unit(value: object, name: str) -> float:
+def check_open_unit(value: object, name: str) -> float:
+    """``value`` as a float if it is a real number in the open interval (0, 1) (β, ε), else a ValueError naming ``name``."""
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
         raise ValueError(f"{name} must be a real number in (0, 1), got {value!r}")
     number = float(value)

@@ -10,19 +10,20 @@ import sys
 
 from toolbox.checks import nonnegative_int_argument as _nonnegative_int
 from toolbox.checks import positive_int_argument as _positive_int
-from toolbox.pools import spawn_pool
+from toolbox.pools import available_cores, spawn_pool
 
-__all__ = ["Renamed", "add_verify_command", "run_verify"]
+__all__ = ["add_verify_command", "run_verify"]
 
 
 def add_verify_command(subparsers: "argparse._SubParsersAction") -> argparse.ArgumentParser:
     """Add the ``verify`` sub-command to the ``toolbox`` parser.
 
     ``toolbox verify --method {directcp,jist} --level D --n-samples N --confidence B --seed S
-    [--filter switch|qp|gameplay] [--fallback exact|network] [--json FILE]`` certifies the scenario's shipped
-    filter at δ = D against its shipped adversary and prints the certificate. The options have the names of
-    `toolbox.conformal.verify`'s arguments; the old spellings ``--delta``, ``--n`` and ``--beta`` still work and
-    warn.
+    [--filter switch|qp|gameplay] [--fallback exact|network] [--workers W] [--json FILE]`` certifies the
+    scenario's shipped filter at δ = D against its shipped adversary and prints the certificate. The options
+    have the names of `toolbox.conformal.verify`'s arguments, spelled out (no abbreviations). The shards run
+    on one worker process per available core unless ``--workers`` says otherwise (``--workers 0``: in this
+    process); the certificate is the same bit for bit.
 
     Args:
         subparsers: the object returned by ``parser.add_subparsers()``.
@@ -30,19 +31,18 @@ def add_verify_command(subparsers: "argparse._SubParsersAction") -> argparse.Arg
     Returns:
         The ``verify`` parser; its ``run`` default is `run_verify`.
     """
-    p = subparsers.add_parser("verify", help="certify a filter with DirectCP or JIST (conformal prediction)",
+    p = subparsers.add_parser("verify", allow_abbrev=False,
+                              help="certify a filter with DirectCP or JIST (conformal prediction)",
                               description="Sample N initial states in Ω_δ (DirectCP) or Ω_δ|h (JIST), roll the "
                                           "filtered closed loop out against the adversary, and certify "
                                           "P(unsafe) ≤ ε with probability ≥ 1 − β.")
     p.add_argument("--method", choices=("directcp", "jist"), required=True, help="verification method")
-    p.add_argument("--level", "--delta", dest="level", metavar="DELTA", type=_finite_float, required=True,
-                   action=Renamed,
-                   help="δ, the safe-set level of filter and region (--delta: deprecated)")
-    p.add_argument("--n-samples", "--n", dest="n_samples", metavar="N", type=_positive_int, required=True,
-                   action=Renamed,
-                   help="N, number of rollouts (fixed in advance; --n: deprecated)")
-    p.add_argument("--confidence", "--beta", dest="confidence", metavar="BETA", type=_unit_interval,
-                   required=True, action=Renamed, help="β, confidence parameter in (0, 1) (--beta: deprecated)")
+    p.add_argument("--level", metavar="DELTA", type=_finite_float, required=True,
+                   help="δ, the safe-set level of filter and region")
+    p.add_argument("--n-samples", metavar="N", type=_positive_int, required=True,
+                   help="N, number of rollouts (fixed in advance)")
+    p.add_argument("--confidence", metavar="BETA", type=_unit_interval, required=True,
+                   help="β, confidence parameter in (0, 1)")
     p.add_argument("--seed", type=_nonnegative_int, required=True, help="seed of the initial-state sampler")
     p.add_argument("--filter", choices=("switch", "qp", "gameplay"), default="switch",
                    help="safety filter (default: switch)")
@@ -54,8 +54,9 @@ def add_verify_command(subparsers: "argparse._SubParsersAction") -> argparse.Arg
                         "adversary of the filter's V anywhere in D (JIST then uses inference_score_free)")
     p.add_argument("--horizon", type=_positive_int, default=None, help="T in steps (default: the scenario's)")
     p.add_argument("--shard-size", type=_positive_int, default=2000, help="rollouts per shard (default: 2000)")
-    p.add_argument("--workers", type=_nonnegative_int, default=0,
-                   help="worker processes for the shards (default 0: in this process)")
+    p.add_argument("--workers", type=_nonnegative_int, default=None,
+                   help=f"worker processes for the shards, one torch thread each (default: one per available core, "
+                        f"{available_cores()} here; 0: in this process); the certificate is the same bit for bit")
     p.add_argument("--checkpoint-dir", metavar="DIR", default=None,
                    help="save every finished shard and the certificate under DIR; rerunning the same command "
                         "resumes a killed run without redoing finished shards")
@@ -69,22 +70,12 @@ def add_verify_command(subparsers: "argparse._SubParsersAction") -> argparse.Arg
     return p
 
 
-class Renamed(argparse.Action):
-    """An argparse action that stores the value; the first option string is the option's name, the others are
-    deprecated spellings, which still work and print a warning to stderr."""
-
-    def __call__(self, parser, namespace, values, option_string=None) -> None:
-        if option_string is not None and option_string != self.option_strings[0]:
-            print(f"{parser.prog}: warning: {option_string} is deprecated; use {self.option_strings[0]}",
-                  file=sys.stderr)
-        setattr(namespace, self.dest, values)
-
-
 def run_verify(args: argparse.Namespace) -> int:
     """Run ``toolbox verify`` for parsed arguments; returns the exit code (0 on success)."""
     from toolbox import scenarios
     from toolbox.conformal.regions import RegionSamplingError
-    from toolbox.conformal.verify import ShardFailedError, verify
+    from toolbox.conformal.shards import ShardFailedError
+    from toolbox.conformal.verify import verify
     from toolbox.filters import make_filter
 
     options = dict(method=args.method, n_samples=args.n_samples, confidence=args.confidence, seed=args.seed,
@@ -94,8 +85,9 @@ def run_verify(args: argparse.Namespace) -> int:
     try:
         scenario = scenarios.get(args.scenario)
         safety_filter = make_filter(scenario, args.filter, level=args.level, fallback=args.fallback)
-        if args.workers:
-            with spawn_pool(args.workers) as executor:
+        workers = available_cores() if args.workers is None else args.workers
+        if workers:
+            with spawn_pool(workers) as executor:
                 verification = verify(scenario, safety_filter, executor=executor, **options)
         else:
             verification = verify(scenario, safety_filter, **options)

@@ -23,17 +23,18 @@ from __future__ import annotations
 import abc
 import warnings
 from dataclasses import dataclass
-from typing import Any, Callable, Iterator, Optional, Union
+from typing import Callable, Iterator, Optional, Union
 
 import numpy as np
 import torch
 
 from toolbox.checks import check_level as _check_level
 from toolbox.checks import check_positive_int as _check_positive_int
-from toolbox.streams import check_seed
+from toolbox.streams import seed_sequence
 from toolbox.scenarios.base import InitialStates, InteractionScenario
 
 __all__ = [
+    "DEFAULT_MAX_DRAWS_PER_SAMPLE",
     "PROPOSAL_BLOCK_SIZE",
     "Region",
     "RegionMembership",
@@ -41,16 +42,19 @@ __all__ = [
     "RegionSamplingError",
     "SafeSetRegion",
     "TrustedInferenceRegion",
+    "evaluate_on_states",
     "proposal_generator",
     "region_for",
     "sample_region",
+    "too_rare_message",
 ]
 
 PROPOSAL_BLOCK_SIZE = 2048
 """Draws from P_0 per proposal block. Part of the determinism contract: changing it changes which states a seed
 gives, so it is a constant, not an argument."""
 
-_DEFAULT_MAX_DRAWS_PER_SAMPLE = 200  # max_draws defaults to this × N
+DEFAULT_MAX_DRAWS_PER_SAMPLE = 200
+"""``max_draws`` of the region samplers defaults to this × N."""
 
 StateFunction = Callable[[torch.Tensor], torch.Tensor]
 
@@ -168,7 +172,7 @@ class SafeSetRegion(Region):
 
     @torch.no_grad()
     def classify(self, states: torch.Tensor) -> RegionMembership:
-        V = _evaluate(self.value, states, "value")
+        V = evaluate_on_states(self.value, states, "value")
         nan_value = torch.isnan(V)
         inside = (V >= self.level) & ~nan_value  # Ω_δ = {V ≥ δ}; NaN compares False, made explicit
         return RegionMembership(inside=inside, nan_value=nan_value, nan_score=torch.zeros_like(nan_value))
@@ -209,8 +213,8 @@ class TrustedInferenceRegion(Region):
 
     @torch.no_grad()
     def classify(self, states: torch.Tensor) -> RegionMembership:
-        V = _evaluate(self.value, states, "value")
-        h = _evaluate(self.inference_score, states, "inference_score")
+        V = evaluate_on_states(self.value, states, "value")
+        h = evaluate_on_states(self.inference_score, states, "inference_score")
         nan_value, nan_score = torch.isnan(V), torch.isnan(h)
         inside = (V >= self.level) & (h >= 0) & ~nan_value & ~nan_score  # Def. 2
         return RegionMembership(inside=inside, nan_value=nan_value, nan_score=nan_score)
@@ -286,7 +290,7 @@ def proposal_generator(seed: Union[int, np.random.SeedSequence], block: int) -> 
         seed: a non-negative integer, or a SeedSequence whose children are used.
         block: the block index, ≥ 0.
     """
-    root = _as_seed_sequence(seed)
+    root = seed_sequence(seed)
     child = np.random.SeedSequence(root.entropy, spawn_key=tuple(root.spawn_key) + (int(block),),
                                    pool_size=root.pool_size)
     return np.random.default_rng(child)
@@ -300,7 +304,6 @@ def sample_region(
     *,
     max_draws: Optional[int] = None,
     progress: bool = True,
-    **deprecated: Any,
 ) -> RegionSample:
     """Draw N i.i.d. initial states from P_0 restricted to ``region``, by rejection sampling.
 
@@ -312,8 +315,7 @@ def sample_region(
     Args:
         scenario: supplies P_0 (``sample_initial_states``).
         region: the region to condition on; ``None`` accepts every draw (plain P_0).
-        n_samples: N, the number of states, a positive integer fixed in advance (the old keyword ``n``
-            still works and warns).
+        n_samples: N, the number of states, a positive integer fixed in advance.
         seed: a non-negative integer (or a SeedSequence, for a stream of its own); required.
         max_draws: give up after this many P_0 draws; defaults to 200 × N.
         progress: show a tqdm bar over proposal blocks (``True`` by default, like every ``progress`` of the
@@ -331,16 +333,11 @@ def sample_region(
     Warns:
         RuntimeWarning: if any proposal was rejected because V or h_L was NaN.
     """
-    from toolbox.checks import renamed_keyword
-
-    n_samples = renamed_keyword("sample_region", deprecated, "n", "n_samples", n_samples)
-    if deprecated:
-        raise TypeError(f"sample_region() got unexpected keyword arguments {sorted(deprecated)}")
     if n_samples is None or seed is None:
         raise ValueError(f"sample_region needs n_samples and seed, got n_samples={n_samples!r}, seed={seed!r}")
     N = _check_positive_int(n_samples, "n_samples")
-    cap = _DEFAULT_MAX_DRAWS_PER_SAMPLE * N if max_draws is None else _check_positive_int(max_draws, "max_draws")
-    root = _as_seed_sequence(seed)
+    cap = DEFAULT_MAX_DRAWS_PER_SAMPLE * N if max_draws is None else _check_positive_int(max_draws, "max_draws")
+    root = seed_sequence(seed)
     accepted_states: list[torch.Tensor] = []
     accepted_types: list[torch.Tensor] = []
     n_accepted = n_drawn = n_nan = n_blocks = 0
@@ -349,7 +346,7 @@ def sample_region(
     try:
         while n_accepted < N:
             if n_drawn >= cap:
-                raise RegionSamplingError(_too_rare_message(region, N, n_accepted, n_drawn, cap))
+                raise RegionSamplingError(too_rare_message(region, N, n_accepted, n_drawn, cap))
             block = scenario.sample_initial_states(PROPOSAL_BLOCK_SIZE, proposal_generator(root, n_blocks))
             if region is None:
                 keep = torch.ones(len(block), dtype=torch.bool, device=block.states.device)
@@ -374,7 +371,8 @@ def sample_region(
                         n_accepted=n_accepted, n_nan=n_nan, n_blocks=n_blocks)
 
 
-def _too_rare_message(region: Optional[Region], N: int, n_accepted: int, n_drawn: int, cap: int) -> str:
+def too_rare_message(region: Optional[Region], N: int, n_accepted: int, n_drawn: int, cap: int) -> str:
+    """The `RegionSamplingError` message: ``region`` accepted ``n_accepted`` of ``n_drawn`` draws, short of N within ``cap``."""
     name = region.describe() if region is not None else "P_0"
     rate = n_accepted / n_drawn if n_drawn else 0.0
     if n_accepted:
@@ -385,7 +383,12 @@ def _too_rare_message(region: Optional[Region], N: int, n_accepted: int, n_drawn
             f"{needed}, above max_draws = {cap}. Lower the level δ, check V and h_L, or raise max_draws")
 
 
-def _evaluate(function: StateFunction, states: torch.Tensor, name: str) -> torch.Tensor:
+def evaluate_on_states(function: StateFunction, states: torch.Tensor, name: str) -> torch.Tensor:
+    """``function(states)`` as shape ``states.shape[:-1]`` (a trailing 1 is dropped), checked.
+
+    Raises:
+        ValueError: if ``states`` is not a floating tensor, or the output (of ``name``) is not a tensor of that shape.
+    """
     if not isinstance(states, torch.Tensor) or states.ndim < 1 or not states.is_floating_point():
         raise ValueError(f"states must be a floating-point torch.Tensor of shape (…, n), got "
                          f"{getattr(states, 'shape', type(states).__name__)}")
@@ -404,12 +407,6 @@ def _evaluate(function: StateFunction, states: torch.Tensor, name: str) -> torch
 def _check_callable(function: object, name: str) -> None:
     if not callable(function):
         raise ValueError(f"{name} must be a callable (…, n) -> (…), got {type(function).__name__}")
-
-
-def _as_seed_sequence(seed: Union[int, np.random.SeedSequence]) -> np.random.SeedSequence:
-    if isinstance(seed, np.random.SeedSequence):
-        return seed
-    return np.random.SeedSequence(check_seed(seed))
 
 
 class _NoBar:

@@ -18,34 +18,28 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from os import PathLike
 from pathlib import Path
 from typing import Any, Callable, Mapping, Optional, Sequence, Union
 
 import numpy as np
-import torch
 
-from toolbox.conformal.bounds import _check_open_unit
+from toolbox.conformal.bounds import check_open_unit
 from toolbox.conformal.certificate import METHODS, Certificate
-from toolbox.conformal.regions import _evaluate, sample_region
-from toolbox.streams import EVALUATION_STREAM, check_seed
-from toolbox.checks import renamed_keyword
+from toolbox.conformal.rejection import RejectionRates, check_levels
 from toolbox.conformal.verify import verify
 
 __all__ = [
     "BASELINE_SEARCHES",
     "BaselineLevel",
-    "EVALUATION_STREAM",
     "EqualCoverageComparison",
     "LevelSweep",
-    "RejectionRates",
     "baseline_level",
     "compare_at_equal_coverage",
     "directcp_certifier",
     "family_confidence",
     "locate_baseline_level",
-    "rejection_rates",
     "sweep_levels",
 ]
 
@@ -72,9 +66,9 @@ class LevelSweep:
     confidence: float
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "levels", _check_levels(self.levels))
+        object.__setattr__(self, "levels", check_levels(self.levels))
         object.__setattr__(self, "methods", _check_methods(self.methods))
-        object.__setattr__(self, "confidence", _check_open_unit(self.confidence, "confidence"))
+        object.__setattr__(self, "confidence", check_open_unit(self.confidence, "confidence"))
         certificates = tuple(self.certificates)
         object.__setattr__(self, "certificates", certificates)
         expected = [(m, d) for m in self.methods for d in self.levels]
@@ -213,7 +207,7 @@ def sweep_levels(
     levels: Sequence[float],
     *,
     methods: Sequence[str] = ("directcp", "jist"),
-    n_samples: Optional[int] = None,
+    n_samples: int,
     confidence: float,
     seed: int,
     **verify_options: Any,
@@ -229,7 +223,7 @@ def sweep_levels(
         make_filter: δ -> the safety filter at that level (its ``value`` defines the region).
         levels: the δ grid (finite, distinct; sorted increasing in the result).
         methods: a subset of ``("directcp", "jist")``.
-        n_samples: N per certificate (the old keyword ``n`` still works and warns).
+        n_samples: N per certificate.
         confidence: β per certificate; the family confidence is β·m.
         seed: non-negative seed shared by all certificates.
         **verify_options: passed to `verify` (``opponent``, ``inference_score``, ``horizon``,
@@ -242,10 +236,9 @@ def sweep_levels(
         ValueError: on an empty or non-finite grid, duplicate levels, an unknown method, or any
             argument `verify` rejects.
     """
-    n_samples = renamed_keyword("sweep_levels", verify_options, "n", "n_samples", n_samples)
-    grid = _check_levels(levels)
+    grid = check_levels(levels)
     names = _check_methods(methods)
-    beta = _check_open_unit(confidence, "confidence")
+    beta = check_open_unit(confidence, "confidence")
     for reserved in ("method", "level", "return_rollouts"):
         if reserved in verify_options:
             raise ValueError(f"{reserved} is set by sweep_levels; do not pass it in verify_options")
@@ -439,7 +432,7 @@ def family_confidence(sweep: LevelSweep, baselines: Sequence[BaselineLevel] = ()
     return min(1.0, sweep.confidence * m)
 
 
-def directcp_certifier(scenario, make_filter: Callable[[float], Any], *, n_samples: Optional[int] = None,
+def directcp_certifier(scenario, make_filter: Callable[[float], Any], *, n_samples: int,
                        confidence: float, seed: int, **verify_options: Any) -> Callable[[float], Certificate]:
     """A ``certify_directcp`` for `locate_baseline_level`: δ' -> `verify` with DirectCP at δ', cached by δ'.
 
@@ -448,12 +441,11 @@ def directcp_certifier(scenario, make_filter: Callable[[float], Any], *, n_sampl
     Args:
         scenario: the system.
         make_filter: δ -> the safety filter at that level.
-        n_samples: N per certificate (the sweep's; the old keyword ``n`` still works and warns).
+        n_samples: N per certificate (the sweep's).
         confidence: β per certificate (the sweep's).
         seed: the sweep's seed.
         **verify_options: passed to `verify`, as in `sweep_levels`.
     """
-    n_samples = renamed_keyword("directcp_certifier", verify_options, "n", "n_samples", n_samples)
     cache: dict[float, Certificate] = {}
 
     def certify_directcp(level: float) -> Certificate:
@@ -482,106 +474,6 @@ def _check_extra_certificate(certificate: object, level: float, confidence: floa
     if certificate.confidence != confidence:
         raise ValueError(f"certify_directcp must certify with the sweep's confidence {confidence:g}, got "
                          f"{certificate.confidence:g}")
-
-
-# ---- rejection rates ------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class RejectionRates:
-    """How often each method's deployment check rejects z_0, on fresh states from P_0 (Algorithm 2).
-
-    DirectCP rejects iff V(z_0) < δ; JIST rejects iff V(z_0) < δ or h_L(z_0) < 0. A NaN V or h_L
-    rejects (and is counted in ``n_nan``).
-
-    Attributes:
-        levels: the δ grid.
-        directcp: P(V < δ) at each level.
-        jist: P(V < δ or h_L < 0) at each level.
-        inference_rejection_rate: P(h_L < 0), JIST's floor (the false-inference rate of Sec. 4.2).
-        n_samples: number of fresh states.
-        seed: their seed (stream `EVALUATION_STREAM`, disjoint from calibration).
-        n_nan: states with a NaN V or h_L.
-    """
-
-    levels: tuple[float, ...]
-    directcp: tuple[float, ...]
-    jist: tuple[float, ...]
-    inference_rejection_rate: float
-    n_samples: int
-    seed: int
-    n_nan: int
-    _value: np.ndarray | None = field(default=None, repr=False, compare=False)  # V(z_0), NaN kept
-    _score: np.ndarray | None = field(default=None, repr=False, compare=False)  # h_L(z_0), NaN kept
-
-    def rate(self, method: str, level: float) -> float:
-        """The rejection rate of ``method`` at any δ, from the stored V and h_L of the fresh states."""
-        name = method.lower() if isinstance(method, str) else method
-        if name not in METHODS:
-            raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-        if self._value is None:
-            if level in self.levels:
-                return (self.directcp if name == "directcp" else self.jist)[self.levels.index(level)]
-            raise ValueError(f"level must be a grid level {self.levels} (values were not kept), got {level!r}")
-        return _rejection_rate(self._value, self._score if name == "jist" else None, float(level))
-
-    def table(self) -> list[dict[str, Any]]:
-        """One row per level: ``level``, ``directcp``, ``jist``."""
-        return [{"level": d, "directcp": a, "jist": b} for d, a, b in zip(self.levels, self.directcp, self.jist)]
-
-    def to_dict(self) -> dict[str, Any]:
-        """Built-in types only (the per-state values are not included)."""
-        return {"levels": list(self.levels), "directcp": list(self.directcp), "jist": list(self.jist),
-                "inference_rejection_rate": self.inference_rejection_rate, "n_samples": self.n_samples,
-                "seed": self.seed, "n_nan": self.n_nan}
-
-
-def rejection_rates(
-    scenario,
-    value: Callable[[torch.Tensor], torch.Tensor],
-    inference_score: Callable[[torch.Tensor], torch.Tensor],
-    levels: Sequence[float],
-    *,
-    n_samples: Optional[int] = None,
-    seed: int,
-    **deprecated: Any,
-) -> RejectionRates:
-    """Rejection rates of DirectCP and JIST at each δ, on N fresh i.i.d. states from P_0.
-
-    The states are drawn like `sample_region`'s proposals, from the stream
-    ``SeedSequence(seed, spawn_key=(EVALUATION_STREAM,))``, which no calibration run uses even with
-    the same integer seed; still, pass a seed of its own for clarity.
-
-    Args:
-        scenario: supplies P_0.
-        value: V.
-        inference_score: h_L.
-        levels: the δ grid.
-        n_samples: number of fresh states (the old keyword ``n`` still works and warns).
-        seed: non-negative seed.
-
-    Returns:
-        The rates; ``rate(method, δ)`` also answers off the grid.
-    """
-    n_samples = renamed_keyword("rejection_rates", deprecated, "n", "n_samples", n_samples)
-    if deprecated:
-        raise TypeError(f"rejection_rates() got unexpected keyword arguments {sorted(deprecated)}")
-    grid = _check_levels(levels)
-    stream = np.random.SeedSequence(check_seed(seed), spawn_key=(EVALUATION_STREAM,))
-    initial = sample_region(scenario, None, n_samples, stream, progress=False).initial
-    with torch.no_grad():
-        V = _as_vector(_evaluate(value, initial.states, "value"))
-        h = _as_vector(_evaluate(inference_score, initial.states, "inference_score"))
-    n_nan = int((np.isnan(V) | np.isnan(h)).sum())
-    return RejectionRates(
-        levels=grid,
-        directcp=tuple(_rejection_rate(V, None, d) for d in grid),
-        jist=tuple(_rejection_rate(V, h, d) for d in grid),
-        inference_rejection_rate=float(np.mean(~(h >= 0))),
-        n_samples=len(initial),
-        seed=int(seed),
-        n_nan=n_nan,
-        _value=V,
-        _score=h,
-    )
 
 
 @dataclass(frozen=True)
@@ -660,31 +552,6 @@ def compare_at_equal_coverage(sweep: LevelSweep, rates: RejectionRates, *,
 
 
 # ---- helpers ----------------------------------------------------------------------------------------
-def _rejection_rate(V: np.ndarray, h: Optional[np.ndarray], level: float) -> float:
-    accepted = V >= level  # NaN compares False: rejected
-    if h is not None:
-        accepted &= h >= 0
-    return float(1.0 - accepted.mean())
-
-
-def _as_vector(values: torch.Tensor) -> np.ndarray:
-    return values.detach().cpu().double().numpy().reshape(-1)
-
-
-def _check_levels(levels: Sequence[float]) -> tuple[float, ...]:
-    try:
-        grid = tuple(float(d) for d in levels)
-    except (TypeError, ValueError) as error:
-        raise ValueError(f"levels must be a sequence of numbers, got {levels!r}") from error
-    if not grid:
-        raise ValueError("levels must not be empty")
-    if not all(math.isfinite(d) for d in grid):
-        raise ValueError(f"levels must be finite, got {levels!r}")
-    if len(set(grid)) != len(grid):
-        raise ValueError(f"levels must be distinct, got {levels!r}")
-    return tuple(sorted(grid))
-
-
 def _check_methods(methods: Sequence[str]) -> tuple[str, ...]:
     if isinstance(methods, str):
         methods = (methods,)

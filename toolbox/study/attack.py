@@ -22,7 +22,7 @@ import torch
 
 from toolbox.checks import check_nonnegative_int, check_positive_int
 from toolbox.conformal.regions import SafeSetRegion, sample_region
-from toolbox.conformal.verify import rollout_in_shards
+from toolbox.conformal.shards import rollout_in_shards
 from toolbox.pools import available_cores, spawn_pool
 from toolbox.rollout.closed_loop import RolloutResult
 from toolbox.rollout.league import League, LeagueMember, MemberResult, ModelPredictiveSearch, default_members

@@ -4,14 +4,15 @@ For every δ of the grid, the filter runs at level δ; DirectCP draws N initial 
 Ω_δ = {V ≥ δ} and JIST from Ω_δ|h = {V ≥ δ, h_L ≥ 0}, both from the *same* proposal stream (seeded
 by ``seed``). Because Ω_δ|h ⊂ Ω_δ and the closed loop is deterministic given z_0 and θ*, a state drawn
 by both methods is rolled out once: the union of the two calibration sets is simulated, in fixed
-shards, and each certificate reads its own N trials. Each certificate is exactly the one an
-independent ``verify`` run with that seed would compute, up to float rounding from a different
-batch composition.
+shards, and each certificate reads its own N trials. Each certificate goes through the one certification
+path (`toolbox.conformal.certification.certify_trials`, as in ``verify``) and is, field for field
+(wall time aside), the one an independent ``verify`` run with that seed computes: a trial's outcome does
+not depend on the shard it runs in (``tests/test_studies.py`` checks the equality).
 
 δ_baseline (the DirectCP level ≥ δ_JIST that certifies JIST's coverage) is located per JIST level by
 bisection between the bracketing grid levels, with extra DirectCP certificates at the same N, β and
-seed (``baseline_search="bisection"``), or reported as the bracketing grid levels
-(``baseline_search="grid"``). The family-wise β counts every certificate run, the extra ones included.
+seed, computed by ``verify`` itself (``baseline_search="bisection"``, `study_directcp_certifier`), or
+reported as the bracketing grid levels (``baseline_search="grid"``). The family-wise β counts every certificate run, the extra ones included.
 """
 
 from __future__ import annotations
@@ -21,22 +22,24 @@ import math
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
 
-from toolbox.pools import spawn_pool
-from toolbox.conformal.certificate import Certificate, certify
+from toolbox.conformal.certificate import METHODS, Certificate
+from toolbox.conformal.certification import TrialCounts, certify_trials
 from toolbox.conformal.checkpoint import CheckpointStore, fingerprint
 from toolbox.conformal.regions import SafeSetRegion, TrustedInferenceRegion, sample_region
-from toolbox.conformal.studies import LevelSweep, locate_baseline_level, rejection_rates
-from toolbox.conformal.verify import check_safety_scores, rollout_in_shards
-from toolbox.identity import describe as _describe
+from toolbox.conformal.rejection import rejection_rates
+from toolbox.conformal.shards import check_safety_scores, rollout_in_shards
+from toolbox.conformal.studies import LevelSweep, directcp_certifier, locate_baseline_level
+from toolbox.identity import describe
+from toolbox.pools import spawn_pool
 from toolbox.scenarios.base import InitialStates
 from toolbox.scenarios.capabilities import ProvidesNetworks, require
 
-__all__ = ["StudySettings", "StudyResult", "run_study", "QUICK", "FULL"]
+__all__ = ["StudySettings", "StudyResult", "run_study", "study_directcp_certifier", "QUICK", "FULL"]
 
 
 @dataclass(frozen=True)
@@ -52,7 +55,7 @@ class StudySettings:
         filter: "switch", "qp" or "gameplay".
         fallback: π^shield, "exact" (the max–min over E(z) plus the network) or "network".
         shard_size: rollouts per shard (fixed, so results do not depend on the workers).
-        workers: processes for the rollouts (1 runs in this process).
+        workers: processes for the rollouts (0 or 1 runs in this process; the results do not depend on it).
         trajectory_seed: seed of the one closed-loop belief trajectory that is plotted.
         baseline_search: "bisection" (extra DirectCP certificates between the bracketing grid levels)
             or "grid" (report the two bracketing grid levels and both rejection rates).
@@ -187,7 +190,6 @@ def run_study(settings: StudySettings, out_dir: str | Path, *, progress: bool = 
     reads the finished certificates back instead of recomputing them, and gives identical results.
     """
     from toolbox import scenarios
-    from toolbox.filters import make_filter
     from toolbox.study import figures  # noqa: F401  (fail fast on a missing matplotlib, before the rollouts)
 
     _check_baseline_settings(settings)  # before any rollout
@@ -195,74 +197,85 @@ def run_study(settings: StudySettings, out_dir: str | Path, *, progress: bool = 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     sc = scenarios.get(settings.scenario)
-    V, h_L, adversary = _networks(sc, settings)
+    V, h_L, adversary = networks = _networks(sc, settings)
     executor = spawn_pool(settings.workers) if settings.workers > 1 else None
-    certificates: dict[tuple[str, float], Certificate] = {}
     checkpoints = out / "checkpoints" if checkpoint_dir is None else Path(checkpoint_dir)
     try:
+        certificates: dict[tuple[str, float], Certificate] = {}
         for level in settings.levels:
-            t0 = time.perf_counter()
-            flt = make_filter(sc, settings.filter, level=level, fallback=settings.fallback)
-            store = _checkpoint(checkpoints, settings, sc, flt, adversary, h_L, level)
-            restored = {method: store.load_certificate(method) for method in ("directcp", "jist")}
-            certificates.update({(method, level): c for method, c in restored.items() if c is not None})
-            if all(c is not None for c in restored.values()):
-                log(f"δ = {level:g}: DirectCP and JIST certificates restored from {store.directory}")
-                continue
-            sd = sample_region(sc, SafeSetRegion(V, level), settings.n, settings.seed, progress=progress)
-            sj = sample_region(sc, TrustedInferenceRegion(V, level, h_L), settings.n, settings.seed,
-                               progress=progress)
-            union, idx_d, idx_j = _union(sd.initial, sj.initial)
-            rollouts = rollout_in_shards(sc, flt, adversary, union, horizon=sc.horizon,
-                                         shard_size=settings.shard_size, executor=executor, progress=progress,
-                                         checkpoint=store)
-            check_safety_scores(rollouts)
-            elapsed = time.perf_counter() - t0
-            for method, sample, idx in (("directcp", sd, idx_d), ("jist", sj, idx_j)):
-                if restored[method] is not None:
-                    log(f"δ = {level:g}: {method} certificate restored from {store.directory}")
-                    continue
-                unsafe, inf_failed = rollouts.unsafe[idx], rollouts.inference_failed[idx]
-                certificates[(method, level)] = certify(
-                    method, level, settings.n, int(unsafe.sum()), settings.confidence, seed=settings.seed,
-                    horizon=sc.horizon, acceptance_rate=sample.acceptance_rate,
-                    n_inference_failures=int(inf_failed.sum()),
-                    n_failures_with_inference_failure=int((unsafe & inf_failed).sum()),
-                    n_solver_failures=int((rollouts.solver_failures[idx] > 0).sum()), wall_time_s=elapsed,
-                    scenario=sc.name, filter=flt.describe(), opponent=_describe(adversary),
-                    opponent_model=settings.opponent_model)
-                store.save_certificate(certificates[(method, level)], method)
-            log(f"δ = {level:g}: DirectCP {certificates[('directcp', level)]}")
-            log(f"δ = {level:g}: JIST     {certificates[('jist', level)]}  ({len(union)} rollouts, {elapsed:.0f} s)")
-        methods = ("directcp", "jist")
+            certificates.update({(method, level): c for method, c in _certify_level(
+                sc, settings, level, networks, executor=executor, checkpoints=checkpoints, progress=progress,
+                log=log).items()})
         levels = tuple(sorted(settings.levels))
-        sweep = LevelSweep(levels=levels, methods=methods,
-                           certificates=tuple(certificates[(m, d)] for m in methods for d in levels),
+        sweep = LevelSweep(levels=levels, methods=METHODS,
+                           certificates=tuple(certificates[(m, d)] for m in METHODS for d in levels),
                            confidence=settings.confidence)
         rej = rejection_rates(sc, V, h_L, levels, n_samples=settings.rejection_samples, seed=settings.seed)
         # the bisection's extra DirectCP certificates run on the same worker pool as the grid's
-        certify_directcp = _directcp_certifier(sc, settings, progress, log, checkpoints, executor)
+        certify_directcp = study_directcp_certifier(sc, settings, progress=progress, log=log,
+                                                    checkpoints=checkpoints, executor=executor)
         baseline, extra = locate_baselines(sweep, rej, settings, certify_directcp)
         comparison = (compare_filters(sc, settings, executor=executor, progress=progress, log=log)
                       if settings.comparison_n > 0 else None)
     finally:
         if executor is not None:
             executor.shutdown()
-    rows = []
-    for m in methods:
-        for d in levels:
-            c = certificates[(m, d)]
-            rows.append({"method": m, "level": d, "k": c.n_failures, "coverage": c.coverage,
-                         "empirical_safe_rate": c.empirical_safe_rate, "inference_failures": c.n_inference_failures,
-                         "failures_with_inference_failure": c.n_failures_with_inference_failure,
-                         "acceptance_rate": c.acceptance_rate, "rejection_rate": rej.rate(m, d),
-                         "solver_failures": c.n_solver_failures})
-    result = StudyResult(settings=settings, sweep=sweep, rows=rows, baseline=baseline, rejection=rej.to_dict(),
-                         wall_time_s=0.0, extra_certificates=extra, comparison=comparison)
+    result = StudyResult(settings=settings, sweep=sweep, rows=_rows(sweep, rej), baseline=baseline,
+                         rejection=rej.to_dict(), wall_time_s=0.0, extra_certificates=extra, comparison=comparison)
     result.figures = _figures(sc, V, h_L, adversary, settings, result, out)
     result.wall_time_s = time.perf_counter() - start
     (out / "study.json").write_text(json.dumps(result.to_dict(), indent=2, default=str) + "\n")
     return result
+
+
+def _certify_level(sc, settings: StudySettings, level: float, networks: tuple, *, executor, checkpoints: Path,
+                   progress: bool, log) -> dict[str, Certificate]:
+    """DirectCP and JIST at δ = ``level``: one rollout of the union of their calibration states, each certificate
+    from its own N trials through `certify_trials` (the one certification path, as in `verify`), or restored."""
+    from toolbox.filters import make_filter
+
+    V, h_L, adversary = networks
+    t0 = time.perf_counter()
+    flt = make_filter(sc, settings.filter, level=level, fallback=settings.fallback)
+    store = _checkpoint(checkpoints, settings, sc, flt, adversary, h_L, level)
+    restored = {method: store.load_certificate(method) for method in METHODS}
+    if all(c is not None for c in restored.values()):
+        log(f"δ = {level:g}: DirectCP and JIST certificates restored from {store.directory}")
+        return {method: c for method, c in restored.items() if c is not None}
+    regions = {"directcp": SafeSetRegion(V, level), "jist": TrustedInferenceRegion(V, level, h_L)}
+    samples = {m: sample_region(sc, region, settings.n, settings.seed, progress=progress) for m, region in regions.items()}
+    union, idx_d, idx_j = _union(samples["directcp"].initial, samples["jist"].initial)
+    rollouts = rollout_in_shards(sc, flt, adversary, union, horizon=sc.horizon, shard_size=settings.shard_size,
+                                 executor=executor, progress=progress, checkpoint=store)
+    check_safety_scores(rollouts)
+    elapsed = time.perf_counter() - t0
+    certificates: dict[str, Certificate] = {}
+    for method, rows in (("directcp", idx_d), ("jist", idx_j)):
+        old = restored[method]
+        if old is not None:
+            log(f"δ = {level:g}: {method} certificate restored from {store.directory}")
+            certificates[method] = old
+            continue
+        certificates[method] = certify_trials(
+            TrialCounts.of_rollouts(rollouts.select(rows)), region=regions[method], confidence=settings.confidence,
+            seed=settings.seed, horizon=sc.horizon, acceptance_rate=samples[method].acceptance_rate,
+            wall_time_s=elapsed, scenario=sc, safety_filter=flt, opponent=adversary)
+        store.save_certificate(certificates[method], method)
+    log(f"δ = {level:g}: DirectCP {certificates['directcp']}")
+    log(f"δ = {level:g}: JIST     {certificates['jist']}  ({len(union)} rollouts, {elapsed:.0f} s)")
+    return certificates
+
+
+def _rows(sweep: LevelSweep, rates) -> list[dict]:
+    """One row per (method, δ) of the grid: the certificate's counts beside the rejection rate."""
+    rows = []
+    for c in sweep.certificates:
+        rows.append({"method": c.method, "level": c.level, "k": c.n_failures, "coverage": c.coverage,
+                     "empirical_safe_rate": c.empirical_safe_rate, "inference_failures": c.n_inference_failures,
+                     "failures_with_inference_failure": c.n_failures_with_inference_failure,
+                     "acceptance_rate": c.acceptance_rate, "rejection_rate": rates.rate(c.method, c.level),
+                     "solver_failures": c.n_solver_failures})
+    return rows
 
 
 def locate_baselines(sweep: LevelSweep, rates, settings: StudySettings, certify_directcp
@@ -309,53 +322,35 @@ def _check_baseline_settings(settings: StudySettings) -> None:
         raise ValueError(f"baseline_max_steps must be a non-negative integer, got {settings.baseline_max_steps!r}")
 
 
-def _directcp_certifier(sc, settings: StudySettings, progress: bool, log, checkpoints: Path | None = None,
-                        executor=None):
-    """δ' -> the DirectCP certificate of the shipped filter at δ' (N, β and seed of the study), cached by δ'.
+def study_directcp_certifier(sc, settings: StudySettings, *, progress: bool = True, log=print,
+                             checkpoints: Path | None = None, executor=None) -> Callable[[float], Certificate]:
+    """δ' -> the DirectCP certificate of the study's filter at δ' (N, β, seed, shard size and opponent of the
+    study), cached by δ': `toolbox.conformal.studies.directcp_certifier`, that is `verify`, logged.
 
-    Rollouts run on ``executor`` (the study's pool; None: in this process).
-
-    With ``checkpoints``, each certificate (and its finished shards) is checkpointed like the grid's, so a
-    killed study does not redo a finished bisection step.
+    Rollouts run on ``executor`` (the study's pool; None: in this process). With ``checkpoints``, each
+    certificate (and its finished shards) is checkpointed by `verify` there, so a killed study does not redo
+    a finished bisection step.
     """
     from toolbox.filters import make_filter
 
-    cache: dict[float, Certificate] = {}
-    _, h_L, adversary = _networks(sc, settings)
+    _, _, adversary = _networks(sc, settings)
+    certify = directcp_certifier(
+        sc, lambda level: make_filter(sc, settings.filter, level=level, fallback=settings.fallback),
+        n_samples=settings.n, confidence=settings.confidence, seed=settings.seed, opponent=adversary,
+        horizon=sc.horizon, shard_size=settings.shard_size, executor=executor, progress=progress,
+        keep_trials=False, checkpoint_dir=checkpoints)
+    logged: set[float] = set()
 
     def certify_directcp(level: float) -> Certificate:
-        if level in cache:
-            return cache[level]
-        t0 = time.perf_counter()
-        flt = make_filter(sc, settings.filter, level=level, fallback=settings.fallback)
-        store = None
-        if checkpoints is not None:
-            store = _checkpoint(checkpoints, settings, sc, flt, adversary, h_L, level)
-            store = store.child("baseline-directcp")
-            restored = store.load_certificate("directcp")
-            if restored is not None:
-                log(f"δ_baseline bisection, δ = {level:g}: DirectCP restored from {store.directory}")
-                cache[level] = restored
-                return restored
-        sample = sample_region(sc, SafeSetRegion(sc.value, level), settings.n, settings.seed, progress=progress)
-        rollouts = rollout_in_shards(sc, flt, adversary, sample.initial, horizon=sc.horizon,
-                                     shard_size=settings.shard_size, executor=executor, progress=progress,
-                                     checkpoint=store)
-        check_safety_scores(rollouts)
-        unsafe, inf_failed = rollouts.unsafe, rollouts.inference_failed
-        cache[level] = certify(
-            "directcp", level, settings.n, int(unsafe.sum()), settings.confidence, seed=settings.seed,
-            horizon=sc.horizon, acceptance_rate=sample.acceptance_rate, n_inference_failures=int(inf_failed.sum()),
-            n_failures_with_inference_failure=int((unsafe & inf_failed).sum()),
-            n_solver_failures=int((rollouts.solver_failures > 0).sum()), wall_time_s=time.perf_counter() - t0,
-            scenario=sc.name, filter=flt.describe(), opponent=_describe(adversary),
-            opponent_model=settings.opponent_model)
-        if store is not None:
-            store.save_certificate(cache[level], "directcp")
-        log(f"δ_baseline bisection, δ = {level:g}: DirectCP {cache[level]}")
-        return cache[level]
+        certificate = certify(level)
+        if level not in logged:
+            logged.add(level)
+            log(f"δ_baseline bisection, δ = {level:g}: DirectCP {certificate}")
+        return certificate
 
     return certify_directcp
+
+
 def _networks(sc, settings: StudySettings):
     """(V, h_L, opponent) the study certifies with: the shipped V, and the opponent model's h_L and opponent."""
     from toolbox.filters import make_filter
@@ -394,7 +389,7 @@ def compare_filters(sc, settings: StudySettings, *, executor=None, progress: boo
         with torch.no_grad():
             # every make_filter filter has its V as .value; the SafetyFilter protocol does not declare it
             inside = flt.value(initial.states) >= 0  # type: ignore[attr-defined]
-        entry: dict[str, Any] = {"opponent": _describe(opponent), "volume": float(inside.float().mean())}
+        entry: dict[str, Any] = {"opponent": describe(opponent), "volume": float(inside.float().mean())}
         for where, rows in (("all", torch.ones_like(inside)), ("omega0", inside)):
             entry[where] = _permissiveness(r, rows, sc.dt_s)
         out["filters"][kind] = entry
@@ -440,7 +435,7 @@ def _comparison_table(c: dict) -> str:
 
 def _checkpoint(root: Path, settings: StudySettings, sc, flt, adversary, h_L, level: float) -> CheckpointStore:
     """The checkpoint of one δ of the study: keyed by everything its two certificates depend on (not the workers)."""
-    identity = {"what": "study", "level": float(level), "n": settings.n, "confidence": settings.confidence,
+    identity = {"what": "study", "certificates": "with identity fields", "level": float(level), "n": settings.n, "confidence": settings.confidence,
                 "scenario": sc.name, "opponent_model": settings.opponent_model,
                 "seed": settings.seed, "shard_size": settings.shard_size, "horizon": sc.horizon,
                 "filter": flt.describe(), "fingerprint": fingerprint(sc, flt, adversary, h_L)}
