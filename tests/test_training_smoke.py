@@ -52,3 +52,115 @@ def test_work_dir_stages_are_keyed_by_their_inputs(tmp_path, monkeypatch):
                              scenarios.get("vehicle_pedestrian"), {"value": "x"})
     assert key != pipeline.stage_key("fallback", "smoke", pipeline.PRESETS["smoke"].with_seed(3).fallback, 3,
                                      scenarios.get("vehicle_pedestrian"), {"value": "y"})
+
+
+# ---- the stage table: declared inputs, checked before anything runs ----------------------------------------
+def test_every_stage_reads_only_stages_before_it():
+    from toolbox.synthesis.pipeline import OPTIONAL_STAGES, PRESETS, stage_table
+
+    table = stage_table(PRESETS["smoke"])
+    assert tuple(s.name for s in table) == STAGES + OPTIONAL_STAGES
+    for i, stage in enumerate(table):
+        assert set(stage.inputs) <= {s.name for s in table[:i]}, stage.name
+        assert stage.features or stage.name == "adversary_br", stage.name  # adversary_br copies the adversary
+
+
+def test_missing_inputs_are_named_before_any_stage_runs(tmp_path):
+    work = tmp_path / "work"
+    with pytest.raises(ValueError, match=r"stage fallback needs value: it is not among the stages of this run") as e:
+        train_all(preset="smoke", seed=3, work_dir=work, stages=("physical_value", "fallback", "adversary"),
+                  progress=False)
+    missing = str(e.value).splitlines()[1:]  # one line per missing input; physical_value is there
+    assert len(missing) == 2 and "stage adversary needs value" in missing[1]
+    assert list(work.iterdir()) == []  # nothing was trained, not even physical_value
+
+
+def test_a_missing_feature_set_is_named_before_any_stage_runs(tmp_path):
+    from toolbox.synthesis.pipeline import PRESETS
+
+    preset = PRESETS["smoke"].derive("smoke", "", inference_score={"features": "no_such_features"})
+    with pytest.raises(ValueError, match=r"stage inference_score reads the feature set 'no_such_features'"):
+        train_all(preset=preset, seed=3, work_dir=tmp_path, progress=False)
+    assert not (tmp_path / "value.safetensors").exists()
+
+
+def test_two_stages_shipping_as_one_artifact_are_refused(tmp_path):
+    with pytest.raises(ValueError, match=r"would all ship as \['adversary'\]"):
+        train_all(preset="smoke", seed=3, work_dir=tmp_path, out_dir=tmp_path / "out",
+                  stages=STAGES + ("adversary_br",), progress=False)
+
+
+# ---- presets: one base, overrides ----------------------------------------------------------------------
+def test_presets_are_the_full_preset_with_overrides():
+    import dataclasses
+
+    from toolbox.synthesis.pipeline import FULL, PRESETS
+
+    assert PRESETS["full"] is FULL
+    derived = FULL.derive("x", "a test", value={"width": 7}, fallback=dataclasses.replace(FULL.fallback, steps=3))
+    assert derived.value == dataclasses.replace(FULL.value, width=7) and derived.fallback.steps == 3
+    assert derived.physical_value == FULL.physical_value and (derived.name, derived.description) == ("x", "a test")
+    with pytest.raises(ValueError, match=r"unknown stage settings \['valu'\]"):
+        FULL.derive("x", "", valu={"width": 7})
+
+
+def test_overrides_reach_every_stage():
+    from toolbox.synthesis.pipeline import PRESETS
+
+    smoke = PRESETS["smoke"]
+    changed = smoke.with_overrides(seed=5, width=16, depth=1, time_budget_scale=0.5)
+    for name in ("value", "physical_value", "fallback", "physical_fallback", "adversary", "inference_score"):
+        s = getattr(changed, name)
+        assert (s.seed, s.width, s.depth) == (5, 16, 1), name
+    assert changed.value.time_budget_s == smoke.value.time_budget_s * 0.5
+    assert changed.adversary_br.time_budget_s == smoke.adversary_br.time_budget_s * 0.5
+    assert changed.adversary_br.seed == 5 and changed.name == "smoke"
+    assert smoke.with_overrides() == smoke
+    for bad in ({"width": 0}, {"depth": 1.5}, {"time_budget_scale": float("nan")}, {"time_budget_scale": -1.0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            smoke.with_overrides(**bad)
+
+
+# ---- the same inputs, the same keys and networks --------------------------------------------------------
+def test_shipped_cache_keys_are_recomputed_from_the_current_presets():
+    """Every shipped stage whose recorded settings are the current preset's gets the key it recorded."""
+    import dataclasses
+    from pathlib import Path
+
+    from toolbox.synthesis.pipeline import PRESETS, stage_key, stage_table
+
+    checked = 0
+    for meta_path in sorted((Path(__file__).resolve().parents[1] / "toolbox" / "artifacts").glob("*/*.json")):
+        meta = json.loads(meta_path.read_text())
+        if "cache_key" not in meta:
+            continue
+        table = {s.name: s for s in stage_table(PRESETS[meta["preset"]].with_seed(meta["seed"]))}
+        stage = table[meta_path.stem]
+        if json.loads(json.dumps(dataclasses.asdict(stage.settings))) != meta["settings"]:
+            continue  # trained with other settings (then its key differs by construction)
+        key = stage_key(stage.name, meta["preset"], stage.settings, meta["seed"], scenarios.get(meta["scenario"]),
+                        meta["inputs"])
+        assert key == meta["cache_key"], meta_path
+        checked += 1
+    assert checked >= 10
+
+
+def test_same_seed_same_networks(tmp_path):
+    """With iteration and step caps (and a constant γ) nothing depends on the wall clock: two runs with one
+    seed give bit-identical networks and cache keys."""
+    from toolbox.networks.artifacts import network_hash
+    from toolbox.synthesis.pipeline import PRESETS
+
+    caps = dict(time_budget_s=1e6, max_iterations=2, gamma_start=0.99, gamma_mid=0.99, gamma_end=0.99,
+                evaluate_every=2, evaluation_trials=8)
+    preset = PRESETS["smoke"].derive("smoke-capped", "", value=caps, fallback={"time_budget_s": 1e6})
+    sc = scenarios.get("vehicle_pedestrian")
+    runs = []
+    for work in (tmp_path / "a", tmp_path / "b"):
+        train_all(preset=preset, seed=2, work_dir=work, stages=("value", "fallback"), progress=False, command="t")
+        metas = {s: json.loads((work / f"{s}.json").read_text()) for s in ("value", "fallback")}
+        nets = {s: load_network(work / f"{s}.safetensors", sc.feature_function(m["spec"]["features"]))
+                for s, m in metas.items()}
+        runs.append({s: (network_hash(nets[s]), metas[s]["cache_key"]) for s in metas})
+    assert runs[0] == runs[1]
+    assert runs[0]["value"][1] != runs[0]["fallback"][1]

@@ -109,6 +109,29 @@ def _visited(scenario, safety_filter, adversary, initial: InitialStates, n: int,
     return InitialStates(z[rows[pick], cols[pick]], initial.true_types[rows[pick]], initial.n_drawn)
 
 
+@torch.no_grad()
+def _heldout_score(scenario, safety_filter, module: OpponentPolicyNetwork, heldout: InitialStates) -> tuple[float, float]:
+    """(safe rate, mean J clamped at 1) of the filter against ``module`` from the held-out starts: lower is stronger."""
+    module.eval()
+    r = rollout(scenario, safety_filter, module, heldout)
+    module.train()
+    return r.safe_rate, float(r.safety_score.clamp(max=1.0).mean())
+
+
+def _refit(net: OpponentPolicyNetwork, opt: torch.optim.Optimizer, X: torch.Tensor, U: torch.Tensor,
+           span: torch.Tensor, rng: np.random.Generator, settings: BestResponseSettings) -> float:
+    """``fit_steps`` Adam steps of the squared error to the labels (per unit of the control box), on the
+    features X (one-hot type appended); returns the last minibatch loss."""
+    loss = torch.tensor(float("nan"))
+    for _ in range(settings.fit_steps):
+        idx = torch.as_tensor(rng.integers(0, X.shape[0], settings.batch_size))
+        loss = (((net.squash(net.body(X[idx])) - U[idx].to(X.dtype)) / span) ** 2).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    return float(loss.detach())
+
+
 def train_best_response(scenario: InteractionScenario, safety_filter, warm_start: torch.nn.Module,
                         settings: BestResponseSettings = BestResponseSettings(), *, progress: bool = True,
                         log: Callable[[str], None] = print) -> tuple[OpponentPolicyNetwork, dict]:
@@ -143,50 +166,35 @@ def train_best_response(scenario: InteractionScenario, safety_filter, warm_start
     span = (scenario.opponent_control_high - scenario.opponent_control_low).to(scenario.dtype)
     opt = torch.optim.Adam(net.parameters(), lr=settings.learning_rate)
     fit_rng = np.random.default_rng(_stream(settings.seed, 3))
-
-    def score(module) -> tuple[float, float]:
-        module.eval()
-        with torch.no_grad():
-            r = rollout(scenario, safety_filter, module, heldout)
-        module.train()
-        return r.safe_rate, float(r.safety_score.clamp(max=1.0).mean())
-
-    best_rate, best_j = score(net)
+    best_rate, best_j = _heldout_score(scenario, safety_filter, net, heldout)
     best_state = copy.deepcopy(net.state_dict())
     history = [{"iteration": 0, "heldout_safe_rate": best_rate, "heldout_mean_J": best_j, "labels": 0}]
     log(f"best response: warm start, held-out safe rate {best_rate:.4f}")
-    zs, ts, us = [], [], []
+    xs, us = [], []  # the fit reads features (and the one-hot type), computed once per label
     label_wins = {m.name: 0 for m in members}
     for it in range(1, settings.iterations + 1):
         if time.perf_counter() - start > settings.time_budget_s:
             break
-        rng = np.random.default_rng(_stream(settings.seed, 4, it))
         initial = sample_region(scenario, region, settings.rollouts, _stream(settings.seed, 5, it),
                                 progress=False).initial
         net.eval()
-        visited = _visited(scenario, safety_filter, net, initial, settings.labels, rng)
+        visited = _visited(scenario, safety_filter, net, initial, settings.labels,
+                           np.random.default_rng(_stream(settings.seed, 4, it)))
         net.train()
         result = league.run(visited)
-        zs.append(visited.states)
-        ts.append(visited.true_types)
         us.append(result.best_response_actions())
         for name, c in result.wins:
             label_wins[name] += c
-        zs[-1] = net.feature_map(visited.states).to(net.low.dtype)  # the fit reads features, computed once
-        Z, Th, U = torch.cat(zs), torch.cat(ts), torch.cat(us)
-        X = torch.cat([Z, scenario.true_type_onehot(Th).to(Z.dtype)], dim=-1)
-        for _ in range(settings.fit_steps):
-            idx = torch.as_tensor(fit_rng.integers(0, Z.shape[0], settings.batch_size))
-            loss = (((net.squash(net.body(X[idx])) - U[idx].to(X.dtype)) / span) ** 2).mean()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-        rate, mean_j = score(net)
-        history.append({"iteration": it, "heldout_safe_rate": rate, "heldout_mean_J": mean_j, "labels": int(Z.shape[0]),
-                        "fit_loss": float(loss.detach()), "label_safe_rate": result.best_response.safe_rate,
+        features = net.feature_map(visited.states).to(net.low.dtype)
+        xs.append(torch.cat([features, scenario.true_type_onehot(visited.true_types).to(features.dtype)], dim=-1))
+        X, U = torch.cat(xs), torch.cat(us)
+        loss = _refit(net, opt, X, U, span, fit_rng, settings)
+        rate, mean_j = _heldout_score(scenario, safety_filter, net, heldout)
+        history.append({"iteration": it, "heldout_safe_rate": rate, "heldout_mean_J": mean_j, "labels": int(X.shape[0]),
+                        "fit_loss": loss, "label_safe_rate": result.best_response.safe_rate,
                         "wall_time_s": round(time.perf_counter() - start)})
         if progress:
-            log(f"best response: iteration {it}, {Z.shape[0]} labels, fit loss {float(loss.detach()):.4f}, "
+            log(f"best response: iteration {it}, {X.shape[0]} labels, fit loss {loss:.4f}, "
                 f"held-out safe rate {rate:.4f} (best {best_rate:.4f})")
         if (rate, mean_j) < (best_rate, best_j):
             best_rate, best_j, best_state = rate, mean_j, copy.deepcopy(net.state_dict())

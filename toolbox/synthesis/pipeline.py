@@ -110,7 +110,7 @@ class TrainingPreset:
             seed: seeds every stage.
             width: hidden width of every trained network (the best-response adversary copies the adversary's).
             depth: hidden layers of every trained network.
-            time_budget_scale: multiplies every stage's wall-clock budget ``time_budget_s``.
+            time_budget_scale: multiplies every stage's wall-clock budget ``time_budget_s`` (h_L has none).
 
         Raises:
             ValueError: a width or depth that is not a positive integer, or a scale that is not positive
@@ -128,7 +128,7 @@ class TrainingPreset:
             settings = getattr(preset, k)
             names = {f.name for f in dataclasses.fields(settings)}
             update = {n: v for n, v in network.items() if n in names}
-            if time_budget_scale is not None:
+            if time_budget_scale is not None and "time_budget_s" in names:  # h_L has no budget: N is fixed
                 update["time_budget_s"] = settings.time_budget_s * time_budget_scale
             changes[k] = dataclasses.replace(settings, **update)
         return dataclasses.replace(preset, **changes)

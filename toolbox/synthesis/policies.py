@@ -60,22 +60,56 @@ def _state_pool(scenario, value, n: int, rng: np.random.Generator) -> torch.Tens
     return z[(v > -0.5) & (v < 0.9)] if bool(((v > -0.5) & (v < 0.9)).sum() > 256) else z
 
 
+def _policy_spec(scenario: InteractionScenario, features: str, feature_map, settings, *, kind: str, low, high,
+                 extra_inputs: int = 0, **spec) -> NetworkSpec:
+    """The spec of an MLP policy reading ``feature_map`` (plus ``extra_inputs``), squashed into [low, high]."""
+    in_dim = int(feature_map(torch.zeros(1, scenario.state_dim, dtype=scenario.dtype)).shape[-1]) + extra_inputs
+    return NetworkSpec(kind=kind, features=features, input_dim=in_dim, output_dim=len(low), width=settings.width,
+                       depth=settings.depth, action_low=tuple(float(v) for v in low),
+                       action_high=tuple(float(v) for v in high), **spec)
+
+
+def _fallback_loss(scenario, value, bound: OpponentBound, actor, z: torch.Tensor, *, imitation: bool,
+                   separable) -> torch.Tensor:
+    """The warm start's loss (the squared distance to the greedy grid action, per unit of the control box), or
+    after it minus the worst-case successor value, clamped at 0.9 (beyond it there is nothing to gain)."""
+    if imitation:
+        with torch.no_grad():
+            target = minimax_grid(scenario, value, bound, z, ego_candidates(scenario, z),
+                                  separable=separable).best_ego_action
+        span = (scenario.ego_control_high - scenario.ego_control_low).to(z.dtype)
+        return (((actor(z) - target) / span) ** 2).mean()
+    with torch.no_grad():
+        cands, mask = bound.candidates(z)
+    succ = scenario.successors(z, actor(z), cands, check=False)  # (B, K, n), differentiable in u
+    v = value(succ.reshape(-1, z.shape[1])).reshape(z.shape[0], -1)
+    v = torch.where(mask, v, torch.full_like(v, 1e3))
+    return -v.amin(dim=1).clamp(max=0.9).mean()
+
+
+@torch.no_grad()
+def _fallback_quality(scenario, value, bound: OpponentBound, actor, rng: np.random.Generator) -> dict:
+    """How often the actor's worst-case successor value is at least the grid's max–min, on fresh states."""
+    z = _state_pool(scenario, value, 2048, rng)[:2048]
+    grid = minimax_grid(scenario, value, bound, z, ego_candidates(scenario, z))
+    cands, mask = bound.candidates(z)
+    v = value(scenario.successors(z, actor(z), cands, check=False).reshape(-1, z.shape[1])).reshape(z.shape[0], -1)
+    v_actor = torch.where(mask, v, torch.full_like(v, float("inf"))).amin(1)
+    return {"actor_minus_grid_mean": float((v_actor - grid.maxmin).mean()),
+            "actor_at_least_grid_rate": float((v_actor >= grid.maxmin - 1e-3).float().mean())}
+
+
 def train_fallback(scenario: InteractionScenario, value, bound: OpponentBound, features: str,
                    settings: FallbackSettings = FallbackSettings(), *, progress: bool = True,
                    log: Callable[[str], None] = print) -> tuple[PolicyNetwork, dict]:
     """Learn π^shield(z) ≈ argmax_{u_e} min_{u_o ∈ bound(z)} V(F(z, u_e, u_o))."""
     from tqdm.auto import tqdm
 
-
     torch.manual_seed(torch_seed(settings.seed, "fallback_init"))
     rng = generator(settings.seed, "fallback_data")
     feat = require(scenario, Trainable, purpose="train_fallback").feature_function(features)
-    in_dim = int(feat(torch.zeros(1, scenario.state_dim, dtype=scenario.dtype)).shape[-1])
-    spec = NetworkSpec(kind="policy", features=features, input_dim=in_dim, output_dim=scenario.ego_control_dim,
-                       width=settings.width, depth=settings.depth,
-                       action_low=tuple(float(v) for v in scenario.ego_control_low),
-                       action_high=tuple(float(v) for v in scenario.ego_control_high))
-    actor = PolicyNetwork(spec, feat)
+    actor = PolicyNetwork(_policy_spec(scenario, features, feat, settings, kind="policy",
+                                       low=scenario.ego_control_low, high=scenario.ego_control_high), feat)
     opt = torch.optim.Adam(actor.parameters(), lr=settings.learning_rate)
     pool = _state_pool(scenario, value, 8192, rng)
     value = value.requires_grad_(False)
@@ -88,22 +122,9 @@ def train_fallback(scenario: InteractionScenario, value, bound: OpponentBound, f
             break
         if step % 200 == 0:
             pool = _state_pool(scenario, value, 4096, rng)
-        idx = torch.as_tensor(rng.integers(0, pool.shape[0], settings.batch_size))
-        z = pool[idx]
-        if step < settings.imitation_steps:
-            with torch.no_grad():
-                grid = minimax_grid(scenario, value, bound, z, ego_candidates(scenario, z), separable=separable)
-                target = grid.best_ego_action
-            span = (scenario.ego_control_high - scenario.ego_control_low).to(z.dtype)
-            loss = (((actor(z) - target) / span) ** 2).mean()
-        else:
-            with torch.no_grad():
-                cands, mask = bound.candidates(z)
-            u = actor(z)
-            succ = scenario.successors(z, u, cands, check=False)  # (B, K, n), differentiable in u
-            v = value(succ.reshape(-1, z.shape[1])).reshape(z.shape[0], -1)
-            v = torch.where(mask, v, torch.full_like(v, 1e3))
-            loss = -v.amin(dim=1).clamp(max=0.9).mean()  # beyond 0.9 there is nothing to gain
+        z = pool[torch.as_tensor(rng.integers(0, pool.shape[0], settings.batch_size))]
+        loss = _fallback_loss(scenario, value, bound, actor, z, imitation=step < settings.imitation_steps,
+                              separable=separable)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -113,16 +134,7 @@ def train_fallback(scenario: InteractionScenario, value, bound: OpponentBound, f
             history.append({"step": step, "loss": float(loss.detach())})
     bar.close()
     actor.eval().requires_grad_(False)
-    # quality: how often the actor's worst-case successor value is at least the grid's
-    with torch.no_grad():
-        z = _state_pool(scenario, value, 2048, rng)[:2048]
-        grid = minimax_grid(scenario, value, bound, z, ego_candidates(scenario, z))
-        cands, mask = bound.candidates(z)
-        v = value(scenario.successors(z, actor(z), cands, check=False).reshape(-1, z.shape[1])).reshape(z.shape[0], -1)
-        v_actor = torch.where(mask, v, torch.full_like(v, float("inf"))).amin(1)
-        metrics = {"actor_minus_grid_mean": float((v_actor - grid.maxmin).mean()),
-                   "actor_at_least_grid_rate": float((v_actor >= grid.maxmin - 1e-3).float().mean()),
-                   "steps": step + 1}
+    metrics = {**_fallback_quality(scenario, value, bound, actor, rng), "steps": step + 1}
     log(f"fallback ({features}): {metrics}")
     return actor, {"metrics": metrics, "history": history}
 
@@ -179,6 +191,52 @@ def _greedy_dataset(scenario, safety_filter, n: int, rng: np.random.Generator) -
     return torch.cat(states), torch.cat(types), torch.cat(actions)
 
 
+def _imitate_greedy(adversary, opt, scenario, safety_filter, settings: AdversarySettings, rng: np.random.Generator,
+                    history: list, *, progress: bool, log: Callable[[str], None]) -> None:
+    """The warm start: regress onto the opponent's side of the learned game,
+    argmin_{u_o ∈ vertices of A*} V(F(z, φ(z), u_o)), along filtered rollouts against that greedy opponent."""
+    from tqdm.auto import tqdm
+
+    zs, ts, us = _greedy_dataset(scenario, safety_filter, settings.imitation_trajectories, rng)
+    span = (scenario.opponent_control_high - scenario.opponent_control_low).to(zs.dtype)
+    loss = torch.tensor(float("nan"))
+    for step in tqdm(range(settings.imitation_steps), desc="adversary warm start", disable=not progress):
+        idx = torch.as_tensor(rng.integers(0, zs.shape[0], 1024))
+        loss = (((adversary(zs[idx], ts[idx]) - us[idx]) / span) ** 2).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if step % 250 == 0:
+            history.append({"imitation_step": step, "loss": float(loss.detach())})
+    log(f"adversary warm start: {len(zs)} greedy samples, final imitation loss {float(loss.detach()):.4f}")
+
+
+def _closed_loop_margins(adversary, scenario, safety_filter, settings: AdversarySettings,
+                         rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """g_s along ``horizon`` steps of the filtered closed loop with gradient, (B, horizon + 1), from a random
+    time of an unperturbed rollout (so late phases are trained too); and the summed squared clip into A*."""
+    init = scenario.sample_initial_states(settings.batch_size, rng)
+    z, theta = init.states, init.true_types
+    warm = int(rng.integers(0, max(1, scenario.horizon - settings.horizon)))
+    with torch.no_grad():
+        for _ in range(warm):
+            u_e = safety_filter.filter(z, scenario.task_policy(z, check=False)).actions
+            z = scenario.step(z, u_e, scenario.project_to_true_type(z, theta, adversary(z, theta)), check=False)
+    margins = [shaped_margin(scenario.margin(z, check=False))]
+    outside = torch.zeros((), dtype=z.dtype)
+    for _ in range(settings.horizon):
+        u_task = scenario.task_policy(z, check=False)
+        with torch.no_grad():  # the switch decision is taken without gradient
+            keep = ~safety_filter.filter(z.detach(), u_task.detach()).intervened
+        u_e = torch.where(keep[:, None], u_task, safety_filter.fallback(z))
+        raw = adversary(z, theta)
+        u_o = scenario.project_to_true_type(z, theta, raw)
+        outside = outside + ((raw - u_o) ** 2).sum(-1).mean()  # keeps a gradient where the clip is active
+        z = scenario.step(z, u_e, u_o, check=False)
+        margins.append(shaped_margin(scenario.margin(z, check=False)))
+    return torch.stack(margins, 1), outside
+
+
 def train_adversary(scenario: InteractionScenario, safety_filter, settings: AdversarySettings = AdversarySettings(),
                     *, progress: bool = True, log: Callable[[str], None] = print
                     ) -> tuple[OpponentPolicyNetwork, dict]:
@@ -193,29 +251,14 @@ def train_adversary(scenario: InteractionScenario, safety_filter, settings: Adve
     torch.manual_seed(torch_seed(settings.seed, "adversary_init"))
     rng = generator(settings.seed, "adversary_data")
     feat = require(scenario, Trainable, purpose="train_adversary").feature_function("belief_features")
-    in_dim = int(feat(torch.zeros(1, scenario.state_dim, dtype=scenario.dtype)).shape[-1]) + scenario.n_types
-    spec = NetworkSpec(kind="opponent_policy", features="belief_features", input_dim=in_dim,
-                       output_dim=scenario.opponent_control_dim, width=settings.width, depth=settings.depth,
-                       action_low=tuple(float(v) for v in scenario.opponent_control_low),
-                       action_high=tuple(float(v) for v in scenario.opponent_control_high),
-                       n_types=scenario.n_types)
-    adversary = OpponentPolicyNetwork(spec, feat)
+    adversary = OpponentPolicyNetwork(_policy_spec(scenario, "belief_features", feat, settings, kind="opponent_policy",
+                                                   low=scenario.opponent_control_low,
+                                                   high=scenario.opponent_control_high,
+                                                   extra_inputs=scenario.n_types, n_types=scenario.n_types), feat)
     opt = torch.optim.Adam(adversary.parameters(), lr=settings.learning_rate)
-    fallback = safety_filter.fallback
-    history = []
+    history: list = []
     if settings.imitation_trajectories > 0:
-        # warm start: the opponent's side of the learned game, argmin_{u_o ∈ vertices of A*} V(F(z, φ(z), u_o))
-        zs, ts, us = _greedy_dataset(scenario, safety_filter, settings.imitation_trajectories, rng)
-        span = (scenario.opponent_control_high - scenario.opponent_control_low).to(zs.dtype)
-        for step in tqdm(range(settings.imitation_steps), desc="adversary warm start", disable=not progress):
-            idx = torch.as_tensor(rng.integers(0, zs.shape[0], 1024))
-            loss = (((adversary(zs[idx], ts[idx]) - us[idx]) / span) ** 2).mean()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            if step % 250 == 0:
-                history.append({"imitation_step": step, "loss": float(loss.detach())})
-        log(f"adversary warm start: {len(zs)} greedy samples, final imitation loss {float(loss.detach()):.4f}")
+        _imitate_greedy(adversary, opt, scenario, safety_filter, settings, rng, history, progress=progress, log=log)
     start = time.perf_counter()
     bar = tqdm(total=settings.steps, desc="adversary", disable=not progress)
     tau = settings.softmin_temperature
@@ -223,28 +266,7 @@ def train_adversary(scenario: InteractionScenario, safety_filter, settings: Adve
     for step in range(settings.steps):
         if time.perf_counter() - start > settings.time_budget_s:
             break
-        init = scenario.sample_initial_states(settings.batch_size, rng)
-        z, theta = init.states, init.true_types
-        # start at a random time of an unperturbed filtered rollout, so late phases are trained too
-        warm = int(rng.integers(0, max(1, scenario.horizon - settings.horizon)))
-        with torch.no_grad():
-            for _ in range(warm):
-                u_e = safety_filter.filter(z, scenario.task_policy(z, check=False)).actions
-                u_o = scenario.project_to_true_type(z, theta, adversary(z, theta))
-                z = scenario.step(z, u_e, u_o, check=False)
-        margins = [shaped_margin(scenario.margin(z, check=False))]
-        outside = torch.zeros((), dtype=z.dtype)
-        for _ in range(settings.horizon):
-            u_task = scenario.task_policy(z, check=False)
-            with torch.no_grad():
-                keep = ~safety_filter.filter(z.detach(), u_task.detach()).intervened
-            u_e = torch.where(keep[:, None], u_task, fallback(z))
-            raw = adversary(z, theta)
-            u_o = scenario.project_to_true_type(z, theta, raw)
-            outside = outside + ((raw - u_o) ** 2).sum(-1).mean()  # keeps a gradient where the clip is active
-            z = scenario.step(z, u_e, u_o, check=False)
-            margins.append(shaped_margin(scenario.margin(z, check=False)))
-        g = torch.stack(margins, 1)
+        g, outside = _closed_loop_margins(adversary, scenario, safety_filter, settings, rng)
         soft_min = -tau * torch.logsumexp(-g / tau, dim=1)
         loss = soft_min.mean() + 0.01 * outside / settings.horizon
         opt.zero_grad(set_to_none=True)
