@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from toolbox.symbolic import lowering
-from toolbox.symbolic.lowering import interval_operations, lower, supported_operations
+from toolbox.symbolic import codegen
+from toolbox.symbolic.codegen import interval_operations, supported_operations
+from toolbox.symbolic.lowering import lower
 
 STRUCTURAL = {"OP_INPUT", "OP_OUTPUT", "OP_CONST", "OP_ASSIGN"}
 ROUNDING = 1e-12  # float64: relative slack for rounding in the bounds
@@ -73,7 +74,7 @@ CASES: dict[str, tuple[ca.SX, tuple[float, float], tuple[float, float]]] = {
 
 
 def operations_of(function: ca.Function) -> set[str]:
-    return {lowering._OPERATION_NAMES[function.instruction_id(k)] for k in range(function.n_instructions())}
+    return {codegen.OPERATION_NAMES[function.instruction_id(k)] for k in range(function.n_instructions())}
 
 
 def case_function(name: str) -> ca.Function:

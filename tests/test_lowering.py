@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from toolbox.symbolic import lowering
-from toolbox.symbolic.lowering import TorchFunction, lower, lower_cached, supported_operations
+from toolbox.symbolic import codegen
+from toolbox.symbolic.codegen import supported_operations
+from toolbox.symbolic.lowering import TorchFunction, lower, lower_cached
 
 VALUE_RTOL = 1e-12
 VALUE_ATOL = 1e-14
@@ -136,7 +137,7 @@ def softmax_function() -> ca.Function:
 
 def test_the_op_table_covers_every_operation_it_claims():
     lowered = lower(every_operation_function()).function
-    used = {lowering._OPERATION_NAMES[lowered.instruction_id(k)] for k in range(lowered.n_instructions())}
+    used = {codegen.OPERATION_NAMES[lowered.instruction_id(k)] for k in range(lowered.n_instructions())}
     assert supported_operations() - {"OP_ASSIGN"} <= used  # OP_ASSIGN: test_assign_copies_register_values
 
 
@@ -327,7 +328,7 @@ def test_assign_copies_register_values():
         def instruction_constant(self, k):
             return instructions[k][3]
 
-    program = lowering._SourceWriter(WithAssign()).write()
+    program = codegen.PointProgramWriter(WithAssign()).write()
     namespace = {"torch": torch}
     exec(program.source, namespace)
     constants = tuple(torch.tensor(c, dtype=torch.float64) for c in program.constants)
@@ -350,7 +351,7 @@ def test_unsupported_operation_is_named_at_lowering_time(monkeypatch):
     inner = ca.Function("inner", [x], [ca.cos(x)], {"never_inline": True})
     with pytest.raises(NotImplementedError, match=r"OP_CALL in function 'outer'"):
         lower(ca.Function("outer", [x], [inner(x) * 2]))
-    monkeypatch.delitem(lowering._OPERATION_TEMPLATES, "OP_SIN")
+    monkeypatch.delitem(codegen.OPERATION_TEMPLATES, "OP_SIN")
     with pytest.raises(NotImplementedError, match=r"unsupported CasADi operation OP_SIN in function 'sine'"):
         lower(ca.Function("sine", [x], [ca.sin(x) + 1]))
 

@@ -7,10 +7,10 @@ from toolbox._lazy import lazy_exports
 
 _LAZY_EXPORTS = {
     "TorchFunction": "lowering",
-    "interval_operations": "lowering",
+    "interval_operations": "codegen",
     "lower": "lowering",
     "lower_cached": "lowering",
-    "supported_operations": "lowering",
+    "supported_operations": "codegen",
 }
 
 __all__ = ["TorchFunction", "interval_operations", "lower", "lower_cached", "supported_operations"]
