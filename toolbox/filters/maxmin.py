@@ -2,8 +2,7 @@
 
 One kernel for the Isaacs equation's max–min (paper eq. 4), which value iteration
 (:mod:`toolbox.synthesis.value_iteration`) and the exact fallback (:mod:`toolbox.filters.fallback`)
-both evaluate. It lives in the filters layer so that filters need not import synthesis; synthesis
-re-exports it from :mod:`toolbox.synthesis.minimax`.
+both evaluate. It lives in the filters layer so that filters need not import synthesis.
 """
 
 from __future__ import annotations

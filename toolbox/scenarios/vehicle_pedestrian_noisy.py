@@ -12,7 +12,7 @@ the simulator's step. Everything the ego computes reads only the information par
 confidence signals): the networks' features, the inferred bound Û(z) (at (x_e, p̂_H)) and the
 successors F(z, u_e, u_o) that the filters' checks evaluate (predicted from p̂_H, see
 :meth:`VehiclePedestrianNoisy.successors`). The value iteration's Bellman backups
-(:func:`toolbox.synthesis.minimax.minimax_grid`) step the simulator's true state, over the same Û(z).
+(:func:`toolbox.filters.maxmin.minimax_grid`) step the simulator's true state, over the same Û(z).
 In the safety game the sensor error w is part of the opponent's action, inside the noise box; the
 sampled opponents used for certificates draw it at random with :class:`GaussianSensorOpponent`.
 """
