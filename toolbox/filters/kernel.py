@@ -138,7 +138,7 @@ def switch_decision(backend: NumericsBackend, actions: torch.Tensor, clipped: to
     """
     xp = backend.arrays
     u = xp.array(actions)
-    # 1. the switch rule's check (Sec. 3): min over u_o^k in Û(z) (eq. 5) of V(F(z, u, u_o^k)) (eq. 3) ≥ δ
+    # 1. the switch rule's check (Sec. 3): min over the bound's u_o^k (Û(z), eq. 5, or D) of V(F(z, u, u_o^k)) ≥ δ
     worst = backend.worst(None, u, level=level)
     passed = worst.passes(level)  # False where V is NaN or the bound is empty
     # 2. (gameplay) the veto of the imagined game, on rows that pass
@@ -185,7 +185,7 @@ def qp_decision(backend: NumericsBackend, task_actions: torch.Tensor, checked: t
     """
     xp = backend.arrays
     u_check, u_task = xp.array(checked), xp.array(task_actions)
-    # 1. the switch rule's check (Sec. 3) at u = clip(u_task): min over u_o^k in Û(z) (eq. 5) of V(F(z, u, u_o^k)) ≥ δ
+    # 1. the switch rule's check (Sec. 3) at u = clip(u_task): min over the bound's u_o^k of V(F(z, u, u_o^k)) ≥ δ
     worst = backend.worst(None, u_check, level=level)
     value = xp.copy(worst.value)  # per row, the worst case at the last action checked
     status = xp.statuses([(worst.empty, FilterStatus.EMPTY_BOUND), (worst.nan, FilterStatus.NAN_VALUE),
