@@ -82,6 +82,8 @@ nav:
           - toolbox.symbolic.blocks: api/symbolic-blocks.md
           - toolbox.symbolic.adapters and boxes: api/symbolic-adapters.md
           - toolbox.checks: api/checks.md
+          - toolbox.streams: api/streams.md
+          - toolbox.pools: api/pools.md
       - Dynamics:
           - toolbox.dynamics.system: api/dynamics-system.md
           - toolbox.dynamics.joint: api/dynamics-joint.md
@@ -125,9 +127,13 @@ nav:
           - toolbox.identity: api/identity.md
           - toolbox.conformal.regions: api/conformal-regions.md
           - toolbox.conformal.verify: api/conformal-verify.md
+          - toolbox.conformal.certification: api/conformal-certification.md
+          - toolbox.conformal.sampler: api/conformal-sampler.md
+          - toolbox.conformal.shards: api/conformal-shards.md
+          - toolbox.conformal.ray_executor: api/conformal-ray_executor.md
           - toolbox.conformal.checkpoint: api/conformal-checkpoint.md
           - toolbox.conformal.studies: api/conformal-studies.md
-          - toolbox.conformal.streams: api/conformal-streams.md
+          - toolbox.conformal.rejection: api/conformal-rejection.md
       - Synthesis:
           - toolbox.synthesis.value_iteration: api/synthesis-value_iteration.md
           - toolbox.synthesis.policies: api/synthesis-policies.md

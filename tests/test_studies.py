@@ -1,5 +1,6 @@
 """Studies over δ: the Bonferroni family confidence, δ_baseline, and rejection rates against closed forms."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -270,22 +271,34 @@ def test_the_study_table_and_json_show_how_delta_baseline_was_located(corridor):
         locate_baselines(sweep, rates, StudySettings(baseline_search="fit"), None)
 
 
-def test_the_study_certifier_matches_verify_at_an_off_grid_level():
-    """The extra DirectCP certificates of `toolbox study` are the ones `verify` computes (N, β, seed of the study)."""
+@pytest.mark.parametrize("opponent_model", ["typed", pytest.param("free", marks=pytest.mark.slow)])
+def test_study_certificates_are_the_ones_verify_computes_field_for_field(tmp_path, opponent_model):
+    """The certificates of `toolbox study` (a grid level's two, from the rollouts of the union of their states, and
+    a δ_baseline bisection step's) equal, field for field (wall time aside), the ones an independent `verify`
+    computes for the same settings and seed, and identify what they certify (the hashes of V, h_L and the opponent,
+    the thresholds, the numerics). `run_study` stores exactly what these two functions return."""
     from toolbox.filters import make_filter
-    from toolbox.study.case_study import StudySettings, _directcp_certifier
+    from toolbox.study.case_study import StudySettings, _certify_level, _networks, study_directcp_certifier
 
     sc = scenarios.get("vehicle_pedestrian")
-    settings = StudySettings(n=24, confidence=BETA, seed=2, workers=1, shard_size=24)
+    settings = StudySettings(n=6, confidence=BETA, seed=2, shard_size=4, workers=0, fallback="network",
+                             opponent_model=opponent_model)
     logged = []
-    certify_directcp = _directcp_certifier(sc, settings, False, logged.append)
-    extra = certify_directcp(0.15)
-    assert certify_directcp(0.15) is extra and len(logged) == 1  # cached
-    again = verify(sc, make_filter(sc, "switch", level=0.15), method="directcp", n_samples=24, confidence=BETA,
-                   seed=2, progress=False).certificate
-    assert (extra.method, extra.level, extra.n_samples, extra.confidence) == ("directcp", 0.15, 24, BETA)
-    assert (extra.n_failures, extra.violation, extra.acceptance_rate, extra.n_inference_failures) == (
-        again.n_failures, again.violation, again.acceptance_rate, again.n_inference_failures)
+    grid = _certify_level(sc, settings, 0.2, _networks(sc, settings), executor=None, checkpoints=tmp_path,
+                          progress=False, log=logged.append)
+    certify_directcp = study_directcp_certifier(sc, settings, progress=False, log=logged.append)
+    bisection = certify_directcp(0.25)
+    assert certify_directcp(0.25) is bisection and len(logged) == 3  # two grid lines, one bisection line (cached)
+    for study in (grid["directcp"], grid["jist"], bisection):
+        safety_filter = make_filter(sc, settings.filter, level=study.level, fallback=settings.fallback)
+        alone = verify(sc, safety_filter, method=study.method, n_samples=settings.n, confidence=BETA, seed=2,
+                       shard_size=5, opponent_model=opponent_model, progress=False).certificate
+        assert dataclasses.replace(study, wall_time_s=0.0) == dataclasses.replace(alone, wall_time_s=0.0), \
+            study.result_differences(alone)
+        expected = {"value_hash", "opponent_hash", "bound_thresholds", "backend", "dtype"}
+        if study.method == "jist":
+            expected |= {"inference_score_hash", "inference_threshold"}
+        assert set(study.identifies()) == expected, study.identifies()
 
 
 def test_cli_study_passes_the_baseline_search(monkeypatch, tmp_path):

@@ -292,3 +292,33 @@ def test_verify_command_prints_and_writes_the_certificate(tmp_path, capsys):
     with pytest.raises(SystemExit):
         parser.parse_args(["verify", "--method", "jist", "--level", "0.2", "--n-samples", "0", "--confidence", "0.1",
                            "--seed", "0"])
+
+
+def test_verify_command_defaults_to_a_worker_per_core_with_the_same_certificate(tmp_path, monkeypatch):
+    """``toolbox verify`` without ``--workers`` runs its shards on a pool of one process per available core, and its
+    certificate is the in-process one (``--workers 0``) bit for bit, wall time aside."""
+    import dataclasses
+
+    import toolbox.conformal.cli as conformal_cli
+
+    pools = []
+
+    def recording_pool(workers):
+        pools.append(workers)
+        return spawn_pool(workers)
+
+    from toolbox.pools import spawn_pool
+
+    monkeypatch.setattr(conformal_cli, "available_cores", lambda: 2)
+    monkeypatch.setattr(conformal_cli, "spawn_pool", recording_pool)
+    parser = argparse.ArgumentParser(prog="toolbox")
+    add_verify_command(parser.add_subparsers(dest="command", required=True))
+    command = ["verify", "--scenario", "corridor", "--method", "jist", "--level", "0.2", "--n-samples", "60",
+               "--confidence", "0.1", "--seed", "4", "--shard-size", "10", "--no-progress"]
+    certificates = {}
+    for name, extra in (("default", []), ("in process", ["--workers", "0"])):
+        args = parser.parse_args(command + extra + ["--json", str(tmp_path / f"{name}.json")])
+        assert args.run(args) == 0
+        certificates[name] = dataclasses.replace(Certificate.from_json(tmp_path / f"{name}.json"), wall_time_s=0.0)
+    assert pools == [2]  # the default made a pool of available_cores() workers; --workers 0 made none
+    assert certificates["default"] == certificates["in process"]

@@ -239,7 +239,7 @@ def sweep_levels(
     grid = check_levels(levels)
     names = _check_methods(methods)
     beta = check_open_unit(confidence, "confidence")
-    for reserved in ("method", "level", "return_rollouts"):
+    for reserved in ("method", "level"):
         if reserved in verify_options:
             raise ValueError(f"{reserved} is set by sweep_levels; do not pass it in verify_options")
     certificates = []
