@@ -228,7 +228,8 @@ def _value_stage(run: "TrainingRun", stage: Stage, networks: dict) -> tuple[torc
 
 
 def _fallback_stage(run: "TrainingRun", stage: Stage, networks: dict, *, value: str) -> tuple[torch.nn.Module, dict]:
-    bound = run.scenario.inferred_bound() if value == "value" else run.scenario.full_bound()
+    """π^shield of the value stage ``value``, against the opponent set that V was trained against."""
+    bound = run.scenario.inferred_bound() if getattr(run.preset, value).bound == "inferred" else run.scenario.full_bound()
     return train_fallback(run.scenario, networks[value], bound, stage.features[0], stage.settings,
                           progress=run.progress)
 
@@ -271,21 +272,25 @@ def stage_table(preset: TrainingPreset) -> tuple[Stage, ...]:
     p = preset
     h_l = (p.inference_score.features,)
     return (
-        Stage("value", p.value, (), (p.value.features,), _value_stage, "value"),
-        Stage("physical_value", p.physical_value, (), (p.physical_value.features,), _value_stage, "physical_value"),
-        Stage("fallback", p.fallback, ("value",), ("belief_features",), partial(_fallback_stage, value="value"),
-              "fallback"),
-        Stage("physical_fallback", p.physical_fallback, ("physical_value",), ("physical_features",),
-              partial(_fallback_stage, value="physical_value"), "physical_fallback"),
-        Stage("adversary", p.adversary, ("value", "fallback"), ("belief_features",), _adversary_stage, "adversary"),
-        Stage("inference_score", p.inference_score, ("value", "fallback", "adversary"), h_l,
-              partial(_inference_score_stage, free=False), "inference_score"),
+        Stage("value", p.value, inputs=(), features=(p.value.features,), trainer=_value_stage, artifact="value"),
+        Stage("physical_value", p.physical_value, inputs=(), features=(p.physical_value.features,),
+              trainer=_value_stage, artifact="physical_value"),
+        Stage("fallback", p.fallback, inputs=("value",), features=("belief_features",),
+              trainer=partial(_fallback_stage, value="value"), artifact="fallback"),
+        Stage("physical_fallback", p.physical_fallback, inputs=("physical_value",), features=("physical_features",),
+              trainer=partial(_fallback_stage, value="physical_value"), artifact="physical_fallback"),
+        Stage("adversary", p.adversary, inputs=("value", "fallback"), features=("belief_features",),
+              trainer=_adversary_stage, artifact="adversary"),
+        Stage("inference_score", p.inference_score, inputs=("value", "fallback", "adversary"), features=h_l,
+              trainer=partial(_inference_score_stage, free=False), artifact="inference_score"),
         # h_L labelled against the free model's deterministic adversary and the deployed (exact) filter
-        Stage("inference_score_free", p.inference_score, ("value", "fallback"), h_l,
-              partial(_inference_score_stage, free=True), "inference_score_free", optional=True, shipped_inputs=True),
-        # the best-response adversary (DAgger over the league), against this run's filter or the shipped one
-        Stage("adversary_br", p.adversary_br, ("value", "fallback", "adversary"), (), _best_response_stage,
-              "adversary", optional=True, shipped_inputs=True),
+        Stage("inference_score_free", p.inference_score, inputs=("value", "fallback"), features=h_l,
+              trainer=partial(_inference_score_stage, free=True), artifact="inference_score_free", optional=True,
+              shipped_inputs=True),
+        # the best-response adversary (DAgger over the league), against this run's filter or the shipped one; it
+        # copies its warm start's spec, so it reads the adversary's features
+        Stage("adversary_br", p.adversary_br, inputs=("value", "fallback", "adversary"), features=(),
+              trainer=_best_response_stage, artifact="adversary", optional=True, shipped_inputs=True),
     )
 
 
