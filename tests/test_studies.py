@@ -278,14 +278,13 @@ def test_study_certificates_are_the_ones_verify_computes_field_for_field(tmp_pat
     computes for the same settings and seed, and identify what they certify (the hashes of V, h_L and the opponent,
     the thresholds, the numerics). `run_study` stores exactly what these two functions return."""
     from toolbox.filters import make_filter
-    from toolbox.study.case_study import StudySettings, _certify_level, _networks, study_directcp_certifier
+    from toolbox.study.case_study import StudySettings, certify_level, study_directcp_certifier
 
     sc = scenarios.get("vehicle_pedestrian")
     settings = StudySettings(n=6, confidence=BETA, seed=2, shard_size=4, workers=0, fallback="network",
                              opponent_model=opponent_model)
     logged = []
-    grid = _certify_level(sc, settings, 0.2, _networks(sc, settings), executor=None, checkpoints=tmp_path,
-                          progress=False, log=logged.append)
+    grid = certify_level(sc, settings, 0.2, checkpoints=tmp_path, progress=False, log=logged.append)
     certify_directcp = study_directcp_certifier(sc, settings, progress=False, log=logged.append)
     bisection = certify_directcp(0.25)
     assert certify_directcp(0.25) is bisection and len(logged) == 3  # two grid lines, one bisection line (cached)

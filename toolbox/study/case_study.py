@@ -39,7 +39,7 @@ from toolbox.pools import spawn_pool
 from toolbox.scenarios.base import InitialStates
 from toolbox.scenarios.capabilities import ProvidesNetworks, require
 
-__all__ = ["StudySettings", "StudyResult", "run_study", "study_directcp_certifier", "QUICK", "FULL"]
+__all__ = ["StudySettings", "StudyResult", "run_study", "certify_level", "study_directcp_certifier", "QUICK", "FULL"]
 
 
 @dataclass(frozen=True)
@@ -203,9 +203,9 @@ def run_study(settings: StudySettings, out_dir: str | Path, *, progress: bool = 
     try:
         certificates: dict[tuple[str, float], Certificate] = {}
         for level in settings.levels:
-            certificates.update({(method, level): c for method, c in _certify_level(
-                sc, settings, level, networks, executor=executor, checkpoints=checkpoints, progress=progress,
-                log=log).items()})
+            certificates.update({(method, level): c for method, c in certify_level(
+                sc, settings, level, checkpoints=checkpoints, networks=networks, executor=executor,
+                progress=progress, log=log).items()})
         levels = tuple(sorted(settings.levels))
         sweep = LevelSweep(levels=levels, methods=METHODS,
                            certificates=tuple(certificates[(m, d)] for m in METHODS for d in levels),
@@ -228,13 +228,25 @@ def run_study(settings: StudySettings, out_dir: str | Path, *, progress: bool = 
     return result
 
 
-def _certify_level(sc, settings: StudySettings, level: float, networks: tuple, *, executor, checkpoints: Path,
-                   progress: bool, log) -> dict[str, Certificate]:
-    """DirectCP and JIST at δ = ``level``: one rollout of the union of their calibration states, each certificate
-    from its own N trials through `certify_trials` (the one certification path, as in `verify`), or restored."""
+def certify_level(sc, settings: StudySettings, level: float, *, checkpoints: Path, networks: tuple | None = None,
+                  executor=None, progress: bool = True, log=print) -> dict[str, Certificate]:
+    """The study's two certificates at δ = ``level``, ``{"directcp": …, "jist": …}``: one rollout of the union of
+    their calibration states, each certificate from its own N trials through `certify_trials` (the one
+    certification path, as in `verify`), or restored from ``checkpoints``.
+
+    Args:
+        sc: the scenario.
+        settings: N, β, seed, shard size, filter, fallback and opponent model of the study.
+        level: δ.
+        checkpoints: the study's checkpoint directory.
+        networks: (V, h_L, opponent) of the opponent model (default: the scenario's, as the study uses them).
+        executor: where the shards run (None: in this process).
+        progress: show progress bars.
+        log: called with one line per certificate.
+    """
     from toolbox.filters import make_filter
 
-    V, h_L, adversary = networks
+    V, h_L, adversary = _networks(sc, settings) if networks is None else networks
     t0 = time.perf_counter()
     flt = make_filter(sc, settings.filter, level=level, fallback=settings.fallback)
     store = _checkpoint(checkpoints, settings, sc, flt, adversary, h_L, level)
@@ -334,7 +346,7 @@ def study_directcp_certifier(sc, settings: StudySettings, *, progress: bool = Tr
     from toolbox.filters import make_filter
 
     _, _, adversary = _networks(sc, settings)
-    certify = directcp_certifier(
+    directcp_at = directcp_certifier(
         sc, lambda level: make_filter(sc, settings.filter, level=level, fallback=settings.fallback),
         n_samples=settings.n, confidence=settings.confidence, seed=settings.seed, opponent=adversary,
         horizon=sc.horizon, shard_size=settings.shard_size, executor=executor, progress=progress,
@@ -342,7 +354,7 @@ def study_directcp_certifier(sc, settings: StudySettings, *, progress: bool = Tr
     logged: set[float] = set()
 
     def certify_directcp(level: float) -> Certificate:
-        certificate = certify(level)
+        certificate = directcp_at(level)
         if level not in logged:
             logged.add(level)
             log(f"δ_baseline bisection, δ = {level:g}: DirectCP {certificate}")
