@@ -187,21 +187,42 @@ def qp_decision(backend: NumericsBackend, task_actions: torch.Tensor, checked: t
     u_check, u_task = xp.array(checked), xp.array(task_actions)
     # 1. the switch rule's check (Sec. 3) at u = clip(u_task): min over the bound's u_o^k of V(F(z, u, u_o^k)) ≥ δ
     worst = backend.worst(None, u_check, level=level)
-    value = xp.copy(worst.value)  # per row, the worst case at the last action checked
     status = xp.statuses([(worst.empty, FilterStatus.EMPTY_BOUND), (worst.nan, FilterStatus.NAN_VALUE),
-                          (xp.array(clipped), FilterStatus.TASK_CLIPPED)], otherwise=FilterStatus.TASK, like=value)
+                          (xp.array(clipped), FilterStatus.TASK_CLIPPED)], otherwise=FilterStatus.TASK, like=worst.value)
     # 2. the rows that fail it are projected (NaN rows compare False: they fall back)
     rows = xp.rows_where((worst.value < level) & ~worst.empty)
+    value, projected = worst.value, []  # per row the worst case at the last action checked; (rows, u*) accepted
+    if len(rows):  # 3.–5. in rounds
+        low, high = box
+        box_and_step = (low, high, inward_step(low, high, low.dtype) if step is None else step)
+        value, projected = _linearise_project_recheck(backend, rows, worst, u_check, u_task, status, level,
+                                                      box=box_and_step, offset=level + margin,
+                                                      rounds=1 + relinearisations, solve=solve,
+                                                      differentiable=differentiable)
+    # 6. apply: clip(u_task) where kept, u* where projected, π^shield wherever else the filter intervened
+    intervened = (status != FilterStatus.TASK) & (status != FilterStatus.TASK_CLIPPED)
+    overridden = xp.rows_where(intervened & (status != FilterStatus.PROJECTED))
+    if len(overridden):
+        projected.append((overridden, xp.cast(backend.fallback(overridden), u_check)))
+    filtered = _replace_rows(xp, u_check, projected, differentiable=differentiable)
+    return FilterOutput(actions=xp.tensor(filtered), intervened=xp.tensor(intervened),
+                        value=xp.tensor(xp.detach(value)), status=xp.tensor(status))
+
+
+def _linearise_project_recheck(backend: NumericsBackend, rows, worst: WorstCase, u_check, u_task, status, level: float,
+                               *, box: tuple, offset: float, rounds: int, solve, differentiable: bool):
+    """Steps 3–5 of :func:`qp_decision` on the rows that fail the check, for at most ``rounds`` rounds: each row
+    ends PROJECTED, QP_INFEASIBLE, QP_REJECTED or NAN_VALUE in ``status`` (updated in place).
+
+    Returns:
+        (the worst case at the last action checked per row of the batch, [(rows, u*) whose u* passed]).
+    """
+    xp = backend.arrays
+    value, projected = xp.copy(worst.value), []
     u_bar, at_u_bar = u_check[rows], worst.select(rows)  # the linearisation point and its worst candidate
-    low, high = box
-    box_and_step = (low, high, inward_step(low, high, low.dtype) if step is None else step)
-    projected = []  # (rows, u*) whose u* passed the true check
-    for _ in range(1 + relinearisations):
-        if not len(rows):
-            break
+    for _ in range(rounds):
         # 3. linearise V(F(z, u, u_o*)) ≥ δ + margin at ū: the halfspace a·u ≥ c
-        a, c = linearised_constraint(backend, rows, u_bar, at_u_bar, box_and_step, level + margin,
-                                     differentiable=differentiable)
+        a, c = linearised_constraint(backend, rows, u_bar, at_u_bar, box, offset, differentiable=differentiable)
         # 4. project: u* = argmin ‖u − u_task‖² over the box ∩ {a·u ≥ c}
         solution = solve(xp.tensor(u_task[rows]), xp.tensor(a), xp.tensor(c))
         qp = xp.array(solution.status)
@@ -221,14 +242,9 @@ def qp_decision(backend: NumericsBackend, task_actions: torch.Tensor, checked: t
         projected.append((rows[accepted], u_star[accepted]))
         retry = ~accepted & ~at_u_star.nan
         rows, u_bar, at_u_bar = rows[retry], u_star[retry], at_u_star.select(retry)
-    # 6. apply: clip(u_task) where kept, u* where projected, π^shield wherever else the filter intervened
-    intervened = (status != FilterStatus.TASK) & (status != FilterStatus.TASK_CLIPPED)
-    overridden = xp.rows_where(intervened & (status != FilterStatus.PROJECTED))
-    if len(overridden):
-        projected.append((overridden, xp.cast(backend.fallback(overridden), u_check)))
-    filtered = _replace_rows(xp, u_check, projected, differentiable=differentiable)
-    return FilterOutput(actions=xp.tensor(filtered), intervened=xp.tensor(intervened),
-                        value=xp.tensor(xp.detach(value)), status=xp.tensor(status))
+        if not len(rows):
+            break
+    return value, projected
 
 
 def _replace_rows(xp, actions, replacements, *, differentiable: bool):
