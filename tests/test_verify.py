@@ -284,7 +284,7 @@ def test_verify_command_prints_and_writes_the_certificate(tmp_path, capsys):
     path = tmp_path / "certificate.json"
     args = parser.parse_args(["verify", "--scenario", "corridor", "--method", "jist", "--level", "0.2",
                               "--n-samples", "500", "--confidence", "0.1", "--seed", "4", "--json", str(path),
-                              "--no-progress"])
+                              "--workers", "0", "--no-progress"])  # the default pool: the test at the end
     assert args.run(args) == 0
     written = Certificate.from_json(path)
     assert "JIST" in capsys.readouterr().out
