@@ -35,8 +35,8 @@ from typing import Mapping, Union
 
 import numpy as np
 
-__all__ = ["EVALUATION_STREAM", "SEED_LIMIT", "STREAMS", "STREAM_NAMESPACE", "check_seed", "generator", "stream",
-           "torch_seed"]
+__all__ = ["EVALUATION_STREAM", "SEED_LIMIT", "STREAMS", "STREAM_NAMESPACE", "check_seed", "generator",
+           "seed_sequence", "stream", "torch_seed"]
 
 SEED_LIMIT = 2**64
 """Seeds must be below this (see the module docstring: the seed fills exactly the 4-word pool)."""
@@ -82,6 +82,17 @@ def check_seed(seed: object, name: str = "seed") -> int:
     if value is None or not 0 <= value < SEED_LIMIT:
         raise ValueError(f"{name} must be an integer in [0, 2**64), got {seed!r}")
     return value
+
+
+def seed_sequence(seed: Union[int, np.random.SeedSequence]) -> np.random.SeedSequence:
+    """``seed`` as a SeedSequence: a SeedSequence itself, or the root ``SeedSequence(seed)`` of a checked integer seed.
+
+    Raises:
+        ValueError: if an integer seed is outside [0, 2**64).
+    """
+    if isinstance(seed, np.random.SeedSequence):
+        return seed
+    return np.random.SeedSequence(check_seed(seed))
 
 
 def stream(seed: Union[int, np.random.SeedSequence], name: str, *path: int) -> np.random.SeedSequence:
