@@ -178,7 +178,7 @@ def test_deterministic(sc, states):
 
 
 @pytest.mark.parametrize("argv", [["simulate"], ["evaluate"], ["study", "--out", "x"],
-                                  ["verify", "--method", "jist", "--delta", "0", "--n", "5", "--beta", "0.1",
+                                  ["verify", "--method", "jist", "--level", "0", "--n-samples", "5", "--confidence", "0.1",
                                    "--seed", "0"]])
 def test_cli_takes_fallback_and_gameplay(argv):
     from toolbox.cli import build_parser

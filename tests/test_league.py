@@ -170,7 +170,7 @@ def test_league_best_response_is_the_per_start_minimum(sc, flt):
 
 def test_cli_attack_runs_and_its_json_round_trips(tmp_path, capsys):
     out = tmp_path / "attack.json"
-    rc = main(["attack", "--n", "4", "--seed", "1", "--members", "nominal,constant,mpc_search", "--mpc-plans", "9",
+    rc = main(["attack", "--n-samples", "4", "--workers", "0", "--seed", "1", "--members", "nominal,constant,mpc_search", "--mpc-plans", "9",
                "--mpc-pieces", "2", "--json", str(out), "--no-progress"])
     assert rc == 0
     text = capsys.readouterr().out
@@ -184,10 +184,10 @@ def test_cli_attack_runs_and_its_json_round_trips(tmp_path, capsys):
 
 
 def test_cli_attack_rejects_unknown_members_and_filters(capsys):
-    assert main(["attack", "--n", "2", "--members", "nobody", "--no-progress"]) == 2
+    assert main(["attack", "--n-samples", "2", "--members", "nobody", "--no-progress"]) == 2
     assert "members" in capsys.readouterr().err
     with pytest.raises(SystemExit):
-        main(["attack", "--n", "2", "--filter", "bogus"])
+        main(["attack", "--n-samples", "2", "--filter", "bogus"])
 
 
 def test_seed_streams_come_from_spawn_keys():

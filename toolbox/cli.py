@@ -154,8 +154,7 @@ def _add_fallback_argument(p: argparse.ArgumentParser) -> None:
                         "one more candidate (default), or the fallback network alone")
 
 
-def add_opponent_model_argument(p: argparse.ArgumentParser) -> None:
-    """``--opponent-model {typed,free}`` (see :mod:`toolbox.rollout.opponents`)."""
+def _add_opponent_model_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument("--opponent-model", choices=("typed", "free"), default="typed",
                    help="typed (default): θ* ~ b_0 and the human is confined to A*(x); free: a deterministic "
                         "adversary anywhere in D (inference fails when it leaves Û, a function of z_0)")
@@ -216,7 +215,7 @@ def _add_simulate_command(sub: argparse._SubParsersAction) -> None:
                         "greedy: one-step argmin of the shipped V over the vertices of A*(x)")
     p.add_argument("--physical", action="store_true", help="use the physical-space baseline filter")
     p.add_argument("--scenario", default="vehicle_pedestrian", help="registered scenario (default: %(default)s)")
-    add_opponent_model_argument(p)
+    _add_opponent_model_argument(p)
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=_cmd_simulate)
@@ -249,7 +248,7 @@ def _add_study_command(sub: argparse._SubParsersAction) -> None:
                    help="where finished certificates and shards are saved, so a killed run resumes "
                         "(default: OUT/checkpoints)")
     _add_scenario_argument(p)
-    add_opponent_model_argument(p)
+    _add_opponent_model_argument(p)
     p.set_defaults(run=_cmd_study)
 
 
@@ -276,7 +275,7 @@ def _add_evaluate_command(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-physical", action="store_true", help="skip the physical baseline's rollouts")
     p.add_argument("--no-task-only", action="store_true", help="skip the unfiltered task policy's rollouts")
     _add_scenario_argument(p)
-    add_opponent_model_argument(p)
+    _add_opponent_model_argument(p)
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=_cmd_evaluate)
@@ -297,7 +296,7 @@ def _add_attack_command(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--adversary", default=None, metavar="FILE",
                    help="an opponent network (.safetensors) as the learned member instead of the shipped one")
     _add_scenario_argument(p)
-    add_opponent_model_argument(p)
+    _add_opponent_model_argument(p)
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=_cmd_attack)

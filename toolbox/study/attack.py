@@ -27,6 +27,7 @@ from toolbox.pools import available_cores, spawn_pool
 from toolbox.rollout.closed_loop import RolloutResult
 from toolbox.rollout.league import League, LeagueMember, MemberResult, ModelPredictiveSearch, default_members
 from toolbox.scenarios.base import InitialStates
+from toolbox.streams import check_seed
 
 __all__ = ["ATTACK_STREAM", "AttackReport", "MEMBER_GROUPS", "attack_stream", "member_outcomes", "run_attack",
            "select_members"]
@@ -45,9 +46,7 @@ MEMBER_GROUPS = {
 
 def attack_stream(seed: int, index: int) -> np.random.SeedSequence:
     """The ``index``-th stream of ``toolbox attack`` under ``seed``: SeedSequence(seed, spawn_key=(ATTACK_STREAM, index))."""
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
-    return np.random.SeedSequence(int(seed), spawn_key=(ATTACK_STREAM, int(index)))
+    return np.random.SeedSequence(check_seed(seed), spawn_key=(ATTACK_STREAM, int(index)))
 
 
 def select_members(members: list[LeagueMember], names: list[str] | tuple[str, ...] | None) -> list[LeagueMember]:
