@@ -190,18 +190,20 @@ def qp_decision(backend: NumericsBackend, task_actions: torch.Tensor, checked: t
     status = xp.statuses([(worst.empty, FilterStatus.EMPTY_BOUND), (worst.nan, FilterStatus.NAN_VALUE),
                           (xp.array(clipped), FilterStatus.TASK_CLIPPED)], otherwise=FilterStatus.TASK, like=worst.value)
     # 2. the rows that fail it are projected (NaN rows compare False: they fall back)
-    rows = xp.rows_where((worst.value < level) & ~worst.empty)
+    fails = (worst.value < level) & ~worst.empty
+    rows = xp.rows_where(fails)
     value, projected = worst.value, []  # per row the worst case at the last action checked; (rows, u*) accepted
     if len(rows):  # 3.–5. in rounds
         low, high = box
         box_and_step = (low, high, inward_step(low, high, low.dtype) if step is None else step)
-        value, projected = _linearise_project_recheck(backend, rows, worst, u_check, u_task, status, level,
-                                                      box=box_and_step, offset=level + margin,
-                                                      rounds=1 + relinearisations, solve=solve,
-                                                      differentiable=differentiable)
+        value = xp.copy(worst.value)
+        projected = _linearise_project_recheck(backend, rows, worst.select(fails), u_check, u_task, status, value, level,
+                                               box=box_and_step, offset=level + margin, rounds=1 + relinearisations,
+                                               solve=solve, differentiable=differentiable)
     # 6. apply: clip(u_task) where kept, u* where projected, π^shield wherever else the filter intervened
-    intervened = (status != FilterStatus.TASK) & (status != FilterStatus.TASK_CLIPPED)
-    overridden = xp.rows_where(intervened & (status != FilterStatus.PROJECTED))
+    # (statuses compare with the members' .value: against an IntEnum member numpy takes ~4× longer, per operation)
+    intervened = (status != FilterStatus.TASK.value) & (status != FilterStatus.TASK_CLIPPED.value)
+    overridden = xp.rows_where(intervened & (status != FilterStatus.PROJECTED.value))
     if len(overridden):
         projected.append((overridden, xp.cast(backend.fallback(overridden), u_check)))
     filtered = _replace_rows(xp, u_check, projected, differentiable=differentiable)
@@ -209,26 +211,27 @@ def qp_decision(backend: NumericsBackend, task_actions: torch.Tensor, checked: t
                         value=xp.tensor(xp.detach(value)), status=xp.tensor(status))
 
 
-def _linearise_project_recheck(backend: NumericsBackend, rows, worst: WorstCase, u_check, u_task, status, level: float,
-                               *, box: tuple, offset: float, rounds: int, solve, differentiable: bool):
-    """Steps 3–5 of :func:`qp_decision` on the rows that fail the check, for at most ``rounds`` rounds: each row
-    ends PROJECTED, QP_INFEASIBLE, QP_REJECTED or NAN_VALUE in ``status`` (updated in place).
+def _linearise_project_recheck(backend: NumericsBackend, rows, at_rows: WorstCase, u_check, u_task, status, value,
+                               level: float, *, box: tuple, offset: float, rounds: int, solve, differentiable: bool):
+    """Steps 3–5 of :func:`qp_decision` on the rows that fail the check (``at_rows``: the check's worst case there),
+    for at most ``rounds`` rounds. Updates, in place, ``status`` (each row ends PROJECTED, QP_INFEASIBLE,
+    QP_REJECTED or NAN_VALUE) and ``value`` (the worst case at the last action checked).
 
     Returns:
-        (the worst case at the last action checked per row of the batch, [(rows, u*) whose u* passed]).
+        [(rows, u*)] whose u* passed the true check.
     """
     xp = backend.arrays
-    value, projected = xp.copy(worst.value), []
-    u_bar, at_u_bar = u_check[rows], worst.select(rows)  # the linearisation point and its worst candidate
+    projected = []
+    u_bar, at_u_bar = u_check[rows], at_rows  # the linearisation point and its worst candidate
     for _ in range(rounds):
         # 3. linearise V(F(z, u, u_o*)) ≥ δ + margin at ū: the halfspace a·u ≥ c
         a, c = linearised_constraint(backend, rows, u_bar, at_u_bar, box, offset, differentiable=differentiable)
         # 4. project: u* = argmin ‖u − u_task‖² over the box ∩ {a·u ≥ c}
         solution = solve(xp.tensor(u_task[rows]), xp.tensor(a), xp.tensor(c))
         qp = xp.array(solution.status)
-        solved = (qp == QPStatus.OPTIMAL) | (qp == QPStatus.INACCURATE)  # the QP returned an action
-        status[rows] = xp.statuses([(qp == QPStatus.INFEASIBLE, FilterStatus.QP_INFEASIBLE),
-                                    (qp == QPStatus.NAN_INPUT, FilterStatus.NAN_VALUE),
+        solved = (qp == QPStatus.OPTIMAL.value) | (qp == QPStatus.INACCURATE.value)  # the QP returned an action
+        status[rows] = xp.statuses([(qp == QPStatus.INFEASIBLE.value, FilterStatus.QP_INFEASIBLE),
+                                    (qp == QPStatus.NAN_INPUT.value, FilterStatus.NAN_VALUE),
                                     (~solved, FilterStatus.QP_REJECTED)], otherwise=FilterStatus.PROJECTED, like=qp)
         rows, u_star = rows[solved], (solution.u if differentiable else xp.array(solution.u))[solved]
         if not len(rows):
@@ -244,7 +247,7 @@ def _linearise_project_recheck(backend: NumericsBackend, rows, worst: WorstCase,
         rows, u_bar, at_u_bar = rows[retry], u_star[retry], at_u_star.select(retry)
         if not len(rows):
             break
-    return value, projected
+    return projected
 
 
 def _replace_rows(xp, actions, replacements, *, differentiable: bool):

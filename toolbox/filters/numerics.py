@@ -145,6 +145,9 @@ class NumpyArrays:
     clamp = staticmethod(np.clip)
 
 
+_BOOL_DTYPES = (torch.bool, np.dtype(bool))
+
+
 @dataclass(frozen=True, eq=False)
 class WorstCase:
     """The worst case over the bound's candidates at R checked (state, action) rows.
@@ -174,7 +177,10 @@ class WorstCase:
         return (self.value >= level) & ~self.empty
 
     def select(self, index) -> "WorstCase":
-        """The rows ``index``: an integer index (or a bool mask), of the same array type as the fields."""
+        """The rows ``index``: an integer index or a bool mask, of the same array type as the fields (itself for a
+        mask that holds on every row)."""
+        if index.dtype in _BOOL_DTYPES and bool(index.all()):
+            return self
         pick = lambda x: x[index]  # noqa: E731
         return WorstCase(value=pick(self.value), argmin=pick(self.argmin), nan=pick(self.nan), empty=pick(self.empty),
                          certified=None if self.certified is None else pick(self.certified),
