@@ -71,6 +71,9 @@ nav:
       - Keep certificates from regressing in CI: howto/certificate-regression.md
       - Scale out verification: howto/scale-out.md
       - Retrain the networks: howto/retrain.md
+      - Export V and the switch filter to CasADi and C: howto/export.md
+      - Put the safety constraint inside an MPC: howto/mpc.md
+      - Run a filter in a gymnasium environment: howto/gymnasium.md
   - Results: results.md
   - Reliability: reliability.md
   - Provenance and validity at scale: provenance.md
@@ -103,6 +106,7 @@ nav:
           - toolbox.networks.modules: api/networks-modules.md
           - toolbox.networks.artifacts: api/networks-artifacts.md
           - toolbox.networks.bounds: api/networks-bounds.md
+          - toolbox.networks.export: api/networks-export.md
       - Filters:
           - toolbox.filters.protocol: api/filters-protocol.md
           - toolbox.filters.switch: api/filters-switch.md
@@ -134,6 +138,12 @@ nav:
           - toolbox.conformal.checkpoint: api/conformal-checkpoint.md
           - toolbox.conformal.studies: api/conformal-studies.md
           - toolbox.conformal.rejection: api/conformal-rejection.md
+      - Deployment:
+          - toolbox.deploy.casadi_filter: api/deploy-casadi_filter.md
+          - toolbox.deploy.casadi_intervals: api/deploy-casadi_intervals.md
+          - toolbox.deploy.codegen: api/deploy-codegen.md
+          - toolbox.deploy.mpc: api/deploy-mpc.md
+          - toolbox.deploy.gym: api/deploy-gym.md
       - Synthesis:
           - toolbox.synthesis.value_iteration: api/synthesis-value_iteration.md
           - toolbox.synthesis.policies: api/synthesis-policies.md

@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 
+from toolbox.deploy.cli import add_export_parser
 from toolbox.checks import nonnegative_int_argument as _nonnegative_int
 from toolbox.checks import positive_int_argument as _positive_int
 from toolbox.conformal.cli import add_verify_command
@@ -318,6 +319,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_evaluate_command(sub)
     _add_attack_command(sub)
     add_verify_command(sub)
+    add_export_parser(sub)
     for command in sub.choices.values():  # an option is its full name: a prefix such as --n is an error
         command.allow_abbrev = False
     return parser

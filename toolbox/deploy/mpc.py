@@ -54,7 +54,8 @@ import torch
 from toolbox.checks import check_positive_int
 from toolbox.filters import FilterOutput, FilterStatus, SafetyFilter, SwitchFilter, worst_successor_value
 from toolbox.filters.kernel import clip_to_box, control_box
-from toolbox.filters.protocol import check_level, run_filter
+from toolbox.checks import check_level
+from toolbox.filters.protocol import run_filter
 
 __all__ = ["MPCSettings", "MPCDecision", "MPCFilter", "make_mpc_filter", "SOLVED_STATUSES"]
 
