@@ -144,6 +144,7 @@ nav:
           - toolbox.deploy.codegen: api/deploy-codegen.md
           - toolbox.deploy.mpc: api/deploy-mpc.md
           - toolbox.deploy.gym: api/deploy-gym.md
+          - toolbox.deploy.identity: api/deploy-identity.md
       - Synthesis:
           - toolbox.synthesis.value_iteration: api/synthesis-value_iteration.md
           - toolbox.synthesis.policies: api/synthesis-policies.md

@@ -23,7 +23,8 @@ from gymnasium.utils.env_checker import check_env  # noqa: E402
 
 from toolbox import scenarios  # noqa: E402
 from toolbox.conformal import verify  # noqa: E402
-from toolbox.deploy.gym import SafetyFilterWrapper, ScenarioEnv, deployment_identity  # noqa: E402
+from toolbox.deploy.gym import SafetyFilterWrapper, ScenarioEnv  # noqa: E402
+from toolbox.deploy.identity import deployment_identity  # noqa: E402
 from toolbox.filters import SwitchFilter, VerifiedFilter, make_filter  # noqa: E402
 from toolbox.rollout import rollout  # noqa: E402
 from toolbox.rollout.opponents import free_adversary  # noqa: E402

@@ -35,6 +35,7 @@ import casadi as ca
 import numpy as np
 
 from toolbox.deploy.casadi_filter import SwitchFunctions, casadi_switch
+from toolbox.deploy.identity import deployment_identity, identity_mismatches
 from toolbox.filters import MaxMinFallback
 from toolbox.filters.numerics import batched_numerics
 from toolbox.identity import object_hash
@@ -147,10 +148,8 @@ class ExportIdentity:
             return cls(scenario=scenario, level=level, value_hash=value_hash, inference_score_hash="",
                        opponent_hash="", inference_threshold=None, bound_thresholds=bound_thresholds, backend=backend,
                        dtype=dtype, fallback_hash=object_hash(network), fallback=kind, filter=safety_filter.describe())
-        certified = {"scenario": (certificate.scenario, scenario), "level": (float(certificate.level), level),
-                     "value_hash": (certificate.value_hash, value_hash),
-                     "bound_thresholds": (tuple(float(t) for t in certificate.bound_thresholds), bound_thresholds)}
-        different = {k: pair for k, pair in certified.items() if pair[0] != pair[1]}
+        deployed = deployment_identity(safety_filter, scenario=safety_filter.scenario)
+        different = identity_mismatches(certificate, deployed)
         if different:
             raise ValueError("the certificate is not about this filter: " + "; ".join(
                 f"{k}: certificate {a!r}, filter {b!r}" for k, (a, b) in different.items()))

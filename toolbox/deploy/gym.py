@@ -29,16 +29,17 @@ except ImportError as error:  # pragma: no cover - exercised in a subprocess wit
         "toolbox.deploy.gym needs gymnasium, an optional dependency of the toolbox: install the deploy extra, "
         "pip install 'toolbox[deploy]' (or pip install gymnasium)") from error
 
+from toolbox.deploy.identity import as_certificate, deployment_identity, format_identity, identity_mismatches
 from toolbox.filters.protocol import FilterStatus
 from toolbox.filters.verified import REJECTED_STATUS, Rejected, VerifiedFilter
-from toolbox.identity import describe, object_hash
+from toolbox.identity import describe
 from toolbox.rollout.league import ModelPredictiveSearch
 from toolbox.rollout.opponents import NominalOpponent, confine, opponent_model_of
 from toolbox.scenarios.base import InteractionScenario
 from toolbox.scenarios.capabilities import ProvidesNetworks, require
 from toolbox.scenarios.validation import BELIEF_TOLERANCE
 
-__all__ = ["ScenarioEnv", "SafetyFilterWrapper", "deployment_identity", "identity_mismatches", "OPPONENT_NAMES"]
+__all__ = ["ScenarioEnv", "SafetyFilterWrapper", "OPPONENT_NAMES"]
 
 OPPONENT_NAMES = ("adversary", "nominal")
 """The opponents `ScenarioEnv` builds by name: the scenario's shipped adversary, or the nominal human."""
@@ -326,85 +327,6 @@ def _observation_bounds(scenario: InteractionScenario, dtype: np.dtype) -> tuple
     return low, high
 
 
-# ---- identity: is this the filter (and opponent) the certificate is about? -------------------------
-def deployment_identity(safety_filter, *, opponent: Any = None, scenario: Any = None) -> dict[str, Any]:
-    """What a certificate of ``safety_filter`` against ``opponent`` would record, computed as `verify` does.
-
-    Args:
-        safety_filter: the filter (a `VerifiedFilter` answers for the filter it deploys).
-        opponent: the opponent it runs against (None: left out).
-        scenario: the system (None: left out).
-
-    Returns:
-        ``{"scenario", "level", "value_hash", "bound_thresholds", "opponent_hash", "opponent_model"}``, the
-        keys of what was given: the name, δ, `toolbox.identity.object_hash` of V, the thresholds ε of the
-        filter's inferred bound (``()`` without one), the opponent's hash and its opponent model.
-    """
-    thresholds = getattr(getattr(safety_filter, "bound", None), "thresholds", None)
-    identity: dict[str, Any] = {
-        "level": float(safety_filter.level),
-        "value_hash": object_hash(getattr(safety_filter, "value", None)),
-        "bound_thresholds": tuple(float(t) for t in thresholds) if thresholds is not None else (),
-    }
-    if scenario is not None:
-        identity["scenario"] = str(getattr(scenario, "name", type(scenario).__name__))
-    if opponent is not None:
-        identity["opponent_hash"] = object_hash(opponent)
-        identity["opponent_model"] = opponent_model_of(opponent)
-    return identity
-
-
-def identity_mismatches(certificate, identity: dict[str, Any]) -> dict[str, tuple[Any, Any]]:
-    """The fields on which ``identity`` (from `deployment_identity`) differs from what ``certificate`` records.
-
-    A field the certificate does not record (a hash ``""``, thresholds ``()``, an empty scenario name: older
-    certificates) is not compared; δ and the opponent model always are.
-
-    Args:
-        certificate: a `toolbox.conformal.Certificate` or a `toolbox.conformal.Verification`.
-        identity: the deployment's identity.
-
-    Returns:
-        ``{field: (certified, deployed)}``, empty when they agree.
-    """
-    certificate = _as_certificate(certificate)
-    differences: dict[str, tuple[Any, Any]] = {}
-    for name, deployed in identity.items():
-        certified = getattr(certificate, name)
-        if name == "level":
-            same = math.isclose(float(certified), float(deployed), rel_tol=0.0, abs_tol=1e-12)
-        elif name == "bound_thresholds":
-            certified = tuple(certified)
-            same = not certified or (len(certified) == len(deployed) and all(
-                math.isclose(a, b, rel_tol=0.0, abs_tol=1e-12) for a, b in zip(certified, deployed)))
-        elif name == "opponent_model":
-            same = certified == deployed
-        else:  # a hash or the scenario name: compared where recorded
-            same = not certified or certified == deployed
-        if not same:
-            differences[name] = (certified, deployed)
-    return differences
-
-
-def _as_certificate(certificate):
-    inner = getattr(certificate, "certificate", None)
-    if inner is not None and hasattr(inner, "violation"):  # a Verification
-        return inner
-    if not hasattr(certificate, "violation") or not hasattr(certificate, "level"):
-        raise ValueError(f"certificate must be a toolbox.conformal.Certificate or Verification, got "
-                         f"{type(certificate).__name__}")
-    return certificate
-
-
-def _format_identity(identity: dict[str, Any]) -> str:
-    def value(name: str, v: Any) -> str:
-        if name.endswith("_hash"):
-            return (v[:16] + "…") if v else "(not recorded)"
-        return repr(v)
-
-    return "{" + ", ".join(f"{name}: {value(name, v)}" for name, v in identity.items()) + "}"
-
-
 class SafetyFilterWrapper(gymnasium.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray]):
     """Filters the actions of a `ScenarioEnv` (or of a wrapper around one) through a toolbox safety filter.
 
@@ -453,7 +375,7 @@ class SafetyFilterWrapper(gymnasium.Wrapper[np.ndarray, np.ndarray, np.ndarray, 
         self.safety_filter = safety_filter
         if certificate is None and isinstance(safety_filter, VerifiedFilter):
             certificate = safety_filter.certificate
-        self.certificate = None if certificate is None else _as_certificate(certificate)
+        self.certificate = None if certificate is None else as_certificate(certificate)
         if self.certificate is not None:
             identity = deployment_identity(safety_filter, opponent=base.opponent if check_opponent else None,
                                            scenario=base.scenario)
@@ -462,8 +384,8 @@ class SafetyFilterWrapper(gymnasium.Wrapper[np.ndarray, np.ndarray, np.ndarray, 
                 certified = {name: getattr(self.certificate, name) for name in identity}
                 raise ValueError(
                     f"SafetyFilterWrapper: the filter's identity differs from the certificate's in "
-                    f"{', '.join(differences)}: filter {_format_identity(identity)} vs certificate "
-                    f"{_format_identity(certified)}; wrap the filter (and opponent) that was verified, or verify "
+                    f"{', '.join(differences)}: filter {format_identity(identity)} vs certificate "
+                    f"{format_identity(certified)}; wrap the filter (and opponent) that was verified, or verify "
                     f"this one")
             if not isinstance(safety_filter, VerifiedFilter):  # a VerifiedFilter compares numerics itself
                 _warn_numerics(self.certificate, safety_filter)
