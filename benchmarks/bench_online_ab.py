@@ -8,6 +8,10 @@ calls of the shipped switch and QP filters (δ = ``--level``) at the first P_0 s
 and at the first where the filter intervenes (for the QP filter also the first whose projected action is
 accepted), and the median of 3 calls on a batch of 4000 P_0 states. The table gives, per case, the median over rounds of each
 tree's median, and the ratio this/other. Alternating the trees spreads the machine's noise over both.
+
+``--clock cpu`` times each call by the process's CPU time (``time.process_time``) instead of the wall clock: on a
+machine shared with other work (every measurement is one-threaded), wall-clock medians of the same tree can
+differ by 1.5× between rounds, CPU time much less.
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ import toolbox.scenarios as scenarios
 from toolbox.filters import QPFilter, SwitchFilter
 torch.set_num_threads(1)
 level, calls = float(sys.argv[1]), int(sys.argv[2])
+clock = time.process_time if sys.argv[3] == "cpu" else time.perf_counter
 sc = scenarios.get("vehicle_pedestrian")
 states = sc.sample_initial_states(200, np.random.default_rng(0)).states
 task = sc.task_policy(states)
@@ -46,26 +51,26 @@ for name, cls in (("switch", SwitchFilter), ("QP exact", QPFilter)):
             f(z, u)
         times = []
         for _ in range(calls):
-            start = time.perf_counter()
+            start = clock()
             f(z, u)
-            times.append(time.perf_counter() - start)
+            times.append(clock() - start)
         result[f"{name}, {case}"] = statistics.median(times) * 1e3
     big = sc.sample_initial_states(4000, np.random.default_rng(1)).states
     big_task = sc.task_policy(big)
     f(big, big_task)
     times = []
     for _ in range(3):
-        start = time.perf_counter()
+        start = clock()
         f(big, big_task)
-        times.append(time.perf_counter() - start)
+        times.append(clock() - start)
     result[f"{name}, batch of 4000"] = statistics.median(times) * 1e3
 print(json.dumps(result))
 """
 
 
-def measure(tree: Path, level: float, calls: int) -> dict:
+def measure(tree: Path, level: float, calls: int, clock: str) -> dict:
     env_python = sys.executable
-    out = subprocess.run([env_python, "-c", MEASURE, str(level), str(calls)], cwd=tree, capture_output=True,
+    out = subprocess.run([env_python, "-c", MEASURE, str(level), str(calls), clock], cwd=tree, capture_output=True,
                          text=True, check=True, env={"PYTHONPATH": str(tree), "PATH": "/usr/bin:/bin"})
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -76,6 +81,8 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3, help="alternating measurements per tree")
     parser.add_argument("--calls", type=int, default=300, help="one-state calls per measurement")
     parser.add_argument("--level", type=float, default=0.5992, help="δ (default: bench_filters.py's median)")
+    parser.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                        help="time calls by the wall clock or by the process's CPU time")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         other = Path(tmp) / "other"
@@ -84,13 +91,13 @@ def main() -> None:
         try:
             runs: dict[str, list[dict]] = {"this": [], "other": []}
             for _ in range(args.rounds):
-                runs["this"].append(measure(ROOT, args.level, args.calls))
-                runs["other"].append(measure(other, args.level, args.calls))
+                runs["this"].append(measure(ROOT, args.level, args.calls, args.clock))
+                runs["other"].append(measure(other, args.level, args.calls, args.clock))
         finally:
             subprocess.run(["git", "worktree", "remove", "--force", str(other)], cwd=ROOT, check=False,
                            capture_output=True)
-    print(f"one-state latency, median of {args.calls} calls, median over {args.rounds} alternating rounds "
-          f"(this checkout vs {args.against})")
+    print(f"one-state latency ({args.clock} clock), median of {args.calls} calls, median over {args.rounds} alternating "
+          f"rounds (this checkout vs {args.against})")
     print(f"  {'case':24s} {'this':>10s} {'other':>10s} {'this/other':>11s}")
     for case in runs["this"][0]:
         this = statistics.median(r[case] for r in runs["this"])
