@@ -192,7 +192,7 @@ def test_bad_inputs_raise(exported):
 
 def test_unsupported_filters_are_refused():
     noisy = scenarios.get("vehicle_pedestrian_noisy")
-    with pytest.raises(ValueError, match="overrides successors"):
+    with pytest.raises(ValueError, match="information view"):
         casadi_switch(make_filter(noisy, "switch", level=LEVEL))
     sc = scenarios.get("vehicle_pedestrian")
     with pytest.raises(ValueError, match="only a SwitchFilter"):

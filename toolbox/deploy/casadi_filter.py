@@ -112,6 +112,8 @@ def unsupported_reason(safety_filter) -> str | None:
         return (f"scenario {scenario.name!r} ({type(scenario).__name__}) overrides {', '.join(overridden)} in torch, "
                 "so the certified filter does not evaluate its CasADi joint_step and inferred_bound; its CasADi "
                 "path would not be the certified one")
+    if getattr(scenario, "declared_view", None) is not None:
+        return f"scenario {scenario.name!r} declares an information view, which this exporter does not compose yet"
     if safety_filter.refine_steps:
         return f"refine_steps={safety_filter.refine_steps}: opponent-set refinement runs in torch only"
     bound = safety_filter.bound

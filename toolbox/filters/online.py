@@ -6,6 +6,9 @@ by CasADi's virtual machine on float64 numpy buffers:
 
     Û(z) = {u_o^1, …, u_o^K} and its mask                   ``hypotheses.inferred_bound()`` (or D), eq. 5
     y_k(z, u) = (F(z, u, u_o^k); φ(F(z, u, u_o^k)))         F = ``system.joint_step()`` (eq. 3), φ = V's features
+
+both read the scenario's declared information view of z (``scenario.information_view``, composed here
+symbolically as the batched twins compose it; none: z itself).
     J(z, u, u_o) = ∂φ(F(z, u, u_o))/∂u                       CasADi's Jacobian, at u_o = u_o* only
 
 y is one SX Function of (z, u, u_o), its rows split by their structural dependence on u: the opponent
@@ -127,14 +130,17 @@ def _build_online_functions(scenario: InteractionScenario, features: ca.Function
     u = ca.SX.sym("u_e", system.ego.control_dim)
     u_o = ca.SX.sym("u_o", system.opponent.control_dim)
     eps = ca.SX.sym("thresholds", len(h.thresholds))
+    # what F and Û read: the scenario's declared information view of z, composed symbolically (none: z itself)
+    view = scenario.declared_view
+    z_view = z if view is None else view.call([z])[0]
     if full_box:  # D: its vertices and centre at every state
         low, high = (torch.tensor(b, dtype=torch.float64) for b in (system.opponent.control_low,
                                                                       system.opponent.control_high))
         points = box_vertices_and_centre(low, high).numpy()  # FullBound's points, in its order
         candidates, mask = ca.SX(ca.DM(points)), ca.SX(ca.DM.ones(points.shape[0]))
     else:  # Û(z), paper eq. 5
-        candidates, mask = h.inferred_bound().call([z[n_p:], z[:n_p], eps])
-    (z_next,) = system.joint_step().call([z, u, u_o])  # F(z, u_e, u_o), eq. 3
+        candidates, mask = h.inferred_bound().call([z_view[n_p:n_p + h.belief_dim], z_view[:n_p], eps])
+    (z_next,) = system.joint_step().call([z_view, u, u_o])  # F(view(z), u_e, u_o), eq. 3
     (phi,) = features.call([z_next])
     y = ca.vertcat(z_next, phi)
     ego_rows = np.unique(np.asarray(ca.jacobian_sparsity(y, u).row(), dtype=np.int64))

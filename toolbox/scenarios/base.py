@@ -27,10 +27,35 @@ from toolbox.symbolic.boxes import box_vertices_and_centre
 from toolbox.symbolic.lowering import lower
 
 __all__ = ["InteractionScenario", "InitialStates", "OpponentBound", "InferredBound", "FullBound", "candidate_box",
-           "box_vertices_and_centre", "compact_candidates", "compile_default"]
+           "box_vertices_and_centre", "compact_candidates", "compile_default", "identity_view",
+           "check_information_view"]
 
 
 COMPILE_ENVIRONMENT_VARIABLE = "TOOLBOX_COMPILE"
+
+
+def identity_view(state_dim: int) -> ca.Function:
+    """The default information view: z -> z (F and Û read the state itself)."""
+    z = ca.SX.sym("z", state_dim)
+    return ca.Function("information_view", [z], [z], ["z"], ["z_view"])
+
+
+def check_information_view(view, state_dim: int) -> ca.Function | None:
+    """``view`` if it is a CasADi Function z -> z of size ``state_dim`` (one input, one output), or None for None.
+
+    Raises:
+        ValueError: naming ``information_view`` and the expected shape.
+    """
+    if view is None:
+        return None
+    if not isinstance(view, ca.Function):
+        raise ValueError(f"information_view must be a casadi.Function z -> z or None, got {type(view).__name__}")
+    if (view.n_in() != 1 or view.n_out() != 1 or view.numel_in(0) != state_dim or view.numel_out(0) != state_dim
+            or view.size2_in(0) != 1 or view.size2_out(0) != 1):
+        raise ValueError(f"information_view must map one ({state_dim}, 1) input to one ({state_dim}, 1) output, got "
+                         f"{view.n_in()} inputs {[view.size_in(i) for i in range(view.n_in())]} and {view.n_out()} "
+                         f"outputs {[view.size_out(i) for i in range(view.n_out())]}")
+    return view
 
 
 def compile_default() -> bool:
@@ -84,6 +109,21 @@ class InteractionScenario(abc.ABC):
         device: of states and numerics.
         compile: fuse the lowered programs with ``torch.compile`` (:func:`~toolbox.symbolic.lowering.lower`);
             ``None`` (default) reads ``TOOLBOX_COMPILE`` once, here (:func:`compile_default`).
+        information_view: what F and Û read, a CasADi Function z -> z of the same size (``None``, the
+            default: the identity, z itself). Composed into every place F and Û are evaluated for a
+            decision: :meth:`successors`, :meth:`successors_grid`, :meth:`ego_successors`,
+            :meth:`opponent_successors`, the interval twins (:meth:`successor_box`,
+            :meth:`opponent_successor_interval`), :meth:`opponent_candidates`, :meth:`in_inferred_bound`,
+            :meth:`plausible_types`, :meth:`type_boxes` (so :meth:`inferred_bounding_box` and
+            :meth:`project_to_inferred_bound`), and, symbolically, the one-state CasADi backend
+            (:mod:`toolbox.filters.online`). The simulator's :meth:`step`, the margin g, π_task, the true
+            type box A*(x) and its projection read the raw state z. A scenario whose sensor is noisy declares
+            here that the ego predicts from its estimate (e.g. the estimated human position in place of the
+            true one).
+
+    Raises:
+        ValueError: ``information_view`` is not a CasADi Function of one input and one output of size
+            ``state_dim``.
     """
 
     name: str = "scenario"
@@ -98,6 +138,7 @@ class InteractionScenario(abc.ABC):
         dtype: torch.dtype = torch.float32,
         device: str | torch.device = "cpu",
         compile: bool | None = None,
+        information_view: ca.Function | None = None,
     ) -> None:
         if horizon <= 0:
             raise ValueError(f"horizon must be positive, got {horizon}")
@@ -111,6 +152,9 @@ class InteractionScenario(abc.ABC):
         if compile is not None and not isinstance(compile, bool):
             raise ValueError(f"compile must be True, False or None (the TOOLBOX_COMPILE default), got {compile!r}")
         self.compiled = compile_default() if compile is None else compile
+        self.declared_view = check_information_view(information_view, system.state_dim)
+        # the identity is not composed at all: the scenarios without a view keep their numerics bit for bit
+        self._view = None if self.declared_view is None else self.lower(self.declared_view)
         self._joint_step = self.lower(system.joint_step())
         self._ego_step = self.lower(system.ego_step())
         self._opponent_step = self.lower(system.opponent_step())
@@ -135,7 +179,20 @@ class InteractionScenario(abc.ABC):
 
         return ScenarioDeclaration(name=self.name, system=self.system, margin=self.margin_function,
                                    task_policy=self.task_policy_function, draw_prior=self.draw_prior,
-                                   horizon=self.horizon, task_completed=self.task_completed)
+                                   horizon=self.horizon, task_completed=self.task_completed,
+                                   information_view=self.declared_view)
+
+    @property
+    def information_view(self) -> ca.Function:
+        """What F and Û read: the declared CasADi Function z -> z, or the identity if none was declared."""
+        return self.declared_view if self.declared_view is not None else identity_view(self.state_dim)
+
+    def information_states(self, states: torch.Tensor) -> torch.Tensor:
+        """The information view of ``states`` (…, n) -> (…, n): what F and Û read (``states`` itself when
+        the scenario declares no view). No input checks."""
+        if self._view is None:
+            return states
+        return outputs(self._view(states))[0]
 
     def lower(self, function: ca.Function):
         """``function`` lowered to torch, fused with ``torch.compile`` if the scenario was built with
@@ -256,6 +313,7 @@ class InteractionScenario(abc.ABC):
                 raise ValueError(f"ego_actions must be (B, m_e) and opponent_actions (B, K, m_o), got "
                                  f"{tuple(ego_actions.shape)} and {tuple(opponent_actions.shape)}")
         B, K = opponent_actions.shape[:2]
+        states = self.information_states(states)
         ego_next = outputs(self._ego_step(states, ego_actions))[0]
         opp_next = outputs(self._opponent_step(states[:, None, :], opponent_actions))[0]
         return torch.cat([ego_next[:, None, :].expand(B, K, ego_next.shape[-1]), opp_next], dim=-1)
@@ -276,6 +334,7 @@ class InteractionScenario(abc.ABC):
             self._box_twins = (lower(self.system.opponent.step), lower(self.system.belief_step_bounds()))
         opponent_step, belief_bounds = self._box_twins
         ne, np_ = self.system.ego.state_dim, self.physical_dim
+        states = self.information_states(states)
         ego_next = outputs(self._ego_step(states, ego_actions))[0]
         opp_lo, opp_hi = opponent_step.interval(states[..., ne:np_], (opponent_low, opponent_high))
         b_lo, b_hi = outputs(belief_bounds(states, opponent_low, opponent_high))
@@ -284,19 +343,19 @@ class InteractionScenario(abc.ABC):
     def ego_successors(self, states: torch.Tensor, ego_actions: torch.Tensor) -> torch.Tensor:
         """The ego block of F(z, u_e, ·): (…, n) and (…, m_e) -> (…, n_e); it does not depend on u_o.
         No input checks (a kernel for the layers above, e.g. the max–min grid)."""
-        return outputs(self._ego_step(states, ego_actions))[0]
+        return outputs(self._ego_step(self.information_states(states), ego_actions))[0]
 
     def opponent_successors(self, states: torch.Tensor, opponent_actions: torch.Tensor) -> torch.Tensor:
         """The rest of F(z, ·, u_o), the human and the belief: (…, n) and (…, m_o) -> (…, n − n_e); it does
         not depend on u_e. No input checks."""
-        return outputs(self._opponent_step(states, opponent_actions))[0]
+        return outputs(self._opponent_step(self.information_states(states), opponent_actions))[0]
 
     def opponent_successor_interval(self, states: torch.Tensor, opponent_low: torch.Tensor,
                                     opponent_high: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The natural interval extension of :meth:`opponent_successors` over u_o in [opponent_low,
         opponent_high]: (…, n − n_e) low and high, the interval twin of F_opponent (its belief part is much
         looser than :meth:`successor_box`'s). No input checks."""
-        low, high = self._opponent_step.interval(states, (opponent_low, opponent_high))
+        low, high = self._opponent_step.interval(self.information_states(states), (opponent_low, opponent_high))
         return low, high
 
     def successors_grid(self, states: torch.Tensor, ego_actions: torch.Tensor, opponent_actions: torch.Tensor
@@ -304,6 +363,7 @@ class InteractionScenario(abc.ABC):
         """F for every (u_e^i, u_o^k) pair: (B, n), (B, I, m_e), (B, K, m_o) -> (B, I, K, n)."""
         B, I = ego_actions.shape[:2]
         K = opponent_actions.shape[1]
+        states = self.information_states(states)
         ego_next = outputs(self._ego_step(states[:, None, :], ego_actions))[0]  # (B, I, ne)
         opp_next = outputs(self._opponent_step(states[:, None, :], opponent_actions))[0]  # (B, K, n - ne)
         return torch.cat(
@@ -354,6 +414,7 @@ class InteractionScenario(abc.ABC):
                             ) -> tuple[torch.Tensor, torch.Tensor]:
         """Vertices and centres of the plausible type boxes: (B, K, m_o) and a (B, K) bool mask."""
         nb, np_ = self.system.hypotheses.belief_dim, self.physical_dim
+        states = self.information_states(states)
         cands, mask = outputs(self._candidates(states[..., np_:np_ + nb], states[..., :np_],
                                                 self._thresholds(thresholds)))
         K, m = mask.shape[-1], self.opponent_control_dim
@@ -383,6 +444,7 @@ class InteractionScenario(abc.ABC):
             self.check_states(states, beliefs=False)
             check_batch("opponent_actions", opponent_actions, self.opponent_control_dim)
         nb, np_ = self.system.hypotheses.belief_dim, self.physical_dim
+        states = self.information_states(states)
         (inside,) = outputs(self._contains(states[..., np_:np_ + nb], states[..., :np_], opponent_actions,
                                             self._thresholds(thresholds)))
         return inside[..., 0] > 0.5
@@ -390,12 +452,13 @@ class InteractionScenario(abc.ABC):
     def plausible_types(self, states: torch.Tensor, thresholds=None) -> torch.Tensor:
         """(B, n_types) bool: the joint types inside Û(z), i.e. b(θ_f) ≥ ε_f in every family."""
         nb, np_ = self.system.hypotheses.belief_dim, self.physical_dim
+        states = self.information_states(states)
         (mask,) = outputs(self._plausible(states[..., np_:np_ + nb], self._thresholds(thresholds)))
         return mask > 0.5
 
     def type_boxes(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, n_types, m_o) low and high corners of every U_θ(x)."""
-        low, high = outputs(self._type_box(states[..., :self.physical_dim]))
+        low, high = outputs(self._type_box(self.information_states(states)[..., :self.physical_dim]))
         m, n = self.opponent_control_dim, self.n_types
         return (low.reshape(*low.shape[:-1], m, n).transpose(-1, -2),
                 high.reshape(*high.shape[:-1], m, n).transpose(-1, -2))

@@ -8,6 +8,7 @@
         draw_prior=draw,               # P_0 before its rejection on g: (n, rng) -> (z_0 (n, n_z), θ* (n,))
         horizon=100,                   # T
         task_completed=done,           # (B, n_z) -> (B,) bool
+        information_view=None,         # optional: what F and Û read, z -> z (CasADi Function; default the identity)
     )
     scenario = DeclaredScenario(declaration)          # the batched numerics every layer above uses
 
@@ -28,7 +29,7 @@ import numpy as np
 import torch
 
 from toolbox.dynamics.joint import InteractionSystem
-from toolbox.scenarios.base import InteractionScenario
+from toolbox.scenarios.base import InteractionScenario, check_information_view
 
 __all__ = ["ScenarioDeclaration", "DeclaredScenario"]
 
@@ -46,6 +47,9 @@ class ScenarioDeclaration:
         draw_prior: P_0 before its rejection on g, ``(n, numpy Generator) -> (z_0 (n, n_z), θ* (n,))`` numpy arrays.
         horizon: T, the number of steps of a trial.
         task_completed: ``(B, n_z) states -> (B,) bool``, the task is complete.
+        information_view: what F and Û read, a CasADi Function z -> z of size n_z, or None (the default: the
+            identity). Every backend composes it into F and Û (see
+            :class:`~toolbox.scenarios.base.InteractionScenario`); the simulator's step and g read z itself.
 
     Raises:
         ValueError: naming the field that is missing or of the wrong kind.
@@ -58,6 +62,7 @@ class ScenarioDeclaration:
     draw_prior: Callable[[int, np.random.Generator], tuple[np.ndarray, np.ndarray]]
     horizon: int
     task_completed: Callable[[torch.Tensor], torch.Tensor]
+    information_view: ca.Function | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -75,6 +80,7 @@ class ScenarioDeclaration:
                 raise ValueError(f"{field} must be callable, got {type(getattr(self, field)).__name__}")
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, (int, np.integer)) or self.horizon <= 0:
             raise ValueError(f"horizon must be a positive integer, got {self.horizon!r}")
+        check_information_view(self.information_view, int(self.system.state_dim))
 
     @property
     def hypotheses(self):
@@ -102,7 +108,8 @@ class DeclaredScenario(InteractionScenario):
         self._declaration = declaration
         self.name = declaration.name
         super().__init__(declaration.system, declaration.margin, declaration.task_policy,
-                         horizon=int(declaration.horizon), dtype=dtype, device=device, compile=compile)
+                         horizon=int(declaration.horizon), dtype=dtype, device=device, compile=compile,
+                         information_view=declaration.information_view)
 
     @property
     def declaration(self) -> ScenarioDeclaration:

@@ -9,10 +9,10 @@ w ~ N(0, σ² I) truncated to ±``noise_bound_sigmas`` σ, and tracks (p_H, v_H)
 
 The true p_H is kept for the margin g (safety is about the real human), the true type box A*(x) and
 the simulator's step. Everything the ego computes reads only the information part (x_e, p̂_H, b, L,
-confidence signals): the networks' features, the inferred bound Û(z) (at (x_e, p̂_H)) and the
-successors F(z, u_e, u_o) that the filters' checks evaluate (predicted from p̂_H, see
-:meth:`VehiclePedestrianNoisy.successors`). The value iteration's Bellman backups
-(:func:`toolbox.filters.maxmin.minimax_grid`) step the simulator's true state, over the same Û(z).
+confidence signals): the networks' features, and, through the declared information view
+(:func:`build_information_view`, composed by every backend), the inferred bound Û(z) (at (x_e, p̂_H))
+and the successors F(z, u_e, u_o) that the filters' checks, the exact fallback and the value
+iteration's Bellman backups (:func:`toolbox.filters.maxmin.minimax_grid`) evaluate (predicted from p̂_H).
 In the safety game the sensor error w is part of the opponent's action, inside the noise box; the
 sampled opponents used for certificates draw it at random with :class:`GaussianSensorOpponent`.
 """
@@ -36,7 +36,7 @@ from toolbox.symbolic.adapters import SingleOutput, outputs
 from toolbox.symbolic.lowering import lower
 
 __all__ = ["NoisySensorParameters", "VehiclePedestrianNoisy", "GaussianSensorOpponent", "build_tracker",
-           "build_sensed_system", "build_noisy_features", "NOISY_STATE_LAYOUT"]
+           "build_sensed_system", "build_noisy_features", "build_information_view", "NOISY_STATE_LAYOUT"]
 
 NOISY_STATE_LAYOUT: dict[str, slice] = {
     "ego": slice(0, 5), "ego_position": slice(0, 2), "human": slice(5, 7), "physical": slice(0, 7),
@@ -116,6 +116,13 @@ def _information_view(z: ca.SX) -> ca.SX:
     return ca.vertcat(z[0:5], z[18:20], z[7:18])
 
 
+def build_information_view() -> ca.Function:
+    """What F and Û read (the scenario's declared ``information_view``): z (34) with the true p_H replaced by
+    its estimate p̂_H, the state as the ego can know it; every other entry is z's own."""
+    z = ca.SX.sym("z", 34)
+    return ca.Function("information_view", [z], [ca.vertcat(z[0:5], z[18:20], z[7:34])], ["z"], ["z_view"])
+
+
 def build_noisy_features(p: VehiclePedestrianParameters, *, physical_only: bool = False,
                          inference: bool = False) -> ca.Function:
     """φ(z): the 18-D scenario's features of (x_e, p̂_H, b), plus the tracker's confidence signals.
@@ -159,7 +166,7 @@ class VehiclePedestrianNoisy(VehiclePedestrian):
         InteractionScenario.__init__(
             self, build_sensed_system(p, self.sensor), _on_exact_state(build_margin(p), "margin"),
             _on_exact_state(build_task_policy(p), "task_policy"), horizon=p.horizon_steps, dtype=dtype,
-            device=device, compile=compile)
+            device=device, compile=compile, information_view=build_information_view())
         self._artifacts: dict = {}
 
     # ---- P_0 ------------------------------------------------------------------------------------
@@ -234,32 +241,6 @@ class VehiclePedestrianNoisy(VehiclePedestrian):
                                             inference=(name == "inference_features"))
             self._artifacts[key] = SingleOutput(self.lower(features))
         return self._artifacts[key]
-
-    # ---- what the ego can compute: everything below reads only the information part of z ----------
-    def information_states(self, states: torch.Tensor) -> torch.Tensor:
-        """z with the true p_H replaced by its estimate p̂_H: the state as the ego can know it."""
-        view = states.clone()
-        view[..., 5:7] = states[..., 18:20]
-        return view
-
-    def successors(self, states, ego_actions, opponent_actions, *, check: bool = True):
-        """The ego's prediction of F(z, u_e, u_o^k): from p̂_H (it does not know p_H), so a filter's check
-        reads only the information state."""
-        return super().successors(self.information_states(states), ego_actions, opponent_actions, check=check)
-
-    def successors_grid(self, states, ego_actions, opponent_actions):
-        return super().successors_grid(self.information_states(states), ego_actions, opponent_actions)
-
-    def opponent_candidates(self, states, thresholds=None, *, compact: bool = True):
-        """Û(z) evaluated at the estimated physical state (x_e, p̂_H)."""
-        return super().opponent_candidates(self.information_states(states), thresholds, compact=compact)
-
-    def in_inferred_bound(self, states, opponent_actions, thresholds=None, *, check: bool = True):
-        """The Inference Hypothesis u_o ∈ Û(z), Û evaluated at (x_e, p̂_H) as the ego computes it."""
-        return super().in_inferred_bound(self.information_states(states), opponent_actions, thresholds, check=check)
-
-    def type_boxes(self, states):
-        return super().type_boxes(self.information_states(states))
 
     # ---- sensing ---------------------------------------------------------------------------------
     def sampled_opponent(self, opponent, seed: int = 0) -> "GaussianSensorOpponent":
