@@ -329,3 +329,105 @@ def test_a_scenario_is_one_frozen_declaration(corridor, vp):
         dataclasses.replace(declaration, margin=lambda z: z)
     with pytest.raises(ValueError, match="horizon must be a positive integer"):
         dataclasses.replace(declaration, horizon=0)
+
+
+def test_every_shipped_declaration_fills_its_fields_and_fingerprint():
+    """Issue 20: layout, training states, parameters and the information view are declared fields; the fingerprint
+    is a deterministic hex digest (a fresh build gives the same), distinct between the shipped scenarios."""
+    from toolbox.scenarios.declaration import REQUIRED_LAYOUT_PARTS, ScenarioDeclaration
+
+    prints = {}
+    for name in ("vehicle_pedestrian", "vehicle_pedestrian_narrow", "vehicle_pedestrian_noisy", "corridor"):
+        sc = scenarios.get(name)
+        d = sc.declaration
+        assert isinstance(d, ScenarioDeclaration)
+        assert all(part in d.layout for part in REQUIRED_LAYOUT_PARTS)
+        assert d.parameters is not None
+        assert (d.training_states is None) == (name == "corridor")  # the corridor learns nothing
+        assert (d.information_view is None) == (name != "vehicle_pedestrian_noisy")
+        prints[name] = d.fingerprint()
+        assert len(prints[name]) == 64 and int(prints[name], 16) >= 0
+    assert len(set(prints.values())) == 4
+    from toolbox.scenarios.vehicle_pedestrian_noisy import VehiclePedestrianNoisy
+
+    assert VehiclePedestrianNoisy().declaration.fingerprint() == prints["vehicle_pedestrian_noisy"]
+    # a renamed scenario computes the same: the name is not hashed
+    import dataclasses
+
+    assert dataclasses.replace(scenarios.get("corridor").declaration, name="other").fingerprint() == prints["corridor"]
+
+
+def test_an_edit_of_the_dynamics_margin_or_prior_changes_the_fingerprint():
+    import dataclasses
+
+    from toolbox.scenarios.corridor import CorridorParameters, CorridorScenario
+
+    base = CorridorScenario().declaration
+    reference = base.fingerprint()
+    p = CorridorParameters()
+    # the dynamics: another time step (the parameters kept, so only the serialised Functions differ)
+    assert dataclasses.replace(base, system=build_system(dataclasses.replace(p, dt_s=p.dt_s / 2))).fingerprint() \
+        != reference
+    # the margin
+    z = ca.SX.sym("z", 4)
+    other_margin = ca.Function("margin", [z], [0.9 - ca.fabs(z[0] - z[1])], ["z"], ["g"])
+    assert dataclasses.replace(base, margin=other_margin).fingerprint() != reference
+    # the prior: another source
+    def other_prior(n, rng):
+        z0, theta = base.draw_prior(n, rng)
+        return z0 * 0.5, theta
+
+    assert dataclasses.replace(base, draw_prior=other_prior).fingerprint() != reference
+    # the parameters, the horizon, the view, the version
+    assert dataclasses.replace(base, parameters=dataclasses.replace(p, rogue_belief_max=0.3)).fingerprint() != reference
+    assert dataclasses.replace(base, horizon=base.horizon + 1).fingerprint() != reference
+    swap = ca.Function("view", [z], [ca.vertcat(z[0], z[0], z[2], z[3])])
+    assert dataclasses.replace(base, information_view=swap).fingerprint() != reference
+    assert dataclasses.replace(base, version="2").fingerprint() != reference
+    assert CorridorScenario().declaration.fingerprint() == reference  # and nothing else moves it
+
+
+def test_declared_fields_are_validated():
+    import dataclasses
+
+    from toolbox.scenarios.corridor import CorridorScenario
+
+    base = CorridorScenario().declaration
+    with pytest.raises(ValueError, match="information_view must map one"):
+        z3 = ca.SX.sym("z", 3)
+        dataclasses.replace(base, information_view=ca.Function("v", [z3], [z3]))
+    with pytest.raises(ValueError, match="information_view must be a casadi.Function"):
+        dataclasses.replace(base, information_view=lambda z: z)
+    with pytest.raises(ValueError, match=r"layout must name the parts .* missing \['belief'\]"):
+        dataclasses.replace(base, layout={"ego": slice(0, 1), "opponent": slice(1, 2)})
+    with pytest.raises(ValueError, match=r"layout\['belief'\] must be a slice"):
+        dataclasses.replace(base, layout={"ego": slice(0, 1), "opponent": slice(1, 2), "belief": slice(2, 9)})
+    with pytest.raises(ValueError, match="training_states must be callable"):
+        dataclasses.replace(base, training_states=3)
+    with pytest.raises(ValueError, match="version must be a string"):
+        dataclasses.replace(base, version=2)
+    with pytest.raises(TypeError):
+        base.layout["ego"] = slice(0, 2)  # read-only
+    prior = eval("lambda n, rng: base.draw_prior(n, rng)", {"base": base})  # no source inspect can read
+    with pytest.raises(ValueError, match="source of draw_prior is unavailable"):
+        dataclasses.replace(base, draw_prior=prior).fingerprint()
+    assert dataclasses.replace(base, draw_prior=prior, version="1").fingerprint() != base.fingerprint()
+
+
+def test_a_declared_view_is_composed_by_the_declared_scenario():
+    """A DeclaredScenario built from the noisy declaration reads the estimate in F and Û, as the noisy scenario does."""
+    from toolbox.scenarios import DeclaredScenario
+
+    noisy = scenarios.get("vehicle_pedestrian_noisy")
+    twin = DeclaredScenario(noisy.declaration)
+    z = noisy.sample_initial_states(16, 3).states
+    moved = z.clone()
+    moved[:, 5:7] += 0.7  # the true human position: F and Û do not read it
+    for sc in (noisy, twin):
+        cands, mask = sc.opponent_candidates(z, compact=False)
+        assert all(torch.equal(a, b) for a, b in zip((cands, mask), sc.opponent_candidates(moved, compact=False)))
+        u = sc.task_policy(z)
+        assert torch.equal(sc.successors(z, u, cands), sc.successors(moved, u, cands))
+        assert torch.equal(sc.ego_successors(z, u), sc.ego_successors(moved, u))
+        assert torch.equal(sc.opponent_successors(z, cands[:, 0]), sc.opponent_successors(moved, cands[:, 0]))
+    assert torch.equal(twin.successors(z, u, cands), noisy.successors(z, u, cands))

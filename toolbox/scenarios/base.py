@@ -173,14 +173,22 @@ class InteractionScenario(abc.ABC):
     @property
     def declaration(self):
         """This scenario as a frozen :class:`~toolbox.scenarios.declaration.ScenarioDeclaration`: the system
-        (dynamics and hypotheses), g, π_task, P_0, T and completion; a
+        (dynamics and hypotheses), g, π_task, P_0, T, completion, the information view, and (where the
+        scenario has them) its ``layout``, ``draw_training_states``, parameters and ``version``; a
         :class:`~toolbox.scenarios.declaration.DeclaredScenario` built from it is an equivalent scenario."""
         from toolbox.scenarios.declaration import ScenarioDeclaration
 
         return ScenarioDeclaration(name=self.name, system=self.system, margin=self.margin_function,
                                    task_policy=self.task_policy_function, draw_prior=self.draw_prior,
                                    horizon=self.horizon, task_completed=self.task_completed,
-                                   information_view=self.declared_view)
+                                   information_view=self.declared_view, layout=getattr(self, "layout", None),
+                                   training_states=getattr(self, "draw_training_states", None),
+                                   parameters=self.declared_parameters(), version=getattr(self, "version", None))
+
+    def declared_parameters(self):
+        """What :attr:`declaration` records as the frozen parameters (hashed by its fingerprint): the
+        scenario's ``parameters`` attribute, or None."""
+        return getattr(self, "parameters", None)
 
     @property
     def information_view(self) -> ca.Function:

@@ -25,6 +25,7 @@ STATE_LAYOUT: dict[str, slice] = {
     "ego": slice(0, 5),          # x, y, v, ψ, δ
     "ego_position": slice(0, 2),
     "human": slice(5, 7),        # x_H, y_H
+    "opponent": slice(5, 7),     # the opponent part of the declared layout (the human)
     "physical": slice(0, 7),
     "belief": slice(7, 18),
     "belief_class": slice(7, 9),  # b(ped), b(seg)

@@ -39,7 +39,8 @@ __all__ = ["NoisySensorParameters", "VehiclePedestrianNoisy", "GaussianSensorOpp
            "build_sensed_system", "build_noisy_features", "build_information_view", "NOISY_STATE_LAYOUT"]
 
 NOISY_STATE_LAYOUT: dict[str, slice] = {
-    "ego": slice(0, 5), "ego_position": slice(0, 2), "human": slice(5, 7), "physical": slice(0, 7),
+    "ego": slice(0, 5), "ego_position": slice(0, 2), "human": slice(5, 7), "opponent": slice(5, 7),
+    "physical": slice(0, 7), "estimate": slice(18, 20),
     "belief": slice(7, 18), "belief_class": slice(7, 9), "belief_goal": slice(9, 18),
     "tracker": slice(18, 32), "tracker_mean": slice(18, 22), "human_estimate": slice(18, 20),
     "velocity_estimate": slice(20, 22), "tracker_cholesky": slice(22, 32), "confidence": slice(32, 34),
@@ -168,6 +169,10 @@ class VehiclePedestrianNoisy(VehiclePedestrian):
             _on_exact_state(build_task_policy(p), "task_policy"), horizon=p.horizon_steps, dtype=dtype,
             device=device, compile=compile, information_view=build_information_view())
         self._artifacts: dict = {}
+
+    def declared_parameters(self):
+        """The frozen parameters the declaration records: the scenario's, the sensor's and P_0's box."""
+        return (self.parameters, self.sensor, self.prior)
 
     # ---- P_0 ------------------------------------------------------------------------------------
     def _initial_tracker(self, p_h: np.ndarray, rng: np.random.Generator) -> np.ndarray:
