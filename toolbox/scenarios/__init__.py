@@ -9,10 +9,10 @@ from __future__ import annotations
 from typing import Callable
 
 from toolbox.scenarios.base import FullBound, InferredBound, InitialStates, InteractionScenario, OpponentBound
-from toolbox.scenarios.declaration import DeclaredScenario, ScenarioDeclaration
+from toolbox.scenarios.declaration import DeclaredScenario, ScenarioDeclaration, StateLayout
 
 __all__ = ["get", "register", "names", "ENTRY_POINT_GROUP", "InteractionScenario", "InitialStates", "OpponentBound",
-           "InferredBound", "FullBound", "ScenarioDeclaration", "DeclaredScenario"]
+           "InferredBound", "FullBound", "ScenarioDeclaration", "DeclaredScenario", "StateLayout"]
 
 _REGISTRY: dict[str, Callable[..., InteractionScenario]] = {}
 _CACHE: dict[tuple, InteractionScenario] = {}

@@ -28,9 +28,8 @@ from __future__ import annotations
 
 import hashlib
 import inspect
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
-from types import MappingProxyType
 from typing import Any, Callable
 
 import casadi as ca
@@ -40,7 +39,7 @@ import torch
 from toolbox.dynamics.joint import InteractionSystem
 from toolbox.scenarios.base import InteractionScenario, check_information_view
 
-__all__ = ["ScenarioDeclaration", "DeclaredScenario", "REQUIRED_LAYOUT_PARTS"]
+__all__ = ["ScenarioDeclaration", "DeclaredScenario", "StateLayout", "REQUIRED_LAYOUT_PARTS"]
 
 REQUIRED_LAYOUT_PARTS = ("ego", "opponent", "belief")
 """The parts every declared layout names."""
@@ -193,7 +192,30 @@ def _check_layout(layout, state_dim: int) -> Mapping[str, slice]:
                 or not (0 <= part.start < part.stop <= state_dim)):
             raise ValueError(f"layout[{key!r}] must be a slice(start, stop) with 0 <= start < stop <= {state_dim}, "
                              f"got {part!r}")
-    return MappingProxyType(dict(layout))
+    return layout if isinstance(layout, StateLayout) else StateLayout(layout)
+
+
+class StateLayout(Mapping):
+    """Named slices of z, read-only (and picklable): ``layout["ego"]`` is a ``slice``.
+
+    Args:
+        parts: a mapping from part names to slices.
+    """
+
+    def __init__(self, parts: Mapping[str, slice]) -> None:
+        self._parts = dict(parts)
+
+    def __getitem__(self, key: str) -> slice:
+        return self._parts[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._parts)
+
+    def __len__(self) -> int:
+        return len(self._parts)
+
+    def __repr__(self) -> str:
+        return f"StateLayout({self._parts!r})"
 
 
 class DeclaredScenario(InteractionScenario):
