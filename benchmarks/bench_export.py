@@ -26,18 +26,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from timing import median_seconds
+
 from toolbox import scenarios
 from toolbox.deploy.codegen import DEFAULT_CFLAGS, MTIMES_PATCH, export_switch, load_compiled
 from toolbox.filters import FilterStatus, make_filter
-
-
-def _median_call(call, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        call()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 def value_variants(sc, repeats: int, with_sx: bool) -> None:
@@ -79,7 +72,7 @@ def value_variants(sc, repeats: int, with_sx: bool) -> None:
                     iw = np.zeros(max(function.sz_iw(), 1), dtype=np.int64)
                     w = np.zeros(max(function.sz_w(), 1))
                     run = lambda: call(arg, res, iw.ctypes.data, w.ctypes.data, 0)  # noqa: E731
-                    t = statistics.median(_median_call(run, repeats) for _ in range(200))
+                    t = statistics.median(median_seconds(run, repeats) for _ in range(200))
                     print(f"V's MLP, {kind}, {order}, {' '.join(flags):<36} {t * 1e6:8.2f} µs  "
                           f"(compile {compile_s:5.1f} s, |Δ| vs CasADi {abs(out[0] - expected):.1e})")
 
@@ -123,10 +116,10 @@ def main(argv: list[str] | None = None) -> int:
             for z, u in zip(states, task_actions):
                 z_buffer[:] = z.to(torch.float64).numpy()
                 u_buffer[:] = u.to(torch.float64).numpy()
-                t_c = _median_call(lambda: decide(*pointers), args.repeats)
+                t_c = median_seconds(lambda: decide(*pointers), args.repeats)
                 status = int(status_buffer[0])
-                t_py = _median_call(lambda: flt.filter(z, u), args.repeats)
-                overhead.append(_median_call(identity, args.repeats))
+                t_py = median_seconds(lambda: flt.filter(z, u), args.repeats)
+                overhead.append(median_seconds(identity, args.repeats))
                 rows.append((status, t_c, t_py))
 
     def report(label: str, selected: list[tuple[int, float, float]]) -> None:

@@ -10,7 +10,7 @@ from toolbox.deploy.cli import add_export_parser
 from toolbox.checks import nonnegative_int_argument as _nonnegative_int
 from toolbox.checks import positive_int_argument as _positive_int
 from toolbox.conformal.cli import add_verify_command
-from toolbox.pools import available_cores
+from toolbox.pools import available_cores, worker_count
 
 __all__ = ["main"]
 
@@ -83,7 +83,7 @@ def _study_settings(preset, args: argparse.Namespace, **fixed):
 
     given = {"n": args.n_samples, "seed": args.seed, "levels": args.levels, "comparison_n": args.comparison_n,
              "baseline_max_steps": args.baseline_max_steps}
-    workers = available_cores() if args.workers is None else args.workers
+    workers = worker_count(args.workers)
     return replace(preset, filter=args.filter, fallback=args.fallback, baseline_search=args.baseline_search,
                    workers=workers, **{k: v for k, v in given.items() if v is not None}, **fixed)
 

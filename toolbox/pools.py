@@ -9,9 +9,9 @@ from __future__ import annotations
 import os
 from concurrent.futures import ProcessPoolExecutor
 
-from toolbox.checks import check_positive_int
+from toolbox.checks import check_nonnegative_int, check_positive_int
 
-__all__ = ["available_cores", "one_torch_thread", "spawn_pool"]
+__all__ = ["available_cores", "worker_count", "one_torch_thread", "spawn_pool"]
 
 
 def available_cores() -> int:
@@ -24,6 +24,16 @@ def available_cores() -> int:
     except (AttributeError, OSError):  # no affinity masks (macOS, Windows)
         cores = os.cpu_count() or 1
     return max(1, cores)
+
+
+def worker_count(workers: int | None) -> int:
+    """The worker processes a command rolls out in: ``available_cores()`` for None, else ``workers`` (0: in
+    this process).
+
+    Raises:
+        ValueError: ``workers`` is not a non-negative integer.
+    """
+    return available_cores() if workers is None else check_nonnegative_int(workers, "workers")
 
 
 def one_torch_thread() -> None:

@@ -10,7 +10,7 @@ import sys
 
 from toolbox.checks import nonnegative_int_argument as _nonnegative_int
 from toolbox.checks import positive_int_argument as _positive_int
-from toolbox.pools import available_cores, spawn_pool
+from toolbox.pools import available_cores, spawn_pool, worker_count
 
 __all__ = ["add_verify_command", "run_verify"]
 
@@ -85,7 +85,7 @@ def run_verify(args: argparse.Namespace) -> int:
     try:
         scenario = scenarios.get(args.scenario)
         safety_filter = make_filter(scenario, args.filter, level=args.level, fallback=args.fallback)
-        workers = available_cores() if args.workers is None else args.workers
+        workers = worker_count(args.workers)
         if workers:
             with spawn_pool(workers) as executor:
                 verification = verify(scenario, safety_filter, executor=executor, **options)

@@ -20,10 +20,10 @@ from typing import Callable
 import numpy as np
 import torch
 
-from toolbox.checks import check_nonnegative_int, check_positive_int
+from toolbox.checks import check_positive_int
 from toolbox.conformal.regions import SafeSetRegion, sample_region
 from toolbox.conformal.shards import rollout_in_shards
-from toolbox.pools import available_cores, spawn_pool
+from toolbox.pools import spawn_pool, worker_count
 from toolbox.rollout.closed_loop import RolloutResult
 from toolbox.rollout.league import League, LeagueMember, MemberResult, ModelPredictiveSearch, default_members
 from toolbox.scenarios.base import InitialStates
@@ -224,7 +224,7 @@ def run_attack(*, filter_name: str = "switch", physical: bool = False, n_samples
     from toolbox.scenarios.capabilities import FilterNetworks, PhysicalBaseline, ProvidesNetworks, require
 
     n = check_positive_int(n_samples, "n_samples")
-    workers = available_cores() if workers is None else check_nonnegative_int(workers, "workers")
+    workers = worker_count(workers)
     check_positive_int(shard_size, "shard_size")
     check_opponent_model(opponent_model)
     start = time.perf_counter()

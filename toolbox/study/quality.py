@@ -18,11 +18,11 @@ from typing import Any
 
 import torch
 
-from toolbox.checks import check_nonnegative_int, check_positive_int
+from toolbox.checks import check_positive_int
 from toolbox.conformal.regions import SafeSetRegion, sample_region
 from toolbox.conformal.shards import rollout_in_shards
 from toolbox.identity import describe as _describe
-from toolbox.pools import available_cores, spawn_pool
+from toolbox.pools import spawn_pool, worker_count
 from toolbox.rollout.closed_loop import RolloutResult
 from toolbox.scenarios.base import InitialStates
 from toolbox.streams import generator, stream
@@ -240,7 +240,7 @@ def evaluate_quality(*, n_samples: int = 20000, seed: int = 0, workers: int | No
     from toolbox.rollout.opponents import check_opponent_model
 
     n = check_positive_int(n_samples, "n_samples")
-    workers = available_cores() if workers is None else check_nonnegative_int(workers, "workers")
+    workers = worker_count(workers)
     check_positive_int(shard_size, "shard_size")
     check_opponent_model(opponent_model)
     start = time.perf_counter()
