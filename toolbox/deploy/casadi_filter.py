@@ -137,18 +137,6 @@ def _torch_ego_candidates(scenario: InteractionScenario, states: torch.Tensor) -
     return ego_candidates(scenario, states)
 
 
-def _vehicle_pedestrian_candidates(scenario, z: ca.SX, constant: np.ndarray) -> ca.SX:
-    """The vehicle–pedestrian E(z) (``VehiclePedestrian.ego_action_candidates``): the 3×3 grid (constant), the
-    task action, brake-and-straighten and coast-and-straighten (steering clamp(−8 ψ, box))."""
-    low, high = (np.asarray(b, dtype=np.float64) for b in (scenario.system.ego.control_low,
-                                                           scenario.system.ego.control_high))
-    (task,) = scenario.task_policy_function.call([z])
-    straighten = ca.fmin(ca.fmax(-8.0 * z[4], low[1]), high[1])
-    brake = ca.vertcat(low[0], straighten)
-    coast = ca.vertcat(0.0, straighten)
-    return ca.horzcat(ca.DM(constant[:9].T), task, brake, coast)
-
-
 def ego_candidates_function(scenario: InteractionScenario, function: ca.Function | None = None, *,
                             check_states: int = 256, seed: int = 0) -> ca.Function:
     """E(z) of the exact fallback as a CasADi Function ``z (n) -> candidates (m_e × I)``, checked against the
@@ -157,7 +145,8 @@ def ego_candidates_function(scenario: InteractionScenario, function: ca.Function
     Args:
         scenario: the scenario.
         function: E(z) as a CasADi Function, for a scenario whose ego candidates are declared in torch only;
-            None: the default 3^m_e grid plus the task action, or the vehicle–pedestrian scenario's own.
+            None: the scenario's own ``ego_action_candidates_function()`` when it declares torch
+            candidates, else the default 3^m_e grid plus the task action.
         check_states: how many P_0 states the Function is compared on.
         seed: of those states.
 
@@ -165,8 +154,6 @@ def ego_candidates_function(scenario: InteractionScenario, function: ca.Function
         ValueError: a scenario with custom torch candidates and no ``function``, or a Function that does not
             equal the torch candidates (to the scenario dtype's rounding).
     """
-    from toolbox.scenarios.vehicle_pedestrian import VehiclePedestrian
-
     n, m_e = scenario.state_dim, scenario.ego_control_dim
     states = scenario.sample_initial_states(check_states, seed).states
     reference = _torch_ego_candidates(scenario, states).to(torch.float64).numpy()  # (B, I, m_e)
@@ -175,14 +162,16 @@ def ego_candidates_function(scenario: InteractionScenario, function: ca.Function
         z = ca.SX.sym("z", n)
         constant = reference[0]  # the state-independent columns, as torch computes them
         if supports(scenario, CustomEgoCandidates):
-            if not isinstance(scenario, VehiclePedestrian):
+            declared = getattr(scenario, "ego_action_candidates_function", None)
+            if declared is None:
                 raise ValueError(f"scenario {scenario.name!r} declares ego_action_candidates in torch only; pass "
-                                 f"ego_candidates= a CasADi Function z ({n}) -> ({m_e} × {I}) equal to them")
-            expression = _vehicle_pedestrian_candidates(scenario, z, constant)
+                                 f"ego_candidates= a CasADi Function z ({n}) -> ({m_e} × {I}) equal to them, or "
+                                 "give the scenario an ego_action_candidates_function()")
+            function = declared()
         else:  # maxmin.ego_candidates' default: the 3^m_e grid, then the task action
             (task,) = scenario.task_policy_function.call([z])
-            expression = ca.horzcat(ca.DM(constant[:-1].T), task)
-        function = ca.Function("ego_candidates", [z], [expression], ["z"], ["candidates"])
+            function = ca.Function("ego_candidates", [z], [ca.horzcat(ca.DM(constant[:-1].T), task)], ["z"],
+                                   ["candidates"])
     if function.n_in() != 1 or function.numel_in(0) != n or function.size_out(0) != (m_e, I):
         raise ValueError(f"ego_candidates must be a Function z ({n}) -> ({m_e} × {I}), got {function}")
     got = np.asarray(function.map(states.shape[0])(states.to(torch.float64).numpy().T))  # (m_e, I·B)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import casadi as ca
 import numpy as np
 import torch
 
@@ -119,6 +120,23 @@ class VehiclePedestrian(InteractionScenario):
         coast = torch.stack([torch.zeros_like(straighten), straighten], -1)
         task = self.task_policy(states, check=False)
         return torch.cat([grid.to(states.device).expand(B, 9, 2), task[:, None], brake[:, None], coast[:, None]], 1)
+
+    def ego_action_candidates_function(self) -> ca.Function:
+        """`ego_action_candidates` as a CasADi Function ``z (18) -> candidates (2 × 12)``, for code generation.
+
+        The grid's corners are rounded to the scenario's dtype as the torch candidates are; the straightening
+        steer clamp(−8 δ, box) and the task action are computed symbolically.
+        """
+        z = ca.SX.sym("z", self.state_dim)
+        low64 = np.asarray(self.system.ego.control_low, dtype=np.float64)
+        high64 = np.asarray(self.system.ego.control_high, dtype=np.float64)
+        low, high = (self.ego_control_low.to(self.dtype).double().numpy(),
+                     self.ego_control_high.to(self.dtype).double().numpy())
+        grid = np.array([[a, b] for a in (low[0], -1.0, high[0]) for b in (low[1], 0.0, high[1])])  # (9, 2)
+        (task,) = self.task_policy_function.call([z])
+        straighten = ca.fmin(ca.fmax(-8.0 * z[4], low64[1]), high64[1])
+        candidates = ca.horzcat(ca.DM(grid.T), task, ca.vertcat(low64[0], straighten), ca.vertcat(0.0, straighten))
+        return ca.Function("ego_candidates", [z], [candidates], ["z"], ["candidates"])
 
     def task_completed(self, states: torch.Tensor) -> torch.Tensor:
         """x ≥ 110 m (the paper's 'timeout if t > 10 s' means: reached within the horizon)."""
