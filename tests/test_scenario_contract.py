@@ -69,7 +69,7 @@ def test_capability_members_are_declared():
     assert capability_members(FilterNetworks) == ("value", "fallback")
     assert capability_members(ProvidesNetworks) == ("value", "fallback", "adversary", "inference_score")
     assert capability_members(PhysicalBaseline) == ("physical_value", "physical_fallback")
-    assert set(capability_members(Trainable)) == {"feature_function", "draw_training_states"}
+    assert set(capability_members(Trainable)) == {"FEATURES", "feature_function", "draw_training_states"}
     assert set(capability_members(CustomEgoCandidates)) == {"ego_action_candidates", "task_candidate_index"}
     with pytest.raises(ValueError, match="capability must be one of"):
         capability_members(int)

@@ -8,8 +8,10 @@ scenarios add more, and the layers above use it only through these protocols:
 * :class:`ProvidesNetworks` — those and ``adversary``, ``inference_score``: all the shipped (or
   closed-form) networks, so that verification and studies can run without passing them.
 * :class:`PhysicalBaseline` — ``physical_value``, ``physical_fallback``: the physical-space baseline.
-* :class:`Trainable` — ``feature_function``, ``draw_training_states``: what the synthesis pipeline
-  (value iteration, policies, h_L) and artifact loading need.
+* :class:`Trainable` — ``FEATURES``, ``feature_function``, ``draw_training_states``: what the synthesis
+  pipeline (value iteration, policies, h_L) and artifact loading need. Every
+  :class:`~toolbox.scenarios.declaration.DeclaredScenario` has it (declared, or defaults derived from its
+  declaration: :mod:`toolbox.scenarios.features`).
 * :class:`CustomEgoCandidates` — ``ego_action_candidates``, ``task_candidate_index``: the ego's E(z) of
   the max–min (otherwise a 3^m_e grid over the control box plus the task action).
 
@@ -78,8 +80,13 @@ class PhysicalBaseline(Protocol):
 class Trainable(Protocol):
     """What synthesis needs: network inputs by name and a broad training distribution."""
 
+    FEATURES: tuple[str, ...]
+    """The names of the feature sets the scenario provides (what ``feature_function`` accepts)."""
+
     def feature_function(self, name: str) -> Any:
-        """The feature map ``name``: (…, n) -> (…, d), with an ``interval`` mode for bounds."""
+        """The feature map ``name`` (one of ``FEATURES``): (…, n) -> (…, d), with an ``interval(lo, hi)`` mode
+        for bounds (e.g. :class:`~toolbox.symbolic.adapters.SingleOutput` of a lowered CasADi Function); a
+        ValueError naming ``FEATURES`` for an unknown name."""
 
     def draw_training_states(self, n: int, rng: Any) -> torch.Tensor:
         """(n, state_dim) states from a box wider than P_0, for learning only."""

@@ -11,6 +11,8 @@
         information_view=None,         # optional: what F and Û read, z -> z (CasADi Function; default the identity)
         layout={"ego": slice(0, 5), "opponent": slice(5, 7), "belief": slice(7, 18)},  # optional named slices
         training_states=None,          # optional: (n, rng) -> (n, n_z) states for learning only
+        features=None,                 # optional: {"belief_features": φ, ...}, CasADi Functions z -> φ(z)
+        ego_candidates=None,           # optional: E(z), a CasADi Function z -> (m_e × I), with task_candidate_index
         parameters=None,               # optional: the frozen parameters (their repr is hashed)
         version="1",                   # optional: bump it when something the hashed sources call changes
     )
@@ -36,10 +38,14 @@ import casadi as ca
 import numpy as np
 import torch
 
+from toolbox.checks import check_positive_int
 from toolbox.dynamics.joint import InteractionSystem
 from toolbox.scenarios.base import InteractionScenario, check_information_view
+from toolbox.scenarios.features import (DEFAULT_FEATURES, constant_task_index, default_feature_functions,
+                                        default_training_states, grid_points)
+from toolbox.symbolic.adapters import SingleOutput, outputs
 
-__all__ = ["ScenarioDeclaration", "DeclaredScenario", "StateLayout", "REQUIRED_LAYOUT_PARTS"]
+__all__ = ["ScenarioDeclaration", "DeclaredScenario", "StateLayout", "FeatureMaps", "REQUIRED_LAYOUT_PARTS"]
 
 REQUIRED_LAYOUT_PARTS = ("ego", "opponent", "belief")
 """The parts every declared layout names."""
@@ -70,6 +76,15 @@ class ScenarioDeclaration:
             dataclass), or None; only hashed (:meth:`fingerprint`).
         version: a string the user bumps when something the hashed sources do not show changes (e.g. a
             helper the prior calls), or None; hashed, and it stands in for a source ``inspect`` cannot read.
+        features: the feature maps the networks read, a mapping from name to a CasADi Function of one
+            (n_z, 1) input and one column output, or None. Each declared name replaces the default of that
+            name; the defaults (``"belief_features"``, ``"inference_features"``, ``"physical_features"``) are
+            derived from the declaration as :mod:`toolbox.scenarios.features` states.
+        ego_candidates: E(z) of the max–min, a CasADi Function of one (n_z, 1) input and one (m_e × I) output
+            (column i the i-th ego action), or None for the default (the 3^m_e grid over the ego control box
+            plus the task action, which is not listed twice when π_task is a constant grid point).
+        task_candidate_index: the column of ``ego_candidates`` that is the task action; required with
+            ``ego_candidates``, else None.
 
     Raises:
         ValueError: naming the field that is missing or of the wrong kind.
@@ -87,6 +102,9 @@ class ScenarioDeclaration:
     training_states: Callable[[int, np.random.Generator], Any] | None = None
     parameters: Any = None
     version: str | None = None
+    features: Mapping[str, ca.Function] | None = None
+    ego_candidates: ca.Function | None = None
+    task_candidate_index: int | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -112,10 +130,15 @@ class ScenarioDeclaration:
                              f"{type(self.training_states).__name__}")
         if self.version is not None and not isinstance(self.version, str):
             raise ValueError(f"version must be a string or None, got {self.version!r}")
+        if self.features is not None:
+            object.__setattr__(self, "features", _check_features(self.features, int(self.system.state_dim)))
+        _check_ego_candidates(self.ego_candidates, self.task_candidate_index, int(self.system.state_dim),
+                              int(self.system.ego.control_dim))
 
     def functions(self) -> dict[str, ca.Function]:
         """Every declared CasADi Function, by name: F and its halves, the hypotheses' Û, its membership test,
-        the type boxes and belief update, g, π_task and the information view (the identity if none)."""
+        the type boxes and belief update, g, π_task, the information view (the identity if none), and the
+        declared feature maps (``"feature NAME"``) and ego candidates, where declared."""
         from toolbox.scenarios.base import identity_view
 
         s, h = self.system, self.system.hypotheses
@@ -125,6 +148,10 @@ class ScenarioDeclaration:
                      "plausible": h.plausible(), "margin": self.margin, "task_policy": self.task_policy,
                      "information_view": (self.information_view if self.information_view is not None
                                           else identity_view(int(s.state_dim)))}
+        for name, feature in (self.features or {}).items():
+            functions["feature " + name] = feature
+        if self.ego_candidates is not None:
+            functions["ego_candidates"] = self.ego_candidates
         return functions
 
     def fingerprint(self) -> str:
@@ -158,6 +185,8 @@ class ScenarioDeclaration:
         add("thresholds", repr(tuple(float(t) for t in self.system.hypotheses.thresholds)))
         add("parameters", repr(self.parameters))
         add("version", repr(self.version))
+        if self.task_candidate_index is not None:
+            add("task_candidate_index", str(int(self.task_candidate_index)))
         return digest.hexdigest()
 
     def _source(self, name: str, fn) -> str:
@@ -195,6 +224,70 @@ def _check_layout(layout, state_dim: int) -> Mapping[str, slice]:
     return layout if isinstance(layout, StateLayout) else StateLayout(layout)
 
 
+def _check_features(features, state_dim: int) -> Mapping[str, ca.Function]:
+    if not isinstance(features, Mapping):
+        raise ValueError(f"features must be a mapping from feature-set names to casadi.Functions z -> φ(z), got "
+                         f"{type(features).__name__}")
+    for name, function in features.items():
+        if not isinstance(name, str) or not name:
+            raise ValueError(f"features' names must be nonempty strings, got {name!r}")
+        if not isinstance(function, ca.Function):
+            raise ValueError(f"features[{name!r}] must be a casadi.Function z -> φ(z), got {type(function).__name__}")
+        if (function.n_in() != 1 or function.n_out() != 1 or function.size_in(0) != (state_dim, 1)
+                or function.size2_out(0) != 1 or function.numel_out(0) < 1):
+            raise ValueError(f"features[{name!r}] must map one ({state_dim}, 1) input to one (d, 1) column, got "
+                             f"inputs {[function.size_in(i) for i in range(function.n_in())]} and outputs "
+                             f"{[function.size_out(i) for i in range(function.n_out())]}")
+    return features if isinstance(features, FeatureMaps) else FeatureMaps(features)
+
+
+def _check_ego_candidates(function, index, state_dim: int, ego_control_dim: int) -> None:
+    if function is None:
+        if index is not None:
+            raise ValueError(f"task_candidate_index is given ({index!r}) without ego_candidates; declare both or "
+                             "neither")
+        return
+    if not isinstance(function, ca.Function):
+        raise ValueError(f"ego_candidates must be a casadi.Function z -> (m_e × I) or None, got "
+                         f"{type(function).__name__}")
+    if (function.n_in() != 1 or function.n_out() != 1 or function.size_in(0) != (state_dim, 1)
+            or function.size1_out(0) != ego_control_dim):
+        raise ValueError(f"ego_candidates must map one ({state_dim}, 1) input to one ({ego_control_dim} × I) "
+                         f"output, got inputs {[function.size_in(i) for i in range(function.n_in())]} and "
+                         f"outputs {[function.size_out(i) for i in range(function.n_out())]}")
+    n_candidates = int(function.size2_out(0))
+    if (isinstance(index, bool) or not isinstance(index, (int, np.integer))
+            or not 0 <= int(index) < n_candidates):
+        raise ValueError(f"task_candidate_index must be the column of ego_candidates that is the task action, an "
+                         f"integer in [0, {n_candidates}), got {index!r}")
+
+
+class _ReadOnlyMapping(Mapping):
+    def __init__(self, parts: Mapping) -> None:
+        self._parts = dict(parts)
+
+    def __getitem__(self, key: str):
+        return self._parts[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._parts)
+
+    def __len__(self) -> int:
+        return len(self._parts)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self._parts!r})"
+
+
+class FeatureMaps(_ReadOnlyMapping):
+    """Declared feature maps by name, read-only (and picklable): ``features["belief_features"]`` is a
+    ``casadi.Function`` z -> φ(z).
+
+    Args:
+        parts: a mapping from feature-set names to Functions.
+    """
+
+
 class StateLayout(Mapping):
     """Named slices of z, read-only (and picklable): ``layout["ego"]`` is a ``slice``.
 
@@ -221,6 +314,13 @@ class StateLayout(Mapping):
 class DeclaredScenario(InteractionScenario):
     """An :class:`~toolbox.scenarios.base.InteractionScenario` built from a :class:`ScenarioDeclaration`.
 
+    It is always trainable (:class:`~toolbox.scenarios.capabilities.Trainable`): its feature maps
+    (:attr:`FEATURES`, :meth:`feature_function`) and training states (:meth:`draw_training_states`) are the
+    declared ones, else the defaults :mod:`toolbox.scenarios.features` derives from the declaration. It
+    declares its own ego candidates (:class:`~toolbox.scenarios.capabilities.CustomEgoCandidates`) where the
+    declaration gives ``ego_candidates``, or where π_task is a constant point of the default grid (then the
+    grid alone, the task action at its grid index); otherwise the default grid plus the task action applies.
+
     Args:
         declaration: what the scenario is.
         dtype: of states and numerics.
@@ -242,6 +342,28 @@ class DeclaredScenario(InteractionScenario):
         super().__init__(declaration.system, declaration.margin, declaration.task_policy,
                          horizon=int(declaration.horizon), dtype=dtype, device=device, compile=compile,
                          information_view=declaration.information_view)
+        declared = tuple(declaration.features or ())
+        self.FEATURES: tuple[str, ...] = tuple(DEFAULT_FEATURES) + tuple(n for n in declared
+                                                                         if n not in DEFAULT_FEATURES)
+        self._feature_cache: dict = {}
+        self._ego_function: ca.Function | None = None
+        if declaration.ego_candidates is not None:
+            self._ego_function = declaration.ego_candidates
+            index = int(declaration.task_candidate_index)  # type: ignore[arg-type]  # checked with ego_candidates
+        else:
+            grid = grid_points(self.ego_control_low, self.ego_control_high)
+            found = constant_task_index(declaration.task_policy, grid, self.dtype)
+            if found is not None:  # the task action is a grid point: the grid alone
+                z = ca.SX.sym("z", self.state_dim)
+                constant = ca.DM(grid.to(self.dtype).to(torch.float64).numpy().T)
+                self._ego_function = ca.Function("ego_candidates", [z], [ca.SX(constant)], ["z"], ["candidates"])
+            index = -1 if found is None else found
+        if self._ego_function is not None:
+            self._ego_twin = self.lower(self._ego_function)
+            # instance attributes: the CustomEgoCandidates capability is looked up statically, per scenario
+            self.task_candidate_index = index
+            self.ego_action_candidates = self._declared_ego_candidates
+            self.ego_action_candidates_function = self._declared_ego_candidates_function
 
     @property
     def declaration(self) -> ScenarioDeclaration:
@@ -252,3 +374,78 @@ class DeclaredScenario(InteractionScenario):
 
     def task_completed(self, states: torch.Tensor) -> torch.Tensor:
         return self._declaration.task_completed(states)
+
+    # ---- training: features and states ----------------------------------------------------------------
+    def feature_functions(self) -> dict[str, ca.Function]:
+        """Every feature map as a CasADi Function, by name (:attr:`FEATURES`): the declared ones, and the
+        defaults of :mod:`toolbox.scenarios.features` for the names not declared."""
+        if "casadi" not in self._feature_cache:
+            declared = dict(self._declaration.features or {})
+            defaults = {} if all(n in declared for n in DEFAULT_FEATURES) else \
+                default_feature_functions(self._declaration)
+            self._feature_cache["casadi"] = {n: declared[n] if n in declared else defaults[n] for n in self.FEATURES}
+        return self._feature_cache["casadi"]
+
+    def _feature_casadi(self, name: str) -> ca.Function:
+        if not isinstance(name, str) or name not in self.FEATURES:
+            raise ValueError(f"unknown feature set {name!r}; scenario {self.name!r} provides {self.FEATURES}")
+        return self.feature_functions()[name]
+
+    def feature_function(self, name: str):
+        """The lowered feature map ``name`` (one of :attr:`FEATURES`): (…, n_z) -> (…, d), with the
+        ``.interval(lo, hi)`` mode of every lowered feature map
+        (:class:`~toolbox.symbolic.adapters.SingleOutput`), and the CasADi Function as ``.twin.function``.
+
+        Raises:
+            ValueError: ``name`` is not one of :attr:`FEATURES` (the message names them).
+        """
+        function = self._feature_casadi(name)
+        key = "lowered:" + name
+        if key not in self._feature_cache:
+            self._feature_cache[key] = SingleOutput(self.lower(function))
+        return self._feature_cache[key]
+
+    def separable_features(self, name: str):
+        """The feature map ``name`` split into the entries that read the ego's state and those that read only the
+        rest (:class:`~toolbox.symbolic.separable.SeparableFeatures`), for value iteration.
+
+        Raises:
+            ValueError: ``name`` is not one of :attr:`FEATURES`.
+        """
+        function = self._feature_casadi(name)
+        key = "separable:" + name
+        if key not in self._feature_cache:
+            from toolbox.symbolic.separable import SeparableFeatures, separate
+
+            self._feature_cache[key] = SeparableFeatures(separate(function, int(self.system.ego.state_dim)))
+        return self._feature_cache[key]
+
+    def draw_training_states(self, n: int, rng: np.random.Generator) -> torch.Tensor:
+        """n states for learning only, (n, n_z) in the scenario's dtype: the declared ``training_states``, else
+        P_0 widened with sharpened beliefs (:func:`toolbox.scenarios.features.default_training_states`).
+
+        Raises:
+            ValueError: ``n`` is not a positive integer, or the declared ``training_states`` returns states of
+                another shape or non-finite values.
+        """
+        n = check_positive_int(n, "n")
+        declared = self._declaration.training_states
+        z = declared(n, rng) if declared is not None else default_training_states(self._declaration, n, rng)
+        states = torch.as_tensor(np.asarray(z, dtype=np.float64) if not isinstance(z, torch.Tensor) else z)
+        if tuple(states.shape) != (n, self.state_dim) or not bool(torch.isfinite(states).all()):
+            raise ValueError(f"training_states must return finite states of shape ({n}, {self.state_dim}), got "
+                             f"{tuple(states.shape)}" + ("" if bool(torch.isfinite(states).all())
+                                                         else " with non-finite values"))
+        return states.to(dtype=self.dtype, device=self.device)
+
+    # ---- ego candidates (only where declared, or the task action is a grid point) -----------------------
+    def _declared_ego_candidates(self, states: torch.Tensor) -> torch.Tensor:
+        """(B, I, m_e) ego actions: the declared E(z), or the grid alone (the task action is one of its points)."""
+        (flat,) = outputs(self._ego_twin(states))
+        I = int(self._ego_function.size2_out(0))  # type: ignore[union-attr]
+        flat = flat.to(states.dtype).expand(*states.shape[:-1], flat.shape[-1])  # a constant E broadcasts
+        return flat.reshape(*states.shape[:-1], I, self.ego_control_dim)  # column-major (m_e × I): one action a column
+
+    def _declared_ego_candidates_function(self) -> ca.Function:
+        """E(z) as the CasADi Function ``z (n_z) -> (m_e × I)``, for code generation and the one-state path."""
+        return self._ego_function  # type: ignore[return-value]
