@@ -174,7 +174,7 @@ class InteractionScenario(abc.ABC):
     def declaration(self):
         """This scenario as a frozen :class:`~toolbox.scenarios.declaration.ScenarioDeclaration`: the system
         (dynamics and hypotheses), g, π_task, P_0, T, completion, the information view, and (where the
-        scenario has them) its ``layout``, ``draw_training_states``, parameters and ``version``; a
+        scenario has them) its ``layout``, ``draw_training_states``, parameters, ``version`` and ``presentation``; a
         :class:`~toolbox.scenarios.declaration.DeclaredScenario` built from it is an equivalent scenario."""
         from toolbox.scenarios.declaration import ScenarioDeclaration
 
@@ -183,7 +183,8 @@ class InteractionScenario(abc.ABC):
                                    horizon=self.horizon, task_completed=self.task_completed,
                                    information_view=self.declared_view, layout=getattr(self, "layout", None),
                                    training_states=getattr(self, "draw_training_states", None),
-                                   parameters=self.declared_parameters(), version=getattr(self, "version", None))
+                                   parameters=self.declared_parameters(), version=getattr(self, "version", None),
+                                   presentation=getattr(self, "presentation", None))
 
     def declared_parameters(self):
         """What :attr:`declaration` records as the frozen parameters (hashed by its fingerprint): the

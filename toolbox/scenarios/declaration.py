@@ -13,6 +13,7 @@
         training_states=None,          # optional: (n, rng) -> (n, n_z) states for learning only
         parameters=None,               # optional: the frozen parameters (their repr is hashed)
         version="1",                   # optional: bump it when something the hashed sources call changes
+        presentation=None,             # optional: how the study's figures draw it (not hashed; a default is derived)
     )
     declaration.fingerprint()                         # a hex digest of all of the above (cache keys, bundles)
     scenario = DeclaredScenario(declaration)          # the batched numerics every layer above uses
@@ -38,6 +39,7 @@ import torch
 
 from toolbox.dynamics.joint import InteractionSystem
 from toolbox.scenarios.base import InteractionScenario, check_information_view
+from toolbox.scenarios.presentation import Presentation, check_presentation
 
 __all__ = ["ScenarioDeclaration", "DeclaredScenario", "StateLayout", "REQUIRED_LAYOUT_PARTS"]
 
@@ -70,6 +72,9 @@ class ScenarioDeclaration:
             dataclass), or None; only hashed (:meth:`fingerprint`).
         version: a string the user bumps when something the hashed sources do not show changes (e.g. a
             helper the prior calls), or None; hashed, and it stands in for a source ``inspect`` cannot read.
+        presentation: how the study's figures draw the scenario (:class:`~toolbox.scenarios.presentation.Presentation`:
+            the slice's reference state, axes and window, the boundaries drawn, the horizon), or None (derived,
+            :func:`~toolbox.scenarios.presentation.resolve_presentation`); not hashed, it changes figures only.
 
     Raises:
         ValueError: naming the field that is missing or of the wrong kind.
@@ -87,6 +92,7 @@ class ScenarioDeclaration:
     training_states: Callable[[int, np.random.Generator], Any] | None = None
     parameters: Any = None
     version: str | None = None
+    presentation: Presentation | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -112,6 +118,7 @@ class ScenarioDeclaration:
                              f"{type(self.training_states).__name__}")
         if self.version is not None and not isinstance(self.version, str):
             raise ValueError(f"version must be a string or None, got {self.version!r}")
+        check_presentation(self.presentation, int(self.system.state_dim))
 
     def functions(self) -> dict[str, ca.Function]:
         """Every declared CasADi Function, by name: F and its halves, the hypotheses' Û, its membership test,

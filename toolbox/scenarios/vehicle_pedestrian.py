@@ -14,6 +14,7 @@ from toolbox.scenarios.vehicle_pedestrian_model import (
     PriorBox,
     VehiclePedestrianParameters,
     build_margin,
+    build_presentation,
     build_system,
     build_task_policy,
     build_value_features,
@@ -69,6 +70,7 @@ class VehiclePedestrian(InteractionScenario):
         p = self.parameters
         super().__init__(build_system(p), build_margin(p), build_task_policy(p), horizon=p.horizon_steps,
                          dtype=dtype, device=device, compile=compile)
+        self.presentation = build_presentation(p)  # what the study's figures draw (not hashed)
         self._artifacts: dict = {}
 
     # ---- P_0 and θ* -----------------------------------------------------------------------------

@@ -15,10 +15,11 @@ from toolbox.belief.hypotheses import BoxTypeHypotheses
 from toolbox.dynamics.bicycle import kinematic_bicycle
 from toolbox.dynamics.joint import InteractionSystem
 from toolbox.dynamics.particle import velocity_particle
+from toolbox.scenarios.presentation import Presentation
 from toolbox.symbolic.blocks import clip
 
 __all__ = ["VehiclePedestrianParameters", "PriorBox", "NARROW_PARAMETERS", "build_system", "build_margin",
-           "build_task_policy", "build_value_features", "left_road_edge", "GOALS_M"]
+           "build_task_policy", "build_value_features", "build_presentation", "left_road_edge", "GOALS_M"]
 
 GOALS_M = ((65.0, 0.0), (75.0, 0.0), (85.0, 0.0), (95.0, 0.0), (105.0, 0.0),
            (60.0, 11.5), (75.0, 17.0), (90.0, 22.5), (105.0, 22.5))
@@ -184,6 +185,21 @@ def build_margin(p: VehiclePedestrianParameters) -> ca.Function:
     g_yaw = p.yaw_limit_rad - ca.fabs(psi)
     g = ca.fmin(g_road, ca.fmin(g_col, g_yaw))
     return ca.Function("margin", [z], [g, g_road, g_col, g_yaw], ["z"], ["g", "g_road", "g_col", "g_yaw"])
+
+
+def build_presentation(p: VehiclePedestrianParameters) -> Presentation:
+    """How the study draws the scenario: the ego's x–y slice at v = 15 m/s, ψ = δ = 0 with the human at
+    (85, 10) m and uniform beliefs, the road's two edges (y = 0 and ``left_road_edge``: widening for the
+    paper's parameters, straight for the narrow variant's), the human, and b(ped) over time."""
+    z = ca.SX.sym("z", 18)
+    edges = ca.Function("road_edges", [z], [z[1], left_road_edge(z[0], p) - z[1]], ["z"], ["right", "left"])
+    reference = (0.0, 4.0, 15.0, 0.0, 0.0, 85.0, 10.0, 0.5, 0.5) + (1.0 / 9,) * 9
+    return Presentation(
+        reference_state=reference, axes=(0, 1), axis_labels=("ego x [m]", "ego y [m]"),
+        extent=((0.0, 110.0), (-1.0, p.road_width_max_m + 0.5)), boundaries={"road edges": edges},
+        path_boundaries=("road edges",), markers={"human": (5, 6)},
+        paths={"ego (rear axle)": (0, 1), "human": (5, 6)}, path_axis_labels=("x [m]", "y [m]"),
+        title=f"x–y slice (v={reference[2]:.0f} m/s, ψ={reference[3]:.2f})", belief_index=7)
 
 
 def build_task_policy(p: VehiclePedestrianParameters) -> ca.Function:

@@ -123,6 +123,11 @@ class StudyResult:
                 "extra_certificates": [c.to_dict() for c in self.extra_certificates], "wall_time_s": self.wall_time_s,
                 "figures": self.figures, "comparison": self.comparison}
 
+    def _horizon(self) -> str:
+        """T of the certificates (one value, or every distinct one)."""
+        horizons = sorted({c.horizon for c in self.sweep.certificates})
+        return ", ".join(str(h) for h in horizons) or "n/a"
+
     def table(self) -> str:
         lines = []
         if self.comparison is not None:
@@ -131,7 +136,7 @@ class StudyResult:
                  f"DirectCP vs JIST, N = {self.settings.n}, β = {self.settings.confidence:g} per certificate "
                  f"(family-wise β = {self.family_confidence:.2g} over {self.n_certificates} certificates: "
                  f"{len(self.sweep.certificates)} on the grid, {len(self.extra_certificates)} to locate δ_baseline), "
-                 f"T = 100, filter: {self.settings.filter}",
+                 f"T = {self._horizon()}, filter: {self.settings.filter}",
                  f"{'δ':>5} {'method':>8} {'k':>6} {'1−ε cert.':>10} {'1−k/N emp.':>11} {'inf.fail':>9} "
                  f"{'k∧inf.fail':>10} {'accept':>7} {'reject':>7}"]
         for r in self.rows:
@@ -455,10 +460,14 @@ def _checkpoint(root: Path, settings: StudySettings, sc, flt, adversary, h_L, le
 
 
 def _figures(sc, V, h_L, adversary, settings, result: StudyResult, out: Path) -> list[str]:
+    """The study's four figures; the slice and the trajectory read only the scenario's presentation
+    (`toolbox.scenarios.presentation.resolve_presentation` of its declaration)."""
     from toolbox.filters import make_filter
     from toolbox.rollout import rollout
+    from toolbox.scenarios.presentation import resolve_presentation
     from toolbox.study import figures
 
+    presentation = resolve_presentation(sc.declaration)
     paths = [figures.plot_coverage(result.rows, out / "coverage_vs_delta.png")]
     levels = list(result.sweep.levels)
     paths.append(figures.plot_rejection(levels, [result.rejection["directcp"][i] for i in range(len(levels))],
@@ -466,21 +475,21 @@ def _figures(sc, V, h_L, adversary, settings, result: StudyResult, out: Path) ->
                                         [b["directcp_rejection_rate"] for b in result.baseline],
                                         out / "rejection_vs_delta.png"))
     ref = next((b for b in result.baseline if b["baseline_level"] is not None), result.baseline[0])
-    reference_state = torch.tensor([0.0, 4.0, 15.0, 0.0, 0.0, 85.0, 10.0, 0.5, 0.5] + [1.0 / 9] * 9,
-                                   dtype=sc.dtype)
     paths.append(figures.plot_level_set_slices(
         sc, V, h_L, {"δ_JIST": ref["jist_level"], "δ_baseline": ref["baseline_level"]},
-        out / "level_set_slices.png", reference_state=reference_state))
+        out / "level_set_slices.png", presentation=presentation))
     init = sc.sample_initial_states(64, np.random.default_rng(settings.trajectory_seed))
     flt = make_filter(sc, settings.filter, level=levels[0], fallback=settings.fallback)
-    traj = rollout(sc, flt, adversary, init, record=True)
+    traj = rollout(sc, flt, adversary, init, horizon=presentation.horizon, record=True)
     states = traj.states
     assert states is not None  # record=True
-    # show the trajectory whose class belief stayed closest to uniform the longest (the deceptive kind)
-    b_ped = states[:, :, 7]
-    i = int((b_ped - 0.5).abs().mean(dim=1).argmin())
+    # show the trajectory whose traced belief stayed closest to uninformed the longest (the deceptive kind)
+    traced, uninformed = states[:, :, presentation.belief_index], presentation.belief_reference
+    assert uninformed is not None  # resolved
+    i = int((traced - uninformed).abs().mean(dim=1).argmin())
+    describe = getattr(sc, "describe_type", str)
     paths.append(figures.plot_belief_trajectory(
-        states[i].numpy(), sc.dt_s, sc.parameters.class_threshold, out / "belief_trajectory.png",
-        title=f"b(ped) vs the adversary (true type: {sc.describe_type(int(init.true_types[i]))}, "
+        states[i].numpy(), sc.dt_s, out / "belief_trajectory.png", presentation=presentation,
+        title=f"{presentation.belief_label} vs the adversary (true type: {describe(int(init.true_types[i]))}, "
               f"J = {float(traj.safety_score[i]):.2f})"))
     return [str(p) for p in paths]
