@@ -15,6 +15,7 @@
         ego_candidates=None,           # optional: E(z), a CasADi Function z -> (m_e × I), with task_candidate_index
         parameters=None,               # optional: the frozen parameters (their repr is hashed)
         version="1",                   # optional: bump it when something the hashed sources call changes
+        presentation=None,             # optional: how the study's figures draw it (not hashed; a default is derived)
     )
     declaration.fingerprint()                         # a hex digest of all of the above (cache keys, bundles)
     scenario = DeclaredScenario(declaration)          # the batched numerics every layer above uses
@@ -44,6 +45,7 @@ from toolbox.scenarios.base import InteractionScenario, check_information_view
 from toolbox.scenarios.features import (DEFAULT_FEATURES, constant_task_index, default_feature_functions,
                                         default_training_states, grid_points)
 from toolbox.symbolic.adapters import SingleOutput, outputs
+from toolbox.scenarios.presentation import Presentation, check_presentation
 
 __all__ = ["ScenarioDeclaration", "DeclaredScenario", "StateLayout", "FeatureMaps", "REQUIRED_LAYOUT_PARTS"]
 
@@ -85,6 +87,9 @@ class ScenarioDeclaration:
             plus the task action, which is not listed twice when π_task is a constant grid point).
         task_candidate_index: the column of ``ego_candidates`` that is the task action; required with
             ``ego_candidates``, else None.
+        presentation: how the study's figures draw the scenario (:class:`~toolbox.scenarios.presentation.Presentation`:
+            the slice's reference state, axes and window, the boundaries drawn, the horizon), or None (derived,
+            :func:`~toolbox.scenarios.presentation.resolve_presentation`); not hashed, it changes figures only.
 
     Raises:
         ValueError: naming the field that is missing or of the wrong kind.
@@ -105,6 +110,7 @@ class ScenarioDeclaration:
     features: Mapping[str, ca.Function] | None = None
     ego_candidates: ca.Function | None = None
     task_candidate_index: int | None = None
+    presentation: Presentation | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -134,6 +140,7 @@ class ScenarioDeclaration:
             object.__setattr__(self, "features", _check_features(self.features, int(self.system.state_dim)))
         _check_ego_candidates(self.ego_candidates, self.task_candidate_index, int(self.system.state_dim),
                               int(self.system.ego.control_dim))
+        check_presentation(self.presentation, int(self.system.state_dim))
 
     def functions(self) -> dict[str, ca.Function]:
         """Every declared CasADi Function, by name: F and its halves, the hypotheses' Û, its membership test,
