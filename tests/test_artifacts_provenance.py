@@ -22,7 +22,7 @@ CLEAN_COMMIT = re.compile(r"[0-9a-f]{40}")
 
 
 def shipped_metadata() -> list[Path]:
-    return sorted(ARTIFACT_ROOT.rglob("*.json"))
+    return sorted(p for p in ARTIFACT_ROOT.rglob("*.json") if p.name != "bundle.json")  # bundle.json: the manifest
 
 
 def params():

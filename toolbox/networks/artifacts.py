@@ -3,6 +3,8 @@
 Each artifact ``<name>`` of scenario ``<scenario>`` is two files under ``toolbox/artifacts/<scenario>/``:
 ``<name>.safetensors`` (the weights, plus the metadata as a string) and ``<name>.json`` (the same
 metadata, readable): the network spec, the command, seed and commit that made it, and its metrics.
+The directory is a bundle (:mod:`toolbox.networks.bundle`): its ``bundle.json`` keys it by the scenario's
+name and declaration fingerprint and records each artifact's content hash.
 """
 
 from __future__ import annotations
@@ -13,13 +15,14 @@ import subprocess
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 
 from toolbox.networks.modules import NetworkSpec, build_network
 from toolbox.scenarios.capabilities import Trainable, require
+from toolbox.scenarios.networks import register_network_finder
 
-__all__ = ["ARTIFACT_ROOT", "save_network", "load_network", "load_artifact", "artifact_metadata", "parameters_hash",
-           "git_commit", "network_hash"]
+__all__ = ["ARTIFACT_ROOT", "save_network", "load_network", "network_from_bytes", "safetensors_metadata",
+           "load_artifact", "artifact_metadata", "ArtifactDirectory", "parameters_hash", "git_commit", "network_hash"]
 
 ARTIFACT_ROOT = Path(__file__).resolve().parent.parent / "artifacts"
 
@@ -86,16 +89,46 @@ def save_network(module: torch.nn.Module, path: str | Path, metadata: dict) -> P
 def load_network(path: str | Path, features, *, dtype: torch.dtype = torch.float32,
                  device: str | torch.device = "cpu") -> torch.nn.Module:
     """Rebuild the network saved at ``path`` reading ``features``; weights only, never unpickled."""
-    from safetensors import safe_open
-
     path = Path(path).with_suffix(".safetensors")
     if not path.exists():
         raise FileNotFoundError(f"no trained network at {path}; run `toolbox train` to make one")
-    with safe_open(str(path), framework="pt") as f:
-        meta = json.loads(f.metadata()["toolbox"])
+    return network_from_bytes(path.read_bytes(), features, dtype=dtype, device=device, where=str(path))
+
+
+def safetensors_metadata(data: bytes, where: str = "the file") -> dict:
+    """The toolbox metadata embedded in the bytes of a ``.safetensors`` file (what :func:`save_network` wrote).
+
+    Raises:
+        ValueError: the bytes are not a safetensors file with toolbox metadata.
+    """
+    try:
+        size = int.from_bytes(data[:8], "little")
+        header = json.loads(data[8:8 + size].decode("utf-8"))
+        return json.loads(header["__metadata__"]["toolbox"])
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError) as error:
+        raise ValueError(f"{where} is not a safetensors file with toolbox metadata ({error})") from error
+
+
+def network_from_bytes(data: bytes, features, *, dtype: torch.dtype = torch.float32,
+                       device: str | torch.device = "cpu", where: str = "the file") -> torch.nn.Module:
+    """Rebuild a network from the bytes of its ``.safetensors`` file (so that the bytes checked are the ones loaded).
+
+    Args:
+        data: the file's bytes.
+        features: the feature Function it reads (the scenario's ``feature_function(spec.features)``).
+        dtype: the network's dtype.
+        device: the network's device.
+        where: the file's name, for messages.
+
+    Returns:
+        The network in eval mode, without gradients, its metadata as ``module.metadata``.
+    """
+    from safetensors.torch import load as load_tensors
+
+    meta = safetensors_metadata(data, where)
     module = build_network(NetworkSpec.from_dict(meta["spec"]), features)
-    module.load_state_dict(load_file(str(path)))
-    module.metadata = meta
+    module.load_state_dict(load_tensors(data))
+    setattr(module, "metadata", meta)  # the spec, provenance and metrics, as saved
     return module.to(device=device, dtype=dtype).eval().requires_grad_(False)
 
 
@@ -106,7 +139,8 @@ def artifact_metadata(scenario: str, name: str) -> dict:
 
 def load_artifact(scenario, name: str, *, dtype: torch.dtype = torch.float32,
                   device: str | torch.device = "cpu") -> torch.nn.Module:
-    """Load shipped artifact ``name`` of ``scenario``, wired to that scenario's own feature Functions.
+    """Load artifact ``name`` of ``scenario`` from the bundle :func:`toolbox.networks.bundle.find_bundle` finds,
+    wired to that scenario's own feature Functions.
 
     Args:
         scenario: the scenario object (preferred: its own features are used, so a scenario built with
@@ -115,12 +149,13 @@ def load_artifact(scenario, name: str, *, dtype: torch.dtype = torch.float32,
         dtype: the network's dtype.
         device: the network's device.
 
-    The artifacts are looked up under the scenario's name. ``TOOLBOX_ARTIFACT_DIR`` (a directory of
-    ``<name>.safetensors`` + ``<name>.json``) overrides the shipped ones, e.g. to use networks from
-    ``toolbox train --out DIR``. An artifact whose metadata records another scenario name, or a hash of
-    other scenario parameters (`parameters_hash`), is refused with a ValueError.
+    The bundle is keyed by the scenario's name and declaration fingerprint (see :mod:`toolbox.networks.bundle`).
+    ``TOOLBOX_ARTIFACT_DIR`` (a directory of ``<name>.safetensors`` + ``<name>.json``, without a manifest)
+    overrides the search: each artifact there is checked by its own metadata only (an artifact whose metadata
+    records another scenario name, or a hash of other scenario parameters (`parameters_hash`), is refused with
+    a ValueError).
     """
-    import os
+    from toolbox.networks.bundle import find_bundle
 
     if isinstance(scenario, str):
         from toolbox import scenarios
@@ -128,25 +163,69 @@ def load_artifact(scenario, name: str, *, dtype: torch.dtype = torch.float32,
         sc = scenarios.get(scenario)
     else:
         sc = scenario
-    scenario_name = str(getattr(sc, "name", scenario))
-    root = Path(os.environ["TOOLBOX_ARTIFACT_DIR"]) if os.environ.get("TOOLBOX_ARTIFACT_DIR") else ARTIFACT_ROOT / scenario_name
-    path = root / f"{name}.safetensors"
-    meta = json.loads((path.with_suffix(".json")).read_text()) if path.with_suffix(".json").exists() else None
-    if meta is None:
-        raise FileNotFoundError(f"no artifact {name!r} for scenario {scenario_name!r} under {root}")
-    recorded = meta.get("scenario")
-    if recorded is not None and recorded != scenario_name:
-        raise ValueError(f"artifact {path} was trained on scenario {recorded!r}, not {scenario_name!r}")
-    recorded_hash = meta.get("parameters_hash")
-    if recorded_hash is not None and recorded_hash != parameters_hash(sc):
-        raise ValueError(f"artifact {path} was trained on other parameters of {scenario_name!r} than this "
-                         f"scenario's (parameters hash {recorded_hash[:12]}… vs {parameters_hash(sc)[:12]}…)")
-    features = require(sc, Trainable, purpose=f"loading artifact {name!r}").feature_function(meta["spec"]["features"])
-    return load_network(path, features, dtype=dtype, device=device)
+    return find_bundle(sc).load(name, sc, dtype=dtype, device=device)
+
+
+class ArtifactDirectory:
+    """A directory of artifacts without a manifest (``TOOLBOX_ARTIFACT_DIR``), each checked by its own metadata.
+
+    The recorded scenario name and `parameters_hash` of each artifact must be the scenario's; a
+    ``bundle.json`` in the directory is not read. Use a bundle (:mod:`toolbox.networks.bundle`) where the
+    networks must match a declaration.
+
+    Args:
+        directory: holds ``<name>.safetensors`` and ``<name>.json`` per artifact.
+    """
+
+    def __init__(self, directory: str | Path) -> None:
+        self.directory = Path(directory)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """The artifacts the directory holds (a ``.safetensors`` with its ``.json``)."""
+        if not self.directory.is_dir():
+            return ()
+        return tuple(sorted(p.stem for p in self.directory.glob("*.safetensors") if p.with_suffix(".json").exists()))
+
+    def describe(self) -> str:
+        return f"artifact directory {self.directory} (TOOLBOX_ARTIFACT_DIR, no manifest)"
+
+    def load(self, name: str, scenario, *, dtype: torch.dtype = torch.float32,
+             device: str | torch.device = "cpu") -> torch.nn.Module:
+        """Artifact ``name`` wired to ``scenario``'s features, after the checks of its metadata.
+
+        Raises:
+            FileNotFoundError: no such artifact in the directory.
+            ValueError: its metadata records another scenario name or other parameters.
+        """
+        scenario_name = str(getattr(scenario, "name", scenario))
+        path = self.directory / f"{name}.safetensors"
+        if not path.with_suffix(".json").exists():
+            raise FileNotFoundError(f"no artifact {name!r} for scenario {scenario_name!r} under {self.directory}")
+        meta = json.loads(path.with_suffix(".json").read_text())
+        recorded = meta.get("scenario")
+        if recorded is not None and recorded != scenario_name:
+            raise ValueError(f"artifact {path} was trained on scenario {recorded!r}, not {scenario_name!r}")
+        recorded_hash = meta.get("parameters_hash")
+        if recorded_hash is not None and recorded_hash != parameters_hash(scenario):
+            raise ValueError(f"artifact {path} was trained on other parameters of {scenario_name!r} than this "
+                             f"scenario's (parameters hash {recorded_hash[:12]}… vs {parameters_hash(scenario)[:12]}…)")
+        features = require(scenario, Trainable, purpose=f"loading artifact {name!r}").feature_function(
+            meta["spec"]["features"])
+        return load_network(path, features, dtype=dtype, device=device)
 
 
 def parameters_hash(scenario) -> str:
     """SHA-256 of ``repr(scenario.parameters)`` (the frozen settings; ``None`` if it has none)."""
-    import hashlib
-
     return hashlib.sha256(repr(getattr(scenario, "parameters", None)).encode()).hexdigest()
+
+
+def _find_bundle(scenario):
+    """:func:`toolbox.networks.bundle.find_bundle`, imported on first use (so that ``python -m
+    toolbox.networks.bundle`` does not import the module twice)."""
+    from toolbox.networks.bundle import find_bundle
+
+    return find_bundle(scenario)
+
+
+register_network_finder(_find_bundle)  # the scenario layer's networks come from bundles (toolbox.scenarios.networks)

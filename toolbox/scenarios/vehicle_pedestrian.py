@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from toolbox.scenarios.base import InteractionScenario
+from toolbox.scenarios.networks import ScenarioNetworks
 from toolbox.scenarios.vehicle_pedestrian_model import (
     NARROW_PARAMETERS,
     PriorBox,
@@ -39,7 +40,10 @@ class VehiclePedestrian(InteractionScenario):
     """The 18-D vehicle–pedestrian scenario of the paper's running example.
 
     ``sc.value``, ``sc.fallback``, ``sc.adversary``, ``sc.inference_score``, ``sc.physical_value`` and
-    ``sc.physical_fallback`` load the shipped networks by name (see :mod:`toolbox.networks`).
+    ``sc.physical_fallback`` are the networks of the scenario's bundle, each loaded on first use through
+    ``sc.networks`` (:class:`~toolbox.scenarios.networks.ScenarioNetworks`): the shipped bundle under
+    ``toolbox/artifacts/<name>/`` when its manifest records this declaration's fingerprint (see
+    :mod:`toolbox.networks.bundle` for where else it looks).
     """
 
     name = "vehicle_pedestrian"
@@ -51,7 +55,7 @@ class VehiclePedestrian(InteractionScenario):
         """Args:
             parameters: the frozen settings (defaults: the paper's, spec §2–§6).
             prior: overrides ``parameters.prior``.
-            name: the name the shipped networks are looked up under (defaults to ``vehicle_pedestrian``;
+            name: the name the bundle of networks is looked up under (defaults to ``vehicle_pedestrian``;
                 a registered variant passes its own).
             dtype: of states and numerics.
             device: of states and numerics.
@@ -69,7 +73,8 @@ class VehiclePedestrian(InteractionScenario):
         p = self.parameters
         super().__init__(build_system(p), build_margin(p), build_task_policy(p), horizon=p.horizon_steps,
                          dtype=dtype, device=device, compile=compile)
-        self._artifacts: dict = {}
+        self._artifacts: dict = {}  # lowered feature Functions, by feature-set name
+        self.networks = ScenarioNetworks()
 
     # ---- P_0 and θ* -----------------------------------------------------------------------------
     def draw_prior(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -179,49 +184,42 @@ class VehiclePedestrian(InteractionScenario):
             self._artifacts[key] = SeparableFeatures(separate(function, self.layout["ego"].stop))
         return self._artifacts[key]
 
-    # ---- shipped artifacts ----------------------------------------------------------------------
-    def _artifact(self, name: str):
-        if name not in self._artifacts:
-            from toolbox.networks.artifacts import load_artifact
-
-            self._artifacts[name] = load_artifact(self, name, dtype=self.dtype, device=self.device)
-        return self._artifacts[name]
+    # ---- networks (the scenario's bundle) -------------------------------------------------------
+    @property
+    def value(self) -> torch.nn.Module:
+        """The BeliefSF value network V(z)."""
+        return self.networks.load(self, "value")
 
     @property
-    def value(self):
-        """The shipped BeliefSF value network V(z)."""
-        return self._artifact("value")
+    def fallback(self) -> torch.nn.Module:
+        """The BeliefSF fallback policy π^shield(z)."""
+        return self.networks.load(self, "fallback")
 
     @property
-    def fallback(self):
-        """The shipped BeliefSF fallback policy π^shield(z)."""
-        return self._artifact("fallback")
+    def physical_value(self) -> torch.nn.Module:
+        """The physical-space baseline value V(z[0:7])."""
+        return self.networks.load(self, "physical_value")
 
     @property
-    def physical_value(self):
-        """The shipped physical-space baseline value V(z[0:7])."""
-        return self._artifact("physical_value")
-
-    @property
-    def physical_fallback(self):
-        """The shipped physical-space baseline fallback policy."""
-        return self._artifact("physical_fallback")
+    def physical_fallback(self) -> torch.nn.Module:
+        """The physical-space baseline fallback policy."""
+        return self.networks.load(self, "physical_fallback")
 
     @property
     def adversary(self):
-        """The shipped adversarial opponent policy π_o(z, θ*)."""
-        return self._artifact("adversary")
+        """The adversarial opponent policy π_o(z, θ*)."""
+        return self.networks.load(self, "adversary")
 
     @property
-    def inference_score(self):
-        """The shipped inference-score classifier h_L(z) (≥ 0: inference predicted to hold)."""
-        return self._artifact("inference_score")
+    def inference_score(self) -> torch.nn.Module:
+        """The inference-score classifier h_L(z) (≥ 0: inference predicted to hold)."""
+        return self.networks.load(self, "inference_score")
 
     @property
-    def inference_score_free(self):
+    def inference_score_free(self) -> torch.nn.Module:
         """h_L for the free opponent model: labelled against `toolbox.rollout.opponents.free_adversary`
         and the deployed (exact-fallback) switch filter (``toolbox train --stages inference_score_free``)."""
-        return self._artifact("inference_score_free")
+        return self.networks.load(self, "inference_score_free")
 
 
 def _softmax(logits: np.ndarray) -> np.ndarray:

@@ -29,6 +29,7 @@ import torch
 from toolbox.belief.hybrid import HybridTypeBelief
 from toolbox.belief.kalman import ExtendedKalmanFilter
 from toolbox.dynamics.sensed import SensedInteractionSystem
+from toolbox.scenarios.networks import ScenarioNetworks
 from toolbox.scenarios.vehicle_pedestrian import VehiclePedestrian
 from toolbox.scenarios.vehicle_pedestrian_model import VehiclePedestrianParameters, build_margin, build_system, \
     build_task_policy, build_value_features
@@ -168,7 +169,8 @@ class VehiclePedestrianNoisy(VehiclePedestrian):
             self, build_sensed_system(p, self.sensor), _on_exact_state(build_margin(p), "margin"),
             _on_exact_state(build_task_policy(p), "task_policy"), horizon=p.horizon_steps, dtype=dtype,
             device=device, compile=compile, information_view=build_information_view())
-        self._artifacts: dict = {}
+        self._artifacts: dict = {}  # lowered Functions (features, the hybrid update), by name
+        self.networks = ScenarioNetworks()
 
     def declared_parameters(self):
         """The frozen parameters the declaration records: the scenario's, the sensor's and P_0's box."""
@@ -254,8 +256,8 @@ class VehiclePedestrianNoisy(VehiclePedestrian):
 
     @property
     def adversary_network(self):
-        """The shipped adversarial opponent network π_o(z, θ*) → (u_o, w): its w is worst-case noise."""
-        return self._artifact("adversary")
+        """The adversarial opponent network π_o(z, θ*) → (u_o, w) of the bundle: its w is worst-case noise."""
+        return self.networks.load(self, "adversary")
 
     @property
     def adversary(self):
