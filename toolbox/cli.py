@@ -11,6 +11,7 @@ from toolbox.checks import nonnegative_int_argument as _nonnegative_int
 from toolbox.checks import positive_int_argument as _positive_int
 from toolbox.conformal.cli import add_verify_command
 from toolbox.pools import available_cores, worker_count
+from toolbox.scenario_options import add_bundle_argument, add_scenario_arguments, importable_working_directory
 
 __all__ = ["main"]
 
@@ -44,9 +45,18 @@ def _cmd_certify(args: argparse.Namespace) -> int:
     return 0
 
 
+def _scenario(args: argparse.Namespace):
+    """The scenario of ``--scenario`` with the networks of ``--bundle`` (or of the bundle found for it): every
+    sub-command resolves it here first, so the library calls that resolve the same name get the same object."""
+    from toolbox.networks.bundle import scenario_from_arguments
+
+    return scenario_from_arguments(args)
+
+
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from toolbox.simulate import simulate
 
+    _scenario(args)
     summary = simulate(n_samples=args.n_samples, seed=args.seed, filter_name=args.filter, level=args.level,
                        opponent_name=args.opponent, physical=args.physical, progress=not args.no_progress,
                        fallback=args.fallback, scenario=args.scenario, opponent_model=args.opponent_model)
@@ -91,6 +101,7 @@ def _study_settings(preset, args: argparse.Namespace, **fixed):
 def _cmd_study(args: argparse.Namespace) -> int:
     from toolbox.study import FULL, QUICK, run_study
 
+    _scenario(args)
     settings = _study_settings(QUICK if args.quick else FULL, args, scenario=args.scenario,
                                opponent_model=args.opponent_model)
     result = run_study(settings, args.out, progress=not args.no_progress, checkpoint_dir=args.checkpoint_dir)
@@ -102,10 +113,13 @@ def _cmd_study(args: argparse.Namespace) -> int:
 
 def _cmd_regimes(args: argparse.Namespace) -> int:
     from toolbox.study.case_study import QUICK
+    from toolbox.networks.bundle import resolve_scenarios
     from toolbox.study.regimes import DEMO, parse_regimes, run_regimes
 
     settings = _study_settings(QUICK if args.quick else DEMO, args)
-    result = run_regimes(settings, args.out, regimes=parse_regimes(args.regimes), reference_level=args.reference_level,
+    regimes = parse_regimes(args.regimes)
+    resolve_scenarios(list(dict.fromkeys(name for name, _ in regimes)), args.bundle or ())
+    result = run_regimes(settings, args.out, regimes=regimes, reference_level=args.reference_level,
                          progress=not args.no_progress)
     print(result.table())
     print(f"summary: {args.out}/regimes.md, {args.out}/regimes.json; per regime: {args.out}/SCENARIO-MODEL/")
@@ -115,6 +129,7 @@ def _cmd_regimes(args: argparse.Namespace) -> int:
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from toolbox.study.quality import evaluate_quality
 
+    _scenario(args)
     report = evaluate_quality(n_samples=args.n_samples, seed=args.seed, workers=args.workers, out=args.json,
                               progress=not args.no_progress, filter_name=args.filter, fallback=args.fallback,
                               physical=not args.no_physical, task_only=not args.no_task_only,
@@ -128,13 +143,12 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 def _cmd_attack(args: argparse.Namespace) -> int:
     from toolbox.study.attack import run_attack
 
+    sc = _scenario(args)
     adversary = None
     if args.adversary:
-        from toolbox import scenarios
         from toolbox.networks.artifacts import load_network
         from toolbox.scenarios.capabilities import Trainable, require
 
-        sc = scenarios.get(args.scenario)
         features = require(sc, Trainable, purpose="attack --adversary").feature_function("belief_features")
         adversary = load_network(args.adversary, features)
     members = tuple(m for m in args.members.split(",") if m) if args.members else None
@@ -162,9 +176,7 @@ def _add_opponent_model_argument(p: argparse.ArgumentParser) -> None:
 
 
 def _add_scenario_argument(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", default="vehicle_pedestrian",
-                   help="registered scenario with shipped networks (default: %(default)s; the discriminating variant "
-                        "is vehicle_pedestrian_narrow)")
+    add_scenario_arguments(p)  # --scenario (a name or package.module:attribute) and --bundle DIR
 
 
 def _add_n_samples_argument(p: argparse.ArgumentParser, default: int | None, help: str) -> None:
@@ -215,7 +227,7 @@ def _add_simulate_command(sub: argparse._SubParsersAction) -> None:
                    help="nominal: a scripted goal-reaching human (the default); adversary: the shipped one; "
                         "greedy: one-step argmin of the shipped V over the vertices of A*(x)")
     p.add_argument("--physical", action="store_true", help="use the physical-space baseline filter")
-    p.add_argument("--scenario", default="vehicle_pedestrian", help="registered scenario (default: %(default)s)")
+    _add_scenario_argument(p)
     _add_opponent_model_argument(p)
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--no-progress", action="store_true")
@@ -258,8 +270,10 @@ def _add_regimes_command(sub: argparse._SubParsersAction) -> None:
                        "(make demo)")
     p.add_argument("--out", required=True, help="directory for regimes.md, regimes.json and one study per regime")
     p.add_argument("--regimes", default="all",
-                   help="comma-separated SCENARIO:MODEL pairs (default all: vehicle_pedestrian and "
-                        "vehicle_pedestrian_narrow, each typed and free)")
+                   help="comma-separated SCENARIO:MODEL pairs, MODEL typed or free, SCENARIO a name or "
+                        "package.module:attribute (default all: vehicle_pedestrian and vehicle_pedestrian_narrow, "
+                        "each typed and free)")
+    add_bundle_argument(p, repeated=True)
     _add_study_arguments(p)
     p.add_argument("--reference-level", type=float, default=0.1, help="δ of the JIST-vs-DirectCP row (default 0.1)")
     p.set_defaults(run=_cmd_regimes)
@@ -328,6 +342,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    importable_working_directory()  # as `python -m` does: --scenario examples.NAME:declaration from the repository root
     import torch
 
     torch.set_num_threads(args.threads)

@@ -11,6 +11,7 @@ import sys
 from toolbox.checks import nonnegative_int_argument as _nonnegative_int
 from toolbox.checks import positive_int_argument as _positive_int
 from toolbox.pools import available_cores, spawn_pool, worker_count
+from toolbox.scenario_options import add_scenario_arguments
 
 __all__ = ["add_verify_command", "run_verify"]
 
@@ -48,7 +49,7 @@ def add_verify_command(subparsers: "argparse._SubParsersAction") -> argparse.Arg
                    help="safety filter (default: switch)")
     p.add_argument("--fallback", choices=("exact", "network"), default="exact",
                    help="π^shield: exact max–min over the ego candidates plus the network (default), or the network")
-    p.add_argument("--scenario", default="vehicle_pedestrian", help="registered scenario (default: %(default)s)")
+    add_scenario_arguments(p)  # --scenario (a name or package.module:attribute) and --bundle DIR
     p.add_argument("--opponent-model", choices=("typed", "free"), default="typed",
                    help="typed (default): the shipped adversary, confined to A*(x); free: the deterministic greedy "
                         "adversary of the filter's V anywhere in D (JIST then uses inference_score_free)")
@@ -72,18 +73,18 @@ def add_verify_command(subparsers: "argparse._SubParsersAction") -> argparse.Arg
 
 def run_verify(args: argparse.Namespace) -> int:
     """Run ``toolbox verify`` for parsed arguments; returns the exit code (0 on success)."""
-    from toolbox import scenarios
     from toolbox.conformal.regions import RegionSamplingError
     from toolbox.conformal.shards import ShardFailedError
     from toolbox.conformal.verify import verify
     from toolbox.filters import make_filter
+    from toolbox.networks.bundle import scenario_from_arguments
 
     options = dict(method=args.method, n_samples=args.n_samples, confidence=args.confidence, seed=args.seed,
                    horizon=args.horizon, shard_size=args.shard_size, progress=not args.no_progress,
                    checkpoint_dir=args.checkpoint_dir, retries=args.retries, keep_trials=not args.counts_only,
                    opponent_model=args.opponent_model)
     try:
-        scenario = scenarios.get(args.scenario)
+        scenario = scenario_from_arguments(args)
         safety_filter = make_filter(scenario, args.filter, level=args.level, fallback=args.fallback)
         workers = worker_count(args.workers)
         if workers:

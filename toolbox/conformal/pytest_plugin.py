@@ -24,6 +24,17 @@ such a golden alone while its numbers are unchanged.
 the networks under test (`toolbox.networks.artifacts.network_hash`): the golden stores them under
 ``"provenance"``, and a check fails when they differ, even if the certificate happens to match.
 So re-shipping networks without ``--update-certificates`` fails the tests.
+
+The ``toolbox_scenario`` fixture is the scenario a project's certificate tests run on, spelled as on the
+command line: ``pytest --toolbox-scenario mylab.crossing:declaration`` (a registered name, an installed
+entry point's, or ``package.module:attribute``; the rootdir and the working directory are importable), or
+``toolbox_scenario = ...`` in the ini file; the default is ``vehicle_pedestrian``. Its networks come from
+``--toolbox-bundle DIR`` when given, else from the bundle found for its declaration
+(`toolbox.networks.bundle.resolve_scenario`, as every ``toolbox`` command does):
+
+    def test_crossing_certificate(toolbox_scenario, certificate_regression):
+        safety_filter = make_filter(toolbox_scenario, "switch", level=0.1)
+        certificate_regression.check(verify(toolbox_scenario, safety_filter, ...).certificate)
 """
 
 import json
@@ -38,6 +49,9 @@ from toolbox.conformal.certificate import IDENTITY_FIELDS, Certificate
 __all__ = ["CertificateRegression"]
 
 _UPDATE_OPTION = "--update-certificates"
+_SCENARIO_OPTION = "--toolbox-scenario"
+_BUNDLE_OPTION = "--toolbox-bundle"
+_DEFAULT_SCENARIO = "vehicle_pedestrian"
 _updated_paths_key = pytest.StashKey[list[Path]]()
 _UNSAFE_FILENAME_CHARACTERS = re.compile(r"[^A-Za-z0-9_.-]+")
 
@@ -50,6 +64,22 @@ def pytest_addoption(parser: pytest.Parser) -> None:
         default=False,
         help="rewrite golden certificate files instead of comparing against them",
     )
+    group.addoption(
+        _SCENARIO_OPTION,
+        default=None,
+        metavar="SCENARIO",
+        help="the scenario of the toolbox_scenario fixture: a registered name, an installed one, or "
+             "package.module:attribute naming a ScenarioDeclaration or a factory (default: the ini's "
+             f"toolbox_scenario, else {_DEFAULT_SCENARIO})",
+    )
+    group.addoption(
+        _BUNDLE_OPTION,
+        default=None,
+        metavar="DIR",
+        help="the bundle of trained networks of the toolbox_scenario fixture (default: the one found for its "
+             "declaration)",
+    )
+    parser.addini("toolbox_scenario", help="the default of --toolbox-scenario", default=None)
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -188,6 +218,25 @@ def certificate_regression(request: pytest.FixtureRequest) -> CertificateRegress
         update=request.config.getoption(_UPDATE_OPTION),
         updated_paths=request.config.stash[_updated_paths_key],
     )
+
+
+@pytest.fixture(scope="session")
+def toolbox_scenario(request: pytest.FixtureRequest):
+    """The scenario of ``--toolbox-scenario`` (or the ini's ``toolbox_scenario``, else ``vehicle_pedestrian``),
+    with the networks of ``--toolbox-bundle`` or of the bundle found for it."""
+    import sys
+
+    from toolbox.networks.bundle import resolve_scenario
+
+    config = request.config
+    spelling = config.getoption(_SCENARIO_OPTION) or config.getini("toolbox_scenario") or _DEFAULT_SCENARIO
+    root = str(config.rootpath)
+    if ":" in spelling and root not in sys.path:
+        sys.path.insert(0, root)  # the project's own modules, wherever pytest was started in it
+    try:
+        return resolve_scenario(spelling, bundle=config.getoption(_BUNDLE_OPTION))
+    except ValueError as error:
+        pytest.fail(f"{_SCENARIO_OPTION} {spelling!r}: {error}", pytrace=False)
 
 
 def _read_golden(path: Path) -> tuple[Certificate, Optional[dict[str, str]], frozenset[str]]:

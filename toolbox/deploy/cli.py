@@ -8,6 +8,8 @@ from __future__ import annotations
 import argparse
 import math
 
+from toolbox.scenario_options import add_scenario_arguments
+
 __all__ = ["add_export_parser", "run_export"]
 
 
@@ -22,7 +24,7 @@ def add_export_parser(subparsers: "argparse._SubParsersAction") -> argparse.Argu
     """Add the ``export`` command to the toolbox's subparsers (``toolbox.cli.build_parser``)."""
     p = subparsers.add_parser("export", help="the certified switch filter as generated C code (CasADi) with a "
                               "header naming its certificate")
-    p.add_argument("--scenario", default="vehicle_pedestrian", help="registered scenario (default: %(default)s)")
+    add_scenario_arguments(p)  # --scenario (a name or package.module:attribute) and --bundle DIR
     p.add_argument("--filter", choices=("switch",), default="switch",
                    help="the filter to export (the switch filter with its fallback)")
     p.add_argument("--level", type=_finite_float, default=None,
@@ -42,9 +44,9 @@ def run_export(args: argparse.Namespace) -> int:
     """Export (and optionally compile) the filter; prints the files and the identity. Returns 0."""
     from pathlib import Path
 
-    from toolbox import scenarios
     from toolbox.deploy.codegen import export_switch, load_compiled
     from toolbox.filters import make_filter
+    from toolbox.networks.bundle import scenario_from_arguments
 
     certificate = None
     if args.certificate is not None:
@@ -52,7 +54,7 @@ def run_export(args: argparse.Namespace) -> int:
 
         certificate = Certificate.from_json(Path(args.certificate))
     level = args.level if args.level is not None else (certificate.level if certificate is not None else 0.1)
-    scenario = scenarios.get(args.scenario)
+    scenario = scenario_from_arguments(args)
     safety_filter = make_filter(scenario, args.filter, level=level, fallback=args.fallback)
     identity = export_switch(safety_filter, args.out, certificate=certificate)
     for path in sorted(Path(args.out).iterdir()):

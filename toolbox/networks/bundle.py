@@ -59,14 +59,14 @@ from typing import Any
 import torch
 
 from toolbox.networks.artifacts import ARTIFACT_ROOT, ArtifactDirectory, network_from_bytes, safetensors_metadata
+from toolbox.scenario_options import importable_working_directory
 from toolbox.scenarios.capabilities import Trainable, require
 from toolbox.scenarios.networks import NETWORK_NAMES, NetworkSource, ScenarioNetworks
 
 __all__ = ["MANIFEST_NAME", "MANIFEST_FORMAT", "BUNDLE_DIR_VARIABLE", "ARTIFACT_DIR_VARIABLE", "BundleArtifact",
            "BundleManifest", "Bundle", "BundleNotFoundError", "scenario_fingerprint", "write_bundle", "load_bundle",
            "find_bundle", "attach_networks", "install_bundle", "user_bundle_root", "user_bundle_directory",
-           "package_bundle_directory", "resolve_scenario", "add_scenario_arguments", "scenario_from_arguments",
-           "importable_working_directory", "main"]
+           "package_bundle_directory", "resolve_scenario", "resolve_scenarios", "scenario_from_arguments", "main"]
 
 MANIFEST_NAME = "bundle.json"
 MANIFEST_FORMAT = "toolbox-bundle/1"
@@ -511,26 +511,21 @@ def install_bundle(source_dir: str | Path, scenario: Any, destination: str | Pat
 
 
 # ---- resolving a scenario, with its networks (the command line, the pytest plugin) ---------------------------
-def importable_working_directory() -> None:
-    """Put the working directory first on ``sys.path`` (as ``python -m`` does), unless it is there: the
-    ``toolbox`` console script then finds ``examples.NAME`` from the repository root."""
-    cwd = os.getcwd()
-    if not any(os.path.abspath(p or os.curdir) == cwd for p in sys.path):
-        sys.path.insert(0, cwd)
-
-
 def resolve_scenario(name: str, *, bundle: str | Path | None = None, **options) -> Any:
     """``scenarios.get(name, **options)`` with its networks: the one resolver of every ``--scenario``.
 
     Args:
         name: a registered name, an installed entry point's, or ``package.module:attribute`` (a declaration or
-            a factory; see :func:`toolbox.scenarios.get`); the working directory is importable.
+            a factory; see :func:`toolbox.scenarios.get`); the working directory is made importable for it.
         bundle: an explicit bundle directory (``--bundle DIR``), attached to the scenario; it must match.
         **options: passed to the scenario's factory.
 
     Without ``bundle``, a scenario with network properties of its own finds its bundle on first use; any
     other scenario gets the networks of the bundle :func:`find_bundle` finds, if there is one (a scenario
-    with no trained networks still resolves: it can be simulated unfiltered or trained).
+    with no trained networks still resolves: it can be simulated unfiltered, or trained).
+
+    The networks are attached to the object ``scenarios.get`` caches, so the library functions that resolve
+    the same name later (``simulate``, ``run_study``, ...) get them too.
 
     Raises:
         ValueError: an unknown or malformed ``name``; a ``bundle`` of another scenario or declaration.
@@ -550,27 +545,37 @@ def resolve_scenario(name: str, *, bundle: str | Path | None = None, **options) 
     return scenario
 
 
-def add_scenario_arguments(parser: argparse.ArgumentParser, *, default: str = "vehicle_pedestrian",
-                           help: str | None = None, bundle: bool = True) -> None:
-    """Add ``--scenario`` (and ``--bundle DIR``) to a sub-command: the options every command shares.
+def resolve_scenarios(names: Sequence[str], bundles: Sequence[str | Path] = ()) -> list[Any]:
+    """:func:`resolve_scenario` of each name, each bundle attached to the scenario its manifest names.
 
     Args:
-        parser: the sub-command's parser.
-        default: the default scenario.
-        help: ``--scenario``'s help (default: the spellings it takes).
-        bundle: also add ``--bundle``.
+        names: scenario spellings (e.g. the scenarios of ``toolbox regimes``).
+        bundles: bundle directories (``--bundle DIR``, once per scenario).
+
+    Raises:
+        ValueError: a bundle whose scenario none of ``names`` resolves to, or two bundles for one scenario;
+            see also :func:`load_bundle`.
     """
-    parser.add_argument("--scenario", default=default, help=help or (
-        "a registered scenario, an installed one (entry point group toolbox.scenarios) or package.module:attribute "
-        "naming a ScenarioDeclaration or a factory (default: %(default)s)"))
-    if bundle:
-        parser.add_argument("--bundle", default=None, metavar="DIR",
-                            help="the bundle of trained networks to use (a directory with bundle.json); default: the "
-                                 "shipped one, else the one toolbox train installed for this declaration")
+    resolved = [resolve_scenario(n) for n in names]
+    taken: dict[str, Path] = {}
+    for directory in map(Path, bundles):
+        wanted = _read_manifest(directory).scenario
+        matching = [sc for sc in resolved if sc.name == wanted]
+        if not matching:
+            raise ValueError(f"bundle {directory} is for scenario {wanted!r}, which is none of "
+                             f"{sorted({sc.name for sc in resolved})}")
+        if wanted in taken:
+            raise ValueError(f"two bundles for scenario {wanted!r}: {taken[wanted]} and {directory}")
+        taken[wanted] = directory
+        for sc in matching:
+            attach_networks(sc, load_bundle(directory, sc))
+    return resolved
 
 
 def scenario_from_arguments(args: argparse.Namespace, **options) -> Any:
-    """:func:`resolve_scenario` of ``args.scenario`` with ``args.bundle`` (None when the command has no --bundle)."""
+    """:func:`resolve_scenario` of ``args.scenario`` with ``args.bundle`` (None when the command has no
+    ``--bundle``): what every sub-command calls (the options come from
+    :func:`toolbox.scenario_options.add_scenario_arguments`)."""
     return resolve_scenario(args.scenario, bundle=getattr(args, "bundle", None), **options)
 
 

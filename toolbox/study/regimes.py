@@ -38,17 +38,24 @@ one bisection step per JIST level, so that four studies fit the time budget. ``t
 
 
 def parse_regimes(text: str) -> tuple[tuple[str, str], ...]:
-    """``"NAME:MODEL,NAME:MODEL"`` (or ``all``) as (scenario, opponent model) pairs; ValueError otherwise."""
-    from toolbox.rollout.opponents import check_opponent_model
+    """``"SCENARIO:MODEL,SCENARIO:MODEL"`` (or ``all``) as (scenario, opponent model) pairs; ValueError otherwise.
+
+    The model is what follows the last colon, so a scenario may be spelled ``package.module:attribute``:
+    ``"examples.crossing:declaration:free"`` is the pair ``("examples.crossing:declaration", "free")``.
+    """
+    from toolbox.rollout.opponents import OPPONENT_MODELS
 
     if text.strip() == "all":
         return REGIMES
     pairs = []
     for item in (t.strip() for t in text.split(",") if t.strip()):
-        name, sep, model = item.partition(":")
+        name, sep, model = item.rpartition(":")
         if not sep or not name:
             raise ValueError(f"regimes must be SCENARIO:MODEL pairs, comma-separated (or 'all'), got {item!r}")
-        pairs.append((name, check_opponent_model(model, "the opponent model of a regime")))
+        if model not in OPPONENT_MODELS:
+            raise ValueError(f"regime {item!r} must end in :MODEL, MODEL one of {OPPONENT_MODELS} (a scenario named "
+                             f"package.module:attribute is written package.module:attribute:MODEL), got {model!r}")
+        pairs.append((name, model))
     if not pairs or len(set(pairs)) != len(pairs):
         raise ValueError(f"regimes must name distinct SCENARIO:MODEL pairs, got {text!r}")
     return tuple(pairs)
