@@ -104,11 +104,16 @@ def test_corridor_default_presentation_draws_g_on_the_ego_opponent_plane():
 
 
 def test_corridor_study_writes_its_figures_from_the_presentation(tmp_path):
+    """`toolbox study --scenario corridor`: 4-D, no physical baseline, its own horizon in the table."""
     from toolbox.study.case_study import StudySettings, run_study
 
     settings = StudySettings(n=40, confidence=1e-3, levels=(0.1, 0.3), rejection_samples=200, shard_size=40,
-                             workers=0, scenario="corridor", baseline_max_steps=1)
-    result = run_study(settings, tmp_path, progress=False, log=lambda *_: None)
+                             workers=0, scenario="corridor", baseline_max_steps=1, comparison_n=20)
+    logged = []
+    result = run_study(settings, tmp_path, progress=False, log=logged.append)
+    # the corridor has no physical baseline: the comparison reports BeliefSF alone and says why
+    assert list(result.comparison["filters"]) == ["BeliefSF"] and result.comparison["filters"]["BeliefSF"]["all"]["n"] == 20
+    assert any("no physical baseline (physical_value, physical_fallback)" in line for line in logged)
     names = sorted(p.split("/")[-1] for p in result.figures)
     assert names == ["belief_trajectory.png", "coverage_vs_delta.png", "level_set_slices.png", "rejection_vs_delta.png"]
     assert all((tmp_path / n).stat().st_size > 10_000 for n in names)

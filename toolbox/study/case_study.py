@@ -37,7 +37,7 @@ from toolbox.conformal.studies import LevelSweep, directcp_certifier, locate_bas
 from toolbox.identity import describe
 from toolbox.pools import spawn_pool
 from toolbox.scenarios.base import InitialStates
-from toolbox.scenarios.capabilities import ProvidesNetworks, require
+from toolbox.scenarios.capabilities import PhysicalBaseline, ProvidesNetworks, missing_members, require, supports
 
 __all__ = ["StudySettings", "StudyResult", "run_study", "certify_level", "study_directcp_certifier", "QUICK", "FULL"]
 
@@ -388,7 +388,8 @@ def compare_filters(sc, settings: StudySettings, *, executor=None, progress: boo
     each filter against the opponent model's opponent (typed: the shipped adversary for both; free: each
     filter's own free adversary). Reported per filter, over all starts and over the starts in its own
     Ω_0 = {V ≥ 0}: safe rate, completion, intervention rate, mean progress by T, time to complete, the
-    inference failure rate; and the volume P_0(V ≥ 0).
+    inference failure rate; and the volume P_0(V ≥ 0). A scenario without the physical baseline capability
+    (`toolbox.scenarios.capabilities.PhysicalBaseline`) reports BeliefSF alone, and says so in the log.
     """
     from toolbox.streams import generator
     from toolbox.filters import make_filter
@@ -397,7 +398,12 @@ def compare_filters(sc, settings: StudySettings, *, executor=None, progress: boo
     initial = sc.sample_initial_states(settings.comparison_n, generator(settings.seed, "comparison"))
     out: dict = {"n": settings.comparison_n, "scenario": sc.name, "opponent_model": settings.opponent_model,
                  "filter": settings.filter, "fallback": settings.fallback, "filters": {}}
-    for kind, physical in (("BeliefSF", False), ("physical", True)):
+    kinds = (("BeliefSF", False), ("physical", True))
+    if not supports(sc, PhysicalBaseline):  # e.g. the corridor or a user's declaration: BeliefSF alone
+        log(f"comparison: scenario {sc.name!r} has no physical baseline ({', '.join(missing_members(sc, PhysicalBaseline))}"
+            "); BeliefSF alone")
+        kinds = kinds[:1]
+    for kind, physical in kinds:
         flt = make_filter(sc, settings.filter, level=0.0, physical=physical, fallback=settings.fallback)
         opponent = sc.adversary if settings.opponent_model == "typed" else free_adversary(sc, flt)
         r = rollout_in_shards(sc, flt, opponent, initial, horizon=sc.horizon, shard_size=settings.shard_size,

@@ -141,9 +141,6 @@ def draw_level_set_slice(ax, scenario, value, inference_score, levels: Mapping[s
     reference = presentation.reference_state or ()
     for label, (i, j) in (presentation.markers or {}).items():
         ax.plot(reference[i], reference[j], "b*", ms=12, label=label)
-    (x0, x1), (y0, y1) = presentation.extent or ((X.min(), X.max()), (Y.min(), Y.max()))
-    ax.set_xlim(x0, x1)
-    ax.set_ylim(y0, y1)
     labels = presentation.axis_labels or ("", "")
     ax.set_xlabel(labels[0])
     ax.set_ylabel(labels[1])
