@@ -398,7 +398,7 @@ def compare_filters(sc, settings: StudySettings, *, executor=None, progress: boo
     initial = sc.sample_initial_states(settings.comparison_n, generator(settings.seed, "comparison"))
     out: dict = {"n": settings.comparison_n, "scenario": sc.name, "opponent_model": settings.opponent_model,
                  "filter": settings.filter, "fallback": settings.fallback, "filters": {}}
-    kinds = (("BeliefSF", False), ("physical", True))
+    kinds: tuple[tuple[str, bool], ...] = (("BeliefSF", False), ("physical", True))
     if not supports(sc, PhysicalBaseline):  # e.g. the corridor or a user's declaration: BeliefSF alone
         log(f"comparison: scenario {sc.name!r} has no physical baseline ({', '.join(missing_members(sc, PhysicalBaseline))}"
             "); BeliefSF alone")
