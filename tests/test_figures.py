@@ -189,6 +189,19 @@ def test_a_declared_presentation_replaces_the_defaults_field_by_field():
     assert np.allclose(line[:, 1], 3.0) and line[:, 0].min() == 0.0 and line[:, 0].max() == 10.0
 
 
+def test_the_default_window_covers_the_task_rollouts_and_the_nearest_boundary_zeros():
+    """P_0 puts the ego in x ∈ [0, 10], y ∈ [−4, 4]; π_task drives +1 m/s for T = 3 s; a wall at y = 6 lies beyond."""
+    z = ca.SX.sym("z", 7)
+    wall = ca.Function("wall", [z], [6.0 - z[1]])
+    p = resolve_presentation(crossing_declaration(Presentation(boundaries={"wall": wall})))
+    (x0, x1), (y0, y1) = p.extent
+    assert x0 < 0.0 and 13.0 < x1 < 13.0 + 0.06 * 13.2  # draws and rollouts, padded by 5 %
+    assert y0 < -4.0 and 6.0 < y1 < 6.0 + 0.06 * 10.0   # out to the wall, padded by 5 %
+    far = ca.Function("far", [z], [40.0 - z[1]])  # beyond twice the range: not searched
+    (_, _), (_, y1) = resolve_presentation(crossing_declaration(Presentation(boundaries={"far": far}))).extent
+    assert y1 < 5.0
+
+
 def test_trajectory_figure_draws_the_paths_and_static_boundaries(tmp_path):
     sc = DeclaredScenario(crossing_declaration())
     p = resolve_presentation(sc.declaration)

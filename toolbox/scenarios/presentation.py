@@ -29,13 +29,18 @@ import casadi as ca
 import numpy as np
 
 __all__ = ["Presentation", "resolve_presentation", "check_presentation", "margin_part_boundaries",
-           "DEFAULT_SEED", "DEFAULT_DRAWS"]
+           "DEFAULT_SEED", "DEFAULT_DRAWS", "DEFAULT_ROLLOUTS"]
 
 DEFAULT_SEED = 0
 """The seed of the P_0 draws a default reference state and window are computed from."""
 
 DEFAULT_DRAWS = 1024
 """How many raw P_0 draws (before rejection on g) a default reference state and window are computed from."""
+
+DEFAULT_ROLLOUTS = 64
+"""How many accepted P_0 draws the default window follows under π_task for T steps."""
+
+_SCAN_POINTS = 801  # points of the line on which a default window looks for a boundary's zeros
 
 _WINDOW_PADDING = 0.05  # a default window is the draws' range widened by this share of it on each side
 
@@ -52,16 +57,19 @@ class Presentation:
             layout's ``"ego"`` part, or, when the ego part is 1-D, its coordinate against the opponent's first.
         axis_labels: the two axes' labels. Default: the state names of those coordinates (the ego and opponent
             systems' ``state_names``), else ``"z[i]"``.
-        extent: the slice's window, ((low_i, high_i), (low_j, high_j)). Default: the range of the accepted
-            P_0 draws on each axis, widened by 5 % of it on each side (±1 when the range is a point).
+        extent: the slice's window, ((low_i, high_i), (low_j, high_j)). Default, on each axis: the range of
+            the accepted P_0 draws and of where π_task takes the first :data:`DEFAULT_ROLLOUTS` of them in T
+            steps with the opponent at the centre of D; then out to the nearest zero of each boundary on either
+            side, on the line through the reference state along that axis (searched up to twice the range
+            beyond it); then widened by 5 % of the range on each side (±1 when the range is a point).
         boundaries: name -> CasADi Function of z (n_z) with one or more scalar outputs; the zero level set of
             every output is drawn on the slice (and on the trajectory figure, see ``path_boundaries``).
             Default: g's declared parts (the margin's outputs after the first, one boundary each), or g itself
             when the margin has one output (:func:`margin_part_boundaries`).
         path_boundaries: the names of ``boundaries`` also drawn on the trajectory figure's path panel, there
             evaluated at the trajectory's initial state (so a boundary that moves with an agent, e.g. a
-            collision disc, is better left out). Default: every boundary that does not read any coordinate of
-            ``paths`` other than the two axes.
+            collision disc, is better left out). Default: every boundary that reads only the ego part's
+            coordinates and the two axes.
         markers: label -> (i, j), a point (z[i], z[j]) of the reference state drawn on the slice (e.g. the
             opponent's position). Default: the opponent's first two coordinates when the ego and opponent parts
             are both at least 2-D and ``axes`` are the ego's first two, else none.
@@ -69,7 +77,8 @@ class Presentation:
             the plane of ``axes``. Default: the ego's and the opponent's first two coordinates when both parts
             are at least 2-D, else one curve on ``axes``.
         path_axis_labels: the path panel's axis labels. Default: ``axis_labels``.
-        title: the slice's title. Default: ``"A–B slice"`` and the values of the ego part's other coordinates.
+        title: the slice's title. Default: ``"A–B slice"`` and the reference values of the ego's and the
+            opponent's other coordinates (those not on the axes or in ``markers``).
         belief_index: the coordinate of z (inside the layout's ``"belief"`` part) traced over time. Default:
             the belief part's first coordinate.
         belief_label: its label. Default: ``"b(MEMBER)"``, the hypotheses' member name of that coordinate.
@@ -296,12 +305,64 @@ def _accepted_prior_draws(declaration) -> np.ndarray:
     return states[keep] if keep.any() else states
 
 
+def _task_rollout(declaration, states: np.ndarray) -> np.ndarray:
+    """Every state (T + 1, B, n_z) of ``states`` under π_task for T steps, the opponent at the centre of D
+    (non-finite states dropped later)."""
+    system, n = declaration.system, states.shape[0]
+    centre = 0.5 * (np.asarray(system.opponent.control_low, dtype=np.float64)
+                    + np.asarray(system.opponent.control_high, dtype=np.float64))
+    step, task = system.joint_step().map(n), declaration.task_policy.map(n)
+    u_o = ca.DM(np.tile(centre[:, None], (1, n)))
+    z = ca.DM(states.T)
+    visited = [states]
+    for _ in range(int(declaration.horizon)):
+        (u_e,) = task.call([z])[:1]
+        (z,) = step.call([z, u_e, u_o])[:1]
+        visited.append(np.asarray(z, dtype=np.float64).T)
+    return np.stack(visited)
+
+
+def _zeros_beyond(boundaries: Mapping[str, ca.Function], reference: np.ndarray, axis: int, low: float,
+                  high: float) -> list[float]:
+    """The zeros of the boundaries' outputs on the line through ``reference`` along ``axis`` nearest to
+    [low, high] on either side, searched up to twice its width beyond it."""
+    width = high - low
+    line = np.linspace(low - 2.0 * width, high + 2.0 * width, _SCAN_POINTS)
+    states = np.tile(reference, (line.size, 1))
+    states[:, axis] = line
+    found: list[float] = []
+    for function in boundaries.values():
+        for values in function.map(line.size).call([ca.DM(states.T)]):
+            v = np.asarray(values, dtype=np.float64).reshape(-1)
+            change = np.nonzero(np.isfinite(v[:-1]) & np.isfinite(v[1:]) & (np.sign(v[:-1]) * np.sign(v[1:]) < 0))[0]
+            zeros = 0.5 * (line[change] + line[change + 1])
+            below, above = zeros[zeros < low], zeros[zeros > high]
+            found += ([float(below.max())] if below.size else []) + ([float(above.min())] if above.size else [])
+    return found
+
+
 def _window(values: np.ndarray) -> tuple[float, float]:
+    values = values[np.isfinite(values)]
     low, high = float(values.min()), float(values.max())
     if not high > low:
         return low - 1.0, high + 1.0
+    return low, high
+
+
+def _padded(low: float, high: float) -> tuple[float, float]:
     pad = _WINDOW_PADDING * (high - low)
     return low - pad, high + pad
+
+
+def _default_extent(declaration, draws: np.ndarray, axes: tuple[int, int], reference: np.ndarray,
+                    boundaries: Mapping[str, ca.Function]) -> tuple[tuple[float, float], ...]:
+    visited = _task_rollout(declaration, draws[:DEFAULT_ROLLOUTS]).reshape(-1, draws.shape[1])
+    extent = []
+    for axis in axes:
+        low, high = _window(np.concatenate([draws[:, axis], visited[:, axis]]))
+        zeros = _zeros_beyond(boundaries, reference, axis, low, high)
+        extent.append(_padded(min([low] + zeros), max([high] + zeros)))
+    return tuple(extent)
 
 
 def _reads(function: ca.Function, state_dim: int) -> set[int]:
@@ -339,9 +400,10 @@ def resolve_presentation(declaration) -> Presentation:
     names = _state_names(declaration, ego, opponent)
     values["axis_labels"] = declared.axis_labels or tuple(names.get(i, f"z[{i}]") for i in axes)
     values["path_axis_labels"] = declared.path_axis_labels or values["axis_labels"]
-    values["extent"] = declared.extent or tuple(_window(draws[:, i]) for i in axes)  # type: ignore[index]
     boundaries = declared.boundaries if declared.boundaries is not None else margin_part_boundaries(declaration.margin)
     values["boundaries"] = boundaries
+    values["extent"] = declared.extent or _default_extent(declaration, draws, axes,  # type: ignore[arg-type]
+                                                          np.asarray(values["reference_state"]), boundaries)
     ego_axes = axes == (ego.start, ego.start + 1)
     if declared.paths is not None:
         paths = declared.paths
@@ -352,9 +414,9 @@ def resolve_presentation(declaration) -> Presentation:
     values["paths"] = paths
     if declared.path_boundaries is not None:
         values["path_boundaries"] = declared.path_boundaries
-    else:
-        moving = {i for pair in paths.values() for i in pair} - set(axes)
-        values["path_boundaries"] = tuple(n for n, f in boundaries.items() if not (_reads(f, n_z) & moving))
+    else:  # the boundaries that do not move with the opponent or the belief
+        still = set(range(ego.start, ego.stop)) | set(axes)
+        values["path_boundaries"] = tuple(n for n, f in boundaries.items() if _reads(f, n_z) <= still)
     if declared.markers is not None:
         values["markers"] = declared.markers
     else:
@@ -363,7 +425,9 @@ def resolve_presentation(declaration) -> Presentation:
     if declared.title is not None:
         values["title"] = declared.title
     else:
-        others = [f"{names.get(i, f'z[{i}]')}={reference[i]:.3g}" for i in range(ego.start, ego.stop) if i not in axes]
+        shown = set(axes) | {i for pair in values["markers"].values() for i in pair}
+        others = [f"{names.get(i, f'z[{i}]')}={reference[i]:.3g}"
+                  for i in [*range(ego.start, ego.stop), *range(opponent.start, opponent.stop)] if i not in shown]
         labels = values["axis_labels"]
         values["title"] = f"{labels[0]}–{labels[1]} slice" + (f" ({', '.join(others)})" if others else "")
     index = declared.belief_index if declared.belief_index is not None else belief.start
