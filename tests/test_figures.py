@@ -104,11 +104,16 @@ def test_corridor_default_presentation_draws_g_on_the_ego_opponent_plane():
 
 
 def test_corridor_study_writes_its_figures_from_the_presentation(tmp_path):
+    """`toolbox study --scenario corridor`: 4-D, no physical baseline, its own horizon in the table."""
     from toolbox.study.case_study import StudySettings, run_study
 
     settings = StudySettings(n=40, confidence=1e-3, levels=(0.1, 0.3), rejection_samples=200, shard_size=40,
-                             workers=0, scenario="corridor", baseline_max_steps=1)
-    result = run_study(settings, tmp_path, progress=False, log=lambda *_: None)
+                             workers=0, scenario="corridor", baseline_max_steps=1, comparison_n=20)
+    logged = []
+    result = run_study(settings, tmp_path, progress=False, log=logged.append)
+    # the corridor has no physical baseline: the comparison reports BeliefSF alone and says why
+    assert list(result.comparison["filters"]) == ["BeliefSF"] and result.comparison["filters"]["BeliefSF"]["all"]["n"] == 20
+    assert any("no physical baseline (physical_value, physical_fallback)" in line for line in logged)
     names = sorted(p.split("/")[-1] for p in result.figures)
     assert names == ["belief_trajectory.png", "coverage_vs_delta.png", "level_set_slices.png", "rejection_vs_delta.png"]
     assert all((tmp_path / n).stat().st_size > 10_000 for n in names)
@@ -182,6 +187,19 @@ def test_a_declared_presentation_replaces_the_defaults_field_by_field():
     assert p.belief_label == "b(still)" and p.axes == (0, 1)  # the rest is still derived
     (line,) = drawn_slice(sc)["wall"]
     assert np.allclose(line[:, 1], 3.0) and line[:, 0].min() == 0.0 and line[:, 0].max() == 10.0
+
+
+def test_the_default_window_covers_the_task_rollouts_and_the_nearest_boundary_zeros():
+    """P_0 puts the ego in x ∈ [0, 10], y ∈ [−4, 4]; π_task drives +1 m/s for T = 3 s; a wall at y = 6 lies beyond."""
+    z = ca.SX.sym("z", 7)
+    wall = ca.Function("wall", [z], [6.0 - z[1]])
+    p = resolve_presentation(crossing_declaration(Presentation(boundaries={"wall": wall})))
+    (x0, x1), (y0, y1) = p.extent
+    assert x0 < 0.0 and 13.0 < x1 < 13.0 + 0.06 * 13.2  # draws and rollouts, padded by 5 %
+    assert y0 < -4.0 and 6.0 < y1 < 6.0 + 0.06 * 10.0   # out to the wall, padded by 5 %
+    far = ca.Function("far", [z], [40.0 - z[1]])  # beyond twice the range: not searched
+    (_, _), (_, y1) = resolve_presentation(crossing_declaration(Presentation(boundaries={"far": far}))).extent
+    assert y1 < 5.0
 
 
 def test_trajectory_figure_draws_the_paths_and_static_boundaries(tmp_path):
