@@ -100,6 +100,7 @@ nav:
           - toolbox.scenarios.declaration: api/scenarios-declaration.md
           - toolbox.scenarios.bounds: api/scenarios-bounds.md
           - toolbox.scenarios.capabilities: api/scenarios-capabilities.md
+          - toolbox.scenarios.presentation: api/scenarios-presentation.md
           - toolbox.scenarios.vehicle_pedestrian: api/scenarios-vehicle_pedestrian.md
           - toolbox.scenarios.corridor: api/scenarios-corridor.md
       - Networks:
