@@ -298,11 +298,9 @@ def _perturbed(name: str, part: str):
     sc = DeclaredScenario(get(name).declaration, dtype=torch.float64)
     s = sc.system
     if part == "ego":
-        x, u = ca.SX.sym("x", s.ego.state_dim), ca.SX.sym("u", s.ego.control_dim)
-        z, = ca.SX.sym("z", sc.state_dim),
+        z, u = ca.SX.sym("z", sc.state_dim), ca.SX.sym("u", s.ego.control_dim)
         (x_next,) = s.ego.step.call([z[:s.ego.state_dim], u])
-        sc._ego_step = lower(ca.Function("ego_step", [z, u], [x_next * (1 + 1e-6)]))
-        del x
+        sc._ego_step = lower(ca.Function("ego_step", [z, u], [x_next * (1 + 1e-6)]))  # F_ego reads z whole
     else:  # the interval twin of the opponent's step
         x, w = ca.SX.sym("x", s.opponent.state_dim), ca.SX.sym("w", s.opponent.control_dim)
         (x_next,) = s.opponent.step.call([x, w])
