@@ -180,3 +180,16 @@ def test_declared_ego_candidates(corridor_declaration):
     with pytest.raises(ValueError, match=r"ego_candidates must map one \(4, 1\) input to one \(1 × I\)"):
         dataclasses.replace(corridor_declaration, ego_candidates=ca.Function("e", [z], [ca.vertcat(z[0], z[1])]),
                             task_candidate_index=0)
+
+
+def test_velocity_particle_names_no_agent_unless_planar_or_told():
+    from toolbox.dynamics import velocity_particle
+
+    line = velocity_particle(dimension=1, velocity_low_mps=(-1.0,), velocity_high_mps=(1.0,))
+    assert line.state_names == ("p_1",) and line.control_names == ("v_p_1",)
+    assert velocity_particle().state_names == ("x_H", "y_H")  # the running example's pedestrian
+    named = velocity_particle(dimension=3, velocity_low_mps=(-1.0,) * 3, velocity_high_mps=(1.0,) * 3,
+                              state_names=("x_d", "y_d", "h"))
+    assert named.control_names == ("v_x_d", "v_y_d", "v_h")
+    with pytest.raises(ValueError, match="state_names must be 1 nonempty strings"):
+        velocity_particle(dimension=1, velocity_low_mps=(-1.0,), velocity_high_mps=(1.0,), state_names=("a", "b"))
