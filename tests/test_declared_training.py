@@ -193,3 +193,25 @@ def test_velocity_particle_names_no_agent_unless_planar_or_told():
     assert named.control_names == ("v_x_d", "v_y_d", "v_h")
     with pytest.raises(ValueError, match="state_names must be 1 nonempty strings"):
         velocity_particle(dimension=1, velocity_low_mps=(-1.0,), velocity_high_mps=(1.0,), state_names=("a", "b"))
+
+
+def test_a_module_in_the_working_directory_resolves_without_python_m(tmp_path):
+    """A console script (``toolbox train``) does not put the working directory on sys.path; ``module:attribute``
+    is looked up there too, so ``examples.NAME:declaration`` resolves from the repository root."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    work, scripts = tmp_path / "work", tmp_path / "bin"
+    work.mkdir(), scripts.mkdir()
+    (work / "my_corridor.py").write_text("from toolbox import scenarios\n"
+                                         "declaration = scenarios.get('corridor').declaration\n")
+    (scripts / "probe.py").write_text("from toolbox import scenarios\n"
+                                      "print(type(scenarios.get('my_corridor:declaration')).__name__)\n"
+                                      "try:\n    scenarios.get('not_a_module_here:declaration')\n"
+                                      "except ValueError as e:\n    print('refused', 'cannot import' in str(e))\n")
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    out = subprocess.run([sys.executable, str(scripts / "probe.py")], cwd=work, env=env, capture_output=True,
+                         text=True, check=True).stdout.split("\n")
+    assert out[:2] == ["DeclaredScenario", "refused True"]

@@ -77,14 +77,27 @@ def _as_scenario(obj: object, spelling: str, options: dict) -> InteractionScenar
 
 
 def _resolve_module_attribute(spelling: str) -> object:
-    """The object ``package.module:attribute`` names (the attribute may be dotted)."""
+    """The object ``package.module:attribute`` names (the attribute may be dotted). A module not found on
+    ``sys.path`` is looked for in the working directory too (appended to ``sys.path``), as ``python -m`` does."""
     import importlib
+    import os
+    import sys
 
     module_name, _, attribute = spelling.partition(":")
     if not module_name or not attribute:
         raise ValueError(f"scenario {spelling!r}: expected 'package.module:attribute'")
     try:
-        obj: object = importlib.import_module(module_name)
+        try:
+            obj: object = importlib.import_module(module_name)
+        except ModuleNotFoundError as missing:
+            # a console script (`toolbox train`) does not put the working directory on sys.path, as `python -m`
+            # does: look there last, so that `examples.NAME:declaration` resolves from the repository root
+            top, here = module_name.split(".")[0], os.getcwd()
+            if missing.name != top or here in sys.path or not any(
+                    os.path.exists(os.path.join(here, top + suffix)) for suffix in ("", ".py")):
+                raise
+            sys.path.append(here)
+            obj = importlib.import_module(module_name)
     except ImportError as error:
         raise ValueError(f"scenario {spelling!r}: cannot import module {module_name!r} ({error}); is it on "
                          "sys.path (run from the directory that contains it, or install its package)?") from error
