@@ -42,7 +42,7 @@ from toolbox.checks import check_positive_int
 from toolbox.dynamics.joint import InteractionSystem
 from toolbox.scenarios.base import InteractionScenario, check_information_view
 from toolbox.scenarios.features import (DEFAULT_FEATURES, constant_task_index, default_feature_functions,
-                                        default_training_states, grid_points)
+                                        default_training_states, grid_points, prior_box)
 from toolbox.symbolic.adapters import SingleOutput, outputs
 
 __all__ = ["ScenarioDeclaration", "DeclaredScenario", "StateLayout", "FeatureMaps", "REQUIRED_LAYOUT_PARTS"]
@@ -430,7 +430,12 @@ class DeclaredScenario(InteractionScenario):
         """
         n = check_positive_int(n, "n")
         declared = self._declaration.training_states
-        z = declared(n, rng) if declared is not None else default_training_states(self._declaration, n, rng)
+        if declared is not None:
+            z = declared(n, rng)
+        else:
+            if "prior_box" not in self._feature_cache:  # P_0's box is drawn once (a fixed seed), not per call
+                self._feature_cache["prior_box"] = prior_box(self._declaration)[:2]
+            z = default_training_states(self._declaration, n, rng, self._feature_cache["prior_box"])
         states = torch.as_tensor(np.asarray(z, dtype=np.float64) if not isinstance(z, torch.Tensor) else z)
         if tuple(states.shape) != (n, self.state_dim) or not bool(torch.isfinite(states).all()):
             raise ValueError(f"training_states must return finite states of shape ({n}, {self.state_dim}), got "

@@ -118,17 +118,19 @@ def default_feature_functions(declaration) -> dict[str, ca.Function]:
     return functions
 
 
-def default_training_states(declaration, n: int, rng: np.random.Generator) -> np.ndarray:
-    """n training states (float64 numpy (n, n_z)) by the module docstring's rule."""
+def default_training_states(declaration, n: int, rng: np.random.Generator,
+                            box: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """n training states (float64 numpy (n, n_z)) by the module docstring's rule; ``box``: P_0's box
+    (:func:`prior_box`'s low and high) if already computed."""
     system, h = declaration.system, declaration.hypotheses
     n_p = system.physical_dim
-    low0, high0, _ = prior_box(declaration)
+    low0, high0 = box if box is not None else prior_box(declaration)[:2]
     low, high = training_box(low0[:n_p], high0[:n_p])
     z, _ = declaration.draw_prior(n, rng)
     z = np.array(z, dtype=np.float64)
-    box = rng.uniform(low, high, size=(n, n_p))
+    redrawn = rng.uniform(low, high, size=(n, n_p))
     replace = rng.uniform(size=n) < 0.5
-    z[replace, :n_p] = box[replace]
+    z[replace, :n_p] = redrawn[replace]
     power = rng.choice(np.asarray(SHARPENING_POWERS), size=(n, 1))
     for part in h.family_slices():
         b = z[:, n_p + part.start:n_p + part.stop] ** power
