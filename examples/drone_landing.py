@@ -2,7 +2,7 @@
 
 The ego is a planar double integrator (position p, velocity v; control: acceleration a ∈ [−2, 2]² m/s²) in
 the yard |x| ≤ 5 m, |y| ≤ 3 m, driving to the goal (4, 0). The opponent is a drone (x_d, y_d, altitude h)
-with 3-D velocity control u_o ∈ D = [−2, 2]² × [−2, 0.5] m/s; it cannot go below the ground. Its class is
+with 3-D velocity control u_o ∈ D = [−2, 2]² × [−2, 0.5] m/s; once it touches the ground it stays. Its class is
 hidden: "slow" (|u_xy| ≤ 0.5 m/s, descending at 0.2-0.6 m/s) or "agile" (|u_xy| ≤ 2 m/s, descending at
 0.8-2 m/s). Below 1 m of altitude the drone is a hazard: the robot keeps 1 m from it.
 
@@ -45,10 +45,12 @@ def double_integrator() -> DiscreteSystem:
 
 
 def drone() -> DiscreteSystem:
-    """(x_d, y_d, h)' = (x_d, y_d, h) + dt u_o, u_o clipped to D, the altitude kept ≥ 0."""
+    """(x_d, y_d, h)' = (x_d, y_d, h) + dt u_o, u_o clipped to D, the altitude kept ≥ 0; landed (h = 0), it stays."""
     x, u = ca.SX.sym("x", 3), ca.SX.sym("u", 3)
-    moved = x + DT_S * ca.vertcat(*[clip(u[i], DRONE_LOW[i], DRONE_HIGH[i]) for i in range(3)])
-    step = ca.Function("drone_step", [x, u], [ca.vertcat(moved[:2], ca.fmax(moved[2], 0.0))], ["x", "u"], ["x_next"])
+    flying = ca.if_else(x[2] > 0.0, 1.0, 0.0)
+    v = ca.vertcat(*[clip(u[i], DRONE_LOW[i], DRONE_HIGH[i]) for i in range(3)])
+    x_next = ca.vertcat(x[:2] + DT_S * flying * v[:2], ca.fmax(x[2] + DT_S * v[2], 0.0))
+    step = ca.Function("drone_step", [x, u], [x_next], ["x", "u"], ["x_next"])
     return DiscreteSystem(step=step, state_names=("x_d", "y_d", "h"), control_names=("u_x", "u_y", "u_h"),
                           control_low=DRONE_LOW, control_high=DRONE_HIGH, dt_s=DT_S)
 
@@ -94,4 +96,4 @@ hypotheses = BoxTypeHypotheses(family_names=("class",), member_names=(tuple(CLAS
 declaration = ScenarioDeclaration(
     name="drone_landing", system=InteractionSystem(ego=double_integrator(), opponent=drone(), hypotheses=hypotheses),
     margin=margin(), task_policy=task_policy(), draw_prior=draw_prior, horizon=60, task_completed=task_completed,
-    layout={"ego": slice(0, 4), "opponent": slice(4, 7), "belief": slice(7, 9)}, version="1")
+    layout={"ego": slice(0, 4), "opponent": slice(4, 7), "belief": slice(7, 9)}, version="2")
