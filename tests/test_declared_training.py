@@ -180,3 +180,38 @@ def test_declared_ego_candidates(corridor_declaration):
     with pytest.raises(ValueError, match=r"ego_candidates must map one \(4, 1\) input to one \(1 × I\)"):
         dataclasses.replace(corridor_declaration, ego_candidates=ca.Function("e", [z], [ca.vertcat(z[0], z[1])]),
                             task_candidate_index=0)
+
+
+def test_velocity_particle_names_no_agent_unless_planar_or_told():
+    from toolbox.dynamics import velocity_particle
+
+    line = velocity_particle(dimension=1, velocity_low_mps=(-1.0,), velocity_high_mps=(1.0,))
+    assert line.state_names == ("p_1",) and line.control_names == ("v_p_1",)
+    assert velocity_particle().state_names == ("x_H", "y_H")  # the running example's pedestrian
+    named = velocity_particle(dimension=3, velocity_low_mps=(-1.0,) * 3, velocity_high_mps=(1.0,) * 3,
+                              state_names=("x_d", "y_d", "h"))
+    assert named.control_names == ("v_x_d", "v_y_d", "v_h")
+    with pytest.raises(ValueError, match="state_names must be 1 nonempty strings"):
+        velocity_particle(dimension=1, velocity_low_mps=(-1.0,), velocity_high_mps=(1.0,), state_names=("a", "b"))
+
+
+def test_a_module_in_the_working_directory_resolves_without_python_m(tmp_path):
+    """A console script (``toolbox train``) does not put the working directory on sys.path; ``module:attribute``
+    is looked up there too, so ``examples.NAME:declaration`` resolves from the repository root."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    work, scripts = tmp_path / "work", tmp_path / "bin"
+    work.mkdir(), scripts.mkdir()
+    (work / "my_corridor.py").write_text("from toolbox import scenarios\n"
+                                         "declaration = scenarios.get('corridor').declaration\n")
+    (scripts / "probe.py").write_text("from toolbox import scenarios\n"
+                                      "print(type(scenarios.get('my_corridor:declaration')).__name__)\n"
+                                      "try:\n    scenarios.get('not_a_module_here:declaration')\n"
+                                      "except ValueError as e:\n    print('refused', 'cannot import' in str(e))\n")
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    out = subprocess.run([sys.executable, str(scripts / "probe.py")], cwd=work, env=env, capture_output=True,
+                         text=True, check=True).stdout.split("\n")
+    assert out[:2] == ["DeclaredScenario", "refused True"]
