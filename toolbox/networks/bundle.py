@@ -394,15 +394,21 @@ def find_bundle(scenario: Any, directory: str | Path | None = None) -> NetworkSo
         A :class:`Bundle` (or, under ``TOOLBOX_ARTIFACT_DIR``, an :class:`~toolbox.networks.artifacts.ArtifactDirectory`).
 
     Raises:
-        BundleNotFoundError: nothing matches; the message lists every place searched and why each was passed
-            over (a package bundle of another declaration: both fingerprints).
+        BundleNotFoundError: nothing matches (the message lists every place searched and why each was passed
+            over; a package bundle of another declaration: both fingerprints), or the declaration cannot be
+            fingerprinted.
         ValueError: ``directory`` holds a bundle of another scenario or declaration (see :func:`load_bundle`).
     """
     if directory is not None:
         return load_bundle(directory, scenario)
     if os.environ.get(ARTIFACT_DIR_VARIABLE):
         return ArtifactDirectory(os.environ[ARTIFACT_DIR_VARIABLE])
-    name, fingerprint = _scenario_name(scenario), scenario_fingerprint(scenario)
+    name = _scenario_name(scenario)
+    try:
+        fingerprint = scenario_fingerprint(scenario)
+    except ValueError as error:  # e.g. a prior whose source inspect cannot read, and no version
+        raise BundleNotFoundError(f"no networks for scenario {name!r}: its declaration cannot be fingerprinted, so no "
+                                  f"bundle can be keyed by it ({error})") from error
     searched = []
     package = package_bundle_directory(scenario)
     if (package / MANIFEST_NAME).exists():
