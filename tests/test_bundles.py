@@ -100,8 +100,11 @@ def test_the_manifest_check_fails_on_a_stale_manifest(tmp_path):
 
 
 def test_shipped_scenarios_load_their_networks_through_their_bundles(vp):
+    from toolbox.scenarios.capabilities import PhysicalBaseline, ProvidesNetworks, supports
+
     sc = VehiclePedestrian()
-    assert isinstance(sc.networks, ScenarioNetworks) and sc.networks.loaded == ()
+    assert supports(sc, ProvidesNetworks) and supports(sc, PhysicalBaseline)  # checked statically:
+    assert isinstance(sc.networks, ScenarioNetworks) and sc.networks.loaded == ()  # nothing loaded
     value = sc.value
     source = sc.networks.attached
     assert isinstance(source, Bundle) and source.directory == ARTIFACT_ROOT / "vehicle_pedestrian"
@@ -200,14 +203,29 @@ def test_search_order(vp, edited, tmp_path, monkeypatch):
     assert isinstance(find_bundle(vp), ArtifactDirectory)  # the override, checked per artifact
 
 
-def _retrained(scenario, directory: Path, names=("value", "fallback")) -> Path:
-    """Networks 'trained' for ``scenario``: the shipped ones, saved again with its name in their metadata."""
+def _retrained(scenario, directory: Path, names=("value", "fallback"), seed: int = 0) -> Path:
+    """Networks 'trained' for ``scenario``: the shipped ones, saved again with its name (and ``seed``) in their
+    metadata."""
     directory.mkdir(parents=True)
     shipped = VehiclePedestrian()
     for name in names:
         network = getattr(shipped, name)
-        save_network(network, directory / f"{name}.safetensors", dict(network.metadata, scenario=scenario.name))
+        save_network(network, directory / f"{name}.safetensors", dict(network.metadata, scenario=scenario.name,
+                                                                     seed=seed))
     return directory
+
+
+def test_install_adds_to_an_earlier_bundle_of_the_same_declaration(edited, tmp_path):
+    first = install_bundle(_retrained(edited, tmp_path / "first", names=("value",)), edited)
+    second = install_bundle(_retrained(edited, tmp_path / "second", names=("fallback",)), edited)
+    assert first == second and load_bundle(second, edited).names == ("fallback", "value")
+    before = load_bundle(second, edited).manifest.artifacts["value"].sha256
+    install_bundle(_retrained(edited, tmp_path / "again", names=("value",), seed=1), edited)  # value retrained
+    again = load_bundle(second, edited)
+    assert again.names == ("fallback", "value") and again.manifest.artifacts["value"].sha256 != before
+    (second / "value.safetensors").write_bytes(b"changed")  # no longer the file the manifest lists: dropped
+    install_bundle(_retrained(edited, tmp_path / "third", names=("fallback",)), edited)
+    assert load_bundle(second, edited).names == ("fallback",)
 
 
 def test_install_refuses_another_scenarios_artifacts(vp, tmp_path):

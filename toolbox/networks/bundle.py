@@ -476,7 +476,9 @@ def install_bundle(source_dir: str | Path, scenario: Any, destination: str | Pat
                    artifacts: Mapping[str, str] | None = None, command: str | None = None) -> Path:
     """Copy finished artifacts into a bundle directory and write its manifest; return the directory.
 
-    What ``toolbox train`` calls at its end, so that every other command finds the networks with no flag.
+    What ``toolbox train`` calls at its end, so that every other command finds the networks with no flag. An
+    earlier bundle of the same declaration in ``destination`` keeps its other artifacts (a run of some stages
+    adds to it); one of another declaration, or whose files changed, is replaced.
 
     Args:
         source_dir: holds the finished ``<stem>.safetensors`` + ``<stem>.json``.
@@ -502,18 +504,38 @@ def install_bundle(source_dir: str | Path, scenario: Any, destination: str | Pat
         _artifact_entry(source, shipped, stem, name)  # every artifact checked before anything is copied
     target = Path(destination) if destination is not None else user_bundle_directory(scenario)
     target.mkdir(parents=True, exist_ok=True)
+    kept = _still_valid(target, scenario, exclude=set(mapping))
     for shipped, stem in mapping.items():
         for suffix in (".safetensors", ".json"):
             src, dst = source / f"{stem}{suffix}", target / f"{shipped}{suffix}"
             if src.exists() and src.resolve() != dst.resolve():
                 shutil.copy2(src, dst)
-    stale = target / MANIFEST_NAME
-    if stale.exists():
-        stale.unlink()  # a manifest left by an earlier run would list artifacts no longer meant to be there
-    write_bundle(target, scenario, artifacts=sorted(mapping), provenance={
+    write_bundle(target, scenario, artifacts=sorted(set(mapping) | kept), provenance={
         "attached": "at the end of training (toolbox.networks.bundle.install_bundle)",
         "command": command if command is not None else " ".join(["toolbox"] + sys.argv[1:])})
     return target
+
+
+def _still_valid(directory: Path, scenario: Any, exclude: set[str]) -> set[str]:
+    """The artifacts, but ``exclude``, that an earlier manifest of the same scenario and declaration in
+    ``directory`` lists and whose bytes are still the ones it records (a run that trains some stages adds them
+    to the bundle instead of dropping the others)."""
+    try:
+        earlier = _read_manifest(directory)
+    except (FileNotFoundError, ValueError):
+        return set()
+    if earlier.scenario != _scenario_name(scenario) or earlier.fingerprint != scenario_fingerprint(scenario):
+        return set()
+    kept = set()
+    for name, entry in earlier.artifacts.items():
+        if name in exclude:
+            continue
+        try:
+            _read_checked(directory, name, entry)
+        except ValueError:
+            continue  # missing or changed since: not carried over
+        kept.add(name)
+    return kept
 
 
 # ---- resolving a scenario, with its networks (the command line, the pytest plugin) ---------------------------
