@@ -296,14 +296,44 @@ def measure(value, oracle: OracleValue, scenario: DeclaredScenario, *, n: int = 
     return {"p0": sign_errors(value, oracle, p0), "band": sign_errors(value, oracle, nodes, band=band)}
 
 
+class _TrainableGame(DeclaredScenario):
+    """A declared game with the training capability, for a toolbox whose declared scenarios lack it: features
+    (z, g, the plausibility indicators) and the declared training states."""
+
+    FEATURES = ("belief_features",)
+
+    def feature_function(self, name: str):
+        from toolbox.symbolic.adapters import SingleOutput
+
+        if name not in self.FEATURES:
+            raise ValueError(f"unknown feature set {name!r}; expected one of {self.FEATURES}")
+        d = self.declaration
+        z = ca.SX.sym("z", d.state_dim)
+        (g,) = d.margin.call([z])[:1]
+        np_ = int(d.system.physical_dim)
+        eps = d.system.hypotheses.thresholds
+        slices = d.system.hypotheses.family_slices()
+        plausible = [ca.if_else(z[np_ + s.start + m] >= eps[f], 1.0, 0.0) for f, s in enumerate(slices)
+                     for m in range(s.stop - s.start)]
+        return SingleOutput(self.lower(ca.Function("features", [z], [ca.vertcat(z, g, *plausible)], ["z"], ["phi"])))
+
+    def draw_training_states(self, n: int, rng: np.random.Generator) -> torch.Tensor:
+        assert self.declaration.training_states is not None
+        return torch.as_tensor(self.declaration.training_states(n, rng), dtype=self.dtype, device=self.device)
+
+
 def train_baseline(game: OracleGame, seconds: float, *, seed: int = 0, log=print):
     """V from :func:`~toolbox.synthesis.value_iteration.train_value` with the short preset's value settings and a
     budget of ``seconds`` (float32, as the pipeline trains)."""
     from toolbox.synthesis.pipeline import PRESETS
     from toolbox.synthesis.value_iteration import train_value
 
+    from toolbox.scenarios.capabilities import Trainable, supports
+
     settings = dataclasses.replace(PRESETS["short"].value, time_budget_s=float(seconds), seed=seed)
     sc = game.scenario(torch.float32)
+    if not supports(sc, Trainable):
+        sc = _TrainableGame(game.declaration, dtype=torch.float32)
     return train_value(sc, settings, progress=False, log=log), settings
 
 
