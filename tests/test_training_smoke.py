@@ -8,7 +8,7 @@ from safetensors import safe_open
 
 from toolbox import scenarios
 from toolbox.networks.artifacts import load_network
-from toolbox.synthesis.pipeline import STAGES, train_all
+from toolbox.synthesis.pipeline import PRESETS, STAGES, stage_key, stage_table, train_all
 
 
 def test_smoke_training_writes_loadable_artifacts_with_metadata(tmp_path):
@@ -26,6 +26,10 @@ def test_smoke_training_writes_loadable_artifacts_with_metadata(tmp_path):
         net = load_network(out / f"{stage}.safetensors", sc.feature_function(meta["spec"]["features"]))
         y = net(z, torch.zeros(8, dtype=torch.long)) if meta["spec"]["kind"] == "opponent_policy" else net(z)
         assert torch.isfinite(y).all()
+        # the key is recomputed from what the metadata records, the scenario's declaration fingerprint included
+        assert meta["scenario_fingerprint"] == sc.declaration.fingerprint() and meta["overrides"] == {}
+        settings = {s.name: s.settings for s in stage_table(PRESETS["smoke"].with_seed(3))}[stage]
+        assert stage_key(stage, "smoke", settings, 3, sc, meta["inputs"]) == meta["cache_key"]
     # a rerun resumes: every stage is found finished and nothing is retrained
     assert train_all(preset="smoke", seed=3, work_dir=work, progress=False) == {}
 
@@ -56,7 +60,7 @@ def test_work_dir_stages_are_keyed_by_their_inputs(tmp_path, monkeypatch):
 
 # ---- the stage table: declared inputs, checked before anything runs ----------------------------------------
 def test_every_stage_reads_only_stages_before_it():
-    from toolbox.synthesis.pipeline import OPTIONAL_STAGES, PRESETS, stage_table
+    from toolbox.synthesis.pipeline import OPTIONAL_STAGES
 
     table = stage_table(PRESETS["smoke"])
     assert tuple(s.name for s in table) == STAGES + OPTIONAL_STAGES
@@ -72,16 +76,20 @@ def test_missing_inputs_are_named_before_any_stage_runs(tmp_path):
                   progress=False)
     missing = str(e.value).splitlines()[1:]  # one line per missing input; physical_value is there
     assert len(missing) == 2 and "stage adversary needs value" in missing[1]
-    assert list(work.iterdir()) == []  # nothing was trained, not even physical_value
+    assert not work.exists()  # nothing was trained, not even physical_value
 
 
 def test_a_missing_feature_set_is_named_before_any_stage_runs(tmp_path):
-    from toolbox.synthesis.pipeline import PRESETS
+    from toolbox.synthesis.pipeline import plan_stages
 
     preset = PRESETS["smoke"].derive("smoke", "", inference_score={"features": "no_such_features"})
     with pytest.raises(ValueError, match=r"stage inference_score reads the feature set 'no_such_features'"):
-        train_all(preset=preset, seed=3, work_dir=tmp_path, progress=False)
+        train_all(preset=preset, seed=3, work_dir=tmp_path, stages=STAGES, progress=False)
     assert not (tmp_path / "value.safetensors").exists()
+    sc = scenarios.get("vehicle_pedestrian")  # by default the stage is skipped, with the reason
+    plan = plan_stages(sc, sc, preset.with_seed(3))
+    assert plan.stages == STAGES[:-1] and [name for name, _ in plan.skipped] == ["inference_score"]
+    assert "'no_such_features'" in plan.skipped[0][1]
 
 
 def test_two_stages_shipping_as_one_artifact_are_refused(tmp_path):
@@ -94,7 +102,7 @@ def test_two_stages_shipping_as_one_artifact_are_refused(tmp_path):
 def test_presets_are_the_full_preset_with_overrides():
     import dataclasses
 
-    from toolbox.synthesis.pipeline import FULL, PRESETS
+    from toolbox.synthesis.pipeline import FULL
 
     assert PRESETS["full"] is FULL
     derived = FULL.derive("x", "a test", value={"width": 7}, fallback=dataclasses.replace(FULL.fallback, steps=3))
@@ -105,54 +113,59 @@ def test_presets_are_the_full_preset_with_overrides():
 
 
 def test_overrides_reach_every_stage():
-    from toolbox.synthesis.pipeline import PRESETS
 
     smoke = PRESETS["smoke"]
-    changed = smoke.with_overrides(seed=5, width=16, depth=1, time_budget_scale=0.5)
+    changed = smoke.with_overrides(seed=5, width=16, depth=1, budget_scale=0.5)
     for name in ("value", "physical_value", "fallback", "physical_fallback", "adversary", "inference_score"):
         s = getattr(changed, name)
         assert (s.seed, s.width, s.depth) == (5, 16, 1), name
     assert changed.value.time_budget_s == smoke.value.time_budget_s * 0.5
     assert changed.adversary_br.time_budget_s == smoke.adversary_br.time_budget_s * 0.5
     assert changed.adversary_br.seed == 5 and changed.name == "smoke"
+    # value iteration's budget is its iterations, and γ's schedule stretches with them
+    full = PRESETS["full"].with_overrides(budget_scale=2.0).value
+    assert (full.max_iterations, full.gamma_mid_iteration, full.gamma_end_iteration) == (578, 290, 578)
+    assert changed.physical_value.max_iterations == 1  # at least one iteration
+    assert dict(changed.overrides) == {"seed": 5, "width": 16, "depth": 1, "budget_scale": 0.5}
     assert smoke.with_overrides() == smoke
-    for bad in ({"width": 0}, {"depth": 1.5}, {"time_budget_scale": float("nan")}, {"time_budget_scale": -1.0}):
+    for bad in ({"width": 0}, {"depth": 1.5}, {"budget_scale": float("nan")}, {"budget_scale": -1.0}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             smoke.with_overrides(**bad)
 
 
 # ---- the same inputs, the same keys and networks --------------------------------------------------------
-def test_shipped_cache_keys_are_recomputed_from_the_current_presets():
-    """Every shipped stage whose recorded settings are the current preset's gets the key it recorded."""
+def test_shipped_cache_keys_are_recomputed_or_refused():
+    """A shipped stage that records its scenario's fingerprint gets the key it recorded (where its settings are
+    the current preset's); one made before the fingerprint entered the key gets another key, so a work dir
+    holding it is retrained, never silently reused."""
     import dataclasses
     from pathlib import Path
 
-    from toolbox.synthesis.pipeline import PRESETS, stage_key, stage_table
-
-    checked = 0
+    recomputed = refused = 0
     for meta_path in sorted((Path(__file__).resolve().parents[1] / "toolbox" / "artifacts").glob("*/*.json")):
         meta = json.loads(meta_path.read_text())
         if "cache_key" not in meta:
             continue
         table = {s.name: s for s in stage_table(PRESETS[meta["preset"]].with_seed(meta["seed"]))}
         stage = table[meta_path.stem]
-        if json.loads(json.dumps(dataclasses.asdict(stage.settings))) != meta["settings"]:
-            continue  # trained with other settings (then its key differs by construction)
         key = stage_key(stage.name, meta["preset"], stage.settings, meta["seed"], scenarios.get(meta["scenario"]),
-                        meta["inputs"])
-        assert key == meta["cache_key"], meta_path
-        checked += 1
-    assert checked >= 10
+                        meta["inputs"], overrides=meta.get("overrides"))
+        if "scenario_fingerprint" not in meta:
+            assert key != meta["cache_key"], meta_path
+            refused += 1
+        elif json.loads(json.dumps(dataclasses.asdict(stage.settings))) == meta["settings"]:
+            assert key == meta["cache_key"], meta_path
+            recomputed += 1
+    assert recomputed + refused >= 10
 
 
 def test_same_seed_same_networks(tmp_path):
-    """With iteration and step caps (and a constant γ) nothing depends on the wall clock: two runs with one
-    seed give bit-identical networks and cache keys."""
+    """With γ by iteration and step counts (the time caps far away) nothing depends on the wall clock: two runs
+    with one seed give bit-identical networks and cache keys."""
     from toolbox.networks.artifacts import network_hash
-    from toolbox.synthesis.pipeline import PRESETS
 
-    caps = dict(time_budget_s=1e6, max_iterations=2, gamma_start=0.99, gamma_mid=0.99, gamma_end=0.99,
-                evaluate_every=2, evaluation_trials=8)
+    caps = dict(time_budget_s=1e6, max_iterations=2, gamma_mid_iteration=1, gamma_end_iteration=2, evaluate_every=2,
+                evaluation_trials=8)
     preset = PRESETS["smoke"].derive("smoke-capped", "", value=caps, fallback={"time_budget_s": 1e6})
     sc = scenarios.get("vehicle_pedestrian")
     runs = []

@@ -60,20 +60,39 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 def _cmd_train(args: argparse.Namespace) -> int:
     from toolbox.networks.artifacts import ARTIFACT_ROOT
-    from toolbox.synthesis.pipeline import STAGES, train_all
+    from toolbox.synthesis.pipeline import PRESETS, train_all
 
     out = ARTIFACT_ROOT / args.scenario if args.ship else args.out
-    stages = tuple(args.stages.split(",")) if args.stages else STAGES
-    if args.opponent_model == "free" and "inference_score_free" not in stages:
-        stages = stages + ("inference_score_free",)
-    metrics = train_all(preset=args.preset, seed=args.seed, work_dir=args.work_dir, out_dir=out, stages=stages,
-                        progress=not args.no_progress, require_clean=args.ship, scenario=args.scenario)
+    stages = tuple(s.strip() for s in args.stages.split(",") if s.strip()) if args.stages else None
+    extra: tuple[str, ...] = ()
+    if args.opponent_model == "free":
+        if stages is None:
+            extra = ("inference_score_free",)
+        elif "inference_score_free" not in stages:
+            stages = stages + ("inference_score_free",)
+    preset = PRESETS[args.preset].with_overrides(seed=args.seed, width=args.width, depth=args.depth,
+                                                 budget_scale=args.budget_scale)
+    metrics = train_all(preset=preset, seed=args.seed, work_dir=args.work_dir, out_dir=out, stages=stages,
+                        extra_stages=extra, progress=not args.no_progress, require_clean=args.ship,
+                        scenario=args.scenario)
     for stage, m in metrics.items():
         brief = {k: v for k, v in m.items() if k not in ("history",)}
         print(f"{stage}: {json.dumps(brief, default=str)[:400]}")
     if out is not None:
         print(f"artifacts written to {out}")
     return 0
+
+
+def _positive_float(text: str) -> float:
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be positive and finite, got {text}")
+    return value
 
 
 def _study_settings(preset, args: argparse.Namespace, **fixed):
@@ -223,18 +242,27 @@ def _add_simulate_command(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_train_command(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("train", help="retrain every network of the 18-D scenario from a seed (resumable)")
+    p = sub.add_parser("train", help="train every network a scenario supports, from a seed (resumable)")
     p.add_argument("--preset", choices=("full", "smoke", "short"), default="full",
                    help="full: the shipped networks (about 75 min on 2 cores); smoke: every stage in minutes; "
                         "short: about 20 min on one core")
     p.add_argument("--scenario", default="vehicle_pedestrian", help="registered scenario (default: %(default)s)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seeds every stage (default: %(default)s)")
+    p.add_argument("--width", type=_positive_int, default=None,
+                   help="hidden width of every trained network (default: the preset's)")
+    p.add_argument("--depth", type=_positive_int, default=None,
+                   help="hidden layers of every trained network (default: the preset's)")
+    p.add_argument("--budget-scale", type=_positive_float, default=None, metavar="S",
+                   help="multiply every stage's budget by S: the wall-clock caps, and value iteration's "
+                        "iterations with its γ schedule (default: the preset's)")
     p.add_argument("--work-dir", default="runs/train", help="checkpoints and finished stages (resume point)")
     p.add_argument("--out", default=None, help="copy the finished artifacts here")
     p.add_argument("--ship", action="store_true", help="copy the finished artifacts into the package")
-    p.add_argument("--stages", default=None, help="comma-separated subset of stages; the optional stage "
-                   "adversary_br distils the opponent league's best responses into the adversary (DAgger); "
-                   "inference_score_free labels h_L against the free model's adversary")
+    p.add_argument("--stages", default=None, help="comma-separated stages, each of which must be able to run "
+                   "(default: every default stage the scenario's feature sets support; the others are printed "
+                   "as skipped); the optional stage adversary_br distils the opponent league's best responses "
+                   "into the adversary (DAgger); inference_score_free labels h_L against the free model's "
+                   "adversary")
     p.add_argument("--opponent-model", choices=("typed", "free"), default="typed",
                    help="free: also train inference_score_free (h_L of the free opponent model)")
     p.add_argument("--no-progress", action="store_true")

@@ -31,7 +31,7 @@ import dataclasses
 import itertools
 import math
 from dataclasses import asdict, dataclass
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -165,7 +165,7 @@ class LeadPursuit(LeagueMember):
     def __init__(self, scenario: InteractionScenario, lookahead_s: float | None = None, *,
                  aim_offset_m: float = 2.25, name: str | None = None, opponent_model: str = "typed") -> None:
         layout = getattr(scenario, "layout", None)
-        if not isinstance(layout, dict) or "ego" not in layout or "human" not in layout:
+        if not isinstance(layout, Mapping) or "ego" not in layout or "human" not in layout:
             raise ValueError("lead pursuit needs a scenario whose layout has 'ego' (x, y, v, ψ, …) and 'human' (x, y)")
         if lookahead_s is not None and not (isinstance(lookahead_s, (int, float)) and 0 < lookahead_s < math.inf):
             raise ValueError(f"lookahead_s must be a positive number or None, got {lookahead_s!r}")

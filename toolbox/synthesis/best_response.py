@@ -31,6 +31,7 @@ from toolbox.rollout.closed_loop import rollout
 from toolbox.rollout.league import (ConstantPlan, DeceiveThenStrike, GreedyMember, League, LeadPursuit,
                                     ModelPredictiveSearch, NominalMember, default_constant_coordinates)
 from toolbox.scenarios.base import InitialStates, InteractionScenario
+from toolbox.synthesis.value_iteration import LEAD_PURSUIT_MODES, use_lead_pursuit
 
 __all__ = ["BestResponseSettings", "train_best_response", "distillation_members"]
 
@@ -52,6 +53,11 @@ class BestResponseSettings:
         heldout: held-out starts on which every iterate is scored.
         time_budget_s: wall-clock cap; no new iteration starts after it.
         seed: seeds every stream (numpy SeedSequence spawn keys).
+        lead_pursuit: one of :data:`~toolbox.synthesis.value_iteration.LEAD_PURSUIT_MODES`: whether the two
+            lead pursuits are among the experts ("auto": where the layout supports them,
+            :func:`~toolbox.synthesis.value_iteration.lead_pursuit_applies`).
+        score_cap: the held-out mean safety score J that breaks ties between iterates is of min(J, score_cap)
+            (units of g: beyond it a trajectory is safe enough).
     """
 
     iterations: int = 4
@@ -66,6 +72,8 @@ class BestResponseSettings:
     heldout: int = 512
     time_budget_s: float = 1000.0
     seed: int = 0
+    lead_pursuit: str = "auto"
+    score_cap: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("iterations", "rollouts", "labels", "label_horizon", "mpc_pieces", "fit_steps", "batch_size",
@@ -74,6 +82,10 @@ class BestResponseSettings:
         check_nonnegative_int(self.mpc_plans, "mpc_plans")
         if not (self.learning_rate > 0 and self.time_budget_s > 0):
             raise ValueError("learning_rate and time_budget_s must be positive")
+        if self.lead_pursuit not in LEAD_PURSUIT_MODES:
+            raise ValueError(f"lead_pursuit must be one of {LEAD_PURSUIT_MODES}, got {self.lead_pursuit!r}")
+        if not self.score_cap > 0:
+            raise ValueError(f"score_cap must be positive (units of g), got {self.score_cap}")
 
 
 def _stream(seed: int, *key: int) -> np.random.SeedSequence:
@@ -81,13 +93,18 @@ def _stream(seed: int, *key: int) -> np.random.SeedSequence:
 
 
 def distillation_members(scenario: InteractionScenario, safety_filter, settings: BestResponseSettings) -> list:
-    """The experts, greedy first (it gets the ties): greedy, deceive-then-strike, the search, lead pursuits,
-    constant plans, nominal."""
+    """The experts, greedy first (it gets the ties): greedy, deceive-then-strike, the search, lead pursuits
+    (where ``settings.lead_pursuit`` lets them play), constant plans, nominal.
+
+    Raises:
+        ValueError: ``lead_pursuit="always"`` on a scenario whose layout does not support it.
+    """
     members = [GreedyMember(scenario, safety_filter), DeceiveThenStrike(scenario, safety_filter)]
     if settings.mpc_plans > 0:
         members.append(ModelPredictiveSearch(scenario, plans=max(settings.mpc_plans, 3 ** scenario.opponent_control_dim),
                                              pieces=settings.mpc_pieces, seed=_stream(settings.seed, 1)))
-    members += [LeadPursuit(scenario), LeadPursuit(scenario, 1.0)]
+    if use_lead_pursuit(scenario, settings.lead_pursuit):
+        members += [LeadPursuit(scenario), LeadPursuit(scenario, 1.0)]
     members += [ConstantPlan(scenario, c) for c in default_constant_coordinates(scenario.opponent_control_dim)]
     members.append(NominalMember(scenario))
     return members
@@ -110,12 +127,14 @@ def _visited(scenario, safety_filter, adversary, initial: InitialStates, n: int,
 
 
 @torch.no_grad()
-def _heldout_score(scenario, safety_filter, module: OpponentPolicyNetwork, heldout: InitialStates) -> tuple[float, float]:
-    """(safe rate, mean J clamped at 1) of the filter against ``module`` from the held-out starts: lower is stronger."""
+def _heldout_score(scenario, safety_filter, module: OpponentPolicyNetwork, heldout: InitialStates,
+                   score_cap: float) -> tuple[float, float]:
+    """(safe rate, mean J clamped at ``score_cap``) of the filter against ``module`` from the held-out starts:
+    lower is stronger."""
     module.eval()
     r = rollout(scenario, safety_filter, module, heldout)
     module.train()
-    return r.safe_rate, float(r.safety_score.clamp(max=1.0).mean())
+    return r.safe_rate, float(r.safety_score.clamp(max=score_cap).mean())
 
 
 def _refit(net: OpponentPolicyNetwork, opt: torch.optim.Optimizer, X: torch.Tensor, U: torch.Tensor,
@@ -166,7 +185,7 @@ def train_best_response(scenario: InteractionScenario, safety_filter, warm_start
     span = (scenario.opponent_control_high - scenario.opponent_control_low).to(scenario.dtype)
     opt = torch.optim.Adam(net.parameters(), lr=settings.learning_rate)
     fit_rng = np.random.default_rng(_stream(settings.seed, 3))
-    best_rate, best_j = _heldout_score(scenario, safety_filter, net, heldout)
+    best_rate, best_j = _heldout_score(scenario, safety_filter, net, heldout, settings.score_cap)
     best_state = copy.deepcopy(net.state_dict())
     history = [{"iteration": 0, "heldout_safe_rate": best_rate, "heldout_mean_J": best_j, "labels": 0}]
     log(f"best response: warm start, held-out safe rate {best_rate:.4f}")
@@ -189,7 +208,7 @@ def train_best_response(scenario: InteractionScenario, safety_filter, warm_start
         xs.append(torch.cat([features, scenario.true_type_onehot(visited.true_types).to(features.dtype)], dim=-1))
         X, U = torch.cat(xs), torch.cat(us)
         loss = _refit(net, opt, X, U, span, fit_rng, settings)
-        rate, mean_j = _heldout_score(scenario, safety_filter, net, heldout)
+        rate, mean_j = _heldout_score(scenario, safety_filter, net, heldout, settings.score_cap)
         history.append({"iteration": it, "heldout_safe_rate": rate, "heldout_mean_J": mean_j, "labels": int(X.shape[0]),
                         "fit_loss": loss, "label_safe_rate": result.best_response.safe_rate,
                         "wall_time_s": round(time.perf_counter() - start)})

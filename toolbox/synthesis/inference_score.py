@@ -4,9 +4,9 @@ Labels come from closed-loop rollouts: 1 iff u_o,t ∈ Û(z_t) for every t ∈ [
 from its own named streams (`toolbox.streams`), disjoint from any calibration set.
 
 The optional label cache is keyed by `label_cache_key`: a SHA-256 of everything that made the labels
-(seed, N, shard size, scenario and its parameters, the filter's description and network hashes, the
-opponent's hash, and a hash of the labelling code). A cache made by anything else is relabelled,
-never reused.
+(seed, N, shard size, the scenario's declaration fingerprint, the filter's description and network hashes,
+the opponent's hash, and a hash of the labelling code). A cache made by anything else is relabelled,
+never reused; an edit of the scenario's dynamics, margin or prior is one.
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ from toolbox.networks.modules import NetworkSpec, ScoreNetwork
 from toolbox.rollout.closed_loop import rollout
 from toolbox.scenarios.base import InitialStates, InteractionScenario
 from toolbox.scenarios.capabilities import Trainable, require
+from toolbox.synthesis.keys import scenario_identity
 
 __all__ = ["InferenceScoreSettings", "label_inference", "train_inference_score", "classification_report",
            "label_cache_key"]
@@ -110,23 +111,25 @@ def label_cache_key(scenario: InteractionScenario, safety_filter, opponent,
     """The key of a label cache: (SHA-256 hex, the JSON-able description it hashes).
 
     Everything that made the labels enters it: the seed and sizes of the labelled sets, the shard
-    size, the scenario (name, parameters, horizon, dtype), the filter (description, level, and the
-    hashes of its value and fallback networks), the opponent (its network hash), and the hash of the
-    labelling code (`_LABELLING_PACKAGES` and this module).
+    size, the scenario (name, declaration fingerprint, horizon, dtype), the filter (description, level,
+    and the hashes of its value and fallback networks), the opponent (its network hash), and the hash of
+    the labelling code (`_LABELLING_PACKAGES` and this module).
 
     Args:
         scenario: the system the rollouts run in.
         safety_filter: the filter in the loop (or None).
         opponent: the opponent policy.
         settings: the h_L settings (seed, n_train, n_test, shard_size are used).
+
+    Raises:
+        ValueError: the scenario's declaration fingerprint cannot be computed
+            (:func:`~toolbox.synthesis.keys.scenario_fingerprint`).
     """
-    parameters = getattr(scenario, "parameters", None)
     description = {
         "labelling_code": _labelling_code_hash(),
         "seed": int(settings.seed), "n_train": int(settings.n_train), "n_test": int(settings.n_test),
         "shard_size": int(settings.shard_size),
-        "scenario": {"name": scenario.name, "horizon": int(scenario.horizon), "dtype": str(scenario.dtype),
-                     "parameters": repr(parameters)},
+        "scenario": {**scenario_identity(scenario), "horizon": int(scenario.horizon), "dtype": str(scenario.dtype)},
         "filter": None if safety_filter is None else {
             "describe": str(safety_filter.describe()) if hasattr(safety_filter, "describe") else
             type(safety_filter).__name__,
@@ -156,9 +159,18 @@ def train_inference_score(scenario: InteractionScenario, safety_filter, opponent
                           settings: InferenceScoreSettings = InferenceScoreSettings(), *, progress: bool = True,
                           log: Callable[[str], None] = print, label_cache=None) -> tuple[ScoreNetwork, dict]:
     """Label rollouts, fit h_L with a logistic loss, choose its threshold on a validation split, and
-    report rates on the held-out test set. ``label_cache`` (a .safetensors path) keeps the labels."""
+    report rates on the held-out test set. ``label_cache`` (a .safetensors path) keeps the labels.
+
+    The feature set is looked up (and evaluated once) before any rollout is labelled, so a scenario without
+    it fails in a second, not after the labelling.
+
+    Raises:
+        ValueError: a scenario without the training capability or without ``settings.features``.
+    """
     from tqdm.auto import tqdm
 
+    feat = require(scenario, Trainable, purpose="train_inference_score").feature_function(settings.features)
+    in_dim = int(feat(torch.zeros(1, scenario.state_dim, dtype=scenario.dtype)).shape[-1])
     torch.manual_seed(torch_seed(settings.seed, "inference_init"))
     start = time.perf_counter()
     train = scenario.sample_initial_states(settings.n_train, generator(settings.seed, "inference_train"))
@@ -173,8 +185,6 @@ def train_inference_score(scenario: InteractionScenario, safety_filter, opponent
             _save_labels(label_cache, y_train, y_test, scenario, safety_filter, opponent, settings)
     else:
         y_train, y_test = y_train_test
-    feat = require(scenario, Trainable, purpose="train_inference_score").feature_function(settings.features)
-    in_dim = int(feat(torch.zeros(1, scenario.state_dim, dtype=scenario.dtype)).shape[-1])
     spec = NetworkSpec(kind="score", features=settings.features, input_dim=in_dim, output_dim=1,
                        width=settings.width, depth=settings.depth)
     net = ScoreNetwork(spec, feat)

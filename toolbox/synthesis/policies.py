@@ -7,10 +7,15 @@
   shaped margin along short closed-loop rollouts (the output is projected into A*(x) = U_θ*(x)). It
   learns what a greedy opponent cannot: to steer the ego's belief (e.g. act like a pedestrian until
   the Segway hypothesis is pruned) before striking.
+
+Values are in units of the shaped margin's cap c (``margin_cap``, units of g; see
+:func:`~toolbox.synthesis.value_iteration.shaped_margin`): the fallback's state pool and loss clamp are
+fractions of c, so no constant assumes the example's units.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -18,6 +23,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from toolbox.checks import check_positive_int
 from toolbox.streams import generator, torch_seed
 from toolbox.filters.maxmin import ego_candidates, minimax_grid
 from toolbox.networks.modules import NetworkSpec, OpponentPolicyNetwork, PolicyNetwork, ValueNetwork
@@ -40,6 +46,12 @@ class FallbackSettings:
         learning_rate: Adam step size.
         time_budget_s: wall-clock cap.
         seed: seeds every generator.
+        margin_cap: c of the value's shaped margin (units of g; the value stage's ``margin_cap``).
+        pool_window: the actor trains on states with V in (low·c, high·c), near and inside the learned safe
+            set, where it acts.
+        min_pool_states: below this many states in the window, the whole draw is used instead.
+        loss_clamp: after the warm start the loss is −min(min_{u_o} V(F(z, π(z), u_o)), loss_clamp·c): beyond
+            it there is nothing to gain.
     """
 
     width: int = 128
@@ -50,14 +62,33 @@ class FallbackSettings:
     learning_rate: float = 1e-3
     time_budget_s: float = 600.0
     seed: int = 0
+    margin_cap: float = 1.0
+    pool_window: tuple[float, float] = (-0.5, 0.9)
+    min_pool_states: int = 256
+    loss_clamp: float = 0.9
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.margin_cap) and self.margin_cap > 0):
+            raise ValueError(f"margin_cap must be positive and finite (in units of g), got {self.margin_cap}")
+        window = tuple(self.pool_window)
+        if (len(window) != 2 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in window)
+                or not window[0] < window[1]):
+            raise ValueError(f"pool_window must be two finite numbers low < high (fractions of margin_cap), got "
+                             f"{self.pool_window!r}")
+        object.__setattr__(self, "pool_window", (float(window[0]), float(window[1])))  # e.g. a list from JSON
+        check_positive_int(self.min_pool_states, "min_pool_states")
+        if not math.isfinite(self.loss_clamp):
+            raise ValueError(f"loss_clamp must be finite (a fraction of margin_cap), got {self.loss_clamp}")
 
 
-def _state_pool(scenario, value, n: int, rng: np.random.Generator) -> torch.Tensor:
-    """States near and inside the learned safe set, where the fallback acts."""
+def _state_pool(scenario, value, n: int, rng: np.random.Generator, settings: FallbackSettings) -> torch.Tensor:
+    """States near and inside the learned safe set, where the fallback acts: V in the settings' window."""
     z = torch.cat([scenario.sample_initial_states(n, rng).states, scenario.draw_training_states(n, rng)])
     with torch.no_grad():
         v = value(z)
-    return z[(v > -0.5) & (v < 0.9)] if bool(((v > -0.5) & (v < 0.9)).sum() > 256) else z
+    low, high = (bound * settings.margin_cap for bound in settings.pool_window)
+    inside = (v > low) & (v < high)
+    return z[inside] if bool(inside.sum() > settings.min_pool_states) else z
 
 
 def _policy_spec(scenario: InteractionScenario, features: str, feature_map, settings, *, kind: str, low, high,
@@ -70,9 +101,9 @@ def _policy_spec(scenario: InteractionScenario, features: str, feature_map, sett
 
 
 def _fallback_loss(scenario, value, bound: OpponentBound, actor, z: torch.Tensor, *, imitation: bool,
-                   separable) -> torch.Tensor:
+                   separable, clamp: float) -> torch.Tensor:
     """The warm start's loss (the squared distance to the greedy grid action, per unit of the control box), or
-    after it minus the worst-case successor value, clamped at 0.9 (beyond it there is nothing to gain)."""
+    after it minus the worst-case successor value, clamped at ``clamp`` (beyond it there is nothing to gain)."""
     if imitation:
         with torch.no_grad():
             target = minimax_grid(scenario, value, bound, z, ego_candidates(scenario, z),
@@ -84,13 +115,14 @@ def _fallback_loss(scenario, value, bound: OpponentBound, actor, z: torch.Tensor
     succ = scenario.successors(z, actor(z), cands, check=False)  # (B, K, n), differentiable in u
     v = value(succ.reshape(-1, z.shape[1])).reshape(z.shape[0], -1)
     v = torch.where(mask, v, torch.full_like(v, 1e3))
-    return -v.amin(dim=1).clamp(max=0.9).mean()
+    return -v.amin(dim=1).clamp(max=clamp).mean()
 
 
 @torch.no_grad()
-def _fallback_quality(scenario, value, bound: OpponentBound, actor, rng: np.random.Generator) -> dict:
+def _fallback_quality(scenario, value, bound: OpponentBound, actor, rng: np.random.Generator,
+                      settings: FallbackSettings) -> dict:
     """How often the actor's worst-case successor value is at least the grid's max–min, on fresh states."""
-    z = _state_pool(scenario, value, 2048, rng)[:2048]
+    z = _state_pool(scenario, value, 2048, rng, settings)[:2048]
     grid = minimax_grid(scenario, value, bound, z, ego_candidates(scenario, z))
     cands, mask = bound.candidates(z)
     v = value(scenario.successors(z, actor(z), cands, check=False).reshape(-1, z.shape[1])).reshape(z.shape[0], -1)
@@ -111,7 +143,7 @@ def train_fallback(scenario: InteractionScenario, value, bound: OpponentBound, f
     actor = PolicyNetwork(_policy_spec(scenario, features, feat, settings, kind="policy",
                                        low=scenario.ego_control_low, high=scenario.ego_control_high), feat)
     opt = torch.optim.Adam(actor.parameters(), lr=settings.learning_rate)
-    pool = _state_pool(scenario, value, 8192, rng)
+    pool = _state_pool(scenario, value, 8192, rng, settings)
     value = value.requires_grad_(False)
     separable = scenario.separable_features(value.spec.features) if isinstance(value, ValueNetwork) else None
     start = time.perf_counter()
@@ -121,10 +153,10 @@ def train_fallback(scenario: InteractionScenario, value, bound: OpponentBound, f
         if time.perf_counter() - start > settings.time_budget_s:
             break
         if step % 200 == 0:
-            pool = _state_pool(scenario, value, 4096, rng)
+            pool = _state_pool(scenario, value, 4096, rng, settings)
         z = pool[torch.as_tensor(rng.integers(0, pool.shape[0], settings.batch_size))]
         loss = _fallback_loss(scenario, value, bound, actor, z, imitation=step < settings.imitation_steps,
-                              separable=separable)
+                              separable=separable, clamp=settings.loss_clamp * settings.margin_cap)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -134,7 +166,7 @@ def train_fallback(scenario: InteractionScenario, value, bound: OpponentBound, f
             history.append({"step": step, "loss": float(loss.detach())})
     bar.close()
     actor.eval().requires_grad_(False)
-    metrics = {**_fallback_quality(scenario, value, bound, actor, rng), "steps": step + 1}
+    metrics = {**_fallback_quality(scenario, value, bound, actor, rng, settings), "steps": step + 1}
     log(f"fallback ({features}): {metrics}")
     return actor, {"metrics": metrics, "history": history}
 
@@ -156,6 +188,8 @@ class AdversarySettings:
             minimiser of V (the opponent's side of the learned game) whose states and greedy actions
             warm-start the network; 0 skips the warm start.
         imitation_steps: Adam steps regressing onto those greedy actions.
+        features: the scenario feature set the opponent reads (the one-hot true type is appended).
+        margin_cap: c of the shaped margin g_s whose soft minimum the opponent drives down (units of g).
     """
 
     width: int = 128
@@ -169,6 +203,12 @@ class AdversarySettings:
     seed: int = 0
     imitation_trajectories: int = 0
     imitation_steps: int = 1500
+    features: str = "belief_features"
+    margin_cap: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.margin_cap) and self.margin_cap > 0):
+            raise ValueError(f"margin_cap must be positive and finite (in units of g), got {self.margin_cap}")
 
 
 @torch.no_grad()
@@ -222,7 +262,7 @@ def _closed_loop_margins(adversary, scenario, safety_filter, settings: Adversary
         for _ in range(warm):
             u_e = safety_filter.filter(z, scenario.task_policy(z, check=False)).actions
             z = scenario.step(z, u_e, scenario.project_to_true_type(z, theta, adversary(z, theta)), check=False)
-    margins = [shaped_margin(scenario.margin(z, check=False))]
+    margins = [shaped_margin(scenario.margin(z, check=False), settings.margin_cap)]
     outside = torch.zeros((), dtype=z.dtype)
     for _ in range(settings.horizon):
         u_task = scenario.task_policy(z, check=False)
@@ -233,7 +273,7 @@ def _closed_loop_margins(adversary, scenario, safety_filter, settings: Adversary
         u_o = scenario.project_to_true_type(z, theta, raw)
         outside = outside + ((raw - u_o) ** 2).sum(-1).mean()  # keeps a gradient where the clip is active
         z = scenario.step(z, u_e, u_o, check=False)
-        margins.append(shaped_margin(scenario.margin(z, check=False)))
+        margins.append(shaped_margin(scenario.margin(z, check=False), settings.margin_cap))
     return torch.stack(margins, 1), outside
 
 
@@ -250,8 +290,8 @@ def train_adversary(scenario: InteractionScenario, safety_filter, settings: Adve
 
     torch.manual_seed(torch_seed(settings.seed, "adversary_init"))
     rng = generator(settings.seed, "adversary_data")
-    feat = require(scenario, Trainable, purpose="train_adversary").feature_function("belief_features")
-    adversary = OpponentPolicyNetwork(_policy_spec(scenario, "belief_features", feat, settings, kind="opponent_policy",
+    feat = require(scenario, Trainable, purpose="train_adversary").feature_function(settings.features)
+    adversary = OpponentPolicyNetwork(_policy_spec(scenario, settings.features, feat, settings, kind="opponent_policy",
                                                    low=scenario.opponent_control_low,
                                                    high=scenario.opponent_control_high,
                                                    extra_inputs=scenario.n_types, n_types=scenario.n_types), feat)
@@ -273,7 +313,7 @@ def train_adversary(scenario: InteractionScenario, safety_filter, settings: Adve
         loss.backward()
         torch.nn.utils.clip_grad_norm_(adversary.parameters(), 1.0)
         opt.step()
-        failure = float((g.amin(1) < -1.0).float().mean())
+        failure = float((g.amin(1) < 0).float().mean())  # g_s < 0 iff g < 0
         bar.update(1)
         bar.set_postfix(loss=f"{float(loss.detach()):.3f}", failures=f"{failure:.3f}", refresh=False)
         if step % 20 == 0:

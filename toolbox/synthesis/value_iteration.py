@@ -5,7 +5,12 @@
 over finite candidates: E(z) from the scenario (a grid, the task action, braking), Û(z) the
 vertices and centres of the plausible type boxes (or of D for the physical baseline). States come
 from P_0, a wider training box, and closed-loop rollouts of the current filter against a mix of
-opponents. γ is annealed toward 1; the target network is copied every ``target_sync_steps``.
+opponents. γ is annealed toward 1 by iteration (never by wall-clock time, so one seed gives one γ sequence
+on any machine); the target network is copied every ``target_sync_steps``.
+
+No constant assumes the example's units: g_s saturates at ±``margin_cap`` (in units of g), collection stops
+once g < −``margin_cap`` (where g_s has saturated), the boundary band is a fraction of ``margin_cap``, and lead
+pursuit joins the league only where the layout supports it (:func:`lead_pursuit_applies`).
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ import copy
 import json
 import math
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -21,6 +27,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from toolbox.checks import check_nonnegative_int, check_positive_int
 from toolbox.streams import generator, torch_seed
 from toolbox.filters.maxmin import ego_candidates, minimax_grid, task_candidate_index
 from toolbox.networks.modules import NetworkSpec, ValueNetwork
@@ -28,7 +35,12 @@ from toolbox.scenarios.base import InteractionScenario, box_vertices_and_centre
 from toolbox.scenarios.capabilities import Trainable, require
 
 __all__ = ["ValueIterationSettings", "ValueIterationResult", "train_value", "shaped_margin", "bellman_targets",
-           "evaluate_deployed", "collect_rollouts", "sample_replay"]
+           "evaluate_deployed", "collect_rollouts", "sample_replay", "lead_pursuit_applies", "use_lead_pursuit",
+           "LEAD_PURSUIT_MODES"]
+
+LEAD_PURSUIT_MODES = ("auto", "always", "never")
+"""Whether the league's lead pursuit is used: where the layout supports it (:func:`lead_pursuit_applies`),
+always (an error where the layout does not), or never."""
 
 
 @dataclass(frozen=True)
@@ -40,8 +52,9 @@ class ValueIterationSettings:
         bound: "inferred" (BeliefSF: Û(z)) or "full" (physical baseline: all of D).
         width: hidden width of V.
         depth: hidden layers of V.
-        time_budget_s: wall-clock budget of the whole run (checkpoints let it resume).
-        max_iterations: hard cap on iterations.
+        time_budget_s: a wall-clock cap (s) that stops the run early (checkpoints let it resume); the run's
+            length and γ are counted in iterations, so the cap changes nothing unless it is reached.
+        max_iterations: iterations of the run (it stops earlier only at ``time_budget_s``).
         fresh_states: P_0 states per iteration.
         broad_states: wide-box states per iteration.
         replay_states: replay-buffer states per iteration.
@@ -50,9 +63,10 @@ class ValueIterationSettings:
         fit_steps: Adam steps per iteration.
         batch_size: minibatch size.
         learning_rate: Adam step size.
-        gamma_start, gamma_mid, gamma_end: γ rises linearly start→mid over ``anneal_fraction`` of the
-            budget, then to end.
-        anneal_fraction: fraction of the budget for the first ramp.
+        gamma_start, gamma_mid, gamma_end: γ of the first iteration, of iteration ``gamma_mid_iteration`` and of
+            iteration ``gamma_end_iteration`` and after; linear in the iteration in between.
+        gamma_mid_iteration: the (0-based) iteration at which γ reaches ``gamma_mid``.
+        gamma_end_iteration: the iteration at which γ reaches ``gamma_end``.
         target_sync_steps: Adam steps between hard copies of the target network.
         warmup_steps: Adam steps fitting V = g_s before value iteration starts.
         replay_capacity: states kept in the replay buffer.
@@ -66,16 +80,21 @@ class ValueIterationSettings:
         league_fraction: share of collected trajectories whose opponent is a scripted league member
             (lead pursuit, constant plans at A*(x)'s corners) instead of the greedy/nominal/random mix.
         boundary_oversampling: replay states are drawn as this many times ``replay_states`` candidates,
-            and those with |V_target| < ``boundary_band`` are kept first (1: uniform replay).
-        boundary_band: the band around V = 0 that counts as the boundary.
+            and those with |V_target| < ``boundary_band`` × ``margin_cap`` are kept first (1: uniform replay).
+        boundary_band: the band around V = 0 that counts as the boundary, as a fraction of ``margin_cap``.
+        margin_cap: c, in units of g: the shaped margin g_s is min(g, c) on the safe side and −c + max(g, −c)
+            on the failure side (:func:`shaped_margin`); a collected trajectory stops once g < −c, where g_s
+            has saturated at −2c.
+        lead_pursuit: one of :data:`LEAD_PURSUIT_MODES`: whether the league's lead pursuit is among the
+            scripted opponents of the collected data.
     """
 
     features: str = "belief_features"
     bound: str = "inferred"
     width: int = 128
     depth: int = 3
-    time_budget_s: float = 1800.0
-    max_iterations: int = 100_000
+    time_budget_s: float = 2400.0
+    max_iterations: int = 289
     fresh_states: int = 1024
     broad_states: int = 1024
     replay_states: int = 2048
@@ -87,7 +106,8 @@ class ValueIterationSettings:
     gamma_start: float = 0.8
     gamma_mid: float = 0.99
     gamma_end: float = 0.995
-    anneal_fraction: float = 0.6
+    gamma_mid_iteration: int = 145
+    gamma_end_iteration: int = 289
     target_sync_steps: int = 200
     warmup_steps: int = 400
     replay_capacity: int = 300_000
@@ -100,6 +120,8 @@ class ValueIterationSettings:
     league_fraction: float = 0.2
     boundary_oversampling: float = 2.0
     boundary_band: float = 0.25
+    margin_cap: float = 1.0
+    lead_pursuit: str = "auto"
 
     def __post_init__(self) -> None:
         if self.bound not in ("inferred", "full"):
@@ -114,52 +136,106 @@ class ValueIterationSettings:
             raise ValueError(f"boundary_oversampling must be ≥ 1, got {self.boundary_oversampling}")
         if not self.boundary_band > 0:
             raise ValueError(f"boundary_band must be positive, got {self.boundary_band}")
+        if not (math.isfinite(self.margin_cap) and self.margin_cap > 0):
+            raise ValueError(f"margin_cap must be positive and finite (in units of g), got {self.margin_cap}")
+        check_positive_int(self.max_iterations, "max_iterations")
+        check_nonnegative_int(self.gamma_mid_iteration, "gamma_mid_iteration")
+        check_nonnegative_int(self.gamma_end_iteration, "gamma_end_iteration")
+        if self.gamma_mid_iteration > self.gamma_end_iteration:
+            raise ValueError(f"gamma_mid_iteration ({self.gamma_mid_iteration}) must be <= gamma_end_iteration "
+                             f"({self.gamma_end_iteration})")
+        if self.lead_pursuit not in LEAD_PURSUIT_MODES:
+            raise ValueError(f"lead_pursuit must be one of {LEAD_PURSUIT_MODES}, got {self.lead_pursuit!r}")
 
-    def gamma(self, fraction: float) -> float:
-        """γ after ``fraction`` of the budget."""
-        if fraction < self.anneal_fraction:
-            return self.gamma_start + (self.gamma_mid - self.gamma_start) * fraction / self.anneal_fraction
-        rest = (fraction - self.anneal_fraction) / max(1e-9, 1 - self.anneal_fraction)
-        return self.gamma_mid + (self.gamma_end - self.gamma_mid) * min(rest, 1.0)
+    def gamma(self, iteration: int) -> float:
+        """γ of the (0-based) iteration ``iteration``: start → mid at ``gamma_mid_iteration`` → end at
+        ``gamma_end_iteration``, linear in between and constant after."""
+        if iteration < self.gamma_mid_iteration:
+            return self.gamma_start + (self.gamma_mid - self.gamma_start) * iteration / self.gamma_mid_iteration
+        ramp = self.gamma_end_iteration - self.gamma_mid_iteration
+        rest = 1.0 if ramp == 0 else min(1.0, (iteration - self.gamma_mid_iteration) / ramp)
+        return self.gamma_mid + (self.gamma_end - self.gamma_mid) * rest
 
 
 @dataclass
 class ValueIterationResult:
-    """The trained value, its best held-out score, and the history of the run."""
+    """The trained value, its best held-out score, and the history of the run.
+
+    Attributes:
+        value: V, the weights with the best held-out score.
+        best_score: that score.
+        iterations: iterations run (over every resumed part of the run).
+        targets: Bellman targets fitted.
+        history: the held-out evaluations (each with its iteration and γ).
+        stopped_by: ``"iterations"`` (``max_iterations`` reached) or ``"time_budget"`` (the cap stopped it
+            earlier: another machine may have run more iterations).
+    """
 
     value: ValueNetwork
     best_score: float
     iterations: int
     targets: int
     history: list = field(default_factory=list)
+    stopped_by: str = "iterations"
 
 
-def shaped_margin(g: torch.Tensor) -> torch.Tensor:
-    """g_s: capped at 1 on the safe side, offset into [−2, −1) on the failure side.
+def shaped_margin(g: torch.Tensor, cap: float = 1.0) -> torch.Tensor:
+    """g_s: capped at c = ``cap`` (units of g) on the safe side, offset into [−2c, −c) on the failure side.
 
-    The offset lets a discounted value at γ ≈ 0.99 see a shallow failure a few steps ahead.
+    The offset lets a discounted value at γ ≈ 0.99 see a shallow failure a few steps ahead; g_s < 0 iff g < 0.
     """
-    return torch.where(g >= 0, g.clamp(max=1.0), -1.0 + g.clamp(min=-1.0))
+    return torch.where(g >= 0, g.clamp(max=cap), -cap + g.clamp(min=-cap))
 
 
-def bellman_targets(scenario, value_target, bound, states, gamma: float, chunk_rows: int, separable=None):
+def bellman_targets(scenario, value_target, bound, states, gamma: float, chunk_rows: int, separable=None,
+                    margin_cap: float = 1.0):
     """y = (1 − γ) g_s + γ min{g_s, max min V_target(F)}, and the grid (for the fallback action).
 
-    ``separable``: the split features of V (:meth:`InteractionScenario.separable_features`), or None."""
+    ``separable``: the split features of V (:meth:`InteractionScenario.separable_features`), or None;
+    ``margin_cap``: c of g_s (:func:`shaped_margin`)."""
     grid = minimax_grid(scenario, value_target, bound, states, ego_candidates(scenario, states),
                         chunk_rows=chunk_rows, separable=separable)
-    g_s = shaped_margin(scenario.margin(states, check=False))
+    g_s = shaped_margin(scenario.margin(states, check=False), margin_cap)
     y = (1.0 - gamma) * g_s + gamma * torch.minimum(g_s, grid.maxmin)
     return y, grid
 
 
-def _league_opponents(scenario) -> list:
+def lead_pursuit_applies(scenario) -> bool:
+    """Whether the league's :class:`~toolbox.rollout.league.LeadPursuit` can play ``scenario``: its layout (any
+    mapping, e.g. the declared :class:`~toolbox.scenarios.declaration.StateLayout`) names an ``"ego"`` part of
+    at least 4 entries (x, y, v, ψ, …) and a ``"human"`` part of 2 (x_H, y_H), and the opponent control is 2-D
+    (a planar velocity). Lead pursuit reads exactly those entries."""
+    layout = getattr(scenario, "layout", None)
+    if not isinstance(layout, Mapping) or "ego" not in layout or "human" not in layout:
+        return False
+    ego, human = layout["ego"], layout["human"]
+    if not (isinstance(ego, slice) and isinstance(human, slice)):
+        return False
+    return (len(range(scenario.state_dim)[ego]) >= 4 and len(range(scenario.state_dim)[human]) == 2
+            and int(scenario.opponent_control_dim) == 2)
+
+
+def use_lead_pursuit(scenario, mode: str) -> bool:
+    """Whether lead pursuit plays, by ``mode`` (:data:`LEAD_PURSUIT_MODES`).
+
+    Raises:
+        ValueError: ``mode == "always"`` where :func:`lead_pursuit_applies` is false, or an unknown mode.
+    """
+    if mode not in LEAD_PURSUIT_MODES:
+        raise ValueError(f"lead_pursuit must be one of {LEAD_PURSUIT_MODES}, got {mode!r}")
+    applies = lead_pursuit_applies(scenario)
+    if mode == "always" and not applies:
+        raise ValueError(f"lead_pursuit='always', but scenario {getattr(scenario, 'name', '?')!r} has no layout "
+                         "with an 'ego' part (x, y, v, ψ, …) and a 'human' part (x, y) and a 2-D opponent control")
+    return applies if mode == "auto" else mode == "always"
+
+
+def _league_opponents(scenario, settings: "ValueIterationSettings") -> list:
     """Scripted state-feedback members of the league for the collected data (those that need no filter)."""
     from toolbox.rollout.league import ConstantPlan, LeadPursuit, default_constant_coordinates
 
     members: list[Any] = []
-    layout = getattr(scenario, "layout", None)
-    if isinstance(layout, dict) and "ego" in layout and "human" in layout:
+    if use_lead_pursuit(scenario, settings.lead_pursuit):
         members.append(LeadPursuit(scenario))
     members += [ConstantPlan(scenario, r) for r in default_constant_coordinates(scenario.opponent_control_dim)]
     return members
@@ -173,15 +249,15 @@ def collect_rollouts(scenario, value_target, bound, settings, rng: np.random.Gen
     Ego modes per trajectory: filter 50 %, fallback only 25 %, task with random grid actions 25 %.
     Opponents: a scripted league member (share ``league_fraction``: lead pursuit or a constant plan),
     else greedy on Û (then projected into A*), greedy on A*, nominal, random vertex.
-    Only the trajectories still alive (not deep in the failure set, not complete) are stepped and get
-    Bellman targets. Returns the visited states and their Bellman targets (the grid is computed anyway).
+    Only the trajectories still alive (g ≥ −``margin_cap``: not where g_s has saturated; not complete) are
+    stepped and get Bellman targets. Returns the visited states and their Bellman targets (the grid is computed anyway).
     """
     n = settings.rollouts
     init = scenario.sample_initial_states(n, rng)
     z, theta = init.states, init.true_types
     ego_mode = torch.as_tensor(rng.choice(3, size=n, p=[0.5, 0.25, 0.25]), device=z.device)
     opp_mode = torch.as_tensor(rng.choice(4, size=n, p=[0.35, 0.35, 0.15, 0.15]), device=z.device)
-    members = _league_opponents(scenario) if settings.league_fraction > 0 else []
+    members = _league_opponents(scenario, settings) if settings.league_fraction > 0 else []
     league = torch.as_tensor(rng.random(n) < settings.league_fraction, device=z.device) if members else \
         torch.zeros(n, dtype=torch.bool, device=z.device)
     member_of = torch.as_tensor(rng.integers(0, max(len(members), 1), size=n), device=z.device)
@@ -191,7 +267,8 @@ def collect_rollouts(scenario, value_target, bound, settings, rng: np.random.Gen
         live = alive.nonzero(as_tuple=True)[0]
         zl, tl = z[live], theta[live]
         m = live.shape[0]
-        y, grid = bellman_targets(scenario, value_target, bound, zl, gamma, settings.chunk_rows, separable)
+        y, grid = bellman_targets(scenario, value_target, bound, zl, gamma, settings.chunk_rows, separable,
+                                  settings.margin_cap)
         visited.append(zl)
         targets.append(y)
         worst = grid.worst_case  # (m, I)
@@ -226,7 +303,7 @@ def collect_rollouts(scenario, value_target, bound, settings, rng: np.random.Gen
         u_o = scenario.project_to_true_type(zl, tl, u_o)
         z = z.clone()
         z[live] = scenario.step(zl, u_e, u_o, check=False)
-        alive[live] &= scenario.margin(z[live], check=False) >= -1.0  # stop collecting deep inside the failure set
+        alive[live] &= scenario.margin(z[live], check=False) >= -settings.margin_cap  # g_s saturated below
         alive[live] &= ~scenario.task_completed(z[live])
         if not bool(alive.any()):
             break
@@ -279,13 +356,14 @@ def evaluate_deployed(scenario, value, bound, initial) -> dict:
 def sample_replay(replay: torch.Tensor, target, settings: ValueIterationSettings,
                   rng: np.random.Generator) -> torch.Tensor:
     """``replay_states`` rows of the buffer, boundary first: draw ``boundary_oversampling`` × as many
-    candidates uniformly, keep those with |V_target| < ``boundary_band`` (in draw order), fill up with the rest."""
+    candidates uniformly, keep those with |V_target| < ``boundary_band`` × ``margin_cap`` (in draw order), fill up
+    with the rest."""
     n = settings.replay_states
     draws = int(math.ceil(n * settings.boundary_oversampling))
     pick = torch.as_tensor(rng.integers(0, replay.shape[0], draws))
     if draws == n:
         return replay[pick]
-    near = target(replay[pick]).abs() < settings.boundary_band
+    near = target(replay[pick]).abs() < settings.boundary_band * settings.margin_cap
     order = torch.cat([near.nonzero(as_tuple=True)[0], (~near).nonzero(as_tuple=True)[0]])[:n]
     return replay[pick[order]]
 
@@ -372,7 +450,8 @@ def _iteration_data(learner: _Learner, scenario, trainable: Trainable, bound, se
                        trainable.draw_training_states(settings.broad_states, rng)])
     if learner.replay.shape[0]:
         fresh = torch.cat([fresh, sample_replay(learner.replay, target, settings, rng)])
-    fresh_y, _ = bellman_targets(scenario, target, bound, fresh, gamma, settings.chunk_rows, separable)
+    fresh_y, _ = bellman_targets(scenario, target, bound, fresh, gamma, settings.chunk_rows, separable,
+                                 settings.margin_cap)
     learner.replay = torch.cat([learner.replay, roll_z])[-settings.replay_capacity:]
     return torch.cat([roll_z, fresh]), torch.cat([roll_y, fresh_y])
 
@@ -400,12 +479,28 @@ def train_value(
 ) -> ValueIterationResult:
     """Learn V by minimax fitted value iteration; resumes from ``checkpoint`` if it exists.
 
-    Returns the network with the best held-out score seen (evaluated every ``evaluate_every``
-    iterations on held-out P_0 starts drawn from a seed disjoint from every calibration seed).
+    The run is ``max_iterations`` iterations with γ scheduled by iteration (:meth:`ValueIterationSettings.gamma`);
+    ``time_budget_s`` only caps it (``stopped_by`` says which ended it).
+
+    Args:
+        scenario: a :class:`~toolbox.scenarios.capabilities.Trainable` scenario.
+        settings: the run's settings.
+        checkpoint: a file to resume from and save to, or None.
+        progress: a progress bar.
+        log: where the evaluation lines go.
+
+    Returns:
+        The network with the best held-out score seen (evaluated every ``evaluate_every`` iterations on
+        held-out P_0 starts drawn from a seed disjoint from every calibration seed).
+
+    Raises:
+        ValueError: a scenario without the training capability, or ``lead_pursuit="always"`` on a layout
+            that does not support it.
     """
     from tqdm.auto import tqdm
 
     trainable: Trainable = require(scenario, Trainable, purpose="train_value")
+    use_lead_pursuit(scenario, settings.lead_pursuit)  # "always" on a layout without it: refused before training
     learner = _new_learner(scenario, trainable, settings)
     bound = scenario.inferred_bound() if settings.bound == "inferred" else scenario.full_bound()
     separable = scenario.separable_features(settings.features) if settings.separable_features else None
@@ -421,29 +516,33 @@ def train_value(
     if counters["iteration"] == 0 and counters["adam_steps"] == 0:  # warm-up: fit V = g_s
         z = torch.cat([scenario.sample_initial_states(4096, learner.data_rng).states,
                        trainable.draw_training_states(4096, learner.data_rng)])
-        learner.fit(z, shaped_margin(scenario.margin(z, check=False)), settings.warmup_steps, settings)
+        learner.fit(z, shaped_margin(scenario.margin(z, check=False), settings.margin_cap), settings.warmup_steps,
+                    settings)
         learner.target.load_state_dict(learner.value.state_dict())
-    bar = tqdm(total=int(settings.time_budget_s), desc=f"value iteration ({settings.features})", unit="s",
-               disable=not progress, initial=int(counters["elapsed_s"]))
+    bar = tqdm(total=settings.max_iterations, desc=f"value iteration ({settings.features})", unit="it",
+               disable=not progress, initial=min(counters["iteration"], settings.max_iterations))
+    stopped_by = "iterations"
     while counters["iteration"] < settings.max_iterations:
-        elapsed = time.perf_counter() - start
-        if elapsed >= settings.time_budget_s:
+        if time.perf_counter() - start >= settings.time_budget_s:
+            stopped_by = "time_budget"
             break
-        gamma = settings.gamma(elapsed / settings.time_budget_s)
+        gamma = settings.gamma(counters["iteration"])  # by iteration: the same on every machine
         states, y = _iteration_data(learner, scenario, trainable, bound, separable, settings, gamma)
         loss = learner.fit(states, y, settings.fit_steps, settings)
         counters["iteration"] += 1
         counters["targets"] += int(states.shape[0])
         now = time.perf_counter()
         counters["elapsed_s"] = now - start
-        bar.n = min(int(counters["elapsed_s"]), int(settings.time_budget_s))
-        bar.set_postfix(it=counters["iteration"], loss=f"{loss:.4f}", gamma=f"{gamma:.3f}", refresh=False)
-        bar.refresh()
+        bar.update(1)
+        bar.set_postfix(loss=f"{loss:.4f}", gamma=f"{gamma:.3f}", s=f"{counters['elapsed_s']:.0f}", refresh=False)
         if counters["iteration"] % settings.evaluate_every == 0:
             _evaluate(learner, scenario, bound, held_out, log, gamma=gamma, loss=loss)
         if ckpt is not None and now - last_ckpt > settings.checkpoint_every_s:
             learner.save(ckpt)
             last_ckpt = now
+    if stopped_by == "time_budget":
+        log(f"value iteration ({settings.features}): the time cap of {settings.time_budget_s:g} s stopped the run at "
+            f"iteration {counters['iteration']} of {settings.max_iterations}")
     bar.close()
     _evaluate(learner, scenario, bound, held_out, log, final=True)
     if ckpt is not None:
@@ -453,4 +552,4 @@ def train_value(
     learner.value.eval().requires_grad_(False)
     return ValueIterationResult(value=learner.value, best_score=counters["best_score"],
                                 iterations=counters["iteration"], targets=counters["targets"],
-                                history=counters["history"])
+                                history=counters["history"], stopped_by=stopped_by)
