@@ -231,7 +231,8 @@ def test_margin_constants_scale_with_the_margin_cap():
 def test_lead_pursuit_plays_only_where_the_layout_supports_it():
     from toolbox.filters import make_filter
     from toolbox.synthesis.best_response import BestResponseSettings, distillation_members
-    from toolbox.synthesis.value_iteration import ValueIterationSettings, lead_pursuit_applies, use_lead_pursuit
+    from toolbox.synthesis.scripted_opponents import lead_pursuit_applies, use_lead_pursuit
+    from toolbox.synthesis.value_iteration import ValueIterationSettings
 
     vp, corridor = scenarios.get("vehicle_pedestrian"), scenarios.get("corridor")
     declared_vp = DeclaredScenario(vp.declaration)  # a read-only StateLayout, not a dict

@@ -31,7 +31,7 @@ from toolbox.rollout.closed_loop import rollout
 from toolbox.rollout.league import (ConstantPlan, DeceiveThenStrike, GreedyMember, League, LeadPursuit,
                                     ModelPredictiveSearch, NominalMember, default_constant_coordinates)
 from toolbox.scenarios.base import InitialStates, InteractionScenario
-from toolbox.synthesis.value_iteration import LEAD_PURSUIT_MODES, use_lead_pursuit
+from toolbox.synthesis.scripted_opponents import LEAD_PURSUIT_MODES, use_lead_pursuit
 
 __all__ = ["BestResponseSettings", "train_best_response", "distillation_members"]
 
@@ -53,9 +53,9 @@ class BestResponseSettings:
         heldout: held-out starts on which every iterate is scored.
         time_budget_s: wall-clock cap; no new iteration starts after it.
         seed: seeds every stream (numpy SeedSequence spawn keys).
-        lead_pursuit: one of :data:`~toolbox.synthesis.value_iteration.LEAD_PURSUIT_MODES`: whether the two
+        lead_pursuit: one of :data:`~toolbox.synthesis.scripted_opponents.LEAD_PURSUIT_MODES`: whether the two
             lead pursuits are among the experts ("auto": where the layout supports them,
-            :func:`~toolbox.synthesis.value_iteration.lead_pursuit_applies`).
+            :func:`~toolbox.synthesis.scripted_opponents.lead_pursuit_applies`).
         score_cap: the held-out mean safety score J that breaks ties between iterates is of min(J, score_cap)
             (units of g: beyond it a trajectory is safe enough).
     """

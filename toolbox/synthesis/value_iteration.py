@@ -10,7 +10,8 @@ on any machine); the target network is copied every ``target_sync_steps``.
 
 No constant assumes the example's units: g_s saturates at ±``margin_cap`` (in units of g), collection stops
 once g < −``margin_cap`` (where g_s has saturated), the boundary band is a fraction of ``margin_cap``, and lead
-pursuit joins the league only where the layout supports it (:func:`lead_pursuit_applies`).
+pursuit joins the league only where the layout supports it
+(:func:`~toolbox.synthesis.scripted_opponents.lead_pursuit_applies`).
 """
 
 from __future__ import annotations
@@ -19,7 +20,6 @@ import copy
 import json
 import math
 import time
-from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -33,14 +33,11 @@ from toolbox.filters.maxmin import ego_candidates, minimax_grid, task_candidate_
 from toolbox.networks.modules import NetworkSpec, ValueNetwork
 from toolbox.scenarios.base import InteractionScenario, box_vertices_and_centre
 from toolbox.scenarios.capabilities import Trainable, require
+from toolbox.synthesis.scripted_opponents import LEAD_PURSUIT_MODES, scripted_opponents, use_lead_pursuit
 
 __all__ = ["ValueIterationSettings", "ValueIterationResult", "train_value", "shaped_margin", "bellman_targets",
-           "evaluate_deployed", "collect_rollouts", "sample_replay", "lead_pursuit_applies", "use_lead_pursuit",
-           "LEAD_PURSUIT_MODES"]
+           "evaluate_deployed", "collect_rollouts", "sample_replay"]
 
-LEAD_PURSUIT_MODES = ("auto", "always", "never")
-"""Whether the league's lead pursuit is used: where the layout supports it (:func:`lead_pursuit_applies`),
-always (an error where the layout does not), or never."""
 
 
 @dataclass(frozen=True)
@@ -85,8 +82,8 @@ class ValueIterationSettings:
         margin_cap: c, in units of g: the shaped margin g_s is min(g, c) on the safe side and −c + max(g, −c)
             on the failure side (:func:`shaped_margin`); a collected trajectory stops once g < −c, where g_s
             has saturated at −2c.
-        lead_pursuit: one of :data:`LEAD_PURSUIT_MODES`: whether the league's lead pursuit is among the
-            scripted opponents of the collected data.
+        lead_pursuit: one of :data:`~toolbox.synthesis.scripted_opponents.LEAD_PURSUIT_MODES`: whether the
+            league's lead pursuit is among the scripted opponents of the collected data.
     """
 
     features: str = "belief_features"
@@ -200,47 +197,6 @@ def bellman_targets(scenario, value_target, bound, states, gamma: float, chunk_r
     return y, grid
 
 
-def lead_pursuit_applies(scenario) -> bool:
-    """Whether the league's :class:`~toolbox.rollout.league.LeadPursuit` can play ``scenario``: its layout (any
-    mapping, e.g. the declared :class:`~toolbox.scenarios.declaration.StateLayout`) names an ``"ego"`` part of
-    at least 4 entries (x, y, v, ψ, …) and a ``"human"`` part of 2 (x_H, y_H), and the opponent control is 2-D
-    (a planar velocity). Lead pursuit reads exactly those entries."""
-    layout = getattr(scenario, "layout", None)
-    if not isinstance(layout, Mapping) or "ego" not in layout or "human" not in layout:
-        return False
-    ego, human = layout["ego"], layout["human"]
-    if not (isinstance(ego, slice) and isinstance(human, slice)):
-        return False
-    return (len(range(scenario.state_dim)[ego]) >= 4 and len(range(scenario.state_dim)[human]) == 2
-            and int(scenario.opponent_control_dim) == 2)
-
-
-def use_lead_pursuit(scenario, mode: str) -> bool:
-    """Whether lead pursuit plays, by ``mode`` (:data:`LEAD_PURSUIT_MODES`).
-
-    Raises:
-        ValueError: ``mode == "always"`` where :func:`lead_pursuit_applies` is false, or an unknown mode.
-    """
-    if mode not in LEAD_PURSUIT_MODES:
-        raise ValueError(f"lead_pursuit must be one of {LEAD_PURSUIT_MODES}, got {mode!r}")
-    applies = lead_pursuit_applies(scenario)
-    if mode == "always" and not applies:
-        raise ValueError(f"lead_pursuit='always', but scenario {getattr(scenario, 'name', '?')!r} has no layout "
-                         "with an 'ego' part (x, y, v, ψ, …) and a 'human' part (x, y) and a 2-D opponent control")
-    return applies if mode == "auto" else mode == "always"
-
-
-def _league_opponents(scenario, settings: "ValueIterationSettings") -> list:
-    """Scripted state-feedback members of the league for the collected data (those that need no filter)."""
-    from toolbox.rollout.league import ConstantPlan, LeadPursuit, default_constant_coordinates
-
-    members: list[Any] = []
-    if use_lead_pursuit(scenario, settings.lead_pursuit):
-        members.append(LeadPursuit(scenario))
-    members += [ConstantPlan(scenario, r) for r in default_constant_coordinates(scenario.opponent_control_dim)]
-    return members
-
-
 @torch.no_grad()
 def collect_rollouts(scenario, value_target, bound, settings, rng: np.random.Generator, gamma: float,
                       torch_gen: torch.Generator, separable=None):
@@ -257,7 +213,7 @@ def collect_rollouts(scenario, value_target, bound, settings, rng: np.random.Gen
     z, theta = init.states, init.true_types
     ego_mode = torch.as_tensor(rng.choice(3, size=n, p=[0.5, 0.25, 0.25]), device=z.device)
     opp_mode = torch.as_tensor(rng.choice(4, size=n, p=[0.35, 0.35, 0.15, 0.15]), device=z.device)
-    members = _league_opponents(scenario, settings) if settings.league_fraction > 0 else []
+    members = scripted_opponents(scenario, settings.lead_pursuit) if settings.league_fraction > 0 else []
     league = torch.as_tensor(rng.random(n) < settings.league_fraction, device=z.device) if members else \
         torch.zeros(n, dtype=torch.bool, device=z.device)
     member_of = torch.as_tensor(rng.integers(0, max(len(members), 1), size=n), device=z.device)
