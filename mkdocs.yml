@@ -61,6 +61,7 @@ nav:
       - Verification (DirectCP and JIST): concepts/verification.md
       - Interval bounds and the certified early exit: concepts/interval-bounds.md
       - Synthesis of V, π^shield, the adversary and h_L: concepts/synthesis.md
+      - Exact oracles and sign errors: concepts/oracle.md
       - Opponents (league, search, best response): concepts/opponents.md
       - Scenario variants and opponent models: concepts/regimes.md
       - Layers and the CI gates: concepts/layers.md
@@ -108,6 +109,7 @@ nav:
           - toolbox.networks.artifacts: api/networks-artifacts.md
           - toolbox.networks.bounds: api/networks-bounds.md
           - toolbox.networks.export: api/networks-export.md
+          - toolbox.networks.bundle: api/networks-bundle.md
       - Filters:
           - toolbox.filters.protocol: api/filters-protocol.md
           - toolbox.filters.switch: api/filters-switch.md
@@ -152,3 +154,5 @@ nav:
           - toolbox.synthesis.best_response: api/synthesis-best_response.md
           - toolbox.synthesis.inference_score: api/synthesis-inference_score.md
           - toolbox.synthesis.pipeline: api/synthesis-pipeline.md
+          - toolbox.synthesis.oracle: api/synthesis-oracle.md
+          - toolbox.synthesis.sign_errors: api/synthesis-sign_errors.md

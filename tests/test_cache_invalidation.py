@@ -46,6 +46,9 @@ class Trainable(DeclaredScenario):
             raise ValueError(f"unknown feature set {name!r}; expected one of {self.FEATURES}")
         return self._features
 
+    def separable_features(self, name):
+        return None  # the feature map above is not the declaration's, so the declared split does not apply
+
     def draw_training_states(self, n, rng):
         x_o, r, b = rng.uniform(-6, 6, n), rng.uniform(-2, 2, n), rng.uniform(0, 1, n)
         return torch.as_tensor(np.column_stack([x_o + r, x_o, 1 - b, b]), dtype=self.dtype)

@@ -25,7 +25,10 @@ if TYPE_CHECKING:
 def __getattr__(name: str) -> Any:
     if name not in __all__:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    return import_module(f"{__name__}.{name}")  # the import sets the attribute: later lookups skip this
+    module = import_module(f"{__name__}.{name}")  # the import sets the attribute: later lookups skip this
+    if name == "scenarios":  # the networks layer registers the bundle search that scenarios' networks use
+        import_module(f"{__name__}.networks")
+    return module
 
 
 def __dir__() -> list[str]:
