@@ -68,6 +68,7 @@ nav:
       - Architecture of the package: concepts/architecture.md
   - How-to guides:
       - Script filter variants: howto/script-filter-variants.md
+      - Bring your own system, from declaration to certificate: howto/bring-your-own-system.md
       - Verify your own system: howto/verify-your-own-system.md
       - Keep certificates from regressing in CI: howto/certificate-regression.md
       - Scale out verification: howto/scale-out.md
@@ -88,6 +89,7 @@ nav:
           - toolbox.checks: api/checks.md
           - toolbox.streams: api/streams.md
           - toolbox.pools: api/pools.md
+          - toolbox.scenario_options: api/scenario_options.md
       - Dynamics:
           - toolbox.dynamics.system: api/dynamics-system.md
           - toolbox.dynamics.joint: api/dynamics-joint.md
@@ -102,6 +104,7 @@ nav:
           - toolbox.scenarios.bounds: api/scenarios-bounds.md
           - toolbox.scenarios.capabilities: api/scenarios-capabilities.md
           - toolbox.scenarios.presentation: api/scenarios-presentation.md
+          - toolbox.scenarios.networks: api/scenarios-networks.md
           - toolbox.scenarios.vehicle_pedestrian: api/scenarios-vehicle_pedestrian.md
           - toolbox.scenarios.corridor: api/scenarios-corridor.md
       - Networks:
