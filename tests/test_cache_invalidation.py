@@ -37,6 +37,7 @@ class Trainable(DeclaredScenario):
 
     def __init__(self, declaration):
         super().__init__(declaration)
+        self.FEATURES = type(self).FEATURES  # ours, also where the declared scenario sets its own
         z = ca.SX.sym("z", 4)
         (g,) = self.margin_function.call([z])
         self._features = SingleOutput(self.lower(ca.Function("phi", [z], [ca.vertcat(z[0] - z[1], z[3], g)])))
@@ -45,6 +46,9 @@ class Trainable(DeclaredScenario):
         if name not in self.FEATURES:
             raise ValueError(f"unknown feature set {name!r}; expected one of {self.FEATURES}")
         return self._features
+
+    def separable_features(self, name):
+        return None
 
     def draw_training_states(self, n, rng):
         x_o, r, b = rng.uniform(-6, 6, n), rng.uniform(-2, 2, n), rng.uniform(0, 1, n)

@@ -23,19 +23,23 @@ from toolbox.synthesis.pipeline import PRESETS, STAGES, plan_stages, stage_key, 
 class DeclaredCorridor(DeclaredScenario):
     """The corridor's declaration as a trainable declared scenario: features (gap, b(rogue), g); no physical set."""
 
-    FEATURES = ("belief_features", "inference_features")
+    PROVIDED: tuple[str, ...] | None = ("belief_features", "inference_features")
 
     def __init__(self, declaration=None, *, extra_feature: bool = False):
         super().__init__(declaration or scenarios.get("corridor").declaration)
+        self.FEATURES = self.PROVIDED  # after the declared scenario's own (its defaults name all three sets)
         z = ca.SX.sym("z", 4)
         (g,) = self.margin_function.call([z])
         entries = [z[0] - z[1], z[3], g] + ([z[2]] if extra_feature else [])
         self._features = SingleOutput(self.lower(ca.Function("features", [z], [ca.vertcat(*entries)], ["z"], ["phi"])))
 
     def feature_function(self, name):
-        if name not in self.FEATURES:
-            raise ValueError(f"unknown feature set {name!r}; expected one of {self.FEATURES}")
+        if name not in (self.PROVIDED or ()):
+            raise ValueError(f"unknown feature set {name!r}; expected one of {self.PROVIDED}")
         return self._features
+
+    def separable_features(self, name):
+        return None  # value iteration evaluates the whole map per pair
 
     def draw_training_states(self, n, rng):
         x_o, r, b = rng.uniform(-6, 6, n), rng.uniform(-2, 2, n), rng.uniform(0, 1, n)
@@ -45,7 +49,10 @@ class DeclaredCorridor(DeclaredScenario):
 class ProbedCorridor(DeclaredCorridor):
     """The same without a FEATURES attribute: the pipeline has to try feature_function(name)."""
 
-    FEATURES = None  # type: ignore[assignment]
+    def __init__(self):
+        super().__init__()
+        del self.FEATURES
+        assert getattr(self, "FEATURES", None) is None
 
     def feature_function(self, name):
         if name not in ("belief_features", "inference_features"):
@@ -104,7 +111,7 @@ def test_skipped_stages_are_reported_and_the_rest_trains(tmp_path):
 
 def test_a_scenario_that_can_run_nothing_is_refused():
     class Featureless(DeclaredCorridor):
-        FEATURES = ("other",)
+        PROVIDED = ("other",)
 
     sc = Featureless()
     with pytest.raises(ValueError, match=r"can run none of the default stages:\n  value: reads the feature set"):
@@ -119,6 +126,17 @@ def test_a_feature_map_that_is_not_finite_on_p0_is_named():
 
     sc = Broken()
     with pytest.raises(ValueError, match=r"stage value reads the feature set 'belief_features', whose map is not finite"):
+        plan_stages(sc, sc, PRESETS["smoke"], stages=("value",))
+
+
+def test_a_split_that_disagrees_with_its_feature_map_is_named():
+    class Split(DeclaredCorridor):
+        def separable_features(self, name):
+            return lambda z: self._features(z)[..., :2]  # drops g
+
+    sc = Split()
+    with pytest.raises(ValueError, match=r"stage value reads the feature set 'belief_features', whose split for value "
+                                         r"iteration .* \(8, 2\)\) disagrees with feature_function"):
         plan_stages(sc, sc, PRESETS["smoke"], stages=("value",))
 
 

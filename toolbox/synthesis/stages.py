@@ -9,8 +9,9 @@ A default stage runs iff the scenario provides every feature set it reads (``sce
 scenario without it, ``feature_function(name)`` succeeds) and each of its inputs runs, is finished in the
 work directory, or (for the stages that take them) is shipped by the scenario; the others are skipped with
 the reason. A stage named explicitly that cannot run is an error. Everything is checked before the first
-stage trains: every feature set evaluates to a finite vector on P_0 states, and every network read from the
-work directory or the scenario was built for the feature map's output dimension.
+stage trains: every feature set evaluates to a finite vector on P_0 states (and its split for value iteration,
+where the scenario has one, agrees with it), and every network read from the work directory or the scenario
+was built for the feature map's output dimension.
 """
 
 from __future__ import annotations
@@ -204,7 +205,25 @@ class _FeatureProbe:
                           f"for one state instead of (1, d)")
         if not bool(torch.isfinite(values).all()):
             return None, f"the feature set {name!r}, whose map is not finite on P_0 states of scenario {sc!r}"
+        split = self._split(name)
+        if split is not None:
+            with torch.no_grad():
+                assembled = split(self._probe_states())
+            if assembled.shape != values.shape or not torch.allclose(assembled, values, rtol=1e-5, atol=1e-5):
+                return None, (f"the feature set {name!r}, whose split for value iteration "
+                              f"(scenario.separable_features({name!r}), {tuple(assembled.shape)}) disagrees with "
+                              f"feature_function({name!r}) ({tuple(values.shape)}) on P_0 states")
         return int(zero.shape[1]), None
+
+    def _split(self, name: str):
+        """The scenario's split of feature set ``name`` (value iteration's and the fallback's), or None."""
+        separable = getattr(self.scenario, "separable_features", None)
+        if separable is None:
+            return None
+        try:
+            return separable(name)
+        except (ValueError, KeyError):
+            return None
 
 
 def _spec_problem(probe: _FeatureProbe, spec: dict, n_types: int, where: str) -> str | None:
