@@ -71,7 +71,7 @@ def _tiny(preset=PRESETS["smoke"]):
 
 def test_default_stages_follow_the_features_the_scenario_provides():
     sc = DeclaredCorridor()
-    plan = plan_stages(sc, sc, PRESETS["smoke"])
+    plan = plan_stages(sc, PRESETS["smoke"])
     assert plan.stages == ("value", "fallback", "adversary", "inference_score")
     skipped = dict(plan.skipped)
     assert set(skipped) == {"physical_value", "physical_fallback"}
@@ -79,11 +79,11 @@ def test_default_stages_follow_the_features_the_scenario_provides():
     assert "needs physical_value" in skipped["physical_fallback"] and "skipped" in skipped["physical_fallback"]
     # the same without FEATURES: found by trying feature_function
     probed = ProbedCorridor()
-    probed_plan = plan_stages(probed, probed, PRESETS["smoke"])
+    probed_plan = plan_stages(probed, PRESETS["smoke"])
     assert probed_plan.stages == plan.stages and dict(probed_plan.skipped).keys() == skipped.keys()
     # the shipped scenario provides everything
     vp = scenarios.get("vehicle_pedestrian")
-    assert plan_stages(vp, vp, PRESETS["smoke"]).stages == STAGES
+    assert plan_stages(vp, PRESETS["smoke"]).stages == STAGES
 
 
 def test_a_named_stage_that_cannot_run_is_an_error_before_anything_trains(tmp_path):
@@ -115,7 +115,7 @@ def test_a_scenario_that_can_run_nothing_is_refused():
 
     sc = Featureless()
     with pytest.raises(ValueError, match=r"can run none of the default stages:\n  value: reads the feature set"):
-        plan_stages(sc, sc, PRESETS["smoke"])
+        plan_stages(sc, PRESETS["smoke"])
 
 
 def test_a_feature_map_that_is_not_finite_on_p0_is_named():
@@ -126,7 +126,7 @@ def test_a_feature_map_that_is_not_finite_on_p0_is_named():
 
     sc = Broken()
     with pytest.raises(ValueError, match=r"stage value reads the feature set 'belief_features', whose map is not finite"):
-        plan_stages(sc, sc, PRESETS["smoke"], stages=("value",))
+        plan_stages(sc, PRESETS["smoke"], stages=("value",))
 
 
 def test_a_split_that_disagrees_with_its_feature_map_is_named():
@@ -137,7 +137,7 @@ def test_a_split_that_disagrees_with_its_feature_map_is_named():
     sc = Split()
     with pytest.raises(ValueError, match=r"stage value reads the feature set 'belief_features', whose split for value "
                                          r"iteration .* \(8, 2\)\) disagrees with feature_function"):
-        plan_stages(sc, sc, PRESETS["smoke"], stages=("value",))
+        plan_stages(sc, PRESETS["smoke"], stages=("value",))
 
 
 def test_a_finished_input_built_for_another_feature_size_is_named(tmp_path):
@@ -146,20 +146,20 @@ def test_a_finished_input_built_for_another_feature_size_is_named(tmp_path):
     spec = NetworkSpec(kind="value", features="belief_features", input_dim=3, output_dim=1, width=4, depth=1)
     save_network(ValueNetwork(spec, small.feature_function("belief_features")), tmp_path / "value.safetensors",
                  {"artifact": "value"})
-    assert plan_stages(small, small, PRESETS["smoke"], stages=("fallback",), work_dir=tmp_path).stages == ("fallback",)
+    assert plan_stages(small, PRESETS["smoke"], stages=("fallback",), work_dir=tmp_path).stages == ("fallback",)
     wider = DeclaredCorridor(extra_feature=True)
     with pytest.raises(ValueError, match=r"stage fallback reads value finished in .*, built for 3 inputs, but the "
                                          r"scenario's 'belief_features' gives 4"):
-        plan_stages(wider, wider, PRESETS["smoke"], stages=("fallback",), work_dir=tmp_path)
+        plan_stages(wider, PRESETS["smoke"], stages=("fallback",), work_dir=tmp_path)
 
 
 def test_shipped_inputs_are_checked_against_the_feature_map():
     vp = scenarios.get("vehicle_pedestrian")
-    plan = plan_stages(vp, vp, PRESETS["smoke"], stages=("adversary_br",))  # the shipped V, π^shield and adversary
+    plan = plan_stages(vp, PRESETS["smoke"], stages=("adversary_br",))  # the shipped V, π^shield and adversary
     assert plan.stages == ("adversary_br",)
     with pytest.raises(ValueError, match=r"stage adversary_br needs value: .* and scenario 'corridor_declared' ships no value"):
         sc = DeclaredCorridor(dataclasses.replace(scenarios.get("corridor").declaration, name="corridor_declared"))
-        plan_stages(sc, sc, PRESETS["smoke"], stages=("adversary_br",))
+        plan_stages(sc, PRESETS["smoke"], stages=("adversary_br",))
 
 
 def test_h_l_looks_up_its_features_before_labelling_any_rollout(monkeypatch):
@@ -188,12 +188,14 @@ def test_cli_overrides_reach_the_preset_the_metadata_and_the_keys(monkeypatch):
                                       "--budget-scale", "0.5", "--no-progress"])
     assert args.run(args) == 0
     preset = seen["preset"]
-    assert dict(preset.overrides) == {"seed": 2, "width": 16, "depth": 1, "budget_scale": 0.5}
-    assert (preset.value.width, preset.value.depth, preset.fallback.seed) == (16, 1, 2)
+    assert dict(preset.overrides) == {"width": 16, "depth": 1, "budget_scale": 0.5} and seen["seed"] == 2
+    assert (preset.value.width, preset.value.depth) == (16, 1)
     smoke = PRESETS["smoke"]
     assert preset.value.max_iterations == smoke.value.max_iterations // 2
     assert preset.value.time_budget_s == smoke.value.time_budget_s * 0.5
     assert seen["stages"] is None and seen["extra_stages"] == ()
+    args = build_parser().parse_args(["train", "--preset", "smoke"])  # no overrides: the preset as it is
+    assert args.run(args) == 0 and seen["preset"] == PRESETS["smoke"] and seen["preset"].overrides == ()
     with pytest.raises(SystemExit):
         build_parser().parse_args(["train", "--budget-scale", "0"])
     sc = DeclaredCorridor()

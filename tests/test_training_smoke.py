@@ -87,7 +87,7 @@ def test_a_missing_feature_set_is_named_before_any_stage_runs(tmp_path):
         train_all(preset=preset, seed=3, work_dir=tmp_path, stages=STAGES, progress=False)
     assert not (tmp_path / "value.safetensors").exists()
     sc = scenarios.get("vehicle_pedestrian")  # by default the stage is skipped, with the reason
-    plan = plan_stages(sc, sc, preset.with_seed(3))
+    plan = plan_stages(sc, preset.with_seed(3))
     assert plan.stages == STAGES[:-1] and [name for name, _ in plan.skipped] == ["inference_score"]
     assert "'no_such_features'" in plan.skipped[0][1]
 
@@ -126,7 +126,7 @@ def test_overrides_reach_every_stage():
     full = PRESETS["full"].with_overrides(budget_scale=2.0).value
     assert (full.max_iterations, full.gamma_mid_iteration, full.gamma_end_iteration) == (578, 290, 578)
     assert changed.physical_value.max_iterations == 1  # at least one iteration
-    assert dict(changed.overrides) == {"seed": 5, "width": 16, "depth": 1, "budget_scale": 0.5}
+    assert dict(changed.overrides) == {"width": 16, "depth": 1, "budget_scale": 0.5}  # the seed is keyed on its own
     assert smoke.with_overrides() == smoke
     for bad in ({"width": 0}, {"depth": 1.5}, {"budget_scale": float("nan")}, {"budget_scale": -1.0}):
         with pytest.raises(ValueError, match=next(iter(bad))):

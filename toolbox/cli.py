@@ -70,8 +70,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             extra = ("inference_score_free",)
         elif "inference_score_free" not in stages:
             stages = stages + ("inference_score_free",)
-    preset = PRESETS[args.preset].with_overrides(seed=args.seed, width=args.width, depth=args.depth,
-                                                 budget_scale=args.budget_scale)
+    preset = PRESETS[args.preset].with_overrides(width=args.width, depth=args.depth, budget_scale=args.budget_scale)
     metrics = train_all(preset=preset, seed=args.seed, work_dir=args.work_dir, out_dir=out, stages=stages,
                         extra_stages=extra, progress=not args.no_progress, require_clean=args.ship,
                         scenario=args.scenario)

@@ -248,7 +248,7 @@ def train_all(*, preset: str | TrainingPreset = "full", seed: int = 0, work_dir:
     sc = resolve_scenario(scenario)
     run = TrainingRun(preset=cfg, seed=seed, scenario=sc, trainable=require(sc, Trainable, purpose="train_all"),
                       work=Path(work_dir), command=command or " ".join(["toolbox"] + sys.argv[1:]), progress=progress)
-    plan = plan_stages(sc, run.trainable, cfg, stages=None if stages is None else tuple(stages),
+    plan = plan_stages(sc, cfg, stages=None if stages is None else tuple(stages),
                        extra_stages=tuple(extra_stages), work_dir=run.work)
     if out_dir is not None:
         _check_artifacts_once(table, plan.stages)

@@ -44,8 +44,9 @@ class TrainingPreset:
         inference_score: h_L (also the settings of the optional ``inference_score_free``).
         description: one line for ``toolbox train --help`` and the docs.
         adversary_br: the optional best-response adversary.
-        overrides: the command-line overrides applied by :meth:`with_overrides`, as sorted (name, value)
-            pairs (recorded in the metadata and every cache key).
+        overrides: the command-line overrides applied by :meth:`with_overrides` (width, depth, budget scale),
+            as sorted (name, value) pairs (recorded in the metadata and every cache key; the seed is recorded
+            and keyed on its own).
 
     Raises:
         ValueError: a value stage and the stages that read its value (its fallback, and the adversary for
@@ -101,8 +102,8 @@ class TrainingPreset:
                        budget_scale: float | None = None) -> "TrainingPreset":
         """This preset with the usual command-line overrides applied to every stage (None: unchanged).
 
-        The preset keeps its name; the overrides are recorded in :attr:`overrides`, and the changed settings
-        enter every stage's cache key.
+        The preset keeps its name; the width, depth and budget scale are recorded in :attr:`overrides`, and the
+        changed settings enter every stage's cache key (the seed enters it and the metadata as the run's seed).
 
         Args:
             seed: seeds every stage.
@@ -138,7 +139,7 @@ class TrainingPreset:
                 if "max_iterations" in names:
                     update["max_iterations"] = max(1, update["max_iterations"])
             changes[k] = dataclasses.replace(settings, **update)
-        given = {"seed": seed, "width": width, "depth": depth, "budget_scale": budget_scale}
+        given = {"width": width, "depth": depth, "budget_scale": budget_scale}
         recorded = {**dict(self.overrides), **{k: v for k, v in given.items() if v is not None}}
         if budget_scale is not None and "budget_scale" in dict(self.overrides):  # scales compose
             recorded["budget_scale"] = dict(self.overrides)["budget_scale"] * budget_scale

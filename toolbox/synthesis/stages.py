@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any, Callable
 import numpy as np
 import torch
 
-from toolbox.scenarios.capabilities import FilterNetworks, PhysicalBaseline, ProvidesNetworks, Trainable, supports
+from toolbox.scenarios.capabilities import FilterNetworks, PhysicalBaseline, ProvidesNetworks, supports
 from toolbox.synthesis.best_response import train_best_response
 from toolbox.synthesis.inference_score import train_inference_score
 from toolbox.synthesis.policies import train_adversary, train_fallback
@@ -169,9 +169,9 @@ class StagePlan:
 class _FeatureProbe:
     """The scenario's feature sets, looked up and evaluated once each: what is provided and its size."""
 
-    def __init__(self, scenario: Any, trainable: Trainable) -> None:
+    def __init__(self, scenario: Any) -> None:
         declared = getattr(scenario, "FEATURES", None)
-        self.scenario, self.trainable = scenario, trainable
+        self.scenario = scenario
         self.declared = None if declared is None else tuple(declared)
         self._results: dict[str, tuple[int | None, str | None]] = {}
         self._states: torch.Tensor | None = None
@@ -194,8 +194,8 @@ class _FeatureProbe:
             return None, f"the feature set {name!r}, which scenario {sc!r} does not provide (its FEATURES are " \
                          f"{self.declared})"
         try:
-            features = self.trainable.feature_function(name)
-        except (ValueError, KeyError, NotImplementedError) as error:
+            features = self.scenario.feature_function(name)
+        except (AttributeError, ValueError, KeyError, NotImplementedError) as error:
             return None, f"the feature set {name!r}, which scenario {sc!r} does not provide ({error})"
         with torch.no_grad():
             zero = features(torch.zeros(1, self.scenario.state_dim, dtype=self.scenario.dtype))
@@ -257,13 +257,13 @@ def _loaded_input_problem(probe: _FeatureProbe, scenario: Any, up: str, work: Pa
     return _spec_problem(probe, spec_dict, n_types, f"the shipped {up}")
 
 
-def plan_stages(scenario: Any, trainable: Trainable, preset: TrainingPreset, *, stages: tuple[str, ...] | None = None,
+def plan_stages(scenario: Any, preset: TrainingPreset, *, stages: tuple[str, ...] | None = None,
                 extra_stages: tuple[str, ...] = (), work_dir: str | Path | None = None) -> StagePlan:
     """Which stages of ``preset`` run on ``scenario``: checked before anything trains.
 
     Args:
-        scenario: the scenario.
-        trainable: the same scenario, checked to be :class:`~toolbox.scenarios.capabilities.Trainable`.
+        scenario: the scenario (its ``feature_function`` and, where it has them, ``FEATURES`` and
+            ``separable_features`` are read).
         preset: the (seeded) preset.
         stages: the stages to run, each of which must be able to (any order); None: every default stage the
             scenario can run (the others are skipped with the reason), plus ``extra_stages``.
@@ -287,7 +287,7 @@ def plan_stages(scenario: Any, trainable: Trainable, preset: TrainingPreset, *, 
     required = set(stages) if stages is not None else set(extra_stages)
     candidates = required | (set() if stages is not None else {s.name for s in table if not s.optional})
     work = None if work_dir is None else Path(work_dir)
-    probe = _FeatureProbe(scenario, trainable)
+    probe = _FeatureProbe(scenario)
     sc = getattr(scenario, "name", "?")
     planned: list[str] = []
     skipped: dict[str, str] = {}
