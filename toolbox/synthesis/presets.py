@@ -7,7 +7,8 @@ wall-clock budgets are caps that stop a stage early.
 The γ schedule of ``full`` is the one the shipped networks were trained with, measured in iterations from
 their metadata (``toolbox/artifacts/vehicle_pedestrian/value.json``'s history): the wall-clock schedule then
 reached γ_mid = 0.99 at about iteration 145 of 289 (V) and 138 of 205 (the physical V), and γ_end at the
-last iteration.
+last iteration. Those runs used their whole wall-clock budgets (2400 s and 900 s), so the caps of the value
+stages are 1.5 times those budgets: on a machine as fast as that one the iterations end the run, not the cap.
 """
 
 from __future__ import annotations
@@ -148,7 +149,7 @@ class TrainingPreset:
 
 # the shipped networks; the other presets are this one with smaller budgets
 _FULL_VALUE = ValueIterationSettings(features="belief_features", bound="inferred", width=128, depth=3,
-                                     time_budget_s=2400, max_iterations=289, gamma_mid_iteration=145,
+                                     time_budget_s=3600, max_iterations=289, gamma_mid_iteration=145,
                                      gamma_end_iteration=289, fit_steps=40, batch_size=2048, evaluate_every=30,
                                      evaluation_trials=2000)
 _FULL_FALLBACK = FallbackSettings(steps=2500, imitation_steps=500, time_budget_s=420)
@@ -156,7 +157,7 @@ FULL = TrainingPreset(
     name="full",
     value=_FULL_VALUE,
     physical_value=dataclasses.replace(_FULL_VALUE, features="physical_features", bound="full", depth=2,
-                                       time_budget_s=900, max_iterations=205, gamma_mid_iteration=138,
+                                       time_budget_s=1350, max_iterations=205, gamma_mid_iteration=138,
                                        gamma_end_iteration=205),
     fallback=_FULL_FALLBACK,
     physical_fallback=dataclasses.replace(_FULL_FALLBACK, steps=2000, time_budget_s=300),
@@ -172,7 +173,8 @@ FULL = TrainingPreset(
 
 # smoke and short: iterations measured to fit their former wall-clock budgets on the shared 2-core machine
 # (smoke: 4 and 2 iterations in 20 s and 10 s; short: 12 iterations in 66 s and 34 s, so about 80 and 64 in
-# 420 s and 180 s); γ reaches γ_mid at the same share of the run as in full
+# 420 s and 180 s), with caps of 3 (smoke) and 1.5 (short) times those budgets; γ reaches γ_mid at about the
+# same share of the run as in full
 _SMOKE_VALUE = dict(width=32, depth=2, fresh_states=128, broad_states=128, replay_states=128, rollouts=4,
                     rollout_horizon=10, fit_steps=5, batch_size=256, warmup_steps=20, evaluate_every=2,
                     evaluation_trials=16)
@@ -197,9 +199,9 @@ _SHORT_VALUE = dict(width=64, depth=2, fresh_states=256, broad_states=256, repla
                     evaluation_trials=96)
 SHORT = FULL.derive(
     "short", "a short run (about 20 minutes on one core): for variants and experiments, not shipping quality",
-    value={**_SHORT_VALUE, "time_budget_s": 420, "max_iterations": 80, "gamma_mid_iteration": 40,
+    value={**_SHORT_VALUE, "time_budget_s": 630, "max_iterations": 80, "gamma_mid_iteration": 40,
            "gamma_end_iteration": 80},
-    physical_value={**_SHORT_VALUE, "time_budget_s": 180, "max_iterations": 64, "gamma_mid_iteration": 43,
+    physical_value={**_SHORT_VALUE, "time_budget_s": 270, "max_iterations": 64, "gamma_mid_iteration": 43,
                     "gamma_end_iteration": 64},
     fallback=dict(width=64, depth=2, steps=400, imitation_steps=150, batch_size=256, time_budget_s=150),
     physical_fallback=dict(width=64, depth=2, steps=300, imitation_steps=100, batch_size=256, time_budget_s=90),
