@@ -9,8 +9,9 @@ A default stage runs iff the scenario provides every feature set it reads (``sce
 scenario without it, ``feature_function(name)`` succeeds) and each of its inputs runs, is finished in the
 work directory, or (for the stages that take them) is shipped by the scenario; the others are skipped with
 the reason. A stage named explicitly that cannot run is an error. Everything is checked before the first
-stage trains: every feature set evaluates to a finite vector on P_0 states, and every network read from the
-work directory or the scenario was built for the feature map's output dimension.
+stage trains: every feature set evaluates to a finite vector on P_0 states (and its split for value iteration,
+where the scenario has one, agrees with it), and every network read from the work directory or the scenario
+was built for the feature map's output dimension.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from typing import TYPE_CHECKING, Any, Callable
 import numpy as np
 import torch
 
-from toolbox.scenarios.capabilities import FilterNetworks, PhysicalBaseline, ProvidesNetworks, Trainable, supports
+from toolbox.scenarios.capabilities import FilterNetworks, PhysicalBaseline, ProvidesNetworks, supports
 from toolbox.synthesis.best_response import train_best_response
 from toolbox.synthesis.inference_score import train_inference_score
 from toolbox.synthesis.policies import train_adversary, train_fallback
@@ -168,9 +169,9 @@ class StagePlan:
 class _FeatureProbe:
     """The scenario's feature sets, looked up and evaluated once each: what is provided and its size."""
 
-    def __init__(self, scenario: Any, trainable: Trainable) -> None:
+    def __init__(self, scenario: Any) -> None:
         declared = getattr(scenario, "FEATURES", None)
-        self.scenario, self.trainable = scenario, trainable
+        self.scenario = scenario
         self.declared = None if declared is None else tuple(declared)
         self._results: dict[str, tuple[int | None, str | None]] = {}
         self._states: torch.Tensor | None = None
@@ -193,8 +194,8 @@ class _FeatureProbe:
             return None, f"the feature set {name!r}, which scenario {sc!r} does not provide (its FEATURES are " \
                          f"{self.declared})"
         try:
-            features = self.trainable.feature_function(name)
-        except (ValueError, KeyError, NotImplementedError) as error:
+            features = self.scenario.feature_function(name)
+        except (AttributeError, ValueError, KeyError, NotImplementedError) as error:
             return None, f"the feature set {name!r}, which scenario {sc!r} does not provide ({error})"
         with torch.no_grad():
             zero = features(torch.zeros(1, self.scenario.state_dim, dtype=self.scenario.dtype))
@@ -204,7 +205,25 @@ class _FeatureProbe:
                           f"for one state instead of (1, d)")
         if not bool(torch.isfinite(values).all()):
             return None, f"the feature set {name!r}, whose map is not finite on P_0 states of scenario {sc!r}"
+        split = self._split(name)
+        if split is not None:
+            with torch.no_grad():
+                assembled = split(self._probe_states())
+            if assembled.shape != values.shape or not torch.allclose(assembled, values, rtol=1e-5, atol=1e-5):
+                return None, (f"the feature set {name!r}, whose split for value iteration "
+                              f"(scenario.separable_features({name!r}), {tuple(assembled.shape)}) disagrees with "
+                              f"feature_function({name!r}) ({tuple(values.shape)}) on P_0 states")
         return int(zero.shape[1]), None
+
+    def _split(self, name: str):
+        """The scenario's split of feature set ``name`` (value iteration's and the fallback's), or None."""
+        separable = getattr(self.scenario, "separable_features", None)
+        if separable is None:
+            return None
+        try:
+            return separable(name)
+        except (ValueError, KeyError):
+            return None
 
 
 def _spec_problem(probe: _FeatureProbe, spec: dict, n_types: int, where: str) -> str | None:
@@ -238,13 +257,13 @@ def _loaded_input_problem(probe: _FeatureProbe, scenario: Any, up: str, work: Pa
     return _spec_problem(probe, spec_dict, n_types, f"the shipped {up}")
 
 
-def plan_stages(scenario: Any, trainable: Trainable, preset: TrainingPreset, *, stages: tuple[str, ...] | None = None,
+def plan_stages(scenario: Any, preset: TrainingPreset, *, stages: tuple[str, ...] | None = None,
                 extra_stages: tuple[str, ...] = (), work_dir: str | Path | None = None) -> StagePlan:
     """Which stages of ``preset`` run on ``scenario``: checked before anything trains.
 
     Args:
-        scenario: the scenario.
-        trainable: the same scenario, checked to be :class:`~toolbox.scenarios.capabilities.Trainable`.
+        scenario: the scenario (its ``feature_function`` and, where it has them, ``FEATURES`` and
+            ``separable_features`` are read).
         preset: the (seeded) preset.
         stages: the stages to run, each of which must be able to (any order); None: every default stage the
             scenario can run (the others are skipped with the reason), plus ``extra_stages``.
@@ -268,7 +287,7 @@ def plan_stages(scenario: Any, trainable: Trainable, preset: TrainingPreset, *, 
     required = set(stages) if stages is not None else set(extra_stages)
     candidates = required | (set() if stages is not None else {s.name for s in table if not s.optional})
     work = None if work_dir is None else Path(work_dir)
-    probe = _FeatureProbe(scenario, trainable)
+    probe = _FeatureProbe(scenario)
     sc = getattr(scenario, "name", "?")
     planned: list[str] = []
     skipped: dict[str, str] = {}
