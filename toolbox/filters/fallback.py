@@ -27,7 +27,7 @@ from typing import Callable
 
 import torch
 
-from toolbox.filters.maxmin import ego_candidates, minimax_grid
+from toolbox.filters.maxmin import ego_candidates, maxmin_choice, minimax_grid
 from toolbox.filters.protocol import Policy
 from toolbox.scenarios.base import InteractionScenario, OpponentBound
 from toolbox.scenarios.validation import check_batch
@@ -105,7 +105,25 @@ class MaxMinFallback(Policy):
         return f"exact max–min over E(z) ∪ {{network: {net}}} against {self.bound.describe()}"
 
     def __call__(self, states: torch.Tensor) -> torch.Tensor:
-        return self.decide(states).actions
+        """π^shield(z): the action of :meth:`decide`, bit for bit, found with a fraction of its V evaluations
+        (:func:`~toolbox.filters.maxmin.maxmin_choice`: the choice alone, without the other fields)."""
+        check_batch("states", states, self.scenario.state_dim)
+        if states.ndim == 1:
+            return self(states[None])[0]
+        if states.shape[0] == 0:
+            return states.new_zeros(0, self.scenario.ego_control_dim)
+        candidates = self._candidates(states)
+        with torch.no_grad():
+            choice = maxmin_choice(self.scenario, self.value, self.bound, states.detach(), candidates.detach(),
+                                   chunk_rows=self.chunk_rows)
+        n_ego = candidates.shape[1] - 1
+        index = torch.where(choice.empty | choice.all_nan, torch.full_like(choice.best, n_ego), choice.best)
+        return candidates[torch.arange(states.shape[0], device=states.device), index]
+
+    def _candidates(self, states: torch.Tensor) -> torch.Tensor:
+        """E(z) with the network's action appended, (B, I + 1, m_e), in the states' dtype."""
+        network_action = self.network(states).to(states.dtype)
+        return torch.cat([ego_candidates(self.scenario, states).to(states.dtype), network_action[:, None]], 1)
 
     def decide(self, states: torch.Tensor) -> MaxMinDecision:
         """The max–min choice at each state, with its value, the attaining opponent and a status per row.
@@ -128,8 +146,7 @@ class MaxMinFallback(Policy):
                                   index=torch.zeros(0, dtype=torch.long, device=states.device),
                                   opponent_actions=states.new_zeros(0, m_o), network_value=empty,
                                   status=torch.zeros(0, dtype=torch.int8, device=states.device))
-        network_action = self.network(states).to(states.dtype)
-        candidates = torch.cat([ego_candidates(self.scenario, states).to(states.dtype), network_action[:, None]], 1)
+        candidates = self._candidates(states)
         with torch.no_grad():  # the choice is not differentiated; the chosen action keeps its own graph
             grid = minimax_grid(self.scenario, self.value, self.bound, states.detach(), candidates.detach(),
                                 chunk_rows=self.chunk_rows)

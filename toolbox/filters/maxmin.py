@@ -15,7 +15,8 @@ import torch
 from toolbox.scenarios.base import InteractionScenario, OpponentBound
 from toolbox.scenarios.capabilities import CustomEgoCandidates, supports
 
-__all__ = ["MinimaxGrid", "minimax_grid", "ego_candidates", "task_candidate_index", "PartsHead"]
+__all__ = ["MinimaxGrid", "minimax_grid", "MaxMinChoice", "maxmin_choice", "ego_candidates", "task_candidate_index",
+           "PartsHead"]
 
 
 class PartsHead(Protocol):
@@ -139,3 +140,117 @@ def minimax_grid(
     table[rows, cols] = values
     return MinimaxGrid(table=table.transpose(1, 2), ego_candidates=ego_candidates, opponent_candidates=cands,
                        opponent_mask=mask)
+
+
+@dataclass(frozen=True)
+class MaxMinChoice:
+    """Which ego candidate :func:`maxmin_choice` chose, as the full grid would.
+
+    Attributes:
+        best: (B,) the first maximum over i of min_k V(F(z, u_e^i, u_o^k)), a NaN candidate ranked −inf: the
+            ``argmax`` of the full :class:`MinimaxGrid`'s ``worst_case`` with NaN as −inf (0 on an empty row).
+        empty: (B,) bool, no valid opponent candidate.
+        all_nan: (B,) bool, every candidate's worst case is NaN (and the row is not empty).
+        evaluations: the number of V evaluations made (the full grid makes I × the valid pairs).
+    """
+
+    best: torch.Tensor
+    empty: torch.Tensor
+    all_nan: torch.Tensor
+    evaluations: int
+
+
+def maxmin_choice(
+    scenario: InteractionScenario,
+    value: Callable[[torch.Tensor], torch.Tensor],
+    bound: OpponentBound,
+    states: torch.Tensor,
+    ego_candidates: torch.Tensor,
+    *,
+    chunk_rows: int = 32768,
+) -> MaxMinChoice:
+    """The max–min argmax of :func:`minimax_grid`, exactly, with about a quarter of its V evaluations.
+
+    Every V evaluated is one entry of the full table, computed on the same successor row (the ego and
+    opponent parts are stepped as in :func:`minimax_grid`), so it is the same number bit for bit: V is
+    row-invariant (canonical row blocks, :class:`~toolbox.networks.MLP`). A single entry V(F(z, u_e^i, u_o^k))
+    bounds candidate i's worst case from above, so the search needs the full row of a candidate only
+    where that bound does not rule it out:
+
+    1. every candidate at one opponent candidate k₀ (the row's first valid one): an upper bound U_i;
+    2. the full row of the candidate with the largest U (NaN as −inf): its exact worst case L and its
+       minimiser k₁;
+    3. every candidate at k₁: U_i ← min(U_i, V_i,k₁);
+    4. the full row of every other candidate with U_i ≥ L or U_i NaN. A candidate with U_i < L has a worst
+       case < L, so it is neither the maximum nor tied with it: the first maximum (ties to the first
+       candidate) is that of the full grid. Where L is NaN (ranked −inf) nothing is ruled out.
+
+    Args:
+        scenario: the system whose F is evaluated.
+        value: V, (P, n) -> (P,), row-invariant (each row's value does not depend on the batch).
+        bound: the opponent candidates (and their mask) at each state.
+        states: (B, n).
+        ego_candidates: (B, I, m_e).
+        chunk_rows: at most this many rows per V call.
+    """
+    B, I = ego_candidates.shape[:2]
+    dtype, device = states.dtype, states.device
+    cands, mask = bound.candidates(states)
+    K = mask.shape[1]
+    ego_next = scenario.ego_successors(states[:, None, :], ego_candidates)  # (B, I, ne), as in minimax_grid
+    rows, cols = mask.nonzero(as_tuple=True)
+    opp_next = scenario.opponent_successors(states[rows], cands[rows, cols])  # (P, n - ne), as in minimax_grid
+    counts = mask.sum(dim=1)  # valid pairs per row; the row's pairs are rows[first:first + count] (row-major)
+    first = torch.cumsum(counts, 0) - counts
+    empty = counts == 0
+    evaluations = 0
+
+    def entries(b: torch.Tensor, i: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        """V(F(z_b, u_e^i, u_o^p)) for the flat index triples, in chunks, in the states' dtype."""
+        nonlocal evaluations
+        evaluations += int(b.numel())
+        out = torch.empty(b.numel(), dtype=dtype, device=device)
+        for start in range(0, b.numel(), chunk_rows):
+            s = slice(start, start + chunk_rows)
+            x = torch.cat([ego_next[b[s], i[s]], opp_next[p[s]]], dim=-1)
+            out[s] = value(x)
+        return out
+
+    def full_rows(b: torch.Tensor, i: torch.Tensor) -> torch.Tensor:
+        """(M, K) V over every valid opponent candidate of candidate i at row b, +inf past the row's count."""
+        n = counts[b]
+        seg = torch.repeat_interleave(torch.arange(b.numel(), device=device), n)
+        offset = torch.arange(int(n.sum()), device=device) - torch.repeat_interleave(torch.cumsum(n, 0) - n, n)
+        table = torch.full((b.numel(), K), float("inf"), dtype=dtype, device=device)
+        table[seg, offset] = entries(b[seg], i[seg], first[b][seg] + offset)
+        return table
+
+    def ranked(x: torch.Tensor) -> torch.Tensor:
+        return torch.where(torch.isnan(x), torch.full_like(x, -float("inf")), x)
+
+    worst = torch.full((B, I), float("inf"), dtype=dtype, device=device)  # exact where known
+    live = (~empty).nonzero(as_tuple=True)[0]
+    if live.numel():
+        ii = torch.arange(I, device=device)
+        b_all, i_all = live.repeat_interleave(I), ii.repeat(live.numel())
+        # 1. every candidate at the row's first valid opponent candidate
+        upper = entries(b_all, i_all, first[live].repeat_interleave(I)).reshape(-1, I)
+        # 2. the full row of the most promising candidate
+        lead = ranked(upper).argmax(dim=1)
+        lead_table = full_rows(live, lead)
+        lead_worst = lead_table.amin(dim=1)
+        k1 = torch.where(torch.isnan(lead_table), torch.full_like(lead_table, -float("inf")), lead_table).argmin(dim=1)
+        # 3. every candidate at the lead's worst opponent candidate
+        upper = torch.minimum(upper, entries(b_all, i_all, (first[live] + k1).repeat_interleave(I)).reshape(-1, I))
+        # 4. the full rows of the candidates not ruled out by U_i < L
+        keep = ~(upper < ranked(lead_worst)[:, None])
+        keep[torch.arange(live.numel(), device=device), lead] = False
+        known = torch.full((live.numel(), I), -float("inf"), dtype=dtype, device=device)  # ruled out: below L
+        known[torch.arange(live.numel(), device=device), lead] = lead_worst
+        r, i = keep.nonzero(as_tuple=True)
+        if r.numel():
+            known[r, i] = full_rows(live[r], i).amin(dim=1)
+        worst[live] = known
+    nan = torch.isnan(worst)
+    best = ranked(worst).argmax(dim=1)
+    return MaxMinChoice(best=best, empty=empty, all_nan=nan.all(dim=1) & ~empty, evaluations=evaluations)
