@@ -111,3 +111,69 @@ def test_one_state_and_empty_batch(sc, states):
         assert shield(states[:0]).shape == (0, sc.ego_control_dim)
     with pytest.raises(ValueError, match="states"):
         shield(states[:, :3])
+
+
+# ---- the switch filter's early exit runs only on batches where it pays -------------------------------------------
+
+def test_early_exit_only_from_min_rows_on_and_the_same_decisions(sc, monkeypatch):
+    """Below MIN_ROWS the switch filter enumerates every row (the bound is not computed); from MIN_ROWS on it bounds
+    the batch; the decisions are the same either way."""
+    from toolbox.filters import SwitchFilter, make_fallback, numerics
+    from toolbox.filters.early_exit import MIN_ROWS
+
+    calls = []
+    bound_rows = numerics.early_exit_rows
+    monkeypatch.setattr(numerics, "early_exit_rows", lambda sc_, v, b, z, *a, **k: calls.append(z.shape[0]) or
+                        bound_rows(sc_, v, b, z, *a, **k))
+    z = sc.sample_initial_states(MIN_ROWS + 24, 5).states
+    u = sc.task_policy(z)
+    shield = make_fallback(sc)
+    on = SwitchFilter(sc, sc.value, shield, level=0.1, early_exit=True)
+    off = SwitchFilter(sc, sc.value, shield, level=0.1, early_exit=False)
+    with torch.no_grad():
+        small = on(z[:MIN_ROWS - 1], u[:MIN_ROWS - 1])
+        assert calls == []
+        large = on(z, u)
+        assert calls == [MIN_ROWS + 24]
+        reference = off(z, u)
+    for kept in (small, large):
+        n = kept.actions.shape[0]
+        assert torch.equal(kept.actions, reference.actions[:n]) and torch.equal(kept.status, reference.status[:n])
+
+
+# ---- toolbox regimes: side by side in worker processes, the same results ----------------------------------------
+
+def _results(root):
+    import hashlib
+    import json
+    from pathlib import Path
+
+    def strip(x):
+        if isinstance(x, dict):
+            return {k: strip(v) for k, v in x.items() if k not in ("wall_time_s", "figures", "workers")}
+        return [strip(v) for v in x] if isinstance(x, list) else x
+
+    root = Path(root)
+    found = {str(p.relative_to(root)): strip(json.loads(p.read_text())) for p in root.rglob("*.json")
+             if "checkpoints" not in p.parts}
+    found.update({str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in root.rglob("*.png")})
+    return found
+
+
+def test_regimes_side_by_side_equal_one_after_the_other(tmp_path):
+    from dataclasses import replace
+
+    from toolbox.study.case_study import StudySettings
+    from toolbox.study.regimes import run_regimes
+
+    settings = StudySettings(n=16, confidence=0.1, levels=(0.0, 0.1), rejection_samples=200, workers=1,
+                             shard_size=16, comparison_n=12, baseline_search="bisection", baseline_max_steps=1)
+    regimes = (("vehicle_pedestrian", "typed"), ("vehicle_pedestrian_narrow", "free"))
+    lines: list[str] = []
+    one = run_regimes(settings, tmp_path / "one", regimes=regimes, progress=False, log=lambda line: None)
+    two = run_regimes(replace(settings, workers=2), tmp_path / "two", regimes=regimes, progress=False, log=lines.append)
+    assert sum("in a worker process" in line for line in lines) == 2
+    assert any("DirectCP" in line for line in lines)  # the studies' own lines, replayed
+    assert list(two.studies) == list(one.studies) and two.rows == one.rows
+    a, b = _results(tmp_path / "one"), _results(tmp_path / "two")
+    assert len(a) == 2 * 5 + 1 and a == b  # per regime: study.json and four figures; regimes.json

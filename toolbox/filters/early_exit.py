@@ -26,12 +26,19 @@ import torch
 from toolbox.networks.bounds import network_interval, supports_interval
 from toolbox.scenarios.base import InteractionScenario, OpponentBound
 
-__all__ = ["DEFAULT_RTOL", "EarlyExitCheck", "successor_value_lower_bound", "early_exit_rows",
+__all__ = ["DEFAULT_RTOL", "MIN_ROWS", "EarlyExitCheck", "successor_value_lower_bound", "early_exit_rows",
            "supports_early_exit", "worst_value_with_early_exit"]
 
 DEFAULT_RTOL = 1e-4
 """Margin of the early exit relative to 1 + |δ|. On degenerate boxes of the shipped V (float32) the bound
 exceeds the point value by at most 4e-6 (``benchmarks/bench_early_exit.py``), 28× below the margin at δ = 0.1."""
+
+MIN_ROWS = 1000
+"""The switch filter bounds a batch only from this many rows on. The bound's interval programs cost about 25 ms
+a call whatever the batch (thousands of small tensor operations), then about 24 µs a row; enumerating a row costs
+about 73 µs (one V per candidate). With 60–80 % of the rows certified (the shipped regimes) the early exit pays
+from about 800–1300 rows on (``benchmarks/bench_fast_paths.py``); below, enumerating every row is cheaper. The
+decisions do not depend on it: a certified row is one the enumeration keeps."""
 
 
 def supports_early_exit(scenario: InteractionScenario, value) -> bool:

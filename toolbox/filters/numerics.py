@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from toolbox.filters.early_exit import early_exit_rows, supports_early_exit
+from toolbox.filters.early_exit import MIN_ROWS, early_exit_rows, supports_early_exit
 from toolbox.filters.refinement import check_refine_steps, refine_worst
 from toolbox.scenarios.base import InteractionScenario
 from toolbox.scenarios.bounds import OpponentBound
@@ -276,7 +276,8 @@ class BatchedTorchBackend(NumericsBackend):
         fallback: π^shield, a callable (R, n) -> (R, m_e).
         states: (B, n) the call's states.
         early_exit: decide rows whose certified lower bound clears δ without enumerating them
-            (:mod:`toolbox.filters.early_exit`; only where V supports it).
+            (:mod:`toolbox.filters.early_exit`; only where V supports it, and on calls of at least
+            :data:`~toolbox.filters.early_exit.MIN_ROWS` rows, where it pays).
         refine_steps: opponent-set refinement on the rows the vertex check passes (0: none).
         value64: V in float64 for the linearisation (``float64_linearisation``), or None.
         differentiable: the bound's candidates keep their graph to z, for u_o* in :meth:`value_and_gradient`.
@@ -315,7 +316,7 @@ class BatchedTorchBackend(NumericsBackend):
     @torch.no_grad()
     def worst(self, rows: torch.Tensor | None, actions: torch.Tensor, *, level: float) -> WorstCase:
         states = (self.states if rows is None else self.states[rows]).detach()
-        if self.early_exit:
+        if self.early_exit and states.shape[0] >= MIN_ROWS:
             certified, lower = early_exit_rows(self.scenario, self.value, self.bound, states, actions.detach(), level)
             rest = (~certified).nonzero(as_tuple=True)[0]
             enumerated = self._enumerate(rest if rows is None else rows[rest], actions[rest])

@@ -67,7 +67,9 @@ class SwitchFilter(SafetyFilter):
             lower bound of V over the successor box is ≥ δ (:mod:`toolbox.filters.early_exit`); the
             decisions and actions are those of the full check. On those rows ``value`` is that lower
             bound (≤ the enumerated min), not the min. Used only when V is a feature network whose
-            features have an interval twin; otherwise every row is enumerated.
+            features have an interval twin, and on batches of at least
+            :data:`~toolbox.filters.early_exit.MIN_ROWS` states (below, enumerating is cheaper); otherwise
+            every row is enumerated.
 
     A single state (n,) gives an output of one row, squeezed. Inputs are checked by
     :func:`~toolbox.filters.protocol.check_filter_inputs` (the same on both paths); a batch of 0 states

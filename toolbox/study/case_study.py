@@ -182,12 +182,16 @@ def _union(a: InitialStates, b: InitialStates) -> tuple[InitialStates, torch.Ten
 
 
 def run_study(settings: StudySettings, out_dir: str | Path, *, progress: bool = True,
-              log=print, checkpoint_dir: str | Path | None = None) -> StudyResult:
+              log=print, checkpoint_dir: str | Path | None = None, workers: int | None = None) -> StudyResult:
     """Run the case study, write ``study.json`` and the figures into ``out_dir``, and return it.
 
     Every certificate, and every finished rollout shard, is checkpointed under ``checkpoint_dir`` (default
     ``out_dir/checkpoints``; `toolbox.conformal.checkpoint`): a killed study restarted with the same settings
     reads the finished certificates back instead of recomputing them, and gives identical results.
+
+    ``workers`` overrides ``settings.workers`` (which ``study.json`` records) as the number of processes the
+    shards run in (0 or 1: this process), e.g. for a study that already runs in a worker of `toolbox regimes`;
+    the results do not depend on it.
     """
     from toolbox import scenarios
     from toolbox.study import figures  # noqa: F401  (fail fast on a missing matplotlib, before the rollouts)
@@ -198,7 +202,8 @@ def run_study(settings: StudySettings, out_dir: str | Path, *, progress: bool = 
     out.mkdir(parents=True, exist_ok=True)
     sc = scenarios.get(settings.scenario)
     V, h_L, adversary = networks = _networks(sc, settings)
-    executor = spawn_pool(settings.workers) if settings.workers > 1 else None
+    processes = settings.workers if workers is None else workers
+    executor = spawn_pool(processes) if processes > 1 else None
     checkpoints = out / "checkpoints" if checkpoint_dir is None else Path(checkpoint_dir)
     try:
         certificates: dict[tuple[str, float], Certificate] = {}

@@ -10,7 +10,8 @@ two comparisons side by side:
   at equal coverage (δ_baseline).
 
 ``make demo`` runs it with `DEMO` settings, which fit both shipped variants and both opponent models in
-about 15 minutes on 2 cores.
+under 10 minutes on 2 cores: with more than one worker, the regimes' studies run side by side, one per worker
+process (`_run_studies`); the results are those of one study after the other, bit for bit.
 """
 
 from __future__ import annotations
@@ -127,6 +128,56 @@ def _summary(scenario: str, model: str, study: StudyResult, reference_level: flo
             "comparison": comparison, "jist_vs_directcp": j}
 
 
+_RELATIVE_COST = {("vehicle_pedestrian_narrow", "free"): 4.0, ("vehicle_pedestrian", "free"): 3.4,
+                  ("vehicle_pedestrian_narrow", "typed"): 3.0, ("vehicle_pedestrian", "typed"): 1.3}
+"""The shipped regimes' relative study times (the wall times of one `make demo`, in 100 s): the pool starts the
+longest first, so that the last ones to finish are short. Another regime counts as the longest."""
+
+
+def _study_in_worker(settings: StudySettings, out: Path) -> tuple[StudyResult, list[str]]:
+    """One regime's study in a worker process, its shards in that process; its log lines, to replay."""
+    lines: list[str] = []
+    result = run_study(settings, out, progress=False, log=lines.append, workers=0)
+    return result, lines
+
+
+def _run_studies(settings: StudySettings, out: Path, regimes: tuple[tuple[str, str], ...], *, progress: bool,
+                 log) -> dict[str, StudyResult]:
+    """Every regime's study, by key ``SCENARIO-MODEL`` in the order of ``regimes``.
+
+    With ``settings.workers`` > 1 and more than one regime, the studies run side by side, one per worker
+    process (each rolls out in its own process, the longest first), and each study's log lines are replayed
+    when it finishes; otherwise one after the other here, each on a pool of ``settings.workers``. A trial's
+    outcome does not depend on the process it runs in, so the results are the same bit for bit.
+    """
+    settings_of = {f"{sc}-{model}": replace(settings, scenario=sc, opponent_model=model) for sc, model in regimes}
+    if settings.workers <= 1 or len(regimes) <= 1:
+        studies: dict[str, StudyResult] = {}
+        for key, s in settings_of.items():
+            log(f"== regime {s.scenario}, {s.opponent_model} opponent model -> {out / key}")
+            studies[key] = run_study(s, out / key, progress=progress, log=log)
+        return studies
+    from concurrent.futures import as_completed
+
+    from toolbox.pools import spawn_pool
+
+    longest_first = sorted(regimes, key=lambda r: -_RELATIVE_COST.get(r, math.inf))
+    done: dict[str, StudyResult] = {}
+    with spawn_pool(min(settings.workers, len(regimes))) as pool:
+        futures = {}
+        for sc, model in longest_first:
+            key = f"{sc}-{model}"
+            log(f"== regime {sc}, {model} opponent model -> {out / key} (in a worker process)")
+            futures[pool.submit(_study_in_worker, settings_of[key], out / key)] = key
+        for future in as_completed(futures):
+            key = futures[future]
+            done[key], lines = future.result()
+            log(f"== regime {key} done:")
+            for line in lines:
+                log(f"   {line}")
+    return {key: done[key] for key in settings_of}
+
+
 def run_regimes(settings: StudySettings, out_dir: str | Path, *, regimes: tuple[tuple[str, str], ...] = REGIMES,
                 reference_level: float = 0.1, progress: bool = True, log=print) -> RegimesResult:
     """Run the study in every regime into ``out_dir/SCENARIO-MODEL/`` and write ``regimes.json`` and
@@ -145,12 +196,7 @@ def run_regimes(settings: StudySettings, out_dir: str | Path, *, regimes: tuple[
     start = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    studies: dict[str, StudyResult] = {}
-    for scenario, model in regimes:
-        key = f"{scenario}-{model}"
-        log(f"== regime {scenario}, {model} opponent model -> {out / key}")
-        studies[key] = run_study(replace(settings, scenario=scenario, opponent_model=model), out / key,
-                                 progress=progress, log=log)
+    studies = _run_studies(settings, out, regimes, progress=progress, log=log)
     result = RegimesResult(settings=settings, reference_level=reference_level, studies=studies)
     result.rows = [_summary(scenario, model, studies[f"{scenario}-{model}"], reference_level)
                    for scenario, model in regimes]
