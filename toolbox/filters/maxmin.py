@@ -168,8 +168,9 @@ def maxmin_choice(
     ego_candidates: torch.Tensor,
     *,
     chunk_rows: int = 32768,
+    rounds: int = 2,
 ) -> MaxMinChoice:
-    """The max–min argmax of :func:`minimax_grid`, exactly, with about a quarter of its V evaluations.
+    """The max–min argmax of :func:`minimax_grid`, exactly, with about a sixth of its V evaluations.
 
     Every V evaluated is one entry of the full table, computed on the same successor row (the ego and
     opponent parts are stepped as in :func:`minimax_grid`), so it is the same number bit for bit: V is
@@ -178,12 +179,12 @@ def maxmin_choice(
     where that bound does not rule it out:
 
     1. every candidate at one opponent candidate k₀ (the row's first valid one): an upper bound U_i;
-    2. the full row of the candidate with the largest U (NaN as −inf): its exact worst case L and its
-       minimiser k₁;
-    3. every candidate at k₁: U_i ← min(U_i, V_i,k₁);
-    4. the full row of every other candidate with U_i ≥ L or U_i NaN. A candidate with U_i < L has a worst
-       case < L, so it is neither the maximum nor tied with it: the first maximum (ties to the first
-       candidate) is that of the full grid. Where L is NaN (ranked −inf) nothing is ruled out.
+    2. the full row of the open candidate with the largest U (NaN as −inf): its exact worst case raises the
+       floor L (the best exact worst case so far), and its minimiser k is a strong opponent candidate;
+    3. every open candidate at k: U_i ← min(U_i, V_i,k); steps 2–3 ``rounds`` times;
+    4. the full row of every candidate still open. A candidate is open while U_i ≥ L or U_i is NaN: one with
+       U_i < L has a worst case < L, so it is neither the maximum nor tied with it, and the first maximum
+       (ties to the first candidate) is that of the full grid. While L is NaN (−inf) nothing is ruled out.
 
     Args:
         scenario: the system whose F is evaluated.
@@ -192,6 +193,7 @@ def maxmin_choice(
         states: (B, n).
         ego_candidates: (B, I, m_e).
         chunk_rows: at most this many rows per V call.
+        rounds: repetitions of steps 2–3 (two prune about as much as more, on the shipped regimes).
     """
     B, I = ego_candidates.shape[:2]
     dtype, device = states.dtype, states.device
@@ -231,25 +233,34 @@ def maxmin_choice(
     worst = torch.full((B, I), float("inf"), dtype=dtype, device=device)  # exact where known
     live = (~empty).nonzero(as_tuple=True)[0]
     if live.numel():
-        ii = torch.arange(I, device=device)
-        b_all, i_all = live.repeat_interleave(I), ii.repeat(live.numel())
-        # 1. every candidate at the row's first valid opponent candidate
-        upper = entries(b_all, i_all, first[live].repeat_interleave(I)).reshape(-1, I)
-        # 2. the full row of the most promising candidate
-        lead = ranked(upper).argmax(dim=1)
-        lead_table = full_rows(live, lead)
-        lead_worst = lead_table.amin(dim=1)
-        k1 = torch.where(torch.isnan(lead_table), torch.full_like(lead_table, -float("inf")), lead_table).argmin(dim=1)
-        # 3. every candidate at the lead's worst opponent candidate
-        upper = torch.minimum(upper, entries(b_all, i_all, (first[live] + k1).repeat_interleave(I)).reshape(-1, I))
-        # 4. the full rows of the candidates not ruled out by U_i < L
-        keep = ~(upper < ranked(lead_worst)[:, None])
-        keep[torch.arange(live.numel(), device=device), lead] = False
-        known = torch.full((live.numel(), I), -float("inf"), dtype=dtype, device=device)  # ruled out: below L
-        known[torch.arange(live.numel(), device=device), lead] = lead_worst
-        r, i = keep.nonzero(as_tuple=True)
-        if r.numel():
-            known[r, i] = full_rows(live[r], i).amin(dim=1)
+        n = live.numel()
+        # 1. every candidate at the row's first valid opponent candidate: U_i
+        upper = entries(live.repeat_interleave(I), torch.arange(I, device=device).repeat(n),
+                        first[live].repeat_interleave(I)).reshape(n, I)
+        known = torch.full((n, I), -float("inf"), dtype=dtype, device=device)  # ruled out: below L
+        done = torch.zeros(n, I, dtype=torch.bool, device=device)
+        floor = torch.full((n,), -float("inf"), dtype=dtype, device=device)  # L, the best exact worst case so far
+        for _ in range(rounds):
+            open_ = ~done & ~(upper < floor[:, None])
+            r = open_.any(dim=1).nonzero(as_tuple=True)[0]
+            if not r.numel():
+                break
+            # 2. the full row of the most promising open candidate (the first open one if all are NaN)
+            score = torch.where(open_[r], ranked(upper[r]), torch.full_like(upper[r], -float("inf")))
+            lead = torch.where(score.amax(dim=1) > -float("inf"), score.argmax(dim=1), open_[r].float().argmax(dim=1))
+            table = full_rows(live[r], lead)
+            known[r, lead], done[r, lead] = table.amin(dim=1), True
+            floor[r] = torch.maximum(floor[r], ranked(known[r, lead]))
+            k = ranked(table).argmin(dim=1)  # the lead's worst opponent candidate (a NaN one first)
+            # 3. the open candidates at that opponent candidate: U_i <- min(U_i, V_i,k)
+            rr, ii = (~done[r] & ~(upper[r] < floor[r][:, None])).nonzero(as_tuple=True)
+            if rr.numel():
+                at = entries(live[r[rr]], ii, first[live[r[rr]]] + k[rr])
+                upper[r[rr], ii] = torch.minimum(upper[r[rr], ii], at)
+        # 4. the full rows of the candidates still open
+        rr, ii = (~done & ~(upper < floor[:, None])).nonzero(as_tuple=True)
+        if rr.numel():
+            known[rr, ii] = full_rows(live[rr], ii).amin(dim=1)
         worst[live] = known
     nan = torch.isnan(worst)
     best = ranked(worst).argmax(dim=1)
