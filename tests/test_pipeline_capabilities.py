@@ -6,6 +6,7 @@ and no physical one (a small stand-in for a user's system until every declaratio
 
 import dataclasses
 import json
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -100,7 +101,10 @@ def test_skipped_stages_are_reported_and_the_rest_trains(tmp_path):
     metrics = train_all(preset=_tiny(), seed=1, scenario=DeclaredCorridor(), work_dir=work, progress=False,
                         command="pytest", log=lines.append)
     assert tuple(metrics) == ("value", "fallback", "adversary", "inference_score")
-    assert [line.split(":")[0] for line in lines] == ["skipping stage physical_value", "skipping stage physical_fallback"]
+    assert [line.split(":")[0] for line in lines[:2]] == ["skipping stage physical_value", "skipping stage physical_fallback"]
+    assert len(lines) == 3 and lines[2].startswith("bundle installed in ")  # what every other command finds
+    installed = Path(lines[2].removeprefix("bundle installed in "))
+    assert json.loads((installed / "bundle.json").read_text())["fingerprint"] == DeclaredCorridor().declaration.fingerprint()
     meta = json.loads((work / "value.json").read_text())
     assert meta["scenario_fingerprint"] == DeclaredCorridor().declaration.fingerprint()
     assert meta["metrics"]["stopped_by"] == "iterations" and meta["metrics"]["iterations"] == 2

@@ -69,10 +69,11 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from toolbox.networks.artifacts import ARTIFACT_ROOT
+    from toolbox.networks.bundle import package_bundle_directory
+    from toolbox.scenarios import get
     from toolbox.synthesis.pipeline import PRESETS, train_all
 
-    out = ARTIFACT_ROOT / args.scenario if args.ship else args.out
+    out = package_bundle_directory(get(args.scenario)) if args.ship else args.out
     stages = tuple(s.strip() for s in args.stages.split(",") if s.strip()) if args.stages else None
     extra: tuple[str, ...] = ()
     if args.opponent_model == "free":

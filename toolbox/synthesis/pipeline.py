@@ -33,6 +33,7 @@ from typing import Any, Callable, Mapping
 import torch
 
 from toolbox.networks.artifacts import git_commit, load_network, network_hash, parameters_hash, save_network
+from toolbox.networks.bundle import install_bundle
 from toolbox.scenarios.capabilities import Trainable, require
 from toolbox.synthesis.keys import scenario_fingerprint, scenario_identity
 from toolbox.synthesis.presets import FULL, PRESETS, SHORT, SMOKE, TrainingPreset
@@ -203,6 +204,7 @@ def _check_artifacts_once(table: tuple[Stage, ...], stages: tuple[str, ...]) -> 
 def train_all(*, preset: str | TrainingPreset = "full", seed: int = 0, work_dir: str | Path = "runs/train",
               out_dir: str | Path | None = None, stages: tuple[str, ...] | None = None,
               extra_stages: tuple[str, ...] = (), progress: bool = True, command: str | None = None,
+              install: bool = True,
               require_clean: bool = False, scenario: Any = "vehicle_pedestrian",
               log: Callable[[str], None] = print) -> dict:
     """Run the training stages the scenario supports; return the metrics of the stages it trained.
@@ -223,6 +225,10 @@ def train_all(*, preset: str | TrainingPreset = "full", seed: int = 0, work_dir:
         extra_stages: with ``stages=None``, optional stages to run as well (each must be able to).
         progress: progress bars.
         command: the command line recorded in the metadata (default: this process's).
+        install: install the finished networks as the scenario's user bundle
+            (:func:`~toolbox.networks.bundle.install_bundle`: ``$TOOLBOX_BUNDLE_DIR`` or
+            ``~/.cache/toolbox/bundles``, keyed by the declaration's fingerprint), so that ``toolbox verify``,
+            ``study``, ``evaluate`` and ``attack`` find them with no flag. ``out_dir`` also gets a manifest.
         require_clean: (``toolbox train --ship``) the checkout must be a clean commit and every stage
             copied to ``out_dir`` must record one; otherwise a ValueError is raised before anything is
             trained or copied.
@@ -264,6 +270,10 @@ def train_all(*, preset: str | TrainingPreset = "full", seed: int = 0, work_dir:
         net, info = stage.trainer(run, stage, networks)
         metrics[stage.name] = {**info, "wall_time_s": round(time.perf_counter() - t)}
         run.record(stage, net, hashes, metrics[stage.name])
+    finished = {s.artifact: s.name for s in table
+                if s.name in plan.stages and (run.work / f"{s.name}.safetensors").exists()}
+    if install and finished:  # every other command now finds these networks by the declaration's fingerprint
+        log(f"bundle installed in {install_bundle(run.work, sc, artifacts=finished, command=run.command)}")
     if out_dir is not None:
         if require_clean:
             check_clean_provenance(run.work, plan.stages)
@@ -273,4 +283,6 @@ def train_all(*, preset: str | TrainingPreset = "full", seed: int = 0, work_dir:
             for suffix in (".safetensors", ".json"):
                 if stage.name in plan.stages and (run.work / f"{stage.name}{suffix}").exists():
                     shutil.copy2(run.work / f"{stage.name}{suffix}", out / f"{stage.artifact}{suffix}")
+        if finished:  # the manifest makes ``out`` a bundle (``--bundle out``; with --ship, the package's)
+            install_bundle(out, sc, destination=out, command=run.command)
     return metrics
