@@ -39,7 +39,6 @@ __all__ = ["ValueIterationSettings", "ValueIterationResult", "train_value", "sha
            "evaluate_deployed", "collect_rollouts", "sample_replay"]
 
 
-
 @dataclass(frozen=True)
 class ValueIterationSettings:
     """Settings of :func:`train_value`; every field has a unit or a count.
@@ -90,7 +89,7 @@ class ValueIterationSettings:
     bound: str = "inferred"
     width: int = 128
     depth: int = 3
-    time_budget_s: float = 2400.0
+    time_budget_s: float = 3600.0
     max_iterations: int = 289
     fresh_states: int = 1024
     broad_states: int = 1024
@@ -206,7 +205,8 @@ def collect_rollouts(scenario, value_target, bound, settings, rng: np.random.Gen
     Opponents: a scripted league member (share ``league_fraction``: lead pursuit or a constant plan),
     else greedy on Û (then projected into A*), greedy on A*, nominal, random vertex.
     Only the trajectories still alive (g ≥ −``margin_cap``: not where g_s has saturated; not complete) are
-    stepped and get Bellman targets. Returns the visited states and their Bellman targets (the grid is computed anyway).
+    stepped and get Bellman targets. Returns the visited states and their Bellman targets (the grid is computed
+    anyway).
     """
     n = settings.rollouts
     init = scenario.sample_initial_states(n, rng)
