@@ -3,7 +3,8 @@
 The keys hash ``scenario.declaration.fingerprint()``. The declared scenario is the corridor's declaration
 (`DeclaredScenario(dataclasses.replace(corridor.declaration, ...))`) with a feature map, so that it trains.
 `test_without_the_fingerprint_the_edits_go_unnoticed` injects the old key (name and ``repr(parameters)``,
-which is None for a declared scenario) and shows the check of the first test then fails.
+which is None for a declared scenario) in place of the fingerprint and shows that the check of the first test
+then fails for every edit.
 """
 
 import dataclasses
@@ -35,12 +36,13 @@ class Trainable(DeclaredScenario):
 
     FEATURES = ("belief_features", "physical_features", "inference_features")
 
-    def __init__(self, declaration):
+    def __init__(self, declaration, *, with_belief: bool = False):
         super().__init__(declaration)
         self.FEATURES = type(self).FEATURES  # ours, also where the declared scenario sets its own
         z = ca.SX.sym("z", 4)
         (g,) = self.margin_function.call([z])
-        self._features = SingleOutput(self.lower(ca.Function("phi", [z], [ca.vertcat(z[0] - z[1], z[3], g)])))
+        entries = [z[0] - z[1], z[3], g] + ([z[2]] if with_belief else [])
+        self._features = SingleOutput(self.lower(ca.Function("phi", [z], [ca.vertcat(*entries)])))
 
     def feature_function(self, name):
         if name not in self.FEATURES:
@@ -74,9 +76,9 @@ EDITS = {
 }
 
 
-def cache_keys(declaration, work: Path) -> dict[str, str]:
+def cache_keys(declaration, work: Path, **scenario_options) -> dict[str, str]:
     """Every stage's key (as a run computes it, upstream hashes fixed) and the h_L label-cache key."""
-    sc = Trainable(declaration)
+    sc = Trainable(declaration, **scenario_options)
     preset = PRESETS["smoke"].with_seed(0)
     run = TrainingRun(preset=preset, seed=0, scenario=sc, trainable=sc, work=work, command="t", progress=False)
     keys = {stage.name: run.key(stage, {up: "fixed" for up in stage.inputs}) for stage in stage_table(preset)}
@@ -103,6 +105,13 @@ def test_an_unchanged_declaration_reuses_them(tmp_path):
     assert cache_keys(renamed_parameters, tmp_path) != cache_keys(BASE, tmp_path)  # the parameters are hashed
 
 
+def test_a_feature_map_edit_changes_the_key_of_every_stage_that_reads_it(tmp_path):
+    """A feature map the scenario defines outside its declaration is hashed into the keys of the stages that
+    read it (every stage but the best-response one, which reads its warm start's); labels do not read it."""
+    base, edited = cache_keys(BASE, tmp_path), cache_keys(BASE, tmp_path, with_belief=True)
+    assert sorted(k for k in base if base[k] == edited[k]) == ["adversary_br", "h_L labels"]
+
+
 def test_without_the_fingerprint_the_edits_go_unnoticed(tmp_path, monkeypatch):
     """The fault the keys guard against: the key of before (name and repr(parameters)) misses every edit."""
     def old_identity(scenario, fingerprint=None):
@@ -110,8 +119,11 @@ def test_without_the_fingerprint_the_edits_go_unnoticed(tmp_path, monkeypatch):
 
     monkeypatch.setattr(pipeline, "scenario_identity", old_identity)
     monkeypatch.setattr(inference_score, "scenario_identity", old_identity)
-    for edit in EDITS:
-        assert keys_an_edit_leaves_unchanged(edit, tmp_path) == sorted(cache_keys(BASE, tmp_path)), edit
+    every = sorted(cache_keys(BASE, tmp_path))
+    assert keys_an_edit_leaves_unchanged("dynamics", tmp_path) == every
+    assert keys_an_edit_leaves_unchanged("prior", tmp_path) == every
+    # the margin enters this scenario's feature map, which the stage keys hash: only those stages notice
+    assert keys_an_edit_leaves_unchanged("margin", tmp_path) == ["adversary_br", "h_L labels"]
 
 
 # ---- the caches themselves ----------------------------------------------------------------------------

@@ -8,6 +8,7 @@ from safetensors import safe_open
 
 from toolbox import scenarios
 from toolbox.networks.artifacts import load_network
+from toolbox.synthesis.keys import feature_hashes
 from toolbox.synthesis.pipeline import PRESETS, STAGES, stage_key, stage_table, train_all
 
 
@@ -29,7 +30,8 @@ def test_smoke_training_writes_loadable_artifacts_with_metadata(tmp_path):
         # the key is recomputed from what the metadata records, the scenario's declaration fingerprint included
         assert meta["scenario_fingerprint"] == sc.declaration.fingerprint() and meta["overrides"] == {}
         settings = {s.name: s.settings for s in stage_table(PRESETS["smoke"].with_seed(3))}[stage]
-        assert stage_key(stage, "smoke", settings, 3, sc, meta["inputs"]) == meta["cache_key"]
+        features = feature_hashes(sc, {s.name: s.features for s in stage_table(PRESETS["smoke"])}[stage])
+        assert stage_key(stage, "smoke", settings, 3, sc, meta["inputs"], features=features) == meta["cache_key"]
     # a rerun resumes: every stage is found finished and nothing is retrained
     assert train_all(preset="smoke", seed=3, work_dir=work, progress=False) == {}
 

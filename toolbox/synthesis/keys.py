@@ -5,14 +5,19 @@ the h_L label cache of :func:`~toolbox.synthesis.inference_score.train_inference
 :func:`scenario_identity`: the scenario's name and
 :meth:`~toolbox.scenarios.declaration.ScenarioDeclaration.fingerprint` (the serialised CasADi Functions, the
 prior's source or declared version, the layout and the parameters). An edit of the dynamics, the margin or
-the prior changes the fingerprint, so every cached stage and label made before it is refused.
+the prior changes the fingerprint, so every cached stage and label made before it is refused. A stage's key
+also hashes the feature maps it reads (:func:`feature_hashes`), which a scenario may define outside its
+declaration.
 """
 
 from __future__ import annotations
 
-from typing import Any
+import hashlib
+from typing import Any, Iterable
 
-__all__ = ["scenario_fingerprint", "scenario_identity"]
+from toolbox.symbolic.adapters import casadi_function
+
+__all__ = ["scenario_fingerprint", "scenario_identity", "feature_hashes"]
 
 
 def scenario_fingerprint(scenario: Any) -> str:
@@ -47,3 +52,23 @@ def scenario_identity(scenario: Any, fingerprint: str | None = None) -> dict[str
             on the 18-D scenario).
     """
     return {"name": str(scenario.name), "fingerprint": fingerprint or scenario_fingerprint(scenario)}
+
+
+def feature_hashes(scenario: Any, names: Iterable[str]) -> dict[str, str]:
+    """SHA-256 of each feature map ``names`` reads, by name: of its serialised CasADi Function, or, for a map
+    written in torch (nothing to serialise), ``"torch:" + its class name`` (then only the fingerprint guards it).
+
+    Args:
+        scenario: the scenario (its ``feature_function``).
+        names: feature-set names.
+
+    Raises:
+        ValueError: a name the scenario does not provide (its ``feature_function``'s error).
+    """
+    hashes = {}
+    for name in names:
+        features = scenario.feature_function(name)
+        function = casadi_function(features)
+        hashes[name] = ("torch:" + type(features).__name__ if function is None
+                        else hashlib.sha256(function.serialize().encode("utf-8")).hexdigest())
+    return hashes

@@ -11,8 +11,8 @@ metrics, the scenario's declaration fingerprint) into the work directory; a reru
 resumes the value iteration from its checkpoint. ``out_dir`` receives the finished artifacts.
 
 Finished stages and checkpoints are caches keyed by everything that made them (`stage_key`: the stage,
-preset and its overrides, settings, seed, the scenario's name and declaration fingerprint, and the content
-hashes of the upstream networks): a work directory made by other inputs — an edit of the scenario's
+preset and its overrides, settings, seed, the scenario's name and declaration fingerprint, the feature maps
+the stage reads, and the content hashes of the upstream networks): a work directory made by other inputs — an edit of the scenario's
 dynamics, margin or prior included — is refused with a ValueError instead of being silently reused.
 """
 
@@ -34,7 +34,7 @@ import torch
 
 from toolbox.networks.artifacts import git_commit, load_network, network_hash, parameters_hash, save_network
 from toolbox.scenarios.capabilities import Trainable, require
-from toolbox.synthesis.keys import scenario_fingerprint, scenario_identity
+from toolbox.synthesis.keys import feature_hashes, scenario_fingerprint, scenario_identity
 from toolbox.synthesis.presets import FULL, PRESETS, SHORT, SMOKE, TrainingPreset
 from toolbox.synthesis.stages import OPTIONAL_STAGES, STAGES, Stage, StagePlan, plan_stages, stage_table
 
@@ -44,10 +44,12 @@ __all__ = ["TrainingPreset", "PRESETS", "FULL", "SMOKE", "SHORT", "Stage", "Stag
 
 
 def stage_key(stage: str, preset: str, settings, seed: int, scenario, inputs: dict[str, str], *,
-              fingerprint: str | None = None, overrides: Mapping[str, Any] | None = None) -> str:
+              fingerprint: str | None = None, overrides: Mapping[str, Any] | None = None,
+              features: Mapping[str, str] | None = None) -> str:
     """SHA-256 of everything that makes a stage: its name, the preset (name and command-line overrides),
     settings and seed, the scenario (name and ``declaration.fingerprint()``: its serialised Functions, the
-    prior's source or declared version, its parameters), and the content hashes of its upstream networks.
+    prior's source or declared version, its parameters), the feature maps it reads, and the content hashes
+    of its upstream networks.
 
     Args:
         stage: the stage's name.
@@ -58,13 +60,15 @@ def stage_key(stage: str, preset: str, settings, seed: int, scenario, inputs: di
         inputs: the upstream networks' hashes by stage name.
         fingerprint: the scenario's fingerprint if already computed (:func:`~toolbox.synthesis.keys.scenario_fingerprint`).
         overrides: the preset's command-line overrides (:attr:`TrainingPreset.overrides`).
+        features: the hashes of the feature maps the stage reads (:func:`~toolbox.synthesis.keys.feature_hashes`).
 
     Raises:
         ValueError: the scenario's fingerprint cannot be computed.
     """
     description = {"stage": stage, "preset": preset, "overrides": dict(sorted(dict(overrides or {}).items())),
                    "settings": dataclasses.asdict(settings), "seed": int(seed),
-                   "scenario": scenario_identity(scenario, fingerprint), "inputs": dict(sorted(inputs.items()))}
+                   "scenario": scenario_identity(scenario, fingerprint), "features": dict(sorted((features or {}).items())),
+                   "inputs": dict(sorted(inputs.items()))}
     return hashlib.sha256(json.dumps(description, sort_keys=True, default=str).encode()).hexdigest()
 
 
@@ -100,6 +104,7 @@ class TrainingRun:
     command: str
     progress: bool
     fingerprint: str = field(default="")
+    _feature_hashes: dict[str, dict[str, str]] = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
         if not self.fingerprint:
@@ -125,8 +130,11 @@ class TrainingRun:
         return networks, hashes
 
     def key(self, stage: Stage, hashes: dict[str, str]) -> str:
+        if stage.name not in self._feature_hashes:
+            self._feature_hashes[stage.name] = feature_hashes(self.trainable, stage.features)
         return stage_key(stage.name, self.preset.name, stage.settings, self.seed, self.scenario, hashes,
-                         fingerprint=self.fingerprint, overrides=dict(self.preset.overrides))
+                         fingerprint=self.fingerprint, overrides=dict(self.preset.overrides),
+                         features=self._feature_hashes[stage.name])
 
     def _refused(self, what: str) -> ValueError:
         return ValueError(f"{what} was made by other inputs (preset, overrides, settings, seed, the scenario's "
