@@ -157,5 +157,9 @@ nav:
           - toolbox.synthesis.best_response: api/synthesis-best_response.md
           - toolbox.synthesis.inference_score: api/synthesis-inference_score.md
           - toolbox.synthesis.pipeline: api/synthesis-pipeline.md
+          - toolbox.synthesis.presets: api/synthesis-presets.md
+          - toolbox.synthesis.stages: api/synthesis-stages.md
+          - toolbox.synthesis.keys: api/synthesis-keys.md
+          - toolbox.synthesis.scripted_opponents: api/synthesis-scripted_opponents.md
           - toolbox.synthesis.oracle: api/synthesis-oracle.md
           - toolbox.synthesis.sign_errors: api/synthesis-sign_errors.md

@@ -258,7 +258,8 @@ def _add_train_command(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--preset", choices=("full", "smoke", "short"), default="full",
                    help="full: the shipped networks (about 75 min on 2 cores); smoke: every stage in minutes; "
                         "short: about 20 min on one core")
-    p.add_argument("--scenario", default="vehicle_pedestrian", help="registered scenario (default: %(default)s)")
+    p.add_argument("--scenario", default="vehicle_pedestrian",
+                   help="a registered name or package.module:attribute (a declaration or a factory; default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="seeds every stage (default: %(default)s)")
     p.add_argument("--width", type=_positive_int, default=None,
                    help="hidden width of every trained network (default: the preset's)")
