@@ -110,6 +110,12 @@ class Presentation:
     horizon: int | None = None
 
     def __post_init__(self) -> None:
+        self._check_slice()
+        self._check_drawn()
+        self._check_labels()
+
+    def _check_slice(self) -> None:
+        """The slice: its reference state, axes, labels and window."""
         if self.reference_state is not None:
             state = np.asarray(self.reference_state, dtype=np.float64)
             if state.ndim != 1 or not np.isfinite(state).all():
@@ -129,6 +135,9 @@ class Presentation:
                 object.__setattr__(self, field, tuple(labels))
         if self.extent is not None:
             object.__setattr__(self, "extent", _extent(self.extent))
+
+    def _check_drawn(self) -> None:
+        """What is drawn on it: boundaries, markers and paths."""
         if self.boundaries is not None:
             if not isinstance(self.boundaries, Mapping):
                 raise ValueError(f"presentation boundaries must be a mapping name -> casadi.Function, got "
@@ -153,6 +162,9 @@ class Presentation:
             if not isinstance(value, Mapping):
                 raise ValueError(f"presentation {field} must be a mapping label -> (i, j), got {type(value).__name__}")
             object.__setattr__(self, field, {str(k): _index_pair(f"{field}[{k!r}]", v) for k, v in value.items()})
+
+    def _check_labels(self) -> None:
+        """The title, the traced belief and the horizon."""
         if self.title is not None and not isinstance(self.title, str):
             raise ValueError(f"presentation title must be a string, got {self.title!r}")
         if self.belief_index is not None:
@@ -430,6 +442,15 @@ def resolve_presentation(declaration) -> Presentation:
                   for i in [*range(ego.start, ego.stop), *range(opponent.start, opponent.stop)] if i not in shown]
         labels = values["axis_labels"]
         values["title"] = f"{labels[0]}–{labels[1]} slice" + (f" ({', '.join(others)})" if others else "")
+    values.update(_belief_defaults(declaration, declared, belief))
+    values["horizon"] = declared.horizon or int(declaration.horizon)
+    return check_presentation(dataclasses.replace(declared, **values), n_z)  # type: ignore[return-value]
+
+
+def _belief_defaults(declaration, declared: Presentation, belief: slice) -> dict[str, Any]:
+    """The traced belief's index, label, thresholds and reference line: declared, else the belief part's first
+    coordinate, with its family's ε (and 1 − ε for two members) and the uniform belief."""
+    out: dict[str, Any] = {}
     index = declared.belief_index if declared.belief_index is not None else belief.start
     if not belief.start <= index < belief.stop:
         raise ValueError(f"presentation belief_index must lie in the belief part [{belief.start}, {belief.stop}), "
@@ -439,13 +460,12 @@ def resolve_presentation(declaration) -> Presentation:
     while offset >= hypotheses.family_sizes[family]:
         offset -= hypotheses.family_sizes[family]
         family += 1
-    values["belief_index"] = index
-    values["belief_label"] = declared.belief_label or f"b({hypotheses.member_names[family][offset]})"
+    out["belief_index"] = index
+    out["belief_label"] = declared.belief_label or f"b({hypotheses.member_names[family][offset]})"
     epsilon = float(hypotheses.thresholds[family])
-    values["belief_thresholds"] = (declared.belief_thresholds if declared.belief_thresholds is not None
+    out["belief_thresholds"] = (declared.belief_thresholds if declared.belief_thresholds is not None
                                    else (epsilon, 1.0 - epsilon) if hypotheses.family_sizes[family] == 2
                                    else (epsilon,))
-    values["belief_reference"] = (declared.belief_reference if declared.belief_reference is not None
+    out["belief_reference"] = (declared.belief_reference if declared.belief_reference is not None
                                   else 1.0 / hypotheses.family_sizes[family])
-    values["horizon"] = declared.horizon or int(declaration.horizon)
-    return check_presentation(dataclasses.replace(declared, **values), n_z)  # type: ignore[return-value]
+    return out
