@@ -2,9 +2,9 @@
 
 The ego is a planar double integrator (position p, velocity v; control: acceleration a ∈ [−2, 2]² m/s²) in
 the yard |x| ≤ 5 m, |y| ≤ 3 m, driving to the goal (4, 0). The opponent is a drone (x_d, y_d, altitude h)
-with 3-D velocity control u_o ∈ D = [−2, 2]² × [−2, 0.5] m/s; once it touches the ground it stays. Its class is
-hidden: "slow" (|u_xy| ≤ 0.5 m/s, descending at 0.2-0.6 m/s) or "agile" (|u_xy| ≤ 2 m/s, descending at
-0.8-2 m/s). Below 1 m of altitude the drone is a hazard: the robot keeps 1 m from it.
+with 3-D velocity control u_o ∈ D = [−1, 1]² × [−1.5, 0.5] m/s; once it touches the ground it stays. Its class is
+hidden: "slow" (|u_xy| ≤ 0.3 m/s, descending at 0.2-0.5 m/s) or "agile" (|u_xy| ≤ 1 m/s, descending at
+0.8-1.5 m/s). Below 1 m of altitude the drone is a hazard: the robot keeps 1 m from it.
 
 State z = (p_x, p_y, v_x, v_y, x_d, y_d, h, b(slow), b(agile)), 9-D. From the repository root::
 
@@ -21,8 +21,8 @@ from toolbox.scenarios import ScenarioDeclaration
 
 DT_S = 0.1
 ACCELERATION_MPS2 = 2.0  # |a_x|, |a_y| ≤ this
-DRONE_LOW, DRONE_HIGH = (-2.0, -2.0, -2.0), (2.0, 2.0, 0.5)  # D
-CLASSES = {"slow": ((-0.5, -0.5, -0.6), (0.5, 0.5, -0.2)), "agile": ((-2.0, -2.0, -2.0), (2.0, 2.0, -0.8))}
+DRONE_LOW, DRONE_HIGH = (-1.0, -1.0, -1.5), (1.0, 1.0, 0.5)  # D
+CLASSES = {"slow": ((-0.3, -0.3, -0.5), (0.3, 0.3, -0.2)), "agile": ((-1.0, -1.0, -1.5), (1.0, 1.0, -0.8))}
 HAZARD_ALTITUDE_M = 1.0
 RADIUS_M = 1.0
 YARD_M = (5.0, 3.0)  # |x| ≤ 5, |y| ≤ 3
@@ -96,4 +96,4 @@ hypotheses = BoxTypeHypotheses(family_names=("class",), member_names=(tuple(CLAS
 declaration = ScenarioDeclaration(
     name="drone_landing", system=InteractionSystem(ego=double_integrator(), opponent=drone(), hypotheses=hypotheses),
     margin=margin(), task_policy=task_policy(), draw_prior=draw_prior, horizon=60, task_completed=task_completed,
-    layout={"ego": slice(0, 4), "opponent": slice(4, 7), "belief": slice(7, 9)}, version="2")
+    layout={"ego": slice(0, 4), "opponent": slice(4, 7), "belief": slice(7, 9)}, version="3")
