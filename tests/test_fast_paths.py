@@ -160,6 +160,7 @@ def _results(root):
     return found
 
 
+@pytest.mark.slow
 def test_regimes_side_by_side_equal_one_after_the_other(tmp_path):
     from dataclasses import replace
 
