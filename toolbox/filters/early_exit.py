@@ -33,11 +33,12 @@ DEFAULT_RTOL = 1e-4
 """Margin of the early exit relative to 1 + |δ|. On degenerate boxes of the shipped V (float32) the bound
 exceeds the point value by at most 4e-6 (``benchmarks/bench_early_exit.py``), 28× below the margin at δ = 0.1."""
 
-MIN_ROWS = 1000
+MIN_ROWS = 1500
 """The switch filter bounds a batch only from this many rows on. The bound's interval programs cost about 25 ms
 a call whatever the batch (thousands of small tensor operations), then about 24 µs a row; enumerating a row costs
-about 73 µs (one V per candidate). With 60–80 % of the rows certified (the shipped regimes) the early exit pays
-from about 800–1300 rows on (``benchmarks/bench_fast_paths.py``); below, enumerating every row is cheaper. The
+about 70 µs (one V per candidate). Along the shipped narrow regimes' rollouts the early exit broke even at about
+1000 rows with 72 % of the rows certified (typed opponent model) and at about 1500 rows with 61 % (free), and lost
+below (``benchmarks/bench_fast_paths.py``). The
 decisions do not depend on it: a certified row is one the enumeration keeps."""
 
 
