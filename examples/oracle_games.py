@@ -322,19 +322,40 @@ class _TrainableGame(DeclaredScenario):
         return torch.as_tensor(self.declaration.training_states(n, rng), dtype=self.dtype, device=self.device)
 
 
-def train_baseline(game: OracleGame, seconds: float, *, seed: int = 0, log=print):
+def train_baseline(game: OracleGame, seconds: float, *, seed: int = 0, log=print, **overrides):
     """V from :func:`~toolbox.synthesis.value_iteration.train_value` with the short preset's value settings and a
-    budget of ``seconds`` (float32, as the pipeline trains)."""
+    budget of ``seconds`` (float32, as the pipeline trains); ``overrides`` replace settings fields (e.g. the
+    conservative options of :mod:`toolbox.synthesis.conservative`)."""
     from toolbox.synthesis.pipeline import PRESETS
     from toolbox.synthesis.value_iteration import train_value
 
     from toolbox.scenarios.capabilities import Trainable, supports
 
-    settings = dataclasses.replace(PRESETS["short"].value, time_budget_s=float(seconds), seed=seed)
+    settings = dataclasses.replace(PRESETS["short"].value, time_budget_s=float(seconds), seed=seed, **overrides)
     sc = game.scenario(torch.float32)
     if not supports(sc, Trainable):
         sc = _TrainableGame(game.declaration, dtype=torch.float32)
     return train_value(sc, settings, progress=False, log=log), settings
+
+
+def parse_overrides(items: list[str]) -> dict:
+    """``["field=literal", ...]`` -> ``{field: value}`` (each value a Python literal; a bare word is a string).
+
+    Raises:
+        ValueError: an item without ``=``.
+    """
+    import ast
+
+    out: dict = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"--set expects FIELD=VALUE, got {item!r}")
+        key, text = item.split("=", 1)
+        try:
+            out[key.strip()] = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            out[key.strip()] = text
+    return out
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -342,6 +363,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--games", nargs="*", default=list(GAMES), choices=list(GAMES))
     parser.add_argument("--resolution", type=int, default=1, help="1: the full grid; 2: every other node")
     parser.add_argument("--train", type=float, default=0.0, help="also train V for this many seconds per game")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="with --train: replace a value-iteration settings field (a Python literal), e.g. "
+                             "--set value_head=min_margin --set horizon_heads=10")
     parser.add_argument("--json", default=None, help="write the measurements here")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
@@ -362,7 +386,7 @@ def main(argv: list[str] | None = None) -> dict:
         for label, v in bias.items():
             entry[label] = {k: s.as_dict() for k, s in measure(v, oracle, sc).items()}
         if args.train > 0:
-            result, settings = train_baseline(game, args.train, log=lambda s: None)
+            result, settings = train_baseline(game, args.train, log=lambda s: None, **parse_overrides(args.set))
             net = result.value
             entry["trained"] = {"seconds": args.train, "iterations": result.iterations, "targets": result.targets,
                                 "best_score": result.best_score,

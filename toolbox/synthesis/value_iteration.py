@@ -34,6 +34,8 @@ from toolbox.networks.modules import NetworkSpec, ValueNetwork
 from toolbox.scenarios.base import InteractionScenario, box_vertices_and_centre
 from toolbox.scenarios.capabilities import Trainable, require
 from toolbox.synthesis.scripted_opponents import LEAD_PURSUIT_MODES, scripted_opponents, use_lead_pursuit
+from toolbox.synthesis.conservative import (ConservativeValue, bellman_inconsistent, build_value, horizon_targets,
+                                            needs_conservative_network, value_loss)
 
 __all__ = ["ValueIterationSettings", "ValueIterationResult", "train_value", "shaped_margin", "bellman_targets",
            "evaluate_deployed", "collect_rollouts", "sample_replay"]
@@ -84,6 +86,19 @@ class ValueIterationSettings:
             has saturated at −2c.
         lead_pursuit: one of :data:`~toolbox.synthesis.scripted_opponents.LEAD_PURSUIT_MODES`: whether the
             league's lead pursuit is among the scripted opponents of the collected data.
+        value_head: the conservative options of :mod:`toolbox.synthesis.conservative` (each off by default, which
+            is the value iteration above, bit for bit): one of :data:`~toolbox.synthesis.conservative.VALUE_HEADS`,
+            ``"free"`` (V = the network) or a head with V ≤ g_s by construction.
+        value_heads: heads on one body; V is their minimum (1: one head).
+        horizon_heads: T > 0: a time-to-go value with T heads, fitted to undiscounted k-step targets, V = the
+            T-step head (γ is then unused); 0: off.
+        undiscounted_from_iteration: from this (0-based) iteration on γ = 1; None: the schedule throughout.
+        loss: one of :data:`~toolbox.synthesis.conservative.LOSSES`: ``"mse"`` or ``"asymmetric"``.
+        over_weight: the asymmetric loss's weight on over-estimation (V above its target), ≥ 1.
+        asymmetric_band: the asymmetry applies where |y| < this × ``margin_cap``; None: everywhere.
+        counterexample_replay: Bellman-inconsistent states (V_target ≥ 0, target < 0) replayed first per
+            iteration; 0: off.
+        counterexample_capacity: states kept in the counterexample buffer.
     """
 
     features: str = "belief_features"
@@ -119,6 +134,15 @@ class ValueIterationSettings:
     boundary_band: float = 0.25
     margin_cap: float = 1.0
     lead_pursuit: str = "auto"
+    value_head: str = "free"
+    value_heads: int = 1
+    horizon_heads: int = 0
+    undiscounted_from_iteration: int | None = None
+    loss: str = "mse"
+    over_weight: float = 1.0
+    asymmetric_band: float | None = None
+    counterexample_replay: int = 0
+    counterexample_capacity: int = 50_000
 
     def __post_init__(self) -> None:
         if self.bound not in ("inferred", "full"):
@@ -143,10 +167,39 @@ class ValueIterationSettings:
                              f"({self.gamma_end_iteration})")
         if self.lead_pursuit not in LEAD_PURSUIT_MODES:
             raise ValueError(f"lead_pursuit must be one of {LEAD_PURSUIT_MODES}, got {self.lead_pursuit!r}")
+        self._check_conservative()
+
+    def _check_conservative(self) -> None:
+        from toolbox.synthesis.conservative import LOSSES, VALUE_HEADS
+
+        if self.value_head not in VALUE_HEADS:
+            raise ValueError(f"value_head must be one of {VALUE_HEADS}, got {self.value_head!r}")
+        check_positive_int(self.value_heads, "value_heads")
+        check_nonnegative_int(self.horizon_heads, "horizon_heads")
+        if self.horizon_heads > 0 and self.value_heads > 1:
+            raise ValueError("horizon_heads and value_heads > 1 cannot be combined (each head is one horizon)")
+        if self.undiscounted_from_iteration is not None:
+            check_nonnegative_int(self.undiscounted_from_iteration, "undiscounted_from_iteration")
+        if self.loss not in LOSSES:
+            raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
+        if not (math.isfinite(self.over_weight) and self.over_weight >= 1.0):
+            raise ValueError(f"over_weight must be finite and ≥ 1, got {self.over_weight}")
+        if self.asymmetric_band is not None and not (math.isfinite(self.asymmetric_band) and self.asymmetric_band > 0):
+            raise ValueError(f"asymmetric_band must be positive and finite or None, got {self.asymmetric_band}")
+        check_nonnegative_int(self.counterexample_replay, "counterexample_replay")
+        check_positive_int(self.counterexample_capacity, "counterexample_capacity")
+
+    @property
+    def conservative(self) -> bool:
+        """Whether any option of :mod:`toolbox.synthesis.conservative` is on."""
+        return (self.value_head != "free" or self.value_heads > 1 or self.horizon_heads > 0
+                or self.undiscounted_from_iteration is not None or self.loss != "mse" or self.counterexample_replay > 0)
 
     def gamma(self, iteration: int) -> float:
         """γ of the (0-based) iteration ``iteration``: start → mid at ``gamma_mid_iteration`` → end at
-        ``gamma_end_iteration``, linear in between and constant after."""
+        ``gamma_end_iteration``, linear in between and constant after; 1 from ``undiscounted_from_iteration``."""
+        if self.undiscounted_from_iteration is not None and iteration >= self.undiscounted_from_iteration:
+            return 1.0
         if iteration < self.gamma_mid_iteration:
             return self.gamma_start + (self.gamma_mid - self.gamma_start) * iteration / self.gamma_mid_iteration
         ramp = self.gamma_end_iteration - self.gamma_mid_iteration
@@ -286,8 +339,11 @@ def evaluate_deployed(scenario, value, bound, initial) -> dict:
     try:
         inside = value(initial.states) >= 0
         starts = initial.subset(inside.nonzero(as_tuple=True)[0])
+        # a ConservativeValue has no single MLP output for the interval bounds of the early exit and the
+        # one-state path; both only speed the same decisions up
+        options = {"early_exit": False, "online": False} if isinstance(value, ConservativeValue) else {}
         flt = make_filter(scenario, "switch", level=0.0, value=value, fallback_network=TaskActionPolicy(scenario),
-                          bound=bound)
+                          bound=bound, **options)
         result = rollout(scenario, flt, GreedyMember(scenario, flt), starts, horizon=scenario.horizon)
     finally:
         value.train(was_training)
@@ -337,6 +393,7 @@ class _Learner:
     data_rng: np.random.Generator
     torch_gen: torch.Generator
     best_weights: dict | None = None
+    counterexamples: torch.Tensor | None = None
     counters: dict[str, Any] = field(default_factory=lambda: {
         "iteration": 0, "elapsed_s": 0.0, "adam_steps": 0, "targets": 0, "best_score": -math.inf, "history": []})
 
@@ -347,7 +404,10 @@ class _Learner:
         for _ in range(steps):
             idx = torch.randint(0, states.shape[0], (min(settings.batch_size, states.shape[0]),),
                                 generator=self.torch_gen)
-            loss = torch.nn.functional.mse_loss(self.value(states[idx]), y[idx])
+            if settings.conservative:
+                loss = _conservative_loss(self.value, states[idx], y[idx], settings)
+            else:
+                loss = torch.nn.functional.mse_loss(self.value(states[idx]), y[idx])
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             self.optimizer.step()
@@ -362,9 +422,12 @@ class _Learner:
     def save(self, path: Path) -> None:
         """Write the checkpoint atomically (a temporary file, then a rename)."""
         tmp = path.with_suffix(".tmp")
-        torch.save({"value": self.value.state_dict(), "target": self.target.state_dict(),
-                    "optimizer": self.optimizer.state_dict(), "replay": self.replay, "best_value": self.best_weights,
-                    "state_json": json.dumps(self.counters)}, tmp)
+        saved = {"value": self.value.state_dict(), "target": self.target.state_dict(),
+                 "optimizer": self.optimizer.state_dict(), "replay": self.replay, "best_value": self.best_weights,
+                 "state_json": json.dumps(self.counters)}
+        if self.counterexamples is not None:
+            saved["counterexamples"] = self.counterexamples
+        torch.save(saved, tmp)
         tmp.replace(path)
 
     def resume(self, path: Path, settings: ValueIterationSettings) -> None:
@@ -375,6 +438,7 @@ class _Learner:
         self.optimizer.load_state_dict(saved["optimizer"])
         self.replay = saved["replay"]
         self.best_weights = saved.get("best_value")
+        self.counterexamples = saved.get("counterexamples")
         self.counters = json.loads(saved["state_json"])
         self.data_rng = generator(settings.seed, "value_resume", self.counters["iteration"], 0)
         self.torch_gen.manual_seed(torch_seed(settings.seed, "value_resume", self.counters["iteration"], 1))
@@ -387,7 +451,10 @@ def _new_learner(scenario: InteractionScenario, trainable: Trainable, settings: 
     in_dim = int(features(torch.zeros(1, scenario.state_dim, dtype=scenario.dtype)).shape[-1])
     spec = NetworkSpec(kind="value", features=settings.features, input_dim=in_dim, output_dim=1,
                        width=settings.width, depth=settings.depth, activation="relu")
-    value = ValueNetwork(spec, features)
+    if needs_conservative_network(settings):
+        value: ValueNetwork = build_value(spec, features, lambda s: scenario.margin(s, check=False), settings)
+    else:
+        value = ValueNetwork(spec, features)
     return _Learner(value=value, target=copy.deepcopy(value).requires_grad_(False),
                     optimizer=torch.optim.Adam(value.parameters(), lr=settings.learning_rate),
                     replay=torch.empty(0, scenario.state_dim, dtype=scenario.dtype),
@@ -406,10 +473,31 @@ def _iteration_data(learner: _Learner, scenario, trainable: Trainable, bound, se
                        trainable.draw_training_states(settings.broad_states, rng)])
     if learner.replay.shape[0]:
         fresh = torch.cat([fresh, sample_replay(learner.replay, target, settings, rng)])
-    fresh_y, _ = bellman_targets(scenario, target, bound, fresh, gamma, settings.chunk_rows, separable,
-                                 settings.margin_cap)
+    if settings.counterexample_replay > 0 and learner.counterexamples is not None and learner.counterexamples.shape[0]:
+        bank = learner.counterexamples
+        pick = torch.as_tensor(rng.integers(0, bank.shape[0], min(settings.counterexample_replay, bank.shape[0])))
+        fresh = torch.cat([bank[pick], fresh])  # counterexamples first
+    if settings.horizon_heads > 0:  # the time-to-go targets replace the discounted ones
+        assert isinstance(target, ConservativeValue)
+        roll_y = horizon_targets(scenario, target, bound, roll_z, settings.chunk_rows, settings.margin_cap)
+        fresh_y = horizon_targets(scenario, target, bound, fresh, settings.chunk_rows, settings.margin_cap)
+    else:
+        fresh_y, _ = bellman_targets(scenario, target, bound, fresh, gamma, settings.chunk_rows, separable,
+                                     settings.margin_cap)
     learner.replay = torch.cat([learner.replay, roll_z])[-settings.replay_capacity:]
-    return torch.cat([roll_z, fresh]), torch.cat([roll_y, fresh_y])
+    states, y = torch.cat([roll_z, fresh]), torch.cat([roll_y, fresh_y])
+    if settings.counterexample_replay > 0:
+        bad = states[bellman_inconsistent(target(states), y)]
+        old = learner.counterexamples if learner.counterexamples is not None else bad[:0]
+        learner.counterexamples = torch.cat([old, bad])[-settings.counterexample_capacity:]
+    return states, y
+
+
+def _conservative_loss(value: ValueNetwork, states: torch.Tensor, y: torch.Tensor,
+                       settings: ValueIterationSettings) -> torch.Tensor:
+    """The loss of :func:`~toolbox.synthesis.conservative.value_loss` on every head of V."""
+    prediction = value.all_heads(states) if isinstance(value, ConservativeValue) else value(states)
+    return value_loss(prediction, y, settings)
 
 
 def _evaluate(learner: _Learner, scenario, bound, held_out, log: Callable[[str], None], **fields) -> None:
@@ -459,7 +547,8 @@ def train_value(
     use_lead_pursuit(scenario, settings.lead_pursuit)  # "always" on a layout without it: refused before training
     learner = _new_learner(scenario, trainable, settings)
     bound = scenario.inferred_bound() if settings.bound == "inferred" else scenario.full_bound()
-    separable = scenario.separable_features(settings.features) if settings.separable_features else None
+    separable = scenario.separable_features(settings.features) \
+        if settings.separable_features and not needs_conservative_network(settings) else None
     held_out = scenario.sample_initial_states(settings.evaluation_trials, generator(settings.seed, "value_heldout"))
     ckpt = Path(checkpoint) if checkpoint else None
     if ckpt is not None and ckpt.exists():
