@@ -93,6 +93,14 @@ class ConservativeValue(ValueNetwork):
         raw = self.body(self._features(states).to(self.body.dtype))
         return self.bounded(raw, states)
 
+    def fitted_heads(self, states: torch.Tensor) -> torch.Tensor:
+        """(…, n) -> (…, H): what the loss compares with the targets. The ``min_margin`` head fits its raw
+        outputs (min(raw, g_s) has no gradient where raw > g_s, so a raw output above g_s would never come down;
+        the targets are ≤ g_s, so fitting raw is fitting V); the others fit :meth:`all_heads`."""
+        if self.head_kind == "min_margin":
+            return self.body(self._features(states).to(self.body.dtype))
+        return self.all_heads(states)
+
     def forward(self, states: torch.Tensor) -> torch.Tensor:
         heads = self.all_heads(states)
         v = heads.amin(dim=-1) if self.combine == "min" else heads[..., -1]

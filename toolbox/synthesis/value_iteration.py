@@ -341,7 +341,8 @@ def evaluate_deployed(scenario, value, bound, initial) -> dict:
         starts = initial.subset(inside.nonzero(as_tuple=True)[0])
         # a ConservativeValue has no single MLP output for the interval bounds of the early exit and the
         # one-state path; both only speed the same decisions up
-        options = {"early_exit": False, "online": False} if isinstance(value, ConservativeValue) else {}
+        options: dict[str, Any] = {"early_exit": False, "online": False} if isinstance(value, ConservativeValue) \
+            else {}
         flt = make_filter(scenario, "switch", level=0.0, value=value, fallback_network=TaskActionPolicy(scenario),
                           bound=bound, **options)
         result = rollout(scenario, flt, GreedyMember(scenario, flt), starts, horizon=scenario.horizon)
@@ -496,7 +497,7 @@ def _iteration_data(learner: _Learner, scenario, trainable: Trainable, bound, se
 def _conservative_loss(value: ValueNetwork, states: torch.Tensor, y: torch.Tensor,
                        settings: ValueIterationSettings) -> torch.Tensor:
     """The loss of :func:`~toolbox.synthesis.conservative.value_loss` on every head of V."""
-    prediction = value.all_heads(states) if isinstance(value, ConservativeValue) else value(states)
+    prediction = value.fitted_heads(states) if isinstance(value, ConservativeValue) else value(states)
     return value_loss(prediction, y, settings)
 
 
