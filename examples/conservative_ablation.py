@@ -38,12 +38,14 @@ VARIANTS: dict[str, dict] = {
     "min_head": {"value_head": "min_margin"},
     "softplus_head": {"value_head": "softplus_margin"},
     "gamma_one": {"undiscounted_from_iteration": "half"},  # γ = 1 from half the run
-    "horizon": {"horizon_heads": "T", "target_sync_steps": 100},  # the game's horizon; ≥ T target copies
+    "horizon": {"horizon_heads": "T", "target_sync_steps": "copies"},  # the game's horizon
     "expectile": {"loss": "asymmetric", "over_weight": 10.0, "asymmetric_band": 0.25},
     "ensemble": {"value_heads": 5},
     "counterexamples": {"counterexample_replay": 256},
 }
-"""The single options; ``"half"`` and ``"T"`` are resolved per run (half the iterations, the game's horizon)."""
+"""The single options; ``"half"``, ``"T"`` and ``"copies"`` are resolved per run: half the iterations, the game's
+horizon, and a target copy every min(100, steps / (1.6 T)) Adam steps (at least 1.6 T copies: the k-step head needs
+k of them)."""
 
 SELECTION_SEED, REPORT_SEED, BAND_SPLIT_SEED = 101, 202, 0
 BAND = 0.1
@@ -68,6 +70,11 @@ def resolve(fields: dict, game, iterations: int) -> dict:
         out["undiscounted_from_iteration"] = iterations // 2
     if out.get("horizon_heads") == "T":
         out["horizon_heads"] = game.horizon
+    if out.get("target_sync_steps") == "copies":
+        from toolbox.synthesis.pipeline import PRESETS
+
+        steps = iterations * PRESETS["short"].value.fit_steps
+        out["target_sync_steps"] = max(1, min(100, int(steps / (1.6 * game.horizon))))
     return out
 
 

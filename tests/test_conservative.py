@@ -127,6 +127,23 @@ def test_bounded_head_keeps_v_below_shaped_margin(pursuit, head):
     assert bool((free(z) > g_s).any())  # the free head does not
 
 
+def test_min_head_fits_its_raw_output_where_it_is_above_g_s(pursuit):
+    """min(raw, g_s) has no gradient where raw > g_s; the loss reads raw, so a raw output above g_s comes down."""
+    _, sc = pursuit
+    settings = ValueIterationSettings(width=16, depth=2, value_head="min_margin")
+    value = _network(sc, settings)
+    with torch.no_grad():
+        value.body.output_layer.bias.fill_(5.0)
+    z = _states(sc, 64)
+    y = shaped_margin(sc.margin(z, check=False)) - 0.5
+    loss = value_loss(value.fitted_heads(z), y, settings)
+    loss.backward()
+    assert float(value.body.output_layer.bias.grad.abs().sum()) > 0
+    value.zero_grad()
+    value_loss(value.all_heads(z), y, settings).backward()  # the clamped value alone gives no gradient
+    assert float(value.body.output_layer.bias.grad.abs().sum()) == 0
+
+
 # ---- (d) the ensemble ------------------------------------------------------------------------------------------
 def test_ensemble_is_the_minimum_of_its_heads(pursuit):
     _, sc = pursuit
@@ -226,3 +243,62 @@ def test_build_value_head_count():
     assert net.spec.output_dim == 7 and net.combine == "last"
     with pytest.raises(NotImplementedError):
         net.head(torch.zeros(2, 3))
+
+
+# ---- regression on the oracle game: the chosen combination meets issue 21's targets ------------------------------
+# optimistic ≤ 0.5 % on P_0 and ≤ 3 % on the boundary band, pessimistic ≤ 5 % on P_0 (as tests/test_oracle.py)
+OPTIMISTIC_P0, OPTIMISTIC_BAND, PESSIMISTIC_P0 = 0.005, 0.03, 0.05
+
+# chosen on the selection stream of examples/conservative_ablation.py (docs/concepts/oracle.md, "Ablation")
+CHOSEN = {"loss": "asymmetric", "over_weight": 10.0, "asymmetric_band": 0.25, "counterexample_replay": 256}
+ITERATIONS = 80
+
+
+def _ablation():
+    _games()
+    if "conservative_ablation" in sys.modules:
+        return sys.modules["conservative_ablation"]
+    spec = importlib.util.spec_from_file_location("conservative_ablation", ROOT / "examples" / "conservative_ablation.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["conservative_ablation"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def _meets(p0, band) -> bool:
+    return (p0.optimistic_rate <= OPTIMISTIC_P0 and band.optimistic_rate <= OPTIMISTIC_BAND
+            and p0.pessimistic_rate <= PESSIMISTIC_P0)
+
+
+@pytest.fixture(scope="module")
+def pursuit_report():
+    """The pursuit game's oracle and the ablation's report stream (P_0 of seed 202, the band's report half)."""
+    from toolbox.synthesis.sign_errors import sign_errors
+
+    torch.set_num_threads(1)
+    games, ablation = _games(), _ablation()
+    game = games.pursuit_game()
+    scenario = game.scenario()
+    oracle = game.solve(scenario, progress=False)
+    report = ablation.streams(game, oracle, scenario)["report"]
+
+    def measure(value):
+        return sign_errors(value, oracle, report["p0"]), sign_errors(value, oracle, report["band"])
+
+    return game, measure
+
+
+@pytest.mark.slow
+def test_chosen_combination_meets_the_targets_on_pursuit(pursuit_report):
+    """Trained with the chosen options (80 iterations of the short preset's settings, seed 0, about a minute),
+    V meets the targets on the report stream; the same V with an injected optimistic bias of +0.05 does not."""
+    game, measure = pursuit_report
+    result, _ = _games().train_baseline(game, 600.0, seed=0, log=lambda s: None, max_iterations=ITERATIONS,
+                                        gamma_mid_iteration=ITERATIONS // 2, gamma_end_iteration=ITERATIONS,
+                                        **CHOSEN)
+    assert result.stopped_by == "iterations"
+    net = result.value
+    p0, band = measure(lambda z: net(z.float()).double())
+    assert _meets(p0, band), f"P_0 {p0}; band {band}"
+    biased_p0, biased_band = measure(lambda z: net(z.float()).double() + 0.05)
+    assert not _meets(biased_p0, biased_band), f"P_0 {biased_p0}; band {biased_band}"
