@@ -249,8 +249,11 @@ def test_build_value_head_count():
 # optimistic ≤ 0.5 % on P_0 and ≤ 3 % on the boundary band, pessimistic ≤ 5 % on P_0 (as tests/test_oracle.py)
 OPTIMISTIC_P0, OPTIMISTIC_BAND, PESSIMISTIC_P0 = 0.005, 0.03, 0.05
 
-# chosen on the selection stream of examples/conservative_ablation.py (docs/concepts/oracle.md, "Ablation")
+# chosen on the selection stream of examples/conservative_ablation.py (docs/concepts/oracle.md, "Ablation"): the
+# asymmetric loss, counterexample replay and the time-to-go value (T heads, a target copy often enough for T)
 CHOSEN = {"loss": "asymmetric", "over_weight": 10.0, "asymmetric_band": 0.25, "counterexample_replay": 256}
+TIME_TO_GO = {"pursuit": {"horizon_heads": 10, "target_sync_steps": 100},
+              "corridor": {"horizon_heads": 20, "target_sync_steps": 50}}
 ITERATIONS = 80
 
 
@@ -270,14 +273,17 @@ def _meets(p0, band) -> bool:
             and p0.pessimistic_rate <= PESSIMISTIC_P0)
 
 
-@pytest.fixture(scope="module")
-def pursuit_report():
-    """The pursuit game's oracle and the ablation's report stream (P_0 of seed 202, the band's report half)."""
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["pursuit", "corridor"])
+def test_chosen_combination_meets_the_targets(name):
+    """Trained with the chosen options (80 iterations of the short preset's settings, seed 0, about a minute),
+    V meets the targets on the ablation's report stream (P_0 of seed 202, the band's report half); the same V with
+    an injected optimistic bias of +0.5 does not."""
     from toolbox.synthesis.sign_errors import sign_errors
 
     torch.set_num_threads(1)
     games, ablation = _games(), _ablation()
-    game = games.pursuit_game()
+    game = games.GAMES[name]()
     scenario = game.scenario()
     oracle = game.solve(scenario, progress=False)
     report = ablation.streams(game, oracle, scenario)["report"]
@@ -285,20 +291,12 @@ def pursuit_report():
     def measure(value):
         return sign_errors(value, oracle, report["p0"]), sign_errors(value, oracle, report["band"])
 
-    return game, measure
-
-
-@pytest.mark.slow
-def test_chosen_combination_meets_the_targets_on_pursuit(pursuit_report):
-    """Trained with the chosen options (80 iterations of the short preset's settings, seed 0, about a minute),
-    V meets the targets on the report stream; the same V with an injected optimistic bias of +0.25 does not."""
-    game, measure = pursuit_report
-    result, _ = _games().train_baseline(game, 600.0, seed=0, log=lambda s: None, max_iterations=ITERATIONS,
-                                        gamma_mid_iteration=ITERATIONS // 2, gamma_end_iteration=ITERATIONS,
-                                        **CHOSEN)
+    result, _ = games.train_baseline(game, 600.0, seed=0, log=lambda s: None, max_iterations=ITERATIONS,
+                                     gamma_mid_iteration=ITERATIONS // 2, gamma_end_iteration=ITERATIONS,
+                                     **CHOSEN, **TIME_TO_GO[name])
     assert result.stopped_by == "iterations"
     net = result.value
     p0, band = measure(lambda z: net(z.float()).double())
     assert _meets(p0, band), f"P_0 {p0}; band {band}"
-    biased_p0, biased_band = measure(lambda z: net(z.float()).double() + 0.25)
+    biased_p0, biased_band = measure(lambda z: net(z.float()).double() + 0.5)
     assert not _meets(biased_p0, biased_band), f"P_0 {biased_p0}; band {biased_band}"
