@@ -69,7 +69,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from toolbox.networks.bundle import package_bundle_directory
+    from toolbox.networks.bundle import MANIFEST_NAME, package_bundle_directory, user_bundle_directory
     from toolbox.scenarios import get
     from toolbox.synthesis.pipeline import PRESETS, train_all
 
@@ -90,6 +90,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
         print(f"{stage}: {json.dumps(brief, default=str)[:400]}")
     if out is not None:
         print(f"artifacts written to {out}")
+    if (user_bundle_directory(get(args.scenario)) / MANIFEST_NAME).exists():
+        print(f"next: toolbox verify --scenario {args.scenario} --method directcp --level 0.1 --n-samples 5000 "
+              "--confidence 1e-3 --seed 0   (verify, study, evaluate and attack find these networks with no flag)")
     return 0
 
 
@@ -236,7 +239,8 @@ def _add_certify_command(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_simulate_command(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("simulate", help="N batched closed-loop trials of the 18-D scenario")
+    p = sub.add_parser("simulate",
+                       help="N batched closed-loop trials of a scenario (default: the 18-D running example)")
     _add_n_samples_argument(p, 1000, "trials (default 1000)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--filter", choices=("none", "switch", "qp", "gameplay"), default="none")
@@ -309,7 +313,8 @@ def _add_regimes_command(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_evaluate_command(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("evaluate", help="quality of the shipped filters: safe rate, completion, volume")
+    p = sub.add_parser("evaluate",
+                       help="quality of a scenario's filters (its trained networks): safe rate, completion, volume")
     _add_n_samples_argument(p, 20000, "starts per filter (default 20000)")
     p.add_argument("--seed", type=int, default=0)
     _add_workers_argument(p)
@@ -326,7 +331,7 @@ def _add_evaluate_command(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_attack_command(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("attack", help="a shipped filter vs the opponent league on the same N starts in Ω_0")
+    p = sub.add_parser("attack", help="a filter vs the opponent league on the same N starts in Ω_0")
     p.add_argument("--filter", choices=("switch", "qp", "gameplay"), default="switch")
     p.add_argument("--physical", action="store_true", help="the physical-space baseline filter")
     _add_n_samples_argument(p, 2000, "starts, the same for every member (default 2000)")
@@ -379,7 +384,23 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.run(args) or 0)
     except ValueError as error:
         print(f"toolbox {args.command}: error: {error}", file=sys.stderr)
+        _explain_missing_networks(args, error)
         return 2
+
+
+def _explain_missing_networks(args: argparse.Namespace, error: ValueError) -> None:
+    """After an error about a missing capability: if no trained networks were found for ``--scenario``, say how to
+    get them (the bundle search's message: ``toolbox train``, or ``--bundle DIR``, and where it looked)."""
+    name = getattr(args, "scenario", None)
+    if not isinstance(name, str) or "capability" not in str(error):
+        return
+    from toolbox.networks.bundle import why_no_networks
+
+    why = why_no_networks(name)
+    if why is not None:
+        print(f"toolbox {args.command}: no trained networks were found: run `toolbox train --scenario {name} "
+              f"--preset short` first (it installs them where every command finds them), or pass --bundle DIR.\n"
+              f"  {why}", file=sys.stderr)
 
 
 if __name__ == "__main__":

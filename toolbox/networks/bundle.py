@@ -66,7 +66,8 @@ from toolbox.scenarios.networks import NETWORK_NAMES, NetworkSource, ScenarioNet
 __all__ = ["MANIFEST_NAME", "MANIFEST_FORMAT", "BUNDLE_DIR_VARIABLE", "ARTIFACT_DIR_VARIABLE", "BundleArtifact",
            "BundleManifest", "Bundle", "BundleNotFoundError", "scenario_fingerprint", "write_bundle", "load_bundle",
            "find_bundle", "attach_networks", "install_bundle", "user_bundle_root", "user_bundle_directory",
-           "package_bundle_directory", "resolve_scenario", "resolve_scenarios", "scenario_from_arguments", "main"]
+           "package_bundle_directory", "resolve_scenario", "resolve_scenarios", "why_no_networks",
+           "scenario_from_arguments", "main"]
 
 MANIFEST_NAME = "bundle.json"
 MANIFEST_FORMAT = "toolbox-bundle/1"
@@ -228,6 +229,7 @@ def _read_checked(directory: Path, name: str, entry: BundleArtifact) -> bytes:
 
 
 _FINGERPRINTS: "weakref.WeakKeyDictionary[Any, str]" = weakref.WeakKeyDictionary()
+_NOT_FOUND: dict[str, str] = {}  # scenario spelling -> why resolve_scenario found no bundle for it
 
 
 def scenario_fingerprint(scenario: Any) -> str:
@@ -568,9 +570,18 @@ def resolve_scenario(name: str, *, bundle: str | Path | None = None, **options) 
     if not isinstance(_static(scenario, "networks"), ScenarioNetworks):
         try:
             attach_networks(scenario, find_bundle(scenario))
-        except BundleNotFoundError:
-            pass
+        except BundleNotFoundError as error:
+            _NOT_FOUND[name] = str(error)
+        else:
+            _NOT_FOUND.pop(name, None)
     return scenario
+
+
+def why_no_networks(name: str) -> str | None:
+    """Why :func:`resolve_scenario` of ``name`` attached no networks (the search's message: where it looked and how
+    to get them), or None if it found a bundle or was not asked; what the command line adds to an error about
+    missing networks."""
+    return _NOT_FOUND.get(name)
 
 
 def resolve_scenarios(names: Sequence[str], bundles: Sequence[str | Path] = ()) -> list[Any]:

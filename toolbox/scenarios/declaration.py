@@ -382,6 +382,20 @@ class DeclaredScenario(InteractionScenario):
     def task_completed(self, states: torch.Tensor) -> torch.Tensor:
         return self._declaration.task_completed(states)
 
+    def describe_type(self, true_type: int) -> str:
+        """The joint type ``true_type`` by its declared member names, one per family (e.g. ``"cross"``, or
+        ``"heavy, pad 2"`` for two families), as the study's figures title it.
+
+        Raises:
+            ValueError: ``true_type`` is not an index in ``[0, n_types)``.
+        """
+        hypotheses = self.system.hypotheses
+        index = int(true_type)
+        if not 0 <= index < hypotheses.n_types:
+            raise ValueError(f"true_type must be a joint type index in [0, {hypotheses.n_types}), got {true_type}")
+        members = hypotheses.joint_types()[index]
+        return ", ".join(names[m] for names, m in zip(hypotheses.member_names, members))
+
     # ---- training: features and states ----------------------------------------------------------------
     def feature_functions(self) -> dict[str, ca.Function]:
         """Every feature map as a CasADi Function, by name (:attr:`FEATURES`): the declared ones, and the
