@@ -1,9 +1,9 @@
-"""``toolbox evaluate``: the quality of the shipped filters, measured with the toolbox's own rollouts.
+"""``toolbox evaluate``: the quality of a scenario's filters, measured with the toolbox's own rollouts.
 
 From N starts in each filter's Ω_0 = {V ≥ 0} (P_0 restricted, seeded), the δ = 0 filter (switch by
 default; ``filter_name`` and ``fallback`` choose it, see :func:`toolbox.filters.make_filter`) runs
-against the shipped adversary for T = 100 steps. Reported: safe rate and completion; the same with
-the opponent confined to Û(z) (the Inference Hypothesis enforced); safe rate conditional on inference
+against the scenario's adversary for its horizon T (100 steps for the running example). Reported: safe rate
+and completion; the same with the opponent confined to Û(z) (the Inference Hypothesis enforced); safe rate conditional on inference
 holding; failures with and without failed inference; and the volume P_0(V ≥ 0) of BeliefSF vs the
 physical-space baseline.
 """
@@ -11,6 +11,7 @@ physical-space baseline.
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -66,19 +67,21 @@ class QualityReport:
     task_only_mean_progress: float = float("nan")
     belief_time_to_complete_s: float = float("nan")
     physical_time_to_complete_s: float = float("nan")
+    horizon: int = 100
 
     def to_dict(self) -> dict:
         return asdict(self)
 
     def report(self) -> str:
         p = lambda x: f"{100 * x:6.2f} %"  # noqa: E731
+        m = lambda x: "n/a" if math.isnan(x) else f"{x:.1f} m"  # noqa: E731  # progress: NaN when not declared
         return "\n".join([
-            f"Quality of the shipped filters of {self.scenario} (δ = 0 {self.filter} filters, {self.fallback} "
-            f"fallback, {self.opponent_model} opponent model, N = {self.n} starts in each Ω_0, T = 100, "
+            f"Quality of the filters of {self.scenario} (δ = 0 {self.filter} filters, {self.fallback} "
+            f"fallback, {self.opponent_model} opponent model, N = {self.n} starts in each Ω_0, T = {self.horizon}, "
             f"seed {self.seed})",
             f"opponent: {self.opponent}",
             f"BeliefSF  safe rate {p(self.belief_safe_rate)}   completion {p(self.belief_completion_rate)}",
-            f"          progress by T {self.belief_mean_progress:.1f} m; time to complete "
+            f"          progress by T {m(self.belief_mean_progress)}; time to complete "
             f"{self.belief_time_to_complete_s:.2f} s (mean over completed trials)",
             f"          interventions on {p(self.belief_intervention_rate)} of steps; "
             f"{1e3 * self.belief_seconds_per_step:.2f} ms of rollout per step of N trials",
@@ -92,11 +95,11 @@ class QualityReport:
             f"Physical  safe rate {p(self.physical_safe_rate)}   completion {p(self.physical_completion_rate)}   "
             f"interventions on {p(self.physical_intervention_rate)} of steps; "
             f"{1e3 * self.physical_seconds_per_step:.2f} ms per step",
-            f"          progress by T {self.physical_mean_progress:.1f} m; time to complete "
+            f"          progress by T {m(self.physical_mean_progress)}; time to complete "
             f"{self.physical_time_to_complete_s:.2f} s",
             f"Volume    P_0(V ≥ 0): BeliefSF {p(self.belief_volume)}   physical baseline {p(self.physical_volume)}",
             f"Task policy alone (no filter), same BeliefSF starts: safe {p(self.task_only_safe_rate)}   "
-            f"completion {p(self.task_only_completion_rate)}   progress by T {self.task_only_mean_progress:.1f} m",
+            f"completion {p(self.task_only_completion_rate)}   progress by T {m(self.task_only_mean_progress)}",
             f"wall time {self.wall_time_s:.0f} s",
         ])
 
@@ -203,7 +206,8 @@ def _report(sc, c: _Contenders, r: _Rollouts, *, n: int, seed: int, filter_name:
         belief_mean_progress=rb.mean_progress, physical_mean_progress=rp.mean_progress if rp is not None else nan,
         task_only_mean_progress=rt.mean_progress if rt is not None else nan,
         belief_time_to_complete_s=rb.mean_completion_step() * sc.dt_s,
-        physical_time_to_complete_s=rp.mean_completion_step() * sc.dt_s if rp is not None else nan)
+        physical_time_to_complete_s=rp.mean_completion_step() * sc.dt_s if rp is not None else nan,
+        horizon=int(sc.horizon))
 
 
 def evaluate_quality(*, n_samples: int = 20000, seed: int = 0, workers: int | None = None, shard_size: int = 2500,
