@@ -113,6 +113,7 @@ nav:
           - toolbox.networks.bounds: api/networks-bounds.md
           - toolbox.networks.export: api/networks-export.md
           - toolbox.networks.bundle: api/networks-bundle.md
+          - toolbox.networks.resolve: api/networks-resolve.md
       - Filters:
           - toolbox.filters.protocol: api/filters-protocol.md
           - toolbox.filters.switch: api/filters-switch.md

@@ -30,10 +30,10 @@ from toolbox.networks.bundle import (
     find_bundle,
     install_bundle,
     load_bundle,
-    resolve_scenario,
     scenario_fingerprint,
     write_bundle,
 )
+from toolbox.networks.resolve import resolve_scenario
 from toolbox.scenarios.networks import ScenarioNetworks
 from toolbox.scenarios.vehicle_pedestrian import VehiclePedestrian, VehiclePedestrianParameters
 

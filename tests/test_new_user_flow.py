@@ -22,7 +22,7 @@ STAGES = "value,fallback,adversary,inference_score"
 DEPLOY = """
 from toolbox.conformal.verify import verify
 from toolbox.filters import VerifiedFilter, make_filter
-from toolbox.networks.bundle import resolve_scenario
+from toolbox.networks.resolve import resolve_scenario
 
 sc = resolve_scenario("{scenario}")
 flt = make_filter(sc, "switch", level=0.1)

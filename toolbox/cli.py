@@ -48,7 +48,7 @@ def _cmd_certify(args: argparse.Namespace) -> int:
 def _scenario(args: argparse.Namespace):
     """The scenario of ``--scenario`` with the networks of ``--bundle`` (or of the bundle found for it): every
     sub-command resolves it here first, so the library calls that resolve the same name get the same object."""
-    from toolbox.networks.bundle import scenario_from_arguments
+    from toolbox.networks.resolve import scenario_from_arguments
 
     return scenario_from_arguments(args)
 
@@ -135,7 +135,7 @@ def _cmd_study(args: argparse.Namespace) -> int:
 
 def _cmd_regimes(args: argparse.Namespace) -> int:
     from toolbox.study.case_study import QUICK
-    from toolbox.networks.bundle import resolve_scenarios
+    from toolbox.networks.resolve import resolve_scenarios
     from toolbox.study.regimes import DEMO, parse_regimes, run_regimes
 
     settings = _study_settings(QUICK if args.quick else DEMO, args)
@@ -394,7 +394,7 @@ def _explain_missing_networks(args: argparse.Namespace, error: ValueError) -> No
     name = getattr(args, "scenario", None)
     if not isinstance(name, str) or "capability" not in str(error):
         return
-    from toolbox.networks.bundle import why_no_networks
+    from toolbox.networks.resolve import why_no_networks
 
     why = why_no_networks(name)
     if why is not None:

@@ -1,7 +1,7 @@
 """The ``--scenario`` and ``--bundle`` options every sub-command shares: argument parsing only.
 
 A helper outside the layers (it imports none of them, so the command line's parser is built without torch
-or CasADi); the options are resolved by :func:`toolbox.networks.bundle.scenario_from_arguments`, which
+or CasADi); the options are resolved by :func:`toolbox.networks.resolve.scenario_from_arguments`, which
 every sub-command calls.
 """
 

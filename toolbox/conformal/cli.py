@@ -77,7 +77,7 @@ def run_verify(args: argparse.Namespace) -> int:
     from toolbox.conformal.shards import ShardFailedError
     from toolbox.conformal.verify import verify
     from toolbox.filters import make_filter
-    from toolbox.networks.bundle import scenario_from_arguments
+    from toolbox.networks.resolve import scenario_from_arguments
 
     options = dict(method=args.method, n_samples=args.n_samples, confidence=args.confidence, seed=args.seed,
                    horizon=args.horizon, shard_size=args.shard_size, progress=not args.no_progress,

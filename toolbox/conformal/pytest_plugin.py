@@ -30,7 +30,7 @@ command line: ``pytest --toolbox-scenario mylab.crossing:declaration`` (a regist
 entry point's, or ``package.module:attribute``; the rootdir and the working directory are importable), or
 ``toolbox_scenario = ...`` in the ini file; the default is ``vehicle_pedestrian``. Its networks come from
 ``--toolbox-bundle DIR`` when given, else from the bundle found for its declaration
-(`toolbox.networks.bundle.resolve_scenario`, as every ``toolbox`` command does):
+(`toolbox.networks.resolve.resolve_scenario`, as every ``toolbox`` command does):
 
     def test_crossing_certificate(toolbox_scenario, certificate_regression):
         safety_filter = make_filter(toolbox_scenario, "switch", level=0.1)
@@ -226,7 +226,7 @@ def toolbox_scenario(request: pytest.FixtureRequest):
     with the networks of ``--toolbox-bundle`` or of the bundle found for it."""
     import sys
 
-    from toolbox.networks.bundle import resolve_scenario
+    from toolbox.networks.resolve import resolve_scenario
 
     config = request.config
     spelling = config.getoption(_SCENARIO_OPTION) or config.getini("toolbox_scenario") or _DEFAULT_SCENARIO

@@ -46,7 +46,7 @@ def run_export(args: argparse.Namespace) -> int:
 
     from toolbox.deploy.codegen import export_switch, load_compiled
     from toolbox.filters import make_filter
-    from toolbox.networks.bundle import scenario_from_arguments
+    from toolbox.networks.resolve import scenario_from_arguments
 
     certificate = None
     if args.certificate is not None:

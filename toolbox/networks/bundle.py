@@ -33,7 +33,7 @@ scenario it resolved, would leave the Python API (``scenarios.get("vehicle_pedes
 notebooks, the tests) without networks, so it is used only where a scenario has no network properties of
 its own: :func:`attach_networks` gives a declared scenario (a ``DeclaredScenario`` of a user's module) the
 networks of its bundle as attributes, so that the capability checks (:mod:`toolbox.scenarios.capabilities`)
-see exactly the networks the bundle holds, and :func:`resolve_scenario` (every ``--scenario`` of the
+see exactly the networks the bundle holds, and :func:`~toolbox.networks.resolve.resolve_scenario` (every ``--scenario`` of the
 command line, the pytest plugin) does it for the scenario it resolves.
 
 >>> from toolbox import scenarios
@@ -66,8 +66,7 @@ from toolbox.scenarios.networks import NETWORK_NAMES, NetworkSource, ScenarioNet
 __all__ = ["MANIFEST_NAME", "MANIFEST_FORMAT", "BUNDLE_DIR_VARIABLE", "ARTIFACT_DIR_VARIABLE", "BundleArtifact",
            "BundleManifest", "Bundle", "BundleNotFoundError", "scenario_fingerprint", "write_bundle", "load_bundle",
            "find_bundle", "attach_networks", "install_bundle", "user_bundle_root", "user_bundle_directory",
-           "package_bundle_directory", "resolve_scenario", "resolve_scenarios", "why_no_networks",
-           "scenario_from_arguments", "main"]
+           "package_bundle_directory", "read_manifest", "main"]
 
 MANIFEST_NAME = "bundle.json"
 MANIFEST_FORMAT = "toolbox-bundle/1"
@@ -229,7 +228,6 @@ def _read_checked(directory: Path, name: str, entry: BundleArtifact) -> bytes:
 
 
 _FINGERPRINTS: "weakref.WeakKeyDictionary[Any, str]" = weakref.WeakKeyDictionary()
-_NOT_FOUND: dict[str, str] = {}  # scenario spelling -> why resolve_scenario found no bundle for it
 
 
 def scenario_fingerprint(scenario: Any) -> str:
@@ -314,7 +312,8 @@ def _manifest(directory: Path, scenario: Any, artifacts: Sequence[str] | None,
     return BundleManifest(name, scenario_fingerprint(scenario), entries, provenance)
 
 
-def _read_manifest(directory: Path) -> BundleManifest:
+def read_manifest(directory: Path) -> BundleManifest:
+    """The manifest of the bundle in ``directory`` (checked: its format and fields; raises ValueError otherwise)."""
     path = directory / MANIFEST_NAME
     if not path.exists():
         raise FileNotFoundError(f"no bundle at {directory}: {MANIFEST_NAME} is missing (write one with "
@@ -339,7 +338,7 @@ def load_bundle(directory: str | Path, scenario: Any) -> Bundle:
             message names both hashes); an artifact it lists is missing or has other bytes than it records.
     """
     directory = Path(directory)
-    manifest = _read_manifest(directory)
+    manifest = read_manifest(directory)
     name, fingerprint = _scenario_name(scenario), scenario_fingerprint(scenario)
     if manifest.scenario != name:
         raise ValueError(f"bundle {directory} is for scenario {manifest.scenario!r} (fingerprint {manifest.fingerprint}), "
@@ -414,7 +413,7 @@ def find_bundle(scenario: Any, directory: str | Path | None = None) -> NetworkSo
     searched = []
     package = package_bundle_directory(scenario)
     if (package / MANIFEST_NAME).exists():
-        manifest = _read_manifest(package)
+        manifest = read_manifest(package)
         if manifest.scenario == name and manifest.fingerprint == fingerprint:
             return load_bundle(package, scenario)
         searched.append(f"{package}: the shipped bundle of scenario {manifest.scenario!r} is for fingerprint "
@@ -523,7 +522,7 @@ def _still_valid(directory: Path, scenario: Any, exclude: set[str]) -> set[str]:
     ``directory`` lists and whose bytes are still the ones it records (a run that trains some stages adds them
     to the bundle instead of dropping the others)."""
     try:
-        earlier = _read_manifest(directory)
+        earlier = read_manifest(directory)
     except (FileNotFoundError, ValueError):
         return set()
     if earlier.scenario != _scenario_name(scenario) or earlier.fingerprint != scenario_fingerprint(scenario):
@@ -538,84 +537,6 @@ def _still_valid(directory: Path, scenario: Any, exclude: set[str]) -> set[str]:
             continue  # missing or changed since: not carried over
         kept.add(name)
     return kept
-
-
-# ---- resolving a scenario, with its networks (the command line, the pytest plugin) ---------------------------
-def resolve_scenario(name: str, *, bundle: str | Path | None = None, **options) -> Any:
-    """``scenarios.get(name, **options)`` with its networks: the one resolver of every ``--scenario``.
-
-    Args:
-        name: a registered name, an installed entry point's, or ``package.module:attribute`` (a declaration or
-            a factory; see :func:`toolbox.scenarios.get`); the working directory is made importable for it.
-        bundle: an explicit bundle directory (``--bundle DIR``), attached to the scenario; it must match.
-        **options: passed to the scenario's factory.
-
-    Without ``bundle``, a scenario with network properties of its own finds its bundle on first use; any
-    other scenario gets the networks of the bundle :func:`find_bundle` finds, if there is one (a scenario
-    with no trained networks still resolves: it can be simulated unfiltered, or trained).
-
-    The networks are attached to the object ``scenarios.get`` caches, so the library functions that resolve
-    the same name later (``simulate``, ``run_study``, ...) get them too.
-
-    Raises:
-        ValueError: an unknown or malformed ``name``; a ``bundle`` of another scenario or declaration.
-    """
-    from toolbox import scenarios
-
-    if isinstance(name, str) and ":" in name:
-        importable_working_directory()
-    scenario = scenarios.get(name, **options)
-    if bundle is not None:
-        return attach_networks(scenario, load_bundle(bundle, scenario))
-    if not isinstance(_static(scenario, "networks"), ScenarioNetworks):
-        try:
-            attach_networks(scenario, find_bundle(scenario))
-        except BundleNotFoundError as error:
-            _NOT_FOUND[name] = str(error)
-        else:
-            _NOT_FOUND.pop(name, None)
-    return scenario
-
-
-def why_no_networks(name: str) -> str | None:
-    """Why :func:`resolve_scenario` of ``name`` attached no networks (the search's message: where it looked and how
-    to get them), or None if it found a bundle or was not asked; what the command line adds to an error about
-    missing networks."""
-    return _NOT_FOUND.get(name)
-
-
-def resolve_scenarios(names: Sequence[str], bundles: Sequence[str | Path] = ()) -> list[Any]:
-    """:func:`resolve_scenario` of each name, each bundle attached to the scenario its manifest names.
-
-    Args:
-        names: scenario spellings (e.g. the scenarios of ``toolbox regimes``).
-        bundles: bundle directories (``--bundle DIR``, once per scenario).
-
-    Raises:
-        ValueError: a bundle whose scenario none of ``names`` resolves to, or two bundles for one scenario;
-            see also :func:`load_bundle`.
-    """
-    resolved = [resolve_scenario(n) for n in names]
-    taken: dict[str, Path] = {}
-    for directory in map(Path, bundles):
-        wanted = _read_manifest(directory).scenario
-        matching = [sc for sc in resolved if sc.name == wanted]
-        if not matching:
-            raise ValueError(f"bundle {directory} is for scenario {wanted!r}, which is none of "
-                             f"{sorted({sc.name for sc in resolved})}")
-        if wanted in taken:
-            raise ValueError(f"two bundles for scenario {wanted!r}: {taken[wanted]} and {directory}")
-        taken[wanted] = directory
-        for sc in matching:
-            attach_networks(sc, load_bundle(directory, sc))
-    return resolved
-
-
-def scenario_from_arguments(args: argparse.Namespace, **options) -> Any:
-    """:func:`resolve_scenario` of ``args.scenario`` with ``args.bundle`` (None when the command has no
-    ``--bundle``): what every sub-command calls (the options come from
-    :func:`toolbox.scenario_options.add_scenario_arguments`)."""
-    return resolve_scenario(args.scenario, bundle=getattr(args, "bundle", None), **options)
 
 
 # ---- re-creating the shipped manifests ----------------------------------------------------------------------
