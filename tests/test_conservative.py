@@ -234,6 +234,29 @@ def test_counterexamples_enter_the_next_iteration_first(pursuit):
     assert off.counterexamples is None
 
 
+def test_train_value_runs_and_resumes_with_every_option(pursuit, tmp_path):
+    """train_value end to end with a bounded time-to-go value, the asymmetric loss and counterexample replay:
+    the checkpoint keeps the counterexample buffer, a rerun resumes from it, and V ≤ g_s holds."""
+    from toolbox.synthesis.value_iteration import train_value
+
+    _, sc = pursuit
+    settings = ValueIterationSettings(width=16, depth=2, fresh_states=32, broad_states=32, replay_states=32,
+                                      rollouts=2, rollout_horizon=3, fit_steps=2, batch_size=64, warmup_steps=2,
+                                      evaluate_every=1, evaluation_trials=4, max_iterations=2, gamma_mid_iteration=1,
+                                      gamma_end_iteration=2, value_head="softplus_margin", horizon_heads=3,
+                                      loss="asymmetric", over_weight=5.0, counterexample_replay=16)
+    ckpt = tmp_path / "v.pt"
+    result = train_value(sc, settings, checkpoint=ckpt, progress=False, log=lambda s: None)
+    assert isinstance(result.value, ConservativeValue) and result.iterations == 2
+    assert "counterexamples" in torch.load(ckpt, weights_only=True)
+    z = _states(sc, 128)
+    assert bool((result.value(z) <= shaped_margin(sc.margin(z, check=False))).all())
+    lines: list[str] = []
+    more = train_value(sc, dataclasses.replace(settings, max_iterations=3), checkpoint=ckpt, progress=False,
+                       log=lines.append)
+    assert more.iterations == 3 and lines[0].startswith("resumed")
+
+
 def test_build_value_head_count():
     spec = NetworkSpec(kind="value", features="belief_features", input_dim=3, output_dim=1, width=8, depth=1)
     feats = lambda z: z  # noqa: E731
