@@ -164,3 +164,4 @@ nav:
           - toolbox.synthesis.scripted_opponents: api/synthesis-scripted_opponents.md
           - toolbox.synthesis.oracle: api/synthesis-oracle.md
           - toolbox.synthesis.sign_errors: api/synthesis-sign_errors.md
+          - toolbox.synthesis.conservative: api/synthesis-conservative.md
