@@ -9,9 +9,10 @@ two comparisons side by side:
 * JIST against DirectCP at a reference δ (default 0.1): certified coverage 1−ε, and the rejection rates
   at equal coverage (δ_baseline).
 
-``make demo`` runs it with `DEMO` settings, which fit both shipped variants and both opponent models in
-under 10 minutes on 2 cores: with more than one worker, the regimes' studies run side by side, one per worker
-process (`_run_studies`); the results are those of one study after the other, bit for bit.
+``make demo`` runs it with `DEMO` settings: both shipped variants and both opponent models took 932 s of CPU
+(user + system, every process) in one measured run, so on 2 idle cores they are expected to take under 10 minutes.
+With more than one worker the regimes' studies run side by side, one per worker process (`_run_studies`); the
+results are those of one study after the other, bit for bit.
 """
 
 from __future__ import annotations
