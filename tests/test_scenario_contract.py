@@ -431,3 +431,24 @@ def test_a_declared_view_is_composed_by_the_declared_scenario():
         assert torch.equal(sc.ego_successors(z, u), sc.ego_successors(moved, u))
         assert torch.equal(sc.opponent_successors(z, cands[:, 0]), sc.opponent_successors(moved, cands[:, 0]))
     assert torch.equal(twin.successors(z, u, cands), noisy.successors(z, u, cands))
+
+
+@pytest.mark.parametrize("name", ["vehicle_pedestrian", "vehicle_pedestrian_narrow", "vehicle_pedestrian_noisy"])
+def test_a_shipped_declaration_carries_its_feature_maps_and_ego_candidates(name):
+    """The 18-D scenarios' declarations record the feature maps their networks read and their E(z): a
+    DeclaredScenario built from the declaration alone computes the same features, candidates and switch
+    decisions, bit for bit."""
+    from toolbox.scenarios.declaration import DeclaredScenario
+
+    sc = scenarios.get(name)
+    twin = DeclaredScenario(sc.declaration)
+    z = torch.as_tensor(sc.draw_prior(300, np.random.default_rng(7))[0], dtype=sc.dtype)
+    assert set(twin.FEATURES) == set(sc.FEATURES)
+    for features in sc.FEATURES:
+        assert torch.equal(sc.feature_function(features)(z), twin.feature_function(features)(z)), features
+    assert twin.task_candidate_index == sc.task_candidate_index
+    assert torch.equal(sc.ego_action_candidates(z), twin.ego_action_candidates(z))
+    u = sc.task_policy(z, check=False)
+    ours = make_filter(sc, "switch", level=0.1).filter(z, u)
+    theirs = make_filter(twin, "switch", level=0.1, value=sc.value, fallback_network=sc.fallback).filter(z, u)
+    assert torch.equal(ours.actions, theirs.actions)

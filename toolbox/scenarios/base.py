@@ -174,17 +174,31 @@ class InteractionScenario(abc.ABC):
     def declaration(self):
         """This scenario as a frozen :class:`~toolbox.scenarios.declaration.ScenarioDeclaration`: the system
         (dynamics and hypotheses), g, π_task, P_0, T, completion, the information view, and (where the
-        scenario has them) its ``layout``, ``draw_training_states``, parameters, ``version`` and ``presentation``; a
+        scenario has them) its ``layout``, ``draw_training_states``, parameters, ``version``, ``presentation``,
+        feature maps (:meth:`declared_features`) and E(z) (:meth:`declared_ego_candidates`); a
         :class:`~toolbox.scenarios.declaration.DeclaredScenario` built from it is an equivalent scenario."""
         from toolbox.scenarios.declaration import ScenarioDeclaration
 
+        ego_candidates, task_index = self.declared_ego_candidates()
         return ScenarioDeclaration(name=self.name, system=self.system, margin=self.margin_function,
                                    task_policy=self.task_policy_function, draw_prior=self.draw_prior,
                                    horizon=self.horizon, task_completed=self.task_completed,
                                    information_view=self.declared_view, layout=getattr(self, "layout", None),
                                    training_states=getattr(self, "draw_training_states", None),
                                    parameters=self.declared_parameters(), version=getattr(self, "version", None),
-                                   presentation=getattr(self, "presentation", None))
+                                   presentation=getattr(self, "presentation", None),
+                                   features=self.declared_features(), ego_candidates=ego_candidates,
+                                   task_candidate_index=task_index)
+
+    def declared_features(self):
+        """What :attr:`declaration` records as the feature maps (name -> CasADi Function of z), or None (the
+        declaration's defaults); a scenario whose networks read maps of its own returns them."""
+        return None
+
+    def declared_ego_candidates(self):
+        """What :attr:`declaration` records as E(z): ``(CasADi Function z -> (m_e × I), task column)``, or
+        ``(None, None)`` (the declaration's default grid)."""
+        return None, None
 
     def declared_parameters(self):
         """What :attr:`declaration` records as the frozen parameters (hashed by its fingerprint): the

@@ -160,6 +160,15 @@ class VehiclePedestrian(InteractionScenario):
     # ---- network inputs -------------------------------------------------------------------------
     FEATURES = ("belief_features", "physical_features", "inference_features")
 
+    def declared_features(self) -> dict[str, ca.Function]:
+        """The three feature maps the shipped networks read, as the declaration records them."""
+        return {name: build_value_features(self.parameters, physical_only=(name == "physical_features"),
+                                           inference=(name == "inference_features")) for name in self.FEATURES}
+
+    def declared_ego_candidates(self) -> tuple[ca.Function, int]:
+        """E(z) as the declaration records it: :meth:`ego_action_candidates_function` and the task's column."""
+        return self.ego_action_candidates_function(), self.task_candidate_index
+
     def feature_function(self, name: str):
         """The lowered feature Function ``name`` (one of ``FEATURES``): (…, 18) -> (…, d)."""
         if name not in self.FEATURES:

@@ -239,6 +239,11 @@ class VehiclePedestrianNoisy(VehiclePedestrian):
         """Not split: the noisy features read the position estimate, not the simulator's state."""
         return None
 
+    def declared_features(self) -> dict[str, ca.Function]:
+        """The noisy feature maps (they read the position estimate), as the declaration records them."""
+        return {name: build_noisy_features(self.parameters, physical_only=(name == "physical_features"),
+                                           inference=(name == "inference_features")) for name in self.FEATURES}
+
     def feature_function(self, name: str):
         if name not in self.FEATURES:
             raise ValueError(f"unknown feature set {name!r}; expected one of {self.FEATURES}")
