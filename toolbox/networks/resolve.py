@@ -16,18 +16,28 @@ from typing import Any
 
 from toolbox.networks.bundle import BundleNotFoundError, attach_networks, find_bundle, load_bundle, read_manifest
 from toolbox.scenario_options import importable_working_directory
-from toolbox.scenarios.networks import ScenarioNetworks
+from toolbox.scenarios.networks import NETWORK_NAMES, ScenarioNetworks
 
 __all__ = ["resolve_scenario", "resolve_scenarios", "scenario_from_arguments", "why_no_networks"]
 
 _NOT_FOUND: dict[str, str] = {}  # scenario spelling -> why resolve_scenario found no bundle for it
 
 
-def _networks_property(scenario: Any) -> Any:
+def _defines_networks(scenario: Any) -> bool:
+    """Whether the scenario's class defines network properties itself (e.g. the corridor's closed forms): it
+    takes no bundle unless one is passed explicitly."""
+    return any(_static(type(scenario), n) is not None for n in NETWORK_NAMES)
+
+
+def _static(obj: Any, name: str) -> Any:
     try:
-        return inspect.getattr_static(scenario, "networks")
+        return inspect.getattr_static(obj, name)
     except AttributeError:
         return None
+
+
+def _networks_property(scenario: Any) -> Any:
+    return _static(scenario, "networks")
 
 
 def resolve_scenario(name: str, *, bundle: str | Path | None = None, **options) -> Any:
@@ -39,8 +49,8 @@ def resolve_scenario(name: str, *, bundle: str | Path | None = None, **options) 
         bundle: an explicit bundle directory (``--bundle DIR``), attached to the scenario; it must match.
         **options: passed to the scenario's factory.
 
-    Without ``bundle``, a scenario with network properties of its own finds its bundle on first use; any
-    other scenario gets the networks of the bundle :func:`~toolbox.networks.bundle.find_bundle` finds, if there is one (a scenario
+    Without ``bundle``, a scenario with network properties of its own finds its bundle on first use (or, like
+    the corridor, computes its networks in closed form and takes no bundle); any other scenario gets the networks of the bundle :func:`~toolbox.networks.bundle.find_bundle` finds, if there is one (a scenario
     with no trained networks still resolves: it can be simulated unfiltered, or trained).
 
     The networks are attached to the object ``scenarios.get`` caches, so the library functions that resolve
@@ -56,7 +66,7 @@ def resolve_scenario(name: str, *, bundle: str | Path | None = None, **options) 
     scenario = scenarios.get(name, **options)
     if bundle is not None:
         return attach_networks(scenario, load_bundle(bundle, scenario))
-    if not isinstance(_networks_property(scenario), ScenarioNetworks):
+    if not isinstance(_networks_property(scenario), ScenarioNetworks) and not _defines_networks(scenario):
         try:
             attach_networks(scenario, find_bundle(scenario))
         except BundleNotFoundError as error:
