@@ -335,17 +335,22 @@ def test_the_scenario_layer_imports_no_networks():
     assert "toolbox.scenarios.vehicle_pedestrian -> toolbox.networks" not in contract
 
 
-def test_without_the_networks_layer_a_scenario_says_how_to_get_them():
-    """In a process that imported only the scenario layer, asking for a network names the missing import."""
+def test_without_the_networks_layer_a_scenario_finds_its_networks_through_the_entry_point():
+    """In a process that imported only the scenario layer, the first network asked for finds the bundle search
+    through the entry-point group (the scenario layer names no module above it); with the group empty, the
+    LookupError names the missing import."""
     code = ("import sys\n"
             "from toolbox.scenarios.vehicle_pedestrian import VehiclePedestrian\n"
+            "import toolbox.scenarios.networks as hook\n"
             "sc = VehiclePedestrian()\n"
             "assert not any(m.startswith('toolbox.networks') for m in sys.modules), 'networks imported'\n"
-            "try:\n    sc.value\nexcept LookupError as e:\n    print('LookupError:', e)\n"
-            "import toolbox.networks\n"
-            "print('loaded', type(sc.value).__name__)\n")
+            "if sys.argv[1] == 'empty':\n    hook.FINDER_ENTRY_POINTS = 'no.such.group'\n"
+            "try:\n    print('loaded', type(sc.value).__name__)\nexcept LookupError as e:\n    print('LookupError:', e)\n")
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr
-    assert "LookupError:" in out.stdout and "import toolbox.networks" in out.stdout
-    assert "loaded ValueNetwork" in out.stdout
+    found = subprocess.run([sys.executable, "-c", code, "installed"], env=env, capture_output=True, text=True,
+                           timeout=300)
+    assert found.returncode == 0, found.stderr
+    assert "loaded ValueNetwork" in found.stdout
+    empty = subprocess.run([sys.executable, "-c", code, "empty"], env=env, capture_output=True, text=True, timeout=300)
+    assert empty.returncode == 0, empty.stderr
+    assert "LookupError:" in empty.stdout and "import toolbox.networks" in empty.stdout

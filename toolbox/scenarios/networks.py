@@ -16,8 +16,9 @@ A scenario class with shipped networks (the vehicle–pedestrian family) declare
 read one :class:`ScenarioNetworks`; a declared scenario gets them from
 :func:`toolbox.networks.bundle.attach_networks`. Any process that uses networks imports the networks
 layer (``toolbox.filters``, ``toolbox.conformal``'s verification, the command line, ... all do), so the
-finder is registered before the first network is asked for; a process that imported only
-``toolbox.scenarios`` gets a LookupError that says so.
+finder is registered before the first network is asked for. A process that imported only
+``toolbox.scenarios`` finds the finder through the entry-point group :data:`FINDER_ENTRY_POINTS`, which
+the package's ``setup.cfg`` fills with the bundle search: the scenario layer names no module above it.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from typing import Any, Callable, Protocol, runtime_checkable
 import torch
 
 __all__ = ["NETWORK_NAMES", "NetworkSource", "NetworkFinder", "ScenarioNetworks", "register_network_finder",
-           "network_finder"]
+           "network_finder", "FINDER_ENTRY_POINTS"]
 
 NETWORK_NAMES: tuple[str, ...] = ("value", "fallback", "adversary", "inference_score", "inference_score_free",
                                   "physical_value", "physical_fallback")
@@ -72,8 +73,20 @@ def register_network_finder(finder: NetworkFinder) -> None:
     _FINDER[:] = [finder]
 
 
+FINDER_ENTRY_POINTS = "toolbox.network_finders"
+"""The entry-point group a finder is looked up in when none was registered in this process (the package
+registers its bundle search there, so a scenario finds its networks whatever was imported first)."""
+
+
 def network_finder() -> NetworkFinder | None:
-    """The registered finder, or None when the networks layer was not imported in this process."""
+    """The registered finder; else the first (by name) of the entry-point group :data:`FINDER_ENTRY_POINTS`,
+    loaded and registered; else None."""
+    if not _FINDER:
+        from importlib.metadata import entry_points
+
+        for entry in sorted(entry_points(group=FINDER_ENTRY_POINTS), key=lambda e: e.name):
+            register_network_finder(entry.load())  # loading it imports the networks layer, which registers it
+            break
     return _FINDER[0] if _FINDER else None
 
 
