@@ -295,27 +295,12 @@ class FeatureMaps(_ReadOnlyMapping):
     """
 
 
-class StateLayout(Mapping):
+class StateLayout(_ReadOnlyMapping):
     """Named slices of z, read-only (and picklable): ``layout["ego"]`` is a ``slice``.
 
     Args:
         parts: a mapping from part names to slices.
     """
-
-    def __init__(self, parts: Mapping[str, slice]) -> None:
-        self._parts = dict(parts)
-
-    def __getitem__(self, key: str) -> slice:
-        return self._parts[key]
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(self._parts)
-
-    def __len__(self) -> int:
-        return len(self._parts)
-
-    def __repr__(self) -> str:
-        return f"StateLayout({self._parts!r})"
 
 
 class DeclaredScenario(InteractionScenario):
