@@ -259,9 +259,10 @@ def _add_simulate_command(sub: argparse._SubParsersAction) -> None:
 
 def _add_train_command(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train every network a scenario supports, from a seed (resumable)")
-    p.add_argument("--preset", choices=("full", "smoke", "short"), default="full",
-                   help="full: the shipped networks (about 75 min on 2 cores); smoke: every stage in minutes; "
-                        "short: about 20 min on one core")
+    p.add_argument("--preset", choices=("full", "smoke", "short", "conservative"), default="full",
+                   help="full: the second release's settings (about 75 min on 2 cores); conservative: full with an "
+                        "asymmetric loss near V = 0 and counterexample replay in the value (the third release's "
+                        "value networks); smoke: every stage in minutes; short: about 20 min on one core")
     p.add_argument("--scenario", default="vehicle_pedestrian",
                    help="a registered name or package.module:attribute (a declaration or a factory; default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="seeds every stage (default: %(default)s)")

@@ -24,7 +24,7 @@ from toolbox.synthesis.inference_score import InferenceScoreSettings
 from toolbox.synthesis.policies import AdversarySettings, FallbackSettings
 from toolbox.synthesis.value_iteration import ValueIterationSettings
 
-__all__ = ["TrainingPreset", "FULL", "SMOKE", "SHORT", "PRESETS"]
+__all__ = ["TrainingPreset", "FULL", "SMOKE", "SHORT", "CONSERVATIVE", "PRESETS"]
 
 _ITERATION_COUNTS = ("max_iterations", "gamma_mid_iteration", "gamma_end_iteration")
 # the stages that read one value's shaped margin: they must agree on its cap c
@@ -211,4 +211,12 @@ SHORT = FULL.derive(
     adversary_br=BestResponseSettings(),  # short was never given a best-response budget of its own
 )
 
-PRESETS: dict[str, TrainingPreset] = {p.name: p for p in (FULL, SMOKE, SHORT)}
+# the third release's networks: full, with the two conservative options of issue 21 that keep V a plain MLP
+# (so it keeps its interval bounds, export and early exit), chosen on the oracle games
+# (examples/conservative_ablation.py): an asymmetric loss near V = 0 and counterexample replay
+CONSERVATIVE = FULL.derive(
+    "conservative", "full, with an asymmetric loss near V = 0 and counterexample replay in the BeliefSF value",
+    value={"loss": "asymmetric", "over_weight": 10.0, "asymmetric_band": 0.25, "counterexample_replay": 256},
+)
+
+PRESETS: dict[str, TrainingPreset] = {p.name: p for p in (FULL, SMOKE, SHORT, CONSERVATIVE)}

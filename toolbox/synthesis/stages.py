@@ -67,7 +67,8 @@ class Stage:
 
 def _value_stage(run: "TrainingRun", stage: Stage, networks: dict) -> tuple[torch.nn.Module, dict]:
     run.check_checkpoint(stage)
-    r = train_value(run.scenario, stage.settings, checkpoint=run.work / f"{stage.name}.ckpt", progress=run.progress)
+    r = train_value(run.scenario, stage.settings, checkpoint=run.work / f"{stage.name}.ckpt", progress=run.progress,
+                    candidates_dir=run.work / f"{stage.name}.candidates")
     best = max(r.history, key=lambda h: h["score"]) if r.history else {}  # the checkpoint returned
     return r.value, {"best_heldout": best, "best_score": r.best_score, "iterations": r.iterations,
                      "stopped_by": r.stopped_by, "bellman_targets": r.targets, "history": r.history}

@@ -501,14 +501,23 @@ def _conservative_loss(value: ValueNetwork, states: torch.Tensor, y: torch.Tenso
     return value_loss(prediction, y, settings)
 
 
-def _evaluate(learner: _Learner, scenario, bound, held_out, log: Callable[[str], None], **fields) -> None:
+def _evaluate(learner: _Learner, scenario, bound, held_out, log: Callable[[str], None],
+              candidates: Path | None = None, **fields) -> None:
     """Score V on the held-out starts, log it into the history, and keep V's weights if they score best
-    (at the ``final`` evaluation also if nothing was kept yet)."""
+    (at the ``final`` evaluation also if nothing was kept yet). With ``candidates``, V's weights are also
+    written there as ``iteration_NNNNN.safetensors`` (with the held-out metrics), for a later selection."""
     counters = learner.counters
     metrics = evaluate_deployed(scenario, learner.value, bound, held_out)
     metrics.update(iteration=counters["iteration"], elapsed_s=round(counters["elapsed_s"], 1), **fields)
     counters["history"].append(metrics)
     log(json.dumps(metrics))
+    if candidates is not None:
+        from safetensors.torch import save_file
+
+        candidates.mkdir(parents=True, exist_ok=True)
+        weights = {k: v.detach().contiguous() for k, v in learner.value.state_dict().items()}
+        save_file(weights, str(candidates / f"iteration_{counters['iteration']:05d}.safetensors"),
+                  metadata={"toolbox": json.dumps(metrics)})
     if metrics["score"] > counters["best_score"] or (fields.get("final") and learner.best_weights is None):
         counters["best_score"] = metrics["score"]
         learner.keep_best()
@@ -521,6 +530,7 @@ def train_value(
     checkpoint: str | Path | None = None,
     progress: bool = True,
     log: Callable[[str], None] = print,
+    candidates_dir: str | Path | None = None,
 ) -> ValueIterationResult:
     """Learn V by minimax fitted value iteration; resumes from ``checkpoint`` if it exists.
 
@@ -533,6 +543,8 @@ def train_value(
         checkpoint: a file to resume from and save to, or None.
         progress: a progress bar.
         log: where the evaluation lines go.
+        candidates_dir: a directory that receives V's weights at every held-out evaluation (the candidates of
+            :func:`toolbox.synthesis.selection.select_value`), or None.
 
     Returns:
         The network with the best held-out score seen (evaluated every ``evaluate_every`` iterations on
@@ -552,6 +564,7 @@ def train_value(
         if settings.separable_features and not needs_conservative_network(settings) else None
     held_out = scenario.sample_initial_states(settings.evaluation_trials, generator(settings.seed, "value_heldout"))
     ckpt = Path(checkpoint) if checkpoint else None
+    cands = Path(candidates_dir) if candidates_dir else None
     if ckpt is not None and ckpt.exists():
         learner.resume(ckpt, settings)
         log(f"resumed from {ckpt} at iteration {learner.counters['iteration']} "
@@ -582,7 +595,7 @@ def train_value(
         bar.update(1)
         bar.set_postfix(loss=f"{loss:.4f}", gamma=f"{gamma:.3f}", s=f"{counters['elapsed_s']:.0f}", refresh=False)
         if counters["iteration"] % settings.evaluate_every == 0:
-            _evaluate(learner, scenario, bound, held_out, log, gamma=gamma, loss=loss)
+            _evaluate(learner, scenario, bound, held_out, log, cands, gamma=gamma, loss=loss)
         if ckpt is not None and now - last_ckpt > settings.checkpoint_every_s:
             learner.save(ckpt)
             last_ckpt = now
@@ -590,7 +603,7 @@ def train_value(
         log(f"value iteration ({settings.features}): the time cap of {settings.time_budget_s:g} s stopped the run at "
             f"iteration {counters['iteration']} of {settings.max_iterations}")
     bar.close()
-    _evaluate(learner, scenario, bound, held_out, log, final=True)
+    _evaluate(learner, scenario, bound, held_out, log, cands, final=True)
     if ckpt is not None:
         learner.save(ckpt)
     assert learner.best_weights is not None  # kept by the final evaluation at the latest
