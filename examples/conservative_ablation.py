@@ -42,6 +42,7 @@ VARIANTS: dict[str, dict] = {
     "expectile": {"loss": "asymmetric", "over_weight": 10.0, "asymmetric_band": 0.25},
     "ensemble": {"value_heads": 5},
     "counterexamples": {"counterexample_replay": 256},
+    "refine": {"refine_steps": 3},
 }
 """The single options; ``"half"``, ``"T"`` and ``"copies"`` are resolved per run: half the iterations, the game's
 horizon, and a target copy every min(100, steps / (1.6 T)) Adam steps (at least 1.6 T copies: the k-step head needs

@@ -17,6 +17,10 @@ Each option is off by default (today's value iteration, bit for bit) and switche
 * ``counterexample_replay=n``: states whose V_target ≥ 0 while their Bellman target is < 0 (Bellman-inconsistent,
   the optimistic kind) are kept in a buffer and n of them enter each iteration's data first
   (:func:`bellman_inconsistent`).
+* ``refine_steps=s``: opponent refinement in the targets near the boundary (:func:`refine_targets`): the minimum
+  over each plausible box is searched by ``s`` sign-gradient steps (:func:`~toolbox.filters.refinement.refine_worst`,
+  the filters' refinement) for the best ego candidates, so a worst case inside a box, below every vertex,
+  lowers the target.
 """
 
 from __future__ import annotations
@@ -25,14 +29,15 @@ from typing import TYPE_CHECKING, Callable
 
 import torch
 
-from toolbox.filters.maxmin import ego_candidates
+from toolbox.filters.maxmin import ego_candidates, minimax_grid
+from toolbox.filters.refinement import refine_worst
 from toolbox.networks.modules import NetworkSpec, ValueNetwork
 
 if TYPE_CHECKING:
     from toolbox.synthesis.value_iteration import ValueIterationSettings
 
 __all__ = ["VALUE_HEADS", "LOSSES", "ConservativeValue", "needs_conservative_network", "build_value",
-           "value_loss", "horizon_targets", "bellman_inconsistent"]
+           "value_loss", "horizon_targets", "bellman_inconsistent", "refine_targets"]
 
 VALUE_HEADS = ("free", "min_margin", "softplus_margin")
 """The value heads: ``free`` (V = raw, today's), ``min_margin`` (min(raw, g_s)), ``softplus_margin``
@@ -197,3 +202,41 @@ def bellman_inconsistent(value_at: torch.Tensor, target: torch.Tensor) -> torch.
     if target.ndim == 2:
         target = target[:, -1]
     return (value_at >= 0) & (target < 0)
+
+
+@torch.no_grad()
+def refine_targets(scenario, value_target, bound, states: torch.Tensor, y: torch.Tensor, gamma: float,
+                   settings: "ValueIterationSettings") -> torch.Tensor:
+    """The targets ``y`` (B,) lowered where opponent refinement finds a lower worst case, near the boundary.
+
+    At the states with |y| < ``refine_band`` × ``margin_cap``, the ``refine_top`` ego candidates with the highest
+    worst case over the bound's finite candidates are refined: each plausible box's minimum of
+    V_target(F(z, u_e, ·)) is searched by ``refine_steps`` sign-gradient steps from its worst vertex. The max–min
+    is then the max of the refined worst cases and the best worst case of the other candidates (still a value
+    attained in the bound), and the target is recomputed from it; a target is only ever lowered (the minimum of
+    the old and the refined one). A row where V was NaN at a refined point keeps its target.
+
+    Returns:
+        The refined targets (B,) (``y`` itself where nothing is near the boundary).
+    """
+    from toolbox.synthesis.value_iteration import shaped_margin
+
+    near = (y.abs() < settings.refine_band * settings.margin_cap).nonzero(as_tuple=True)[0]
+    if near.numel() == 0:
+        return y
+    z = states[near]
+    ego = ego_candidates(scenario, z)
+    worst = minimax_grid(scenario, value_target, bound, z, ego, chunk_rows=settings.chunk_rows).worst_case  # (R, I)
+    top = worst.topk(min(settings.refine_top, worst.shape[1]), dim=1)
+    arange = torch.arange(z.shape[0], device=z.device)
+    refined = []
+    for j in range(top.indices.shape[1]):
+        r = refine_worst(scenario, value_target, bound, z, ego[arange, top.indices[:, j]], steps=settings.refine_steps)
+        refined.append(torch.where(r.nan, top.values[:, j], torch.minimum(r.value, top.values[:, j])))
+    rest = worst.scatter(1, top.indices, float("-inf")).amax(dim=1)
+    maxmin = torch.maximum(torch.stack(refined, dim=1).amax(dim=1), rest)
+    g_s = shaped_margin(scenario.margin(z, check=False), settings.margin_cap)
+    y_near = (1.0 - gamma) * g_s + gamma * torch.minimum(g_s, maxmin.to(g_s.dtype))
+    out = y.clone()
+    out[near] = torch.minimum(y[near], y_near.to(y.dtype))
+    return out

@@ -35,7 +35,7 @@ from toolbox.scenarios.base import InteractionScenario, box_vertices_and_centre
 from toolbox.scenarios.capabilities import Trainable, require
 from toolbox.synthesis.scripted_opponents import LEAD_PURSUIT_MODES, scripted_opponents, use_lead_pursuit
 from toolbox.synthesis.conservative import (ConservativeValue, bellman_inconsistent, build_value, horizon_targets,
-                                            needs_conservative_network, value_loss)
+                                            needs_conservative_network, refine_targets, value_loss)
 
 __all__ = ["ValueIterationSettings", "ValueIterationResult", "train_value", "shaped_margin", "bellman_targets",
            "evaluate_deployed", "collect_rollouts", "sample_replay"]
@@ -98,6 +98,11 @@ class ValueIterationSettings:
         counterexample_replay: Bellman-inconsistent states (V_target ≥ 0, target < 0) replayed first per
             iteration; 0: off.
         counterexample_capacity: states kept in the counterexample buffer.
+        refine_steps: opponent refinement in the targets (:func:`~toolbox.synthesis.conservative.refine_targets`):
+            sign-gradient steps per plausible box for the ``refine_top`` best ego candidates of each state whose
+            target is within ``refine_band`` × ``margin_cap`` of 0; 0: off (the box vertices and centres only).
+        refine_top: ego candidates refined per state (≥ 1).
+        refine_band: where refinement runs, as a fraction of ``margin_cap``.
     """
 
     features: str = "belief_features"
@@ -142,6 +147,9 @@ class ValueIterationSettings:
     asymmetric_band: float | None = None
     counterexample_replay: int = 0
     counterexample_capacity: int = 50_000
+    refine_steps: int = 0
+    refine_top: int = 2
+    refine_band: float = 0.25
 
     def __post_init__(self) -> None:
         if self.bound not in ("inferred", "full"):
@@ -187,12 +195,19 @@ class ValueIterationSettings:
             raise ValueError(f"asymmetric_band must be positive and finite or None, got {self.asymmetric_band}")
         check_nonnegative_int(self.counterexample_replay, "counterexample_replay")
         check_positive_int(self.counterexample_capacity, "counterexample_capacity")
+        check_nonnegative_int(self.refine_steps, "refine_steps")
+        check_positive_int(self.refine_top, "refine_top")
+        if not (math.isfinite(self.refine_band) and self.refine_band > 0):
+            raise ValueError(f"refine_band must be positive and finite, got {self.refine_band}")
+        if self.refine_steps > 0 and self.horizon_heads > 0:
+            raise ValueError("refine_steps > 0 refines the discounted target; it cannot be combined with horizon_heads")
 
     @property
     def conservative(self) -> bool:
         """Whether any option of :mod:`toolbox.synthesis.conservative` is on."""
         return (self.value_head != "free" or self.value_heads > 1 or self.horizon_heads > 0
-                or self.undiscounted_from_iteration is not None or self.loss != "mse" or self.counterexample_replay > 0)
+                or self.undiscounted_from_iteration is not None or self.loss != "mse" or self.counterexample_replay > 0
+                or self.refine_steps > 0)
 
     def gamma(self, iteration: int) -> float:
         """γ of the (0-based) iteration ``iteration``: start → mid at ``gamma_mid_iteration`` → end at
@@ -487,6 +502,8 @@ def _iteration_data(learner: _Learner, scenario, trainable: Trainable, bound, se
                                      settings.margin_cap)
     learner.replay = torch.cat([learner.replay, roll_z])[-settings.replay_capacity:]
     states, y = torch.cat([roll_z, fresh]), torch.cat([roll_y, fresh_y])
+    if settings.refine_steps > 0:
+        y = refine_targets(scenario, target, bound, states, y, gamma, settings)
     if settings.counterexample_replay > 0:
         bad = states[bellman_inconsistent(target(states), y)]
         old = learner.counterexamples if learner.counterexamples is not None else bad[:0]
