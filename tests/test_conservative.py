@@ -323,3 +323,34 @@ def test_chosen_combination_meets_the_targets(name):
     assert _meets(p0, band), f"P_0 {p0}; band {band}"
     biased_p0, biased_band = measure(lambda z: net(z.float()).double() + 0.5)
     assert not _meets(biased_p0, biased_band), f"P_0 {biased_p0}; band {biased_band}"
+
+
+@pytest.mark.parametrize("name", ["vehicle_pedestrian", "corridor"])
+def test_opponent_refinement_only_lowers_targets_and_only_in_the_band(name, monkeypatch):
+    """refine_targets never raises a target; where the refined worst case is lower (here forced by a refinement
+    that finds 0.3 below every candidate's vertex minimum) it lowers exactly the targets within the band."""
+    import numpy as np
+
+    from toolbox import scenarios
+    from toolbox.synthesis import conservative
+    from toolbox.synthesis.value_iteration import ValueIterationSettings, bellman_targets
+
+    sc = scenarios.get(name)
+    z = sc.sample_initial_states(256, np.random.default_rng(1)).states
+    bound = sc.inferred_bound()
+    y, _ = bellman_targets(sc, sc.value, bound, z, 0.99, 32768)
+    settings = ValueIterationSettings(refine_steps=2, refine_top=1)
+    same = conservative.refine_targets(sc, sc.value, bound, z, y, 0.99, settings)
+    assert (same <= y).all()
+    real = conservative.refine_worst
+
+    def lower(*args, **kwargs):
+        r = real(*args, **kwargs)
+        return type(r)(value=r.value - 0.3, opponent=r.opponent, box=r.box, fraction=r.fraction, nan=r.nan)
+
+    monkeypatch.setattr(conservative, "refine_worst", lower)
+    forced = conservative.refine_targets(sc, sc.value, bound, z, y, 0.99, settings)
+    near = y.abs() < settings.refine_band * settings.margin_cap
+    assert near.any()
+    assert torch.equal(forced[~near], y[~near])
+    assert (forced <= y).all() and (forced[near] < y[near]).any()
