@@ -81,7 +81,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
             extra = ("inference_score_free",)
         elif "inference_score_free" not in stages:
             stages = stages + ("inference_score_free",)
-    preset = PRESETS[args.preset].with_overrides(width=args.width, depth=args.depth, budget_scale=args.budget_scale)
+    preset = PRESETS[args.preset].with_overrides(width=args.width, depth=args.depth, budget_scale=args.budget_scale,
+                                                time_cap=args.time_cap)
     metrics = train_all(preset=preset, seed=args.seed, work_dir=args.work_dir, out_dir=out, stages=stages,
                         extra_stages=extra, progress=not args.no_progress, require_clean=args.ship,
                         scenario=args.scenario)
@@ -270,6 +271,9 @@ def _add_train_command(sub: argparse._SubParsersAction) -> None:
                    help="hidden width of every trained network (default: the preset's)")
     p.add_argument("--depth", type=_positive_int, default=None,
                    help="hidden layers of every trained network (default: the preset's)")
+    p.add_argument("--time-cap", type=_positive_float, default=None, metavar="SECONDS",
+                   help="every stage's wall-clock cap, in seconds (the iterations and γ schedule are unchanged: a "
+                        "value stage resumes its checkpoint under another cap); default: the preset's")
     p.add_argument("--budget-scale", type=_positive_float, default=None, metavar="S",
                    help="multiply every stage's budget by S: the wall-clock caps, and value iteration's "
                         "iterations with its γ schedule (default: the preset's)")

@@ -153,8 +153,24 @@ class TrainingRun:
             raise self._refused(str(path))
         return True
 
+    def checkpoint_key(self, stage: Stage) -> str:
+        """The key a stage's checkpoint must carry: :meth:`key` without the wall-clock caps (``time_budget_s``
+        and the ``time_cap`` override), which only stop a run early (γ is scheduled by iteration), so a run can
+        resume its checkpoint with a longer cap."""
+        settings = stage.settings
+        if "time_budget_s" in {f.name for f in dataclasses.fields(settings)}:
+            settings = dataclasses.replace(settings, time_budget_s=1.0)
+        overrides = {k: v for k, v in self.preset.overrides if k != "time_cap"}
+        return stage_key(stage.name, self.preset.name, settings, self.seed, self.scenario, {},
+                         fingerprint=self.fingerprint, overrides=overrides, features=self._features_of(stage))
+
+    def _features_of(self, stage: Stage) -> dict[str, str]:
+        if stage.name not in self._feature_hashes:
+            self._feature_hashes[stage.name] = feature_hashes(self.trainable, stage.features)
+        return self._feature_hashes[stage.name]
+
     def check_checkpoint(self, stage: Stage) -> None:
-        key = self.key(stage, {})  # only the value stages, which have no inputs, checkpoint
+        key = self.checkpoint_key(stage)  # only the value stages, which have no inputs, checkpoint
         ckpt, sidecar = self.work / f"{stage.name}.ckpt", self.work / f"{stage.name}.ckpt.key"
         if ckpt.exists() and (not sidecar.exists() or sidecar.read_text().strip() != key):
             raise self._refused(f"checkpoint {ckpt}")

@@ -100,7 +100,7 @@ class TrainingPreset:
                                             for k in self._stage_settings()})
 
     def with_overrides(self, *, seed: int | None = None, width: int | None = None, depth: int | None = None,
-                       budget_scale: float | None = None) -> "TrainingPreset":
+                       budget_scale: float | None = None, time_cap: float | None = None) -> "TrainingPreset":
         """This preset with the usual command-line overrides applied to every stage (None: unchanged).
 
         The preset keeps its name; the width, depth and budget scale are recorded in :attr:`overrides`, and the
@@ -113,6 +113,9 @@ class TrainingPreset:
             budget_scale: multiplies every stage's budget: each wall-clock cap ``time_budget_s`` (h_L has none:
                 its N is fixed), and value iteration's iterations with its γ schedule (``max_iterations``,
                 ``gamma_mid_iteration``, ``gamma_end_iteration``, rounded; at least one iteration).
+            time_cap: sets every stage's wall-clock cap ``time_budget_s`` (s), after ``budget_scale``; the
+                iterations and γ schedule are unchanged, so it only lets a run go on longer (or stop earlier) on
+                a slower (or faster) machine, and a value stage's checkpoint resumes under another cap.
 
         Raises:
             ValueError: a width or depth that is not a positive integer, or a scale that is not positive
@@ -126,6 +129,9 @@ class TrainingPreset:
         if budget_scale is not None and not (isinstance(budget_scale, (int, float)) and math.isfinite(budget_scale)
                                              and budget_scale > 0):
             raise ValueError(f"budget_scale must be positive and finite, got {budget_scale!r}")
+        if time_cap is not None and not (isinstance(time_cap, (int, float)) and math.isfinite(time_cap)
+                                         and time_cap > 0):
+            raise ValueError(f"time_cap must be positive and finite (seconds), got {time_cap!r}")
         changes = {}
         for k in self._stage_settings():
             settings = getattr(preset, k)
@@ -139,8 +145,10 @@ class TrainingPreset:
                         update[count] = int(round(getattr(settings, count) * budget_scale))
                 if "max_iterations" in names:
                     update["max_iterations"] = max(1, update["max_iterations"])
+            if time_cap is not None and "time_budget_s" in names:
+                update["time_budget_s"] = float(time_cap)
             changes[k] = dataclasses.replace(settings, **update)
-        given = {"width": width, "depth": depth, "budget_scale": budget_scale}
+        given = {"width": width, "depth": depth, "budget_scale": budget_scale, "time_cap": time_cap}
         recorded = {**dict(self.overrides), **{k: v for k, v in given.items() if v is not None}}
         if budget_scale is not None and "budget_scale" in dict(self.overrides):  # scales compose
             recorded["budget_scale"] = dict(self.overrides)["budget_scale"] * budget_scale
