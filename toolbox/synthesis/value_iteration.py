@@ -29,11 +29,12 @@ import torch
 
 from toolbox.checks import check_nonnegative_int, check_positive_int
 from toolbox.streams import generator, torch_seed
-from toolbox.filters.maxmin import ego_candidates, minimax_grid, task_candidate_index
+from toolbox.filters.maxmin import ego_candidates, minimax_grid
 from toolbox.networks.modules import NetworkSpec, ValueNetwork
 from toolbox.scenarios.base import InteractionScenario, box_vertices_and_centre
 from toolbox.scenarios.capabilities import Trainable, require
 from toolbox.synthesis.scripted_opponents import LEAD_PURSUIT_MODES, scripted_opponents, use_lead_pursuit
+from toolbox.synthesis.targets import batch_targets, rollout_step
 from toolbox.synthesis.conservative import (ConservativeValue, bellman_inconsistent, build_value, horizon_targets,
                                             needs_conservative_network, value_loss)
 
@@ -251,15 +252,16 @@ def bellman_targets(scenario, value_target, bound, states, gamma: float, chunk_r
 
 @torch.no_grad()
 def collect_rollouts(scenario, value_target, bound, settings, rng: np.random.Generator, gamma: float,
-                      torch_gen: torch.Generator, separable=None):
+                      torch_gen: torch.Generator, separable=None, *, fast: bool = True):
     """Closed-loop states of the current switch filter (δ = 0, greedy minimax fallback) and variants.
 
     Ego modes per trajectory: filter 50 %, fallback only 25 %, task with random grid actions 25 %.
     Opponents: a scripted league member (share ``league_fraction``: lead pursuit or a constant plan),
     else greedy on Û (then projected into A*), greedy on A*, nominal, random vertex.
     Only the trajectories still alive (g ≥ −``margin_cap``: not where g_s has saturated; not complete) are
-    stepped and get Bellman targets. Returns the visited states and their Bellman targets (the grid is computed
-    anyway).
+    stepped and get Bellman targets. Returns the visited states and their Bellman targets. ``fast``: each step by
+    :func:`~toolbox.synthesis.targets.rollout_step`'s pruned search (the same numbers as the full grid, bit for
+    bit), else by the full grid.
     """
     n = settings.rollouts
     init = scenario.sample_initial_states(n, rng)
@@ -276,23 +278,15 @@ def collect_rollouts(scenario, value_target, bound, settings, rng: np.random.Gen
         live = alive.nonzero(as_tuple=True)[0]
         zl, tl = z[live], theta[live]
         m = live.shape[0]
-        y, grid = bellman_targets(scenario, value_target, bound, zl, gamma, settings.chunk_rows, separable,
-                                  settings.margin_cap)
+        ego = ego_candidates(scenario, zl)
+        rand = torch.randint(0, ego.shape[1], (n,), generator=torch_gen, device=z.device)[live]
+        y, u_e, greedy_u = rollout_step(scenario, value_target, bound, zl, ego,
+                                        shaped_margin(scenario.margin(zl, check=False), settings.margin_cap), gamma,
+                                        settings.chunk_rows, separable, (ego_mode[live], opp_mode[live], rand),
+                                        fast=fast)
         visited.append(zl)
         targets.append(y)
-        worst = grid.worst_case  # (m, I)
-        I = worst.shape[1]
-        task_index = task_candidate_index(scenario, I)  # the task action's column in the candidate list
-        best = worst.argmax(dim=1)
-        keep_task = worst[:, task_index] >= 0
-        filt = torch.where(keep_task, torch.full_like(best, task_index), best)
-        rand = torch.randint(0, I, (n,), generator=torch_gen, device=z.device)[live]
-        mode = ego_mode[live]
-        ego_index = torch.where(mode == 0, filt, torch.where(mode == 1, best, rand))
         rows = torch.arange(m, device=z.device)
-        u_e = grid.ego_candidates[rows, ego_index]
-        # opponents
-        greedy_u = grid.opponent_candidates[rows, grid.table[rows, ego_index].argmin(dim=1)]
         low, high = scenario.true_type_box(zl, tl)
         corners = box_vertices_and_centre(low, high)
         succ = scenario.successors(zl, u_e, corners, check=False)
@@ -483,8 +477,8 @@ def _iteration_data(learner: _Learner, scenario, trainable: Trainable, bound, se
         roll_y = horizon_targets(scenario, target, bound, roll_z, settings.chunk_rows, settings.margin_cap)
         fresh_y = horizon_targets(scenario, target, bound, fresh, settings.chunk_rows, settings.margin_cap)
     else:
-        fresh_y, _ = bellman_targets(scenario, target, bound, fresh, gamma, settings.chunk_rows, separable,
-                                     settings.margin_cap)
+        fresh_y = batch_targets(scenario, target, bound, fresh, gamma, settings.chunk_rows, separable,
+                                settings.margin_cap)  # bellman_targets' numbers, by the pruned search
     learner.replay = torch.cat([learner.replay, roll_z])[-settings.replay_capacity:]
     states, y = torch.cat([roll_z, fresh]), torch.cat([roll_y, fresh_y])
     if settings.counterexample_replay > 0:
