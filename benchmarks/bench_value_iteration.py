@@ -1,86 +1,111 @@
-"""Bellman targets per second of value iteration, before and after issue 9's speed-ups, side by side.
+"""Bellman targets per second of value iteration: the full grid ("before") against the pruned search of
+:mod:`toolbox.synthesis.targets` ("after", what training runs), side by side, with the same numbers.
 
-Run: ``python benchmarks/bench_value_iteration.py`` (add ``--states 512 --rollouts 8`` for a quick run).
+Run: ``python benchmarks/bench_value_iteration.py --threads 1,2`` (add ``--states 512 --rollouts 8`` for a
+quick run).
 
-Two measurements on the shipped V (as the target network), each mode alternated with the others in this one
-run so that they share the machine's load; the median of ``--repeats`` is reported:
+Two measurements on the shipped V (as the target network) with its separable features, as training runs them;
+the modes alternate within each repeat so that they share the machine's load, and the median of ``--repeats``
+is reported:
 
-1. **targets on a batch** (``bellman_targets`` on P_0 states): the whole feature map per (ego, opponent) pair
-   ("before") against the features that read only the opponent/belief part evaluated once per opponent
-   candidate ("separable");
-2. **collected rollouts** (``collect_rollouts``, the on-policy data of each iteration, which steps only the
-   live rows): the whole feature map per pair ("before") against separable features ("after"). Targets/s
-   counts the targets the iteration keeps (states of live trajectories). (Issue 9's other speed-up, stepping
-   only the live rows, is no longer an option; its measurement is in docs/results.md.)
+1. **targets on a batch** (fresh P_0 states, as the iteration's fresh/wide/replay batch): ``bellman_targets``
+   (every entry of the grid) against :func:`~toolbox.synthesis.targets.batch_targets` (the pruned search);
+2. **collected rollouts** (``collect_rollouts``, the on-policy data of each iteration, league on as in
+   training): ``fast=False`` (every step's full grid) against ``fast=True``. Targets/s counts the targets the
+   iteration keeps (states of live trajectories).
 
-With ``--threads 1,2`` each mode also runs with 2 torch threads. Times are wall seconds.
+Every repeat checks that "after" equals "before" bit for bit (and stops if not). The V evaluations of the grid
+and of the search are printed for the batch. Times are wall seconds; ``--threads`` sets torch's threads.
 """
 
 import argparse
 import statistics
 import time
-from dataclasses import replace
 
 import numpy as np
 import torch
 
 from toolbox import scenarios
+from toolbox.filters.maxmin import ego_candidates
 from toolbox.streams import generator
-from toolbox.synthesis.value_iteration import ValueIterationSettings, collect_rollouts, bellman_targets
+from toolbox.synthesis.targets import batch_targets, pruned_targets
+from toolbox.synthesis.value_iteration import ValueIterationSettings, bellman_targets, collect_rollouts, shaped_margin
+
+
+def _modes(sc, states, separable, settings):
+    target, bound, rows = sc.value, sc.inferred_bound(), settings.chunk_rows
+
+    def rollouts(fast):
+        return collect_rollouts(sc, target, bound, settings, generator(0, "value_data"), 0.99,
+                                torch.Generator().manual_seed(0), separable, fast=fast)
+
+    return {
+        "batch/before": lambda: (states, bellman_targets(sc, target, bound, states, 0.99, rows, separable)[0]),
+        "batch/after": lambda: (states, batch_targets(sc, target, bound, states, 0.99, rows, separable)),
+        "rollouts/before": lambda: rollouts(False),
+        "rollouts/after": lambda: rollouts(True),
+    }
+
+
+def _evaluations(sc, states, separable, chunk_rows):
+    ego = ego_candidates(sc, states)
+    g_s = shaped_margin(sc.margin(states, check=False))
+    found = pruned_targets(sc, sc.value, sc.inferred_bound(), states, ego, g_s, 0.99, chunk_rows, separable)
+    full = int(sc.inferred_bound().candidates(states)[1].sum()) * ego.shape[1]
+    return full, found.evaluations
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", default="vehicle_pedestrian")
-    parser.add_argument("--states", type=int, default=2048, help="P_0 states of measurement 1")
+    parser.add_argument("--states", type=int, default=4096, help="P_0 states of measurement 1 (an iteration's batch)")
     parser.add_argument("--rollouts", type=int, default=32, help="trajectories of measurement 2 (the full preset's)")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", default="1", help="comma-separated torch thread counts, e.g. 1,2")
     args = parser.parse_args()
     sc = scenarios.get(args.scenario)
-    target, bound = sc.value, sc.inferred_bound()
     separable = sc.separable_features("belief_features")
     if separable is None:
-        raise SystemExit(f"scenario {args.scenario!r} declares no separable features")
+        raise SystemExit(f"scenario {args.scenario!r} declares no separable features (training then runs the full "
+                         "grid: nothing to compare)")
     states = sc.sample_initial_states(args.states, np.random.default_rng(0)).states
     threads = [int(t) for t in args.threads.split(",")]
+    settings = ValueIterationSettings(rollouts=args.rollouts)
+    modes = _modes(sc, states, separable, settings)
     print(f"scenario {args.scenario}; median wall seconds of {args.repeats}; torch threads {threads}")
-
     times: dict = {}
     kept: dict = {}
-    base = ValueIterationSettings(rollouts=args.rollouts)
-    modes = {
-        "batch/before": lambda: bellman_targets(sc, target, bound, states, 0.99, base.chunk_rows),
-        "batch/separable": lambda: bellman_targets(sc, target, bound, states, 0.99, base.chunk_rows, separable),
-        "rollouts/before": lambda: collect_rollouts(sc, target, bound, replace(base, league_fraction=0.0),
-                                                     generator(0, "value_data"), 0.99, torch.Generator().manual_seed(0)),
-        "rollouts/after": lambda: collect_rollouts(sc, target, bound, replace(base, league_fraction=0.0),
-                                                    generator(0, "value_data"), 0.99, torch.Generator().manual_seed(0),
-                                                    separable),
-    }
     with torch.no_grad():
+        modes["batch/after"]()  # warm-up: lazy imports and lowered programs
         for _ in range(args.repeats):
             for t in threads:
                 torch.set_num_threads(t)
+                out = {}
                 for name, fn in modes.items():
                     start = time.perf_counter()
-                    out = fn()
+                    out[name] = fn()
                     times.setdefault((name, t), []).append(time.perf_counter() - start)
-                    kept[name] = int(out[0].shape[0])
+                    kept[name] = int(out[name][0].shape[0])
+                for what in ("batch", "rollouts"):
+                    (zb, yb), (za, ya) = out[f"{what}/before"], out[f"{what}/after"]
+                    if not (torch.equal(zb, za) and torch.equal(yb, ya)):
+                        raise SystemExit(f"{what}: after differs from before (max |Δy| = {(yb - ya).abs().max()})")
+        full, pruned = _evaluations(sc, states, separable, settings.chunk_rows)
+    print(f"batch: V evaluations {full} (grid) → {pruned} (search), {full / max(pruned, 1):.1f}× fewer; "
+          "after = before bit for bit in every repeat")
     for t in threads:
         print(f"\n{t} thread(s)")
-        print(f"{'measurement':<18} {'targets':>8} {'before s':>9} {'after s':>8} {'before/s':>9} {'after/s':>9} "
-              f"{'speed-up':>9}")
-        for what, after in (("batch", "separable"), ("rollouts", "after")):
-            b = statistics.median(times[(f"{what}/before", t)])
-            a = statistics.median(times[(f"{what}/{after}", t)])
-            n = kept[f"{what}/{after}"]
-            print(f"{what:<18} {n:>8} {b:>9.2f} {a:>8.2f} {n / b:>9.0f} {n / a:>9.0f} {b / a:>8.2f}×")
-    if len(threads) > 1:
-        t0, t1 = threads[0], threads[-1]
-        a0 = statistics.median(times[("rollouts/after", t0)])
-        a1 = statistics.median(times[("rollouts/after", t1)])
-        print(f"\nrollouts/after, {t1} threads against {t0}: {a0 / a1:.2f}×")
+        print(f"{'measurement':<12} {'targets':>8} {'before s':>9} {'after s':>8} {'before/s':>9} {'after/s':>9} "
+              f"{'after/before':>12}")
+        for what in ("batch", "rollouts"):
+            b, a = (statistics.median(times[(f"{what}/{m}", t)]) for m in ("before", "after"))
+            n = kept[f"{what}/after"]
+            print(f"{what:<12} {n:>8} {b:>9.2f} {a:>8.2f} {n / b:>9.0f} {n / a:>9.0f} {b / a:>11.2f}×")
+        n_all = kept["batch/after"] + kept["rollouts/after"]
+        b_all = sum(statistics.median(times[(f"{w}/before", t)]) for w in ("batch", "rollouts"))
+        a_all = sum(statistics.median(times[(f"{w}/after", t)]) for w in ("batch", "rollouts"))
+        print(f"{'iteration':<12} {n_all:>8} {b_all:>9.2f} {a_all:>8.2f} {n_all / b_all:>9.0f} {n_all / a_all:>9.0f} "
+              f"{b_all / a_all:>11.2f}×   (one batch + one collection, as an iteration's targets)")
 
 
 if __name__ == "__main__":

@@ -27,10 +27,14 @@ from dataclasses import dataclass
 
 import torch
 
-from toolbox.filters.maxmin import minimax_grid
+from toolbox.filters.maxmin import MinimaxGrid, minimax_grid
 from toolbox.networks.bounds import mlp_interval
 
-__all__ = ["GridEntries", "PrunedTargets", "pruned_targets", "full_targets", "supports_pruning"]
+__all__ = ["SEARCH_FROM_ROWS", "GridEntries", "PrunedTargets", "pruned_targets", "full_targets", "supports_pruning"]
+
+SEARCH_FROM_ROWS = 16384
+"""The search runs on calls with more network rows (valid pairs × ego candidates) than this; smaller ones evaluate
+every entry (as bit-exact; ``benchmarks/bench_value_iteration.py``: a collected rollout's steps are small)."""
 
 _CEILING = 1e30  # an interval bound of V above this (in magnitude) may overflow float32 somewhere: full grid
 
@@ -61,7 +65,8 @@ class GridEntries:
 
     def __init__(self, scenario, value, bound, states, ego, chunk_rows: int, separable) -> None:
         B, I = ego.shape[:2]
-        self.cands, mask = bound.candidates(states)
+        self.cands, self.mask = bound.candidates(states)
+        mask = self.mask
         ego_next = scenario.ego_successors(states[:, None, :], ego)
         self.rows, self.cols = mask.nonzero(as_tuple=True)
         if separable.ego_dim != ego_next.shape[-1]:
@@ -90,10 +95,11 @@ class GridEntries:
         entry can be NaN or infinite)."""
         if not self.P:
             return True
-        if not (bool(torch.isfinite(self.pair).all()) and bool(torch.isfinite(self.opp).all())):
+        pair_lo, pair_hi = torch.aminmax(self.pair.reshape(-1, self.pair.shape[-1]), dim=0)  # NaN propagates
+        opp_lo, opp_hi = torch.aminmax(self.opp, dim=0)
+        x_lo, x_hi = torch.cat([pair_lo, opp_lo]), torch.cat([pair_hi, opp_hi])
+        if not bool(torch.isfinite(x_lo).all() and torch.isfinite(x_hi).all()):
             return False
-        x_lo = torch.cat([self.pair.amin(dim=(0, 1)), self.opp.amin(dim=0)])
-        x_hi = torch.cat([self.pair.amax(dim=(0, 1)), self.opp.amax(dim=0)])
         first = torch.nn.Linear(x_lo.numel(), self.weight.shape[0]).to(self.net_dtype)
         first.weight.data, first.bias.data = self.weight, self.bias
         lo, hi = mlp_interval(torch.nn.Sequential(first, *self.rest), x_lo[None], x_hi[None])
@@ -199,6 +205,20 @@ def full_targets(scenario, value, bound, states, ego, g_s, gamma: float, chunk_r
                          evaluations=int(grid.opponent_mask.sum()) * ego.shape[1])
 
 
+def _from_every_entry(e: GridEntries, ego, g_s, gamma: float, task_index: int | None) -> PrunedTargets:
+    """Every entry (one network call), as the full grid: below :data:`SEARCH_FROM_ROWS` the search's many small
+    steps cost more than the entries they save."""
+    e.compute(torch.arange(e.P * e.I, device=g_s.device))
+    table = torch.full((ego.shape[0], e.cands.shape[1], e.I), float("inf"), dtype=e.dtype, device=g_s.device)
+    table[e.rows, e.cols] = e.values.reshape(e.P, e.I)
+    grid = MinimaxGrid(table=table.transpose(1, 2), ego_candidates=ego, opponent_candidates=e.cands,
+                       opponent_mask=e.mask)
+    y = (1.0 - gamma) * g_s + gamma * torch.minimum(g_s, grid.maxmin)
+    task = grid.worst_case[:, task_index] if task_index is not None else None
+    return PrunedTargets(y=y, best=grid.best_ego_index, task_worst=task, entries=e, grid=grid,
+                         evaluations=e.evaluations)
+
+
 def _ruled_out(upper: torch.Tensor, floor: torch.Tensor) -> torch.Tensor:
     """Candidates that cannot be the first maximum: an upper bound of their worst case below the floor."""
     return upper < floor
@@ -229,6 +249,8 @@ def pruned_targets(scenario, value, bound, states, ego, g_s, gamma: float, chunk
     e = GridEntries(scenario, value, bound, states, ego, chunk_rows, separable)
     if not e.finite():
         return full_targets(scenario, value, bound, states, ego, g_s, gamma, chunk_rows, separable, task_index)
+    if e.P * e.I <= SEARCH_FROM_ROWS:
+        return _from_every_entry(e, ego, g_s, gamma, task_index)
     B, I = ego.shape[:2]
     device = states.device
     inf = float("inf")
