@@ -32,9 +32,11 @@ from toolbox.networks.bounds import mlp_interval
 
 __all__ = ["SEARCH_FROM_ROWS", "GridEntries", "PrunedTargets", "pruned_targets", "full_targets", "supports_pruning"]
 
-SEARCH_FROM_ROWS = 16384
+SEARCH_FROM_ROWS = 4096
 """The search runs on calls with more network rows (valid pairs × ego candidates) than this; smaller ones evaluate
-every entry (as bit-exact; ``benchmarks/bench_value_iteration.py``: a collected rollout's steps are small)."""
+every entry, as the full grid. On the shipped V one rollout step's grid took (median of 11, 1 thread, loaded
+machine) 16 / 20 / 30 / 45 / 71 ms by the full grid and 17 / 19 / 25 / 31 / 39 ms by the search at 2148 / 4992 /
+9732 / 19452 / 38376 rows: the search pays from about 4000 rows on."""
 
 _CEILING = 1e30  # an interval bound of V above this (in magnitude) may overflow float32 somewhere: full grid
 
@@ -100,9 +102,9 @@ class GridEntries:
         x_lo, x_hi = torch.cat([pair_lo, opp_lo]), torch.cat([pair_hi, opp_hi])
         if not bool(torch.isfinite(x_lo).all() and torch.isfinite(x_hi).all()):
             return False
-        first = torch.nn.Linear(x_lo.numel(), self.weight.shape[0]).to(self.net_dtype)
-        first.weight.data, first.bias.data = self.weight, self.bias
-        lo, hi = mlp_interval(torch.nn.Sequential(first, *self.rest), x_lo[None], x_hi[None])
+        centre = torch.nn.functional.linear(0.5 * (x_lo + x_hi), self.weight, self.bias)  # the first layer's IBP
+        radius = torch.nn.functional.linear(0.5 * (x_hi - x_lo), self.weight.abs())
+        lo, hi = mlp_interval(self.rest, (centre - radius)[None], (centre + radius)[None])
         return bool(torch.isfinite(lo).all() and torch.isfinite(hi).all()
                     and lo.abs().max() < _CEILING and hi.abs().max() < _CEILING)
 
@@ -141,6 +143,17 @@ class GridEntries:
             block = torch.arange(s, chunk_end, device=flat.device)
             self.values[block], self.known[block] = self._layers(self._inputs(block)), True
             self.evaluations += block.numel()
+
+    def compute_all(self) -> None:
+        """Evaluate every row as the full grid does (chunk by chunk, blocks of ``block_rows`` from each chunk's
+        start): its arithmetic, so also its NaN."""
+        I, R = self.I, self.block
+        for s in range(0, self.P, self.step):
+            x = torch.cat([self.pair[s:s + self.step], self.opp[s:s + self.step, None, :].expand(-1, I, -1)],
+                          dim=-1).reshape(-1, self.pair.shape[-1] + self.opp.shape[-1])
+            self.values[s * I:s * I + x.shape[0]] = torch.cat([self._layers(x[i:i + R]) for i in range(0, x.shape[0], R)])
+        self.known[:] = True
+        self.evaluations += self.P * I
 
     def at(self, b: torch.Tensor, i: torch.Tensor, j: torch.Tensor) -> torch.Tensor:
         """V at state b, ego candidate i and the state's j-th valid opponent candidate (computed if needed)."""
@@ -206,9 +219,9 @@ def full_targets(scenario, value, bound, states, ego, g_s, gamma: float, chunk_r
 
 
 def _from_every_entry(e: GridEntries, ego, g_s, gamma: float, task_index: int | None) -> PrunedTargets:
-    """Every entry (one network call), as the full grid: below :data:`SEARCH_FROM_ROWS` the search's many small
+    """Every entry, as the full grid computes them: below :data:`SEARCH_FROM_ROWS` the search's many small
     steps cost more than the entries they save."""
-    e.compute(torch.arange(e.P * e.I, device=g_s.device))
+    e.compute_all()
     table = torch.full((ego.shape[0], e.cands.shape[1], e.I), float("inf"), dtype=e.dtype, device=g_s.device)
     table[e.rows, e.cols] = e.values.reshape(e.P, e.I)
     grid = MinimaxGrid(table=table.transpose(1, 2), ego_candidates=ego, opponent_candidates=e.cands,
@@ -247,10 +260,10 @@ def pruned_targets(scenario, value, bound, states, ego, g_s, gamma: float, chunk
         The targets, and what was asked for.
     """
     e = GridEntries(scenario, value, bound, states, ego, chunk_rows, separable)
-    if not e.finite():
-        return full_targets(scenario, value, bound, states, ego, g_s, gamma, chunk_rows, separable, task_index)
     if e.P * e.I <= SEARCH_FROM_ROWS:
         return _from_every_entry(e, ego, g_s, gamma, task_index)
+    if not e.finite():
+        return full_targets(scenario, value, bound, states, ego, g_s, gamma, chunk_rows, separable, task_index)
     B, I = ego.shape[:2]
     device = states.device
     inf = float("inf")
