@@ -105,18 +105,21 @@ def test_an_unsound_prune_is_caught(shipped, monkeypatch):
     assert not torch.equal(before, after)
 
 
-def test_a_nan_sends_the_call_to_the_full_grid(declared):
+@pytest.mark.parametrize("search_from", [0, 10**9])  # the search; every entry
+def test_a_nan_gives_the_full_grids_targets(declared, search_from, monkeypatch):
+    """A NaN in some states' successors: the search sends the call to the full grid; every entry is the full grid's
+    arithmetic. Either way the NaN lands where the full grid puts it."""
     sc, value, separable = declared
-    broken = ValueNetwork(value.spec, value.feature_map).requires_grad_(False)
-    broken.load_state_dict(value.state_dict())
-    broken.body.output_layer.weight[0, 0] = float("nan")
-    z = _states(sc, 50)
+    monkeypatch.setattr(targets, "SEARCH_FROM_ROWS", search_from)
+    z = _states(sc, 300)
+    z[[3, 77], -1] = float("nan")  # a belief entry: V is NaN there, g is not
     ego = ego_candidates(sc, z)
     with torch.no_grad():
-        found = pruned_targets(sc, broken, sc.inferred_bound(), z, ego, shaped_margin(sc.margin(z, check=False)),
+        found = pruned_targets(sc, value, sc.inferred_bound(), z, ego, shaped_margin(sc.margin(z, check=False)),
                                0.9, 32768, separable)
-        before, _ = bellman_targets(sc, broken, sc.inferred_bound(), z, 0.9, 32768, separable)
-    assert found.grid is not None and bool(torch.isnan(before).any())
+        before, _ = bellman_targets(sc, value, sc.inferred_bound(), z, 0.9, 32768, separable)
+    assert found.grid is not None
+    assert 0 < int(torch.isnan(before).sum()) < before.numel()
     assert torch.equal(torch.isnan(found.y), torch.isnan(before))
     assert torch.equal(torch.nan_to_num(found.y), torch.nan_to_num(before))
 

@@ -80,10 +80,12 @@ class GridEntries:
         first = value.body.input_layer
         self.net_dtype = first.weight.dtype
         self.opp = separable.opponent(opp_next).to(self.net_dtype)  # once per pair, as the full grid
-        pair = [separable.pair(torch.cat([ego_next[self.rows[s:s + self.step]],
-                                          opp_next[s:s + self.step, None, :].expand(-1, I, -1)], dim=-1))
-                for s in range(0, self.P, self.step)]  # the full grid's chunks
-        self.pair = (torch.cat(pair) if pair else opp_next.new_zeros(0, I, separable.pair_dim)).to(self.net_dtype)
+        pair = opp_next.new_empty(self.P, I, separable.pair_dim)
+        for s in range(0, self.P, self.step):  # the full grid's chunks
+            pair[s:s + self.step] = separable.pair(torch.cat([ego_next[self.rows[s:s + self.step]],
+                                                              opp_next[s:s + self.step, None, :].expand(-1, I, -1)],
+                                                             dim=-1))
+        self.pair = pair.to(self.net_dtype)
         self.weight = first.weight.index_select(1, separable.order.to(first.weight.device))
         self.bias, self.rest, self.block = first.bias, value.body.layers[1:], int(value.body.block_rows)
         self.values = torch.empty(self.P * I, dtype=self.dtype, device=states.device)
@@ -93,24 +95,29 @@ class GridEntries:
         self.evaluations = 0
 
     def finite(self) -> bool:
-        """Whether every input feature is finite and V's interval bound over their box is finite (then no
-        entry can be NaN or infinite)."""
+        """Whether every input feature is finite and V's interval bound over the cube [−M, M]^d that holds them
+        all (M their largest magnitude) is finite (then no entry can be NaN or infinite)."""
         if not self.P:
             return True
-        pair_lo, pair_hi = torch.aminmax(self.pair.reshape(-1, self.pair.shape[-1]), dim=0)  # NaN propagates
-        opp_lo, opp_hi = torch.aminmax(self.opp, dim=0)
-        x_lo, x_hi = torch.cat([pair_lo, opp_lo]), torch.cat([pair_hi, opp_hi])
-        if not bool(torch.isfinite(x_lo).all() and torch.isfinite(x_hi).all()):
+        ends = torch.stack([*torch.aminmax(self.pair), *torch.aminmax(self.opp)])  # NaN propagates
+        if not bool(torch.isfinite(ends).all()):
             return False
+        x_hi = ends.abs().max().expand(self.weight.shape[1])
+        x_lo = -x_hi
         centre = torch.nn.functional.linear(0.5 * (x_lo + x_hi), self.weight, self.bias)  # the first layer's IBP
         radius = torch.nn.functional.linear(0.5 * (x_hi - x_lo), self.weight.abs())
         lo, hi = mlp_interval(self.rest, (centre - radius)[None], (centre + radius)[None])
         return bool(torch.isfinite(lo).all() and torch.isfinite(hi).all()
                     and lo.abs().max() < _CEILING and hi.abs().max() < _CEILING)
 
-    def _inputs(self, flat: torch.Tensor) -> torch.Tensor:
+    def _inputs(self, flat: torch.Tensor, rows: int | None = None) -> torch.Tensor:
+        """The network inputs of the flat rows, in a zero-padded buffer of ``rows`` rows (default: as many)."""
         p, i = flat // self.I, flat % self.I
-        return torch.cat([self.pair[p, i], self.opp[p]], dim=-1)
+        d_p = self.pair.shape[-1]
+        x = self.pair.new_zeros(flat.numel() if rows is None else rows, d_p + self.opp.shape[-1])
+        x[:flat.numel(), :d_p] = self.pair[p, i]
+        x[:flat.numel(), d_p:] = self.opp[p]
+        return x
 
     def _layers(self, x: torch.Tensor) -> torch.Tensor:
         return self.rest(torch.nn.functional.linear(x, self.weight, self.bias))[..., 0].to(self.dtype)
@@ -131,10 +138,8 @@ class GridEntries:
         start, short = self._short_block(flat)
         full = flat[~short]
         if full.numel():
-            x = self._inputs(full)
             n, R = full.numel(), self.block
-            buffer = x.new_zeros(-(-n // R) * R, x.shape[-1])
-            buffer[:n] = x
+            buffer = self._inputs(full, -(-n // R) * R)
             out = torch.cat([self._layers(buffer[s:s + R]) for s in range(0, buffer.shape[0], R)])
             self.values[full], self.known[full] = out[:n], True
             self.evaluations += n
