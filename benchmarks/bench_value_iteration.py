@@ -28,23 +28,31 @@ import torch
 from toolbox import scenarios
 from toolbox.filters.maxmin import ego_candidates
 from toolbox.streams import generator
+from toolbox.synthesis import targets
 from toolbox.synthesis.targets import batch_targets, pruned_targets
 from toolbox.synthesis.value_iteration import ValueIterationSettings, bellman_targets, collect_rollouts, shaped_margin
 
 
-def _modes(sc, states, separable, settings):
+def _modes(sc, states, separable, settings, levers: bool):
     target, bound, rows = sc.value, sc.inferred_bound(), settings.chunk_rows
 
-    def rollouts(fast):
-        return collect_rollouts(sc, target, bound, settings, generator(0, "value_data"), 0.99,
-                                torch.Generator().manual_seed(0), separable, fast=fast)
+    def rollouts(fast, search_from=targets.SEARCH_FROM_ROWS):
+        shipped, targets.SEARCH_FROM_ROWS = targets.SEARCH_FROM_ROWS, search_from
+        try:
+            return collect_rollouts(sc, target, bound, settings, generator(0, "value_data"), 0.99,
+                                    torch.Generator().manual_seed(0), separable, fast=fast)
+        finally:
+            targets.SEARCH_FROM_ROWS = shipped
 
-    return {
+    modes = {
         "batch/before": lambda: (states, bellman_targets(sc, target, bound, states, 0.99, rows, separable)[0]),
         "batch/after": lambda: (states, batch_targets(sc, target, bound, states, 0.99, rows, separable)),
         "rollouts/before": lambda: rollouts(False),
         "rollouts/after": lambda: rollouts(True),
     }
+    if levers:  # the search on every step, however small (SEARCH_FROM_ROWS = 0)
+        modes["rollouts/search everywhere"] = lambda: rollouts(True, 0)
+    return modes
 
 
 def _evaluations(sc, states, separable, chunk_rows):
@@ -62,6 +70,8 @@ def main() -> None:
     parser.add_argument("--rollouts", type=int, default=32, help="trajectories of measurement 2 (the full preset's)")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", default="1", help="comma-separated torch thread counts, e.g. 1,2")
+    parser.add_argument("--levers", action="store_true",
+                        help="also time the rollouts with the search on every step (what SEARCH_FROM_ROWS buys)")
     args = parser.parse_args()
     sc = scenarios.get(args.scenario)
     separable = sc.separable_features("belief_features")
@@ -71,7 +81,7 @@ def main() -> None:
     states = sc.sample_initial_states(args.states, np.random.default_rng(0)).states
     threads = [int(t) for t in args.threads.split(",")]
     settings = ValueIterationSettings(rollouts=args.rollouts)
-    modes = _modes(sc, states, separable, settings)
+    modes = _modes(sc, states, separable, settings, args.levers)
     print(f"scenario {args.scenario}; median wall seconds of {args.repeats}; torch threads {threads}")
     times: dict = {}
     kept: dict = {}
@@ -104,6 +114,11 @@ def main() -> None:
         n_all = kept["batch/after"] + kept["rollouts/after"]
         b_all = sum(statistics.median(times[(f"{w}/before", t)]) for w in ("batch", "rollouts"))
         a_all = sum(statistics.median(times[(f"{w}/after", t)]) for w in ("batch", "rollouts"))
+        if args.levers:
+            lever = statistics.median(times[("rollouts/search everywhere", t)])
+            print(f"{'  (search everywhere)':<12} {kept['rollouts/after']:>8} {'':>9} {lever:>8.2f} {'':>9} "
+                  f"{kept['rollouts/after'] / lever:>9.0f} "
+                  f"{statistics.median(times[('rollouts/before', t)]) / lever:>11.2f}×")
         print(f"{'iteration':<12} {n_all:>8} {b_all:>9.2f} {a_all:>8.2f} {n_all / b_all:>9.0f} {n_all / a_all:>9.0f} "
               f"{b_all / a_all:>11.2f}×   (one batch + one collection, as an iteration's targets)")
 
