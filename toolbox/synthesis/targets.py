@@ -14,11 +14,17 @@ worst opponent candidate of the ego candidate played). :func:`pruned_targets` ge
 Where only the target is needed, a state is finished once L ≥ g_s: then min(g_s, max_i w_i) = g_s.
 
 Every entry is the full grid's number bit for bit (:class:`GridEntries`): the features are computed as the full
-grid computes them (same calls, same chunks), and V's layers run on blocks of exactly ``block_rows`` rows, on
-which a row's value does not depend on the other rows (:data:`~toolbox.networks.modules.BLOCK_ROWS`); the rows
-that the full grid runs in a chunk's last, shorter block are run in that same block, all of it. A NaN or an
-infinity anywhere (an input feature, or an interval bound of V over the box of all inputs that is not finite)
-sends the call to the full grid, so NaN propagates as before.
+grid computes them (same calls, same chunks: an elementwise kernel may round an element by where it sits in the
+tensor), and V's layers run on blocks of exactly ``block_rows`` rows, on which a row's value does not depend on the
+other rows (the premise of :data:`~toolbox.networks.modules.BLOCK_ROWS`); the rows that the full grid runs in a
+chunk's last, shorter block (a product of fewer rows may round differently) are run in that same block, all of it.
+A NaN or an infinity anywhere (an input feature, or the interval bound of V over a box that holds every input)
+sends the call to the full grid, so NaN lands where it did. Calls of at most :data:`SEARCH_FROM_ROWS` rows (most
+steps of a collected rollout) evaluate every entry, as the full grid. So the targets, and the weights that value
+iteration learns from them, are those of the full grid (``tests/test_target_speed.py``).
+
+The interval bounds of :mod:`toolbox.networks.bounds` prove nothing more here: an upper bound of w_i is any one
+entry (exact), and the floor must be an exact worst case anyway (the target's value is one).
 """
 
 from __future__ import annotations
@@ -30,7 +36,8 @@ import torch
 from toolbox.filters.maxmin import MinimaxGrid, minimax_grid
 from toolbox.networks.bounds import mlp_interval
 
-__all__ = ["SEARCH_FROM_ROWS", "GridEntries", "PrunedTargets", "pruned_targets", "full_targets", "supports_pruning"]
+__all__ = ["SEARCH_FROM_ROWS", "GridEntries", "PrunedTargets", "pruned_targets", "full_targets", "supports_pruning",
+           "batch_targets", "rollout_step"]
 
 SEARCH_FROM_ROWS = 4096
 """The search runs on calls with more network rows (valid pairs × ego candidates) than this; smaller ones evaluate
