@@ -154,6 +154,7 @@ nav:
           - toolbox.deploy.identity: api/deploy-identity.md
       - Synthesis:
           - toolbox.synthesis.value_iteration: api/synthesis-value_iteration.md
+          - toolbox.synthesis.targets: api/synthesis-targets.md
           - toolbox.synthesis.policies: api/synthesis-policies.md
           - toolbox.synthesis.best_response: api/synthesis-best_response.md
           - toolbox.synthesis.inference_score: api/synthesis-inference_score.md
@@ -165,3 +166,4 @@ nav:
           - toolbox.synthesis.oracle: api/synthesis-oracle.md
           - toolbox.synthesis.sign_errors: api/synthesis-sign_errors.md
           - toolbox.synthesis.conservative: api/synthesis-conservative.md
+          - toolbox.synthesis.diagnostics: api/synthesis-diagnostics.md
