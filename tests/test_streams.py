@@ -138,3 +138,24 @@ def test_no_seed_arithmetic_in_the_toolbox():
             if SEED_ARITHMETIC.search(code) and "seed_" not in code.split("=")[0]:
                 offenders.append(f"{path.relative_to(TOOLBOX.parent)}:{number}: {line.strip()}")
     assert not offenders, "seed arithmetic (use toolbox.streams):\n" + "\n".join(offenders)
+
+
+def test_the_selection_streams_are_new_and_apart_from_attack_calibration_and_reporting(calibration_states):
+    """``toolbox select`` draws its starts, coverage states and search plans from streams of its own: none of them
+    meets calibration, ``toolbox attack`` (spawn key (ATTACK_STREAM, i)), the value iteration's held-out starts, or
+    evaluate/study (reporting) for any seed 0 … 5000."""
+    from toolbox.study.attack import attack_stream
+    from toolbox.synthesis.selection import SELECTION_STREAM
+
+    names = (SELECTION_STREAM, "selection_coverage", "selection_plans")
+    assert SELECTION_STREAM == "selection" and all(name in STREAMS for name in names)
+    assert len({STREAMS[n] for n in names}) == 3
+    selection = {block_state(stream(s, SELECTION_STREAM), b) for s in SEEDS for b in BLOCKS}
+    selection |= {state(stream(s, name)) for s in SEEDS for name in names[1:]}
+    assert len(selection) == len(SEEDS) * (len(BLOCKS) + 2)
+    others = {block_state(attack_stream(s, i), b) for s in range(200) for i in range(2) for b in BLOCKS}
+    others |= {state(attack_stream(s, i)) for s in range(200) for i in range(2)}
+    others |= {state(stream(s, name)) for s in range(200) for name in STREAMS if name not in names}
+    others |= {block_state(stream(s, name), b) for s in range(200) for b in BLOCKS
+               for name in ("quality", "comparison", "value_heldout")}
+    assert not selection & calibration_states and not selection & others

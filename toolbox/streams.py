@@ -69,6 +69,10 @@ STREAMS: Mapping[str, int] = {
     "inference_train": 41,      # h_L training states (labelled by rollouts)
     "inference_test": 42,       # h_L held-out test states
     "inference_torch": 43,      # h_L minibatch permutations
+    # toolbox select (toolbox.synthesis.selection): choosing V among the value iteration's candidates
+    "selection": 50,            # starts in each candidate's Ω_δ (via sample_region: its children are the blocks)
+    "selection_coverage": 51,   # fresh P_0 states for each candidate's coverage P_0(V ≥ δ)
+    "selection_plans": 52,      # the model-predictive search's random plans
 }
 """The registered named streams and their spawn-key tags (distinct; a new use gets a new name)."""
 

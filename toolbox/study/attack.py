@@ -5,28 +5,25 @@ Starts are drawn from P_0 restricted to Ω_0 = {V ≥ 0} of the filter's own V (
 SeedSequence with its own spawn key (``(ATTACK_STREAM, i)`` under the user's seed): stream 0 draws
 the starts, stream 1 the model-predictive search's plans. Reported, per member and for the per-start
 best response: safe rate, completion, inference failure rate, unsafe rate given failed / held
-inference, and the share of failures with failed inference.
+inference, and the share of failures with failed inference. The league runs in shards with
+`toolbox.conformal.league_shards.member_outcomes` (re-exported here).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
 
 from toolbox.checks import check_positive_int
+from toolbox.conformal.league_shards import MEMBER_GROUPS, member_outcomes, select_members
 from toolbox.conformal.regions import SafeSetRegion, sample_region
-from toolbox.conformal.shards import rollout_in_shards
 from toolbox.pools import spawn_pool, worker_count
-from toolbox.rollout.closed_loop import RolloutResult
-from toolbox.rollout.league import League, LeagueMember, MemberResult, ModelPredictiveSearch, default_members
-from toolbox.scenarios.base import InitialStates
+from toolbox.rollout.league import League, MemberResult, default_members
 from toolbox.streams import check_seed
 
 __all__ = ["ATTACK_STREAM", "AttackReport", "MEMBER_GROUPS", "attack_stream", "member_outcomes", "run_attack",
@@ -35,31 +32,10 @@ __all__ = ["ATTACK_STREAM", "AttackReport", "MEMBER_GROUPS", "attack_stream", "m
 ATTACK_STREAM = 0xA77AC
 """The spawn key under which every ``toolbox attack`` stream lives (apart from calibration and evaluate)."""
 
-MEMBER_GROUPS = {
-    "constant": lambda name: name.startswith("const_"),
-    "lead_pursuit": lambda name: name.startswith("lead_pursuit"),
-    "scripted": lambda name: name not in ("adversary", "mpc_search"),
-    "all": lambda name: True,
-}
-"""Names accepted by ``--members`` besides the member names themselves."""
-
 
 def attack_stream(seed: int, index: int) -> np.random.SeedSequence:
     """The ``index``-th stream of ``toolbox attack`` under ``seed``: SeedSequence(seed, spawn_key=(ATTACK_STREAM, index))."""
     return np.random.SeedSequence(check_seed(seed), spawn_key=(ATTACK_STREAM, int(index)))
-
-
-def select_members(members: list[LeagueMember], names: list[str] | tuple[str, ...] | None) -> list[LeagueMember]:
-    """The members named in ``names`` (member names or `MEMBER_GROUPS`), in league order; all if None."""
-    if names is None:
-        return list(members)
-    known = {m.name for m in members}
-    for n in names:
-        if n not in known and n not in MEMBER_GROUPS:
-            raise ValueError(f"members: unknown member {n!r}; choose from {sorted(known | set(MEMBER_GROUPS))}")
-    chosen = [m for m in members if m.name in names or any(MEMBER_GROUPS[g](m.name) for g in names
-                                                            if g in MEMBER_GROUPS)]
-    return chosen
 
 
 @dataclass(frozen=True)
@@ -125,64 +101,6 @@ class AttackReport:
             if m.name == name:
                 return m
         raise KeyError(name)
-
-
-def _search_chunk(member: ModelPredictiveSearch, safety_filter, states: np.ndarray, true_types: np.ndarray,
-                  horizon: int) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """`ModelPredictiveSearch.search` on one chunk of starts, its outcomes as numpy arrays (what a worker
-    process returns: exact, and picklable without torch's shared memory)."""
-    sc = member.scenario
-    initial = InitialStates(torch.tensor(states, dtype=sc.dtype, device=sc.device),
-                            torch.tensor(true_types, dtype=torch.long, device=sc.device), len(states))
-    with torch.no_grad():
-        result, picks = member.search(safety_filter, initial, horizon)
-    arrays = {f.name: getattr(result, f.name).cpu().numpy() for f in dataclasses.fields(RolloutResult)
-              if isinstance(getattr(result, f.name), torch.Tensor)}
-    return arrays, picks.cpu().numpy()
-
-
-def _search(member: ModelPredictiveSearch, safety_filter, initial: InitialStates, executor,
-            horizon: int) -> tuple[RolloutResult, torch.Tensor]:
-    """The search's (rollouts, best plan per start), in the chunks of starts its own batches hold (so on
-    ``executor`` or in this process, every batch and so every outcome is the same)."""
-    per = max(1, member.max_rows // member.plans)
-    chunks = [(initial.states[i:i + per].cpu().numpy(), initial.true_types[i:i + per].cpu().numpy())
-              for i in range(0, len(initial), per)]
-    if executor is None:
-        done = [_search_chunk(member, safety_filter, s, t, horizon) for s, t in chunks]
-    else:
-        futures = [executor.submit(_search_chunk, member, safety_filter, s, t, horizon) for s, t in chunks]
-        done = [f.result() for f in futures]
-    parts = [RolloutResult(**{k: torch.from_numpy(v) for k, v in arrays.items()}, horizon=horizon)
-             for arrays, _ in done]
-    return RolloutResult.concatenate(parts), torch.from_numpy(np.concatenate([p for _, p in done]))
-
-
-def member_outcomes(sc, safety_filter, initial: InitialStates, *, executor=None, shard_size: int = 500
-                    ) -> Callable[[LeagueMember], tuple[RolloutResult, torch.Tensor]]:
-    """``evaluate(member)`` for `League.run`: a member's rollouts from ``initial`` and its first actions, in
-    fixed shards on ``executor`` (None: in this process); the outcomes are the same bit for bit either way.
-
-    Feedback members roll out with `rollout_in_shards` (shard i is ``initial[i·S:(i+1)·S]``); the
-    model-predictive search runs its batches of starts as separate tasks.
-
-    Args:
-        sc: the scenario.
-        safety_filter: the filter under attack.
-        initial: the league's starts.
-        executor: a process pool (`toolbox.pools.spawn_pool`) or None.
-        shard_size: S, starts per shard of a feedback member.
-    """
-    def evaluate(member: LeagueMember) -> tuple[RolloutResult, torch.Tensor]:
-        if isinstance(member, ModelPredictiveSearch):
-            result, best = _search(member, safety_filter, initial, executor, sc.horizon)
-            return result, member.first_actions(initial, best)
-        result = rollout_in_shards(sc, safety_filter, member, initial, horizon=sc.horizon, shard_size=shard_size,
-                                   executor=executor, progress=False)
-        with torch.no_grad():
-            return result, member(initial.states, initial.true_types)
-
-    return evaluate
 
 
 def run_attack(*, filter_name: str = "switch", physical: bool = False, n_samples: int = 2000, seed: int = 0,
