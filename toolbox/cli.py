@@ -185,6 +185,32 @@ def _cmd_attack(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_select(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from toolbox.synthesis.selection import check_finished_stage, select_value, write_selected
+
+    if args.write:  # before the rollouts: a stage that is not finished has no artifact to replace
+        check_finished_stage(args.work_dir, args.stage)
+    sc = _scenario(args)
+    members = tuple(m for m in args.members.split(",") if m) if args.members else None
+    report = select_value(sc, Path(args.work_dir) / f"{args.stage}.candidates", n_starts=args.n_starts, seed=args.seed,
+                          members=members, delta=args.level, mpc_budget=(args.mpc_plans, args.mpc_pieces),
+                          workers=args.workers, progress=not args.no_progress, stage=args.stage,
+                          opponent_model=args.opponent_model, log=None if args.no_progress else print)
+    print(report.table())
+    if args.json:
+        Path(args.json).write_text(json.dumps(report.to_dict(), indent=2) + "\n")
+        print(f"wrote {args.json}")
+    if report.chosen_iteration is None:
+        return 1
+    if args.write:
+        print(f"{args.stage}: iteration {report.chosen_iteration} written to {write_selected(report, args.work_dir, args.stage)}")
+    else:
+        print(f"pass --write to make iteration {report.chosen_iteration} the {args.stage} artifact of {args.work_dir}")
+    return 0
+
+
 def _add_fallback_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fallback", choices=("exact", "network"), default="exact",
                    help="π^shield: exact max–min over the ego candidates E(z) with the fallback network's action as "
@@ -352,6 +378,28 @@ def _add_attack_command(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=_cmd_attack)
 
 
+def _add_select_command(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("select", help="choose V among a training run's candidates (<work-dir>/<stage>.candidates) by "
+                                      "the opponent league on the selection stream")
+    p.add_argument("--work-dir", required=True, help="the `toolbox train` work directory")
+    p.add_argument("--stage", choices=("value", "physical_value"), default="value")
+    p.add_argument("--n-starts", type=_positive_int, default=200, help="starts per candidate, in its Ω_δ (default 200)")
+    p.add_argument("--seed", type=_nonnegative_int, default=0, help="seeds the selection streams (default 0)")
+    p.add_argument("--level", type=float, default=0.0, help="δ: the filter's level and Ω_δ's (default 0)")
+    p.add_argument("--members", default=None, help="comma-separated member names or groups (constant, lead_pursuit, "
+                   "scripted, all); default every member but the constant plans, which the search plays")
+    p.add_argument("--mpc-plans", type=_positive_int, default=16, help="M, plans of the search (default 16)")
+    p.add_argument("--mpc-pieces", type=_positive_int, default=4, help="P, pieces per plan (default 4)")
+    _add_workers_argument(p)
+    _add_scenario_argument(p)
+    _add_opponent_model_argument(p)
+    p.add_argument("--json", metavar="FILE", help="write the report here")
+    p.add_argument("--write", action="store_true", help="make the chosen candidate the stage's artifact in the work "
+                   "dir (`toolbox train --work-dir` then trains the downstream stages from it)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(run=_cmd_select)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``toolbox`` parser: one line per sub-command below, each adding its own sub-parser."""
     parser = argparse.ArgumentParser(prog="toolbox", description="Build, script and certify belief-space "
@@ -367,6 +415,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_regimes_command(sub)
     _add_evaluate_command(sub)
     _add_attack_command(sub)
+    _add_select_command(sub)
     add_verify_command(sub)
     add_export_parser(sub)
     for command in sub.choices.values():  # an option is its full name: a prefix such as --n is an error

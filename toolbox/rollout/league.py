@@ -588,7 +588,7 @@ class League:
 
 def default_members(scenario: InteractionScenario, safety_filter, *, adversary=None, mpc_plans: int = 32,
                     mpc_pieces: int = 4, seed: int | np.random.SeedSequence = 0, include_mpc: bool = True,
-                    opponent_model: str = "typed") -> list[LeagueMember]:
+                    opponent_model: str = "typed", include_lead_pursuit: bool = True) -> list[LeagueMember]:
     """The standard league: nominal, greedy, two lead pursuits, the 3^m constant plans, deceive-then-strike,
     the learned adversary (if given) and the model-predictive search (if ``include_mpc``).
 
@@ -601,11 +601,14 @@ def default_members(scenario: InteractionScenario, safety_filter, *, adversary=N
         seed: the search's plan seed (an integer or a numpy SeedSequence).
         include_mpc: add the search.
         opponent_model: ``"typed"`` (every member confined to A*(x)) or ``"free"`` (to D).
+        include_lead_pursuit: add the two lead pursuits (which need a planar layout, see
+            ``toolbox.synthesis.scripted_opponents.lead_pursuit_applies``).
     """
     om = check_opponent_model(opponent_model)
     members: list[LeagueMember] = [NominalMember(scenario, opponent_model=om),
-                                   GreedyMember(scenario, safety_filter, opponent_model=om),
-                                   LeadPursuit(scenario, opponent_model=om), LeadPursuit(scenario, 1.0, opponent_model=om)]
+                                   GreedyMember(scenario, safety_filter, opponent_model=om)]
+    if include_lead_pursuit:
+        members += [LeadPursuit(scenario, opponent_model=om), LeadPursuit(scenario, 1.0, opponent_model=om)]
     members += [ConstantPlan(scenario, c, opponent_model=om)
                 for c in default_constant_coordinates(scenario.opponent_control_dim)]
     members.append(DeceiveThenStrike(scenario, safety_filter, opponent_model=om))

@@ -77,17 +77,21 @@ _CLEAN_COMMIT = re.compile(r"[0-9a-f]{40}")
 
 
 def check_clean_provenance(work_dir: str | Path, stages: tuple[str, ...]) -> None:
-    """Raise a ValueError unless every finished stage in ``work_dir`` records a clean commit (no ``-dirty``)."""
+    """Raise a ValueError unless every finished stage in ``work_dir`` records a clean commit (no ``-dirty``), and so
+    does the selection that chose it, if one did (``toolbox select --write``)."""
     bad = []
     for stage in stages:
         meta_path = Path(work_dir) / f"{stage}.json"
         if meta_path.exists():
-            commit = json.loads(meta_path.read_text()).get("commit", "")
-            if not _CLEAN_COMMIT.fullmatch(str(commit)):
-                bad.append(f"{stage} ({commit!r})")
+            meta = json.loads(meta_path.read_text())
+            commits = [(stage, meta.get("commit", ""))]
+            if isinstance(meta.get("selection"), dict):
+                commits.append((f"{stage}'s selection", meta["selection"].get("commit", "")))
+            bad += [f"{what} ({commit!r})" for what, commit in commits if not _CLEAN_COMMIT.fullmatch(str(commit))]
     if bad:
         raise ValueError(f"shipping needs artifacts made from a clean commit; {', '.join(bad)} in {work_dir} "
-                         f"were not: retrain them from a clean checkout (delete them from the work dir)")
+                         f"were not: retrain them from a clean checkout (delete them from the work dir; a selection: rerun "
+                         f"`toolbox select --write`)")
 
 
 # ---- one run: the work directory as a cache -----------------------------------------------------------------

@@ -20,8 +20,9 @@ For each candidate V:
   is safe against every member: the league's best response).
 
 **The rule.** A candidate that shrinks Ω_δ would trivially win on its own starts, so only candidates whose coverage
-is at least ``coverage_fraction`` × the *median* coverage of all candidates are eligible (the median, so that
-neither one optimistic candidate, whose Ω_δ is too large, nor one collapsed candidate moves the bar); among them
+is at least ``coverage_fraction`` × the *median* coverage of the candidates the league played are eligible (the
+median, so that neither one optimistic candidate, whose Ω_δ is too large, nor one collapsed candidate moves the bar;
+a candidate whose Ω_δ is too small to draw the starts from does not count); among them
 the highest per-start worst safe rate wins, ties to the larger coverage, then to the later iteration. A product
 such as worst × coverage is not used: it trades one point of safety for one point of coverage, and an optimistic V
 buys coverage exactly that way. A candidate whose Ω_δ holds too few P_0 states to draw the starts is reported,
@@ -61,8 +62,10 @@ from toolbox.networks.modules import NetworkSpec, build_network
 from toolbox.pools import spawn_pool, worker_count
 from toolbox.rollout.league import League, default_members
 from toolbox.streams import check_seed, generator, stream
+from toolbox.synthesis.scripted_opponents import lead_pursuit_applies
 
-__all__ = ["SELECTION_STREAM", "CandidateRow", "SelectionReport", "candidate_files", "select_value", "write_selected"]
+__all__ = ["SELECTION_STREAM", "CandidateRow", "SelectionReport", "candidate_files", "check_finished_stage",
+           "select_value", "write_selected"]
 
 SELECTION_STREAM = "selection"
 """The named stream (`toolbox.streams.STREAMS`) of the selection's starts; its coverage states and search plans come
@@ -79,7 +82,8 @@ class CandidateRow:
         iteration: the value iteration's iteration (from the file's metadata).
         file: the candidate file's name.
         sha256: the file's content hash.
-        heldout_score: the held-out score value iteration recorded (NaN if none).
+        heldout_score: the held-out score value iteration recorded (NaN if none; −inf where no held-out start was
+            in Ω_0; both None in `to_dict`).
         coverage: P_0(V ≥ δ) on the coverage states.
         members: (name, safe rate) per league member, in league order (empty if the league did not run).
         worst: the per-start worst safe rate (NaN if the league did not run).
@@ -100,7 +104,7 @@ class CandidateRow:
     wall_time_s: float = field(default=0.0, compare=False)
 
     def to_dict(self, timing: bool = True) -> dict:
-        nan = lambda x: None if isinstance(x, float) and math.isnan(x) else x  # noqa: E731
+        nan = lambda x: None if isinstance(x, float) and not math.isfinite(x) else x  # noqa: E731
         d = {"iteration": self.iteration, "file": self.file, "sha256": self.sha256,
              "heldout_score": nan(self.heldout_score), "coverage": self.coverage,
              "members": {k: v for k, v in self.members}, "worst": nan(self.worst), "eligible": self.eligible,
@@ -126,7 +130,7 @@ class SelectionReport:
         mpc_plans: M, plans of the model-predictive search (0 if it did not play).
         mpc_pieces: P, pieces per plan.
         coverage_fraction: the eligibility bar, as a fraction of the median coverage.
-        reference_coverage: the median coverage of the candidates.
+        reference_coverage: the median coverage of the candidates the league played.
         rows: one per candidate, by iteration.
         chosen_iteration: the chosen candidate's iteration, None if no candidate is eligible.
         commit: the toolbox commit that selected.
@@ -186,7 +190,7 @@ class SelectionReport:
         for r in self.rows:
             rates = dict(r.members)
             se = math.sqrt(r.worst * (1 - r.worst) / self.n_starts) if not math.isnan(r.worst) else float("nan")
-            held = "n/a" if math.isnan(r.heldout_score) else f"{r.heldout_score:.4f}"
+            held = "n/a" if not math.isfinite(r.heldout_score) else f"{r.heldout_score:.4f}"
             mark = "*" if r.iteration == self.chosen_iteration else " "
             lines.append(f"{mark} {r.iteration:>9} {held:>8} {p(r.coverage):>8} "
                          + " ".join(f"{p(rates.get(m, float('nan'))):>{w}}" for m, w in zip(self.members, widths))
@@ -201,8 +205,8 @@ class SelectionReport:
         return "\n".join(lines)
 
 
-_RULE = ("eligible: the league ran and coverage ≥ coverage_fraction × the median coverage; chosen: the highest "
-         "per-start worst safe rate, ties to the larger coverage, then to the later iteration")
+_RULE = ("eligible: the league ran and coverage ≥ coverage_fraction × the median coverage of those it ran on; chosen: "
+         "the highest per-start worst safe rate, ties to the larger coverage, then to the later iteration")
 
 
 def candidate_files(candidates: str | Path | Sequence[str | Path]) -> list[Path]:
@@ -319,14 +323,14 @@ def _measure(setup: _Setup, path: Path, spec: NetworkSpec, read: tuple[dict, dic
     try:
         initial = sample_region(sc, SafeSetRegion(value, setup.delta), setup.n_starts,
                                 stream(setup.seed, SELECTION_STREAM), progress=setup.progress).initial
-    except RegionSamplingError as error:
+    except RegionSamplingError:  # its message: the measured acceptance rate, which the coverage column reports
         return dataclasses.replace(base, eligible=False, wall_time_s=round(time.perf_counter() - start, 1),
-                                   note=f"Ω_δ too small to draw the starts ({str(error).splitlines()[0]})")
+                                   note=f"Ω_δ too small to draw {setup.n_starts} starts")
     flt = make_filter(sc, setup.filter_name, level=setup.delta, physical=setup.physical, fallback=setup.fallback,
                       value=value, fallback_network=setup.fallback_network)
     pool = default_members(sc, flt, adversary=setup.adversary, mpc_plans=setup.mpc_plans,
                            mpc_pieces=setup.mpc_pieces, seed=stream(setup.seed, "selection_plans"),
-                           opponent_model=setup.opponent_model)
+                           opponent_model=setup.opponent_model, include_lead_pursuit=lead_pursuit_applies(sc))
     chosen = (select_members(pool, list(setup.members)) if setup.members is not None
               else [m for m in pool if not m.name.startswith("const_")])
     if not chosen:
@@ -339,8 +343,10 @@ def _measure(setup: _Setup, path: Path, spec: NetworkSpec, read: tuple[dict, dic
 
 
 def _choose(rows: list[CandidateRow], fraction: float) -> tuple[list[CandidateRow], float, int | None]:
-    """The rows with eligibility applied, the median coverage, and the chosen iteration (see the module docstring)."""
-    reference = statistics.median(r.coverage for r in rows)
+    """The rows with eligibility applied, the median coverage of the candidates the league played (all of them if
+    none), and the chosen iteration (see the module docstring)."""
+    played = [r.coverage for r in rows if r.members] or [r.coverage for r in rows]
+    reference = statistics.median(played)
     out = []
     for r in rows:
         if r.eligible and r.coverage < fraction * reference:
@@ -483,11 +489,8 @@ def write_selected(report: SelectionReport, work_dir: str | Path, stage: str = "
     row = report.chosen
     if report.stage != stage:
         raise ValueError(f"stage: the report compares {report.stage!r} candidates, not {stage!r}")
-    artifact, meta_path = work / f"{stage}.safetensors", work / f"{stage}.json"
-    if not (artifact.exists() and meta_path.exists()):
-        raise ValueError(f"work_dir: stage {stage!r} is not finished in {work} (no {artifact.name} with its .json): "
-                         f"let `toolbox train` finish it, then select")
-    meta = json.loads(meta_path.read_text())
+    artifact = check_finished_stage(work, stage)
+    meta = json.loads(artifact.with_suffix(".json").read_text())
     if meta.get("scenario") != report.scenario:
         raise ValueError(f"report: it selects for scenario {report.scenario!r}, {artifact} is of {meta.get('scenario')!r}")
     path = Path(candidates or work / f"{stage}.candidates") / row.file
@@ -508,6 +511,19 @@ def write_selected(report: SelectionReport, work_dir: str | Path, stage: str = "
     meta.pop("spec", None)
     meta["selection"] = report.to_dict()
     save_network(net, artifact, meta)
+    return artifact
+
+
+def check_finished_stage(work_dir: str | Path, stage: str = "value") -> Path:
+    """The artifact `write_selected` would replace: ``<work>/<stage>.safetensors``.
+
+    Raises:
+        ValueError: the stage is not finished in ``work_dir`` (no artifact with its ``.json``).
+    """
+    artifact = Path(work_dir) / f"{stage}.safetensors"
+    if not (artifact.exists() and artifact.with_suffix(".json").exists()):
+        raise ValueError(f"work_dir: stage {stage!r} is not finished in {work_dir} (no {artifact.name} with its .json): "
+                         f"let `toolbox train` finish it, then select")
     return artifact
 
 
