@@ -29,8 +29,9 @@ buys coverage exactly that way. A candidate whose Ω_δ holds too few P_0 states
 not played, and not eligible.
 
 By default the league is every member but the 3^m constant plans: the model-predictive search plays each of them
-as one of its first plans (``mpc_plans`` ≥ 3^m), so the per-start worst is the same without them and the
-selection costs about half (``members=("all",)`` plays them too). Streams: ``selection``, ``selection_coverage``
+as one of its first plans (``mpc_plans`` ≥ 3^m), so the per-start worst is the same without them (up to float
+rounding of J, the search's rollouts being other batches: a start within rounding of J = 0 may count otherwise) and
+the selection costs about half (``members=("all",)`` plays them too). Streams: ``selection``, ``selection_coverage``
 and ``selection_plans`` of `toolbox.streams` under the user's seed, disjoint from calibration, ``toolbox attack``
 and every other stream. The report is the same bit for bit for a seed whatever the workers (wall times aside).
 
@@ -261,7 +262,10 @@ def _template_spec(scenario, stage: str, files: list[Path], spec: NetworkSpec | 
     meta_path = files[0].parent.parent / f"{stage}.json"
     if files[0].parent.name == f"{stage}.candidates" and meta_path.exists():
         return NetworkSpec.from_dict(json.loads(meta_path.read_text())["spec"])
-    own = getattr(getattr(scenario, stage, None), "spec", None)
+    try:
+        own = getattr(getattr(scenario, stage, None), "spec", None)
+    except (FileNotFoundError, ValueError, KeyError):  # the scenario ships no such network
+        own = None
     if not isinstance(own, NetworkSpec):
         raise ValueError(f"spec: the candidates' network spec is unknown (no {meta_path} and scenario "
                          f"{getattr(scenario, 'name', '?')!r} has no {stage} network with a spec); pass spec=")
@@ -357,11 +361,12 @@ def _choose(rows: list[CandidateRow], fraction: float) -> tuple[list[CandidateRo
     return out, reference, None if best is None else best.iteration
 
 
-def _default_adversary(scenario, physical: bool):
-    """The scenario's learned adversary, or None where it ships none."""
+def _default_adversary(scenario):
+    """The scenario's learned adversary (as ``toolbox attack`` plays it, against either filter), or None where it
+    ships none."""
     from toolbox.scenarios.capabilities import ProvidesNetworks, supports
 
-    if physical or not supports(scenario, ProvidesNetworks):
+    if not supports(scenario, ProvidesNetworks):
         return None
     try:
         return scenario.adversary
@@ -438,7 +443,7 @@ def select_value(scenario, candidates: str | Path | Sequence[str | Path], *, n_s
     n_workers = worker_count(workers)
     executor = spawn_pool(n_workers) if n_workers > 0 else None
     setup = _Setup(sc, physical, filter_name, fallback, fallback_network,
-                   _default_adversary(sc, physical) if adversary is None else adversary,
+                   _default_adversary(sc) if adversary is None else adversary,
                    None if members is None else tuple(members), plans, pieces, opponent_model, float(delta), n, seed,
                    coverage_states, executor, check_positive_int(shard_size, "shard_size"), progress)
     rows = []
