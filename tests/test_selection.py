@@ -6,6 +6,7 @@ system (the corridor's declaration) whose candidates a tiny training run writes;
 written back into the work directory and the pipeline trains the fallback from it without retraining V.
 """
 
+import dataclasses
 import json
 from pathlib import Path
 from types import SimpleNamespace
@@ -64,7 +65,7 @@ def test_the_league_rejects_an_optimistic_v_and_the_coverage_guard_a_collapsed_o
     assert vp_report.stream == "selection" and vp_report.seed == 0
     text = vp_report.table()
     assert "chosen: iteration" in text and "greedy" in text and "too small" in text
-    json.dumps(vp_report.to_dict())  # JSON-able
+    json.dumps(vp_report.to_dict(), allow_nan=False)  # JSON-able (NaN and -inf as None)
 
 
 def test_without_the_league_the_optimistic_v_would_win(vp_candidates, monkeypatch):
@@ -104,11 +105,18 @@ def test_the_rule_guards_coverage_by_the_median():
     ({"n_starts": 0}, "n_starts"), ({"n_starts": -3}, "n_starts"), ({"n_starts": 2.5}, "n_starts"),
     ({"n_coverage": 0}, "n_coverage"), ({"coverage_fraction": 0.0}, "coverage_fraction"),
     ({"mpc_budget": (9,)}, "mpc_budget"), ({"mpc_budget": (0, 1)}, "mpc_budget"), ({"stage": "fallback"}, "stage"),
+    ({"mpc_budget": (8, 1)}, "mpc_budget plans must be at least the search's 9 constant plans"),
     ({"delta": float("nan")}, "delta"), ({"seed": -1}, "seed"),
 ])
 def test_bad_arguments_name_themselves(vp_candidates, kwargs, match):
     with pytest.raises(ValueError, match=match):
         select_value("vehicle_pedestrian", vp_candidates, **{**VP, **kwargs})
+
+
+def test_the_search_plays_every_constant_plan_up_to_two_dimensions_and_the_corners_beyond():
+    assert len(selection.search_constants(1)) == 3 and len(selection.search_constants(2)) == 9
+    four = selection.search_constants(4)  # the noisy variant's opponent control: 81 points would be 81 plans
+    assert len(four) == 17 and four[-1] == (0.5,) * 4 and all(set(c) <= {0.0, 1.0} for c in four[:-1])
 
 
 def test_bad_candidates_name_the_argument(tmp_path, vp_candidates):
@@ -127,6 +135,25 @@ def test_bad_candidates_name_the_argument(tmp_path, vp_candidates):
              _write_candidate(tmp_path / "t", 10, scenarios.get("vehicle_pedestrian").value.state_dict())]
     with pytest.raises(ValueError, match="two files of one iteration"):
         select_value("vehicle_pedestrian", twice, **VP)
+
+
+def test_the_spec_of_a_run_in_progress_comes_from_the_candidates_weights(tmp_path):
+    """Before the stage is finished there is no <stage>.json: the width and depth are read off the weights (a run
+    may train another width than the shipped V), and a V of several heads is refused, not read as its first head."""
+    from toolbox.networks.modules import ValueNetwork
+
+    sc = scenarios.get("vehicle_pedestrian")
+    shipped = sc.value.spec
+    small = ValueNetwork(dataclasses.replace(shipped, width=16, depth=2), sc.feature_function(shipped.features))
+    path = _write_candidate(tmp_path / "value.candidates", 7, small.state_dict())
+    spec = selection._template_spec(sc, "value", [path], None, small.state_dict())
+    assert (spec.width, spec.depth, spec.input_dim, spec.features) == (16, 2, shipped.input_dim, shipped.features)
+    heads = ValueNetwork(dataclasses.replace(shipped, output_dim=3), sc.feature_function(shipped.features))
+    three = _write_candidate(tmp_path / "heads", 7, heads.state_dict())
+    with pytest.raises(ValueError, match="does not fit the network spec"):
+        select_value(sc, [three], **VP)
+    with pytest.raises(ValueError, match="plain ValueNetwork"):
+        select_value(sc, [three], **{**VP, "spec": heads.spec})
 
 
 # ---- a declared 4-D system: candidates from a training run, the selected V written back --------------------------
@@ -157,7 +184,6 @@ def test_a_declared_system_selects_among_its_training_candidates(corridor_run):
 
 
 def test_the_selected_v_becomes_the_artifact_the_pipeline_trains_from(corridor_run, tmp_path):
-    import dataclasses
     import shutil
 
     work = tmp_path / "work"

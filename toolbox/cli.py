@@ -195,7 +195,8 @@ def _cmd_select(args: argparse.Namespace) -> int:
     sc = _scenario(args)
     members = tuple(m for m in args.members.split(",") if m) if args.members else None
     report = select_value(sc, Path(args.work_dir) / f"{args.stage}.candidates", n_starts=args.n_starts, seed=args.seed,
-                          members=members, delta=args.level, mpc_budget=(args.mpc_plans, args.mpc_pieces),
+                          members=members, delta=args.level,
+                          mpc_budget=None if args.mpc_plans is None else (args.mpc_plans, args.mpc_pieces),
                           workers=args.workers, progress=not args.no_progress, stage=args.stage,
                           opponent_model=args.opponent_model, log=None if args.no_progress else print)
     print(report.table())
@@ -388,8 +389,9 @@ def _add_select_command(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--level", type=float, default=0.0, help="δ: the filter's level and Ω_δ's (default 0)")
     p.add_argument("--members", default=None, help="comma-separated member names or groups (constant, lead_pursuit, "
                    "scripted, all); default every member but the constant plans, which the search plays")
-    p.add_argument("--mpc-plans", type=_positive_int, default=16, help="M, plans of the search (default 16)")
-    p.add_argument("--mpc-pieces", type=_positive_int, default=4, help="P, pieces per plan (default 4)")
+    p.add_argument("--mpc-plans", type=_positive_int, default=None,
+                   help="M, plans of the search (default 16, or its constant plans and 7 more where that is more)")
+    p.add_argument("--mpc-pieces", type=_positive_int, default=4, help="P, pieces per plan, with --mpc-plans (default 4)")
     _add_workers_argument(p)
     _add_scenario_argument(p)
     _add_opponent_model_argument(p)

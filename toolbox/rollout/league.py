@@ -588,7 +588,8 @@ class League:
 
 def default_members(scenario: InteractionScenario, safety_filter, *, adversary=None, mpc_plans: int = 32,
                     mpc_pieces: int = 4, seed: int | np.random.SeedSequence = 0, include_mpc: bool = True,
-                    opponent_model: str = "typed", include_lead_pursuit: bool = True) -> list[LeagueMember]:
+                    opponent_model: str = "typed", include_lead_pursuit: bool = True,
+                    mpc_constants: Sequence[Sequence[float]] | None = None) -> list[LeagueMember]:
     """The standard league: nominal, greedy, two lead pursuits, the 3^m constant plans, deceive-then-strike,
     the learned adversary (if given) and the model-predictive search (if ``include_mpc``).
 
@@ -603,6 +604,7 @@ def default_members(scenario: InteractionScenario, safety_filter, *, adversary=N
         opponent_model: ``"typed"`` (every member confined to A*(x)) or ``"free"`` (to D).
         include_lead_pursuit: add the two lead pursuits (which need a planar layout, see
             ``toolbox.synthesis.scripted_opponents.lead_pursuit_applies``).
+        mpc_constants: the search's constant plans (default: the 3^m of `default_constant_coordinates`).
     """
     om = check_opponent_model(opponent_model)
     members: list[LeagueMember] = [NominalMember(scenario, opponent_model=om),
@@ -616,5 +618,5 @@ def default_members(scenario: InteractionScenario, safety_filter, *, adversary=N
         members.append(LearnedAdversary(scenario, adversary, opponent_model=om))
     if include_mpc:
         members.append(ModelPredictiveSearch(scenario, plans=mpc_plans, pieces=mpc_pieces, seed=seed,
-                                             opponent_model=om))
+                                             constants=mpc_constants, opponent_model=om))
     return members

@@ -28,10 +28,13 @@ such as worst × coverage is not used: it trades one point of safety for one poi
 buys coverage exactly that way. A candidate whose Ω_δ holds too few P_0 states to draw the starts is reported,
 not played, and not eligible.
 
-By default the league is every member but the 3^m constant plans: the model-predictive search plays each of them
-as one of its first plans (``mpc_plans`` ≥ 3^m), so the per-start worst is the same without them (up to float
-rounding of J, the search's rollouts being other batches: a start within rounding of J = 0 may count otherwise) and
-the selection costs about half (``members=("all",)`` plays them too). Streams: ``selection``, ``selection_coverage``
+By default the league is every member but the constant plans: the model-predictive search plays its constant plans
+as its first plans (`search_constants`: the 3^m points {0, ½, 1}^m of the box for an opponent control of m ≤ 2
+dimensions, so the per-start worst is the same without the constant members, up to float rounding of J, the search's
+rollouts being other batches; for m ≥ 3, where 3^m plans would cost more than the rest of the league, the 2^m
+corners and the centre, and the other constant plans do not play), which halves the cost (``members=("all",)``
+plays every constant member too). The search's default budget is 16 plans of 4 pieces, or the constant plans and 7
+random ones where that is more. Streams: ``selection``, ``selection_coverage``
 and ``selection_plans`` of `toolbox.streams` under the user's seed, disjoint from calibration, ``toolbox attack``
 and every other stream. The report is the same bit for bit for a seed whatever the workers (wall times aside).
 
@@ -44,6 +47,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import itertools
 import json
 import math
 import re
@@ -61,18 +65,26 @@ from toolbox.conformal.regions import RegionSamplingError, SafeSetRegion, sample
 from toolbox.networks.artifacts import git_commit, network_hash, save_network
 from toolbox.networks.modules import NetworkSpec, build_network
 from toolbox.pools import spawn_pool, worker_count
-from toolbox.rollout.league import League, default_members
+from toolbox.rollout.league import League, default_constant_coordinates, default_members
 from toolbox.streams import check_seed, generator, stream
 from toolbox.synthesis.scripted_opponents import lead_pursuit_applies
 
 __all__ = ["SELECTION_STREAM", "CandidateRow", "SelectionReport", "candidate_files", "check_finished_stage",
-           "select_value", "write_selected"]
+           "search_constants", "select_value", "write_selected"]
 
 SELECTION_STREAM = "selection"
 """The named stream (`toolbox.streams.STREAMS`) of the selection's starts; its coverage states and search plans come
 from ``selection_coverage`` and ``selection_plans``."""
 
 _ITERATION = re.compile(r"iteration_(\d+)\.safetensors$")
+
+
+def search_constants(m: int) -> list[tuple[float, ...]]:
+    """The search's constant plans for an m-dimensional opponent control: the 3^m points {0, ½, 1}^m of the box for
+    m ≤ 2, else its 2^m corners and its centre (box-relative coordinates)."""
+    if m <= 2:
+        return default_constant_coordinates(m)
+    return [tuple(c) for c in itertools.product((0.0, 1.0), repeat=m)] + [(0.5,) * m]
 
 
 @dataclass(frozen=True)
@@ -130,6 +142,7 @@ class SelectionReport:
         members: the league members played, in order.
         mpc_plans: M, plans of the model-predictive search (0 if it did not play).
         mpc_pieces: P, pieces per plan.
+        mpc_constants: how many of the plans are constant (`search_constants`).
         coverage_fraction: the eligibility bar, as a fraction of the median coverage.
         reference_coverage: the median coverage of the candidates the league played.
         rows: one per candidate, by iteration.
@@ -150,6 +163,7 @@ class SelectionReport:
     members: tuple[str, ...]
     mpc_plans: int
     mpc_pieces: int
+    mpc_constants: int
     coverage_fraction: float
     reference_coverage: float
     rows: tuple[CandidateRow, ...]
@@ -174,7 +188,8 @@ class SelectionReport:
         d = {"scenario": self.scenario, "stage": self.stage, "stream": self.stream, "seed": self.seed,
              "n_starts": self.n_starts, "n_coverage": self.n_coverage, "delta": self.delta, "filter": self.filter,
              "opponent_model": self.opponent_model, "members": list(self.members), "mpc_plans": self.mpc_plans,
-             "mpc_pieces": self.mpc_pieces, "coverage_fraction": self.coverage_fraction,
+             "mpc_pieces": self.mpc_pieces, "mpc_constants": self.mpc_constants,
+             "coverage_fraction": self.coverage_fraction,
              "reference_coverage": self.reference_coverage, "rule": _RULE,
              "rows": [r.to_dict(timing) for r in self.rows], "chosen_iteration": self.chosen_iteration,
              "commit": self.commit}
@@ -200,7 +215,8 @@ class SelectionReport:
             f"chosen: iteration {self.chosen_iteration}"
         lines.append(f"{self.scenario} {self.stage}: N = {self.n_starts} starts in each candidate's Ω_δ (δ = {self.delta:g}), "
                      f"coverage on {self.n_coverage} P_0 states, stream {self.stream!r} seed {self.seed}"
-                     + (f", search M = {self.mpc_plans}, P = {self.mpc_pieces}" if self.mpc_plans else "")
+                     + (f", search M = {self.mpc_plans} ({self.mpc_constants} constant), P = {self.mpc_pieces}"
+                        if self.mpc_plans else "")
                      + f"; eligible: coverage ≥ {self.coverage_fraction:g} × median {100 * self.reference_coverage:.2f}%; "
                      + choice)
         return "\n".join(lines)
@@ -254,9 +270,12 @@ def _read_candidate(path: Path) -> tuple[dict[str, torch.Tensor], dict, str]:
     return tensors, meta, hashlib.sha256(data).hexdigest()
 
 
-def _template_spec(scenario, stage: str, files: list[Path], spec: NetworkSpec | None) -> NetworkSpec:
+def _template_spec(scenario, stage: str, files: list[Path], spec: NetworkSpec | None,
+                   tensors: dict[str, torch.Tensor]) -> NetworkSpec:
     """The spec every candidate is loaded into: ``spec``, else the finished stage's beside the candidates directory
-    (``<work>/<stage>.json``), else the scenario's own network of that stage."""
+    (``<work>/<stage>.json``), else the scenario's own network of that stage (its feature set and activation: value
+    iteration's) with the input size, width and depth of the candidates' weights (``tensors``, the first's; a
+    training run in progress may use another width than the shipped network)."""
     if spec is not None:
         return spec
     meta_path = files[0].parent.parent / f"{stage}.json"
@@ -269,7 +288,12 @@ def _template_spec(scenario, stage: str, files: list[Path], spec: NetworkSpec | 
     if not isinstance(own, NetworkSpec):
         raise ValueError(f"spec: the candidates' network spec is unknown (no {meta_path} and scenario "
                          f"{getattr(scenario, 'name', '?')!r} has no {stage} network with a spec); pass spec=")
-    return own
+    weights = [tensors[k] for k in sorted((k for k in tensors if re.fullmatch(r"body\.layers\.\d+\.weight", k)),
+                                          key=lambda k: int(k.split(".")[2]))]
+    if len(weights) < 2 or any(w.ndim != 2 for w in weights):
+        return own  # not an MLP body: loading reports what does not fit
+    return dataclasses.replace(own, input_dim=int(weights[0].shape[1]), width=int(weights[0].shape[0]),
+                               depth=len(weights) - 1)  # output_dim stays 1: a several-head V does not load
 
 
 def _load_candidate(scenario, spec: NetworkSpec, tensors: dict[str, torch.Tensor], path: Path) -> torch.nn.Module:
@@ -334,7 +358,8 @@ def _measure(setup: _Setup, path: Path, spec: NetworkSpec, read: tuple[dict, dic
                       value=value, fallback_network=setup.fallback_network)
     pool = default_members(sc, flt, adversary=setup.adversary, mpc_plans=setup.mpc_plans,
                            mpc_pieces=setup.mpc_pieces, seed=stream(setup.seed, "selection_plans"),
-                           opponent_model=setup.opponent_model, include_lead_pursuit=lead_pursuit_applies(sc))
+                           opponent_model=setup.opponent_model, include_lead_pursuit=lead_pursuit_applies(sc),
+                           mpc_constants=search_constants(sc.opponent_control_dim))
     chosen = (select_members(pool, list(setup.members)) if setup.members is not None
               else [m for m in pool if not m.name.startswith("const_")])
     if not chosen:
@@ -374,9 +399,28 @@ def _default_adversary(scenario):
         return None
 
 
+def _check_arguments(n_starts, n_coverage, seed, stage, delta, coverage_fraction, mpc_budget, n_constants: int
+                     ) -> tuple[int, int, int, tuple[int, int]]:
+    """The checked (n_starts, n_coverage, seed, (plans, pieces)) of `select_value`; a ValueError names a bad one."""
+    n = check_positive_int(n_starts, "n_starts")
+    n_cov = check_positive_int(n_coverage, "n_coverage")
+    if stage not in ("value", "physical_value"):
+        raise ValueError(f"stage must be 'value' or 'physical_value', got {stage!r}")
+    if not (isinstance(delta, (int, float)) and math.isfinite(delta)):
+        raise ValueError(f"delta must be a finite number, got {delta!r}")
+    if not (isinstance(coverage_fraction, (int, float)) and 0.0 < coverage_fraction <= 1.0):
+        raise ValueError(f"coverage_fraction must be in (0, 1], got {coverage_fraction!r}")
+    if len(tuple(mpc_budget)) != 2:
+        raise ValueError(f"mpc_budget must be (plans, pieces), got {mpc_budget!r}")
+    plans, pieces = (check_positive_int(v, k) for v, k in zip(mpc_budget, ("mpc_budget plans", "mpc_budget pieces")))
+    if plans < n_constants:
+        raise ValueError(f"mpc_budget plans must be at least the search's {n_constants} constant plans, got {plans}")
+    return n, n_cov, check_seed(seed), (plans, pieces)
+
+
 def select_value(scenario, candidates: str | Path | Sequence[str | Path], *, n_starts: int = 200, seed: int = 0,
                  members: Sequence[str] | None = None, filter_name: str = "switch", delta: float = 0.0,
-                 mpc_budget: tuple[int, int] = (16, 4), workers: int | None = None, progress: bool = True,
+                 mpc_budget: tuple[int, int] | None = None, workers: int | None = None, progress: bool = True,
                  n_coverage: int = 20000, coverage_fraction: float = 0.8, opponent_model: str = "typed",
                  fallback: str = "exact", stage: str = "value", spec: NetworkSpec | None = None,
                  adversary: Any = None, fallback_network: Any = None, shard_size: int = 500,
@@ -392,7 +436,8 @@ def select_value(scenario, candidates: str | Path | Sequence[str | Path], *, n_s
             but the constant plans, which the search plays among its plans.
         filter_name: the filter each V is deployed in (`toolbox.filters.make_filter`).
         delta: δ, the filter's level and Ω_δ's.
-        mpc_budget: (M plans, P pieces) of the model-predictive search (M ≥ 3^m, the constant plans).
+        mpc_budget: (M plans, P pieces) of the model-predictive search, M at least its constant plans
+            (`search_constants`); None: (max(16, constants + 7), 4).
         workers: rollout processes; 0 in this process, None one per available core. The report is the same.
         progress: the rejection sampler's progress bars.
         n_coverage: P_0 states of each candidate's coverage.
@@ -400,7 +445,8 @@ def select_value(scenario, candidates: str | Path | Sequence[str | Path], *, n_s
         opponent_model: ``"typed"`` or ``"free"``.
         fallback: π^shield, ``"exact"`` or ``"network"``.
         stage: ``"value"`` (BeliefSF) or ``"physical_value"`` (the physical baseline).
-        spec: the candidates' network spec (default: ``<work>/<stage>.json``, else the scenario's own network's).
+        spec: the candidates' network spec (default: ``<work>/<stage>.json``, else the scenario's own network's
+            with the width and depth of the candidates' weights).
         adversary: the learned league member (default: the scenario's, left out where it ships none).
         fallback_network: π_net (default: the scenario's).
         shard_size: starts per shard of a feedback member.
@@ -411,32 +457,28 @@ def select_value(scenario, candidates: str | Path | Sequence[str | Path], *, n_s
 
     Raises:
         ValueError: a bad ``n_starts``, ``n_coverage``, ``seed``, ``delta``, ``coverage_fraction``, ``mpc_budget``
-            or ``stage``; an empty directory or list; a file that is not a candidate or does not fit the spec;
-            two candidates of one iteration; a V that is NaN on P_0; members that select no member.
+            or ``stage``; an empty directory or list; a file that is not a candidate or does not fit the spec; a
+            spec of several outputs; two candidates of one iteration; a V that is NaN on P_0; members that select
+            no member.
     """
     from toolbox.rollout.opponents import check_opponent_model
     from toolbox.synthesis.pipeline import resolve_scenario
 
-    n = check_positive_int(n_starts, "n_starts")
-    n_cov = check_positive_int(n_coverage, "n_coverage")
-    seed = check_seed(seed)
-    if stage not in ("value", "physical_value"):
-        raise ValueError(f"stage must be 'value' or 'physical_value', got {stage!r}")
-    if not (isinstance(delta, (int, float)) and math.isfinite(delta)):
-        raise ValueError(f"delta must be a finite number, got {delta!r}")
-    if not (isinstance(coverage_fraction, (int, float)) and 0.0 < coverage_fraction <= 1.0):
-        raise ValueError(f"coverage_fraction must be in (0, 1], got {coverage_fraction!r}")
-    if len(tuple(mpc_budget)) != 2:
-        raise ValueError(f"mpc_budget must be (plans, pieces), got {mpc_budget!r}")
-    plans, pieces = (check_positive_int(v, k) for v, k in zip(mpc_budget, ("mpc_budget plans", "mpc_budget pieces")))
     check_opponent_model(opponent_model)
     files = candidate_files(candidates)
+    sc = resolve_scenario(scenario)
+    n_constants = len(search_constants(sc.opponent_control_dim))
+    budget = (max(16, n_constants + 7), 4) if mpc_budget is None else mpc_budget
+    n, n_cov, seed, (plans, pieces) = _check_arguments(n_starts, n_coverage, seed, stage, delta, coverage_fraction,
+                                                       budget, n_constants)
     read_all = sorted(((f, _read_candidate(f)) for f in files), key=lambda pr: int(pr[1][1]["iteration"]))
     iterations = [int(read[1]["iteration"]) for _, read in read_all]
     if len(set(iterations)) != len(iterations):
         raise ValueError(f"candidates: two files of one iteration among {[str(f) for f in files]}")
-    sc = resolve_scenario(scenario)
-    template = _template_spec(sc, stage, files, spec)
+    template = _template_spec(sc, stage, files, spec, read_all[0][1][0])
+    if template.kind != "value" or template.output_dim != 1:
+        raise ValueError(f"spec: selection compares plain ValueNetwork candidates (kind 'value', one output), got "
+                         f"{template.to_dict()}")
     physical = stage == "physical_value"
     start = time.perf_counter()
     coverage_states = sc.sample_initial_states(n_cov, generator(seed, "selection_coverage")).states
@@ -462,6 +504,7 @@ def select_value(scenario, candidates: str | Path | Sequence[str | Path], *, n_s
                            n_coverage=n_cov, delta=float(delta), filter=filter_name, opponent_model=opponent_model,
                            members=tuple(setup.played), mpc_plans=plans if "mpc_search" in setup.played else 0,
                            mpc_pieces=pieces if "mpc_search" in setup.played else 0,
+                           mpc_constants=n_constants if "mpc_search" in setup.played else 0,
                            coverage_fraction=float(coverage_fraction), reference_coverage=reference,
                            rows=tuple(chosen_rows), chosen_iteration=chosen, commit=git_commit(),
                            wall_time_s=round(time.perf_counter() - start, 1))
