@@ -21,22 +21,21 @@ For each candidate V:
 
 **The rule.** A candidate that shrinks Ω_δ would trivially win on its own starts, so only candidates whose coverage
 is at least ``coverage_fraction`` × the *median* coverage of the candidates the league played are eligible (the
-median, so that neither one optimistic candidate, whose Ω_δ is too large, nor one collapsed candidate moves the bar;
-a candidate whose Ω_δ is too small to draw the starts from does not count); among them
-the highest per-start worst safe rate wins, ties to the larger coverage, then to the later iteration. A product
-such as worst × coverage is not used: it trades one point of safety for one point of coverage, and an optimistic V
-buys coverage exactly that way. A candidate whose Ω_δ holds too few P_0 states to draw the starts is reported,
-not played, and not eligible.
+median, so that neither one optimistic candidate, whose Ω_δ is too large, nor one collapsed candidate moves the
+bar). Among them the highest per-start worst safe rate wins, ties to the larger coverage, then to the later
+iteration. A product such as worst × coverage is not used: it trades one point of safety for one point of coverage,
+and an optimistic V buys coverage exactly that way. A candidate whose Ω_δ holds too few P_0 states to draw the
+starts from is reported, not played, not eligible, and does not count in the median.
 
-By default the league is every member but the constant plans: the model-predictive search plays its constant plans
-as its first plans (`search_constants`: the 3^m points {0, ½, 1}^m of the box for an opponent control of m ≤ 2
-dimensions, so the per-start worst is the same without the constant members, up to float rounding of J, the search's
-rollouts being other batches; for m ≥ 3, where 3^m plans would cost more than the rest of the league, the 2^m
-corners and the centre, and the other constant plans do not play), which halves the cost (``members=("all",)``
-plays every constant member too). The search's default budget is 16 plans of 4 pieces, or the constant plans and 7
-random ones where that is more. Streams: ``selection``, ``selection_coverage``
-and ``selection_plans`` of `toolbox.streams` under the user's seed, disjoint from calibration, ``toolbox attack``
-and every other stream. The report is the same bit for bit for a seed whatever the workers (wall times aside).
+**The league.** By default every member but the constant plans, which the model-predictive search plays as its first
+plans (`search_constants`): for an opponent control of m ≤ 2 dimensions the 3^m points {0, ½, 1}^m of the box, so
+the per-start worst is the same as with the constant members (up to float rounding of J, the search's rollouts being
+other batches); for m ≥ 3, where 3^m plans would cost more than the rest of the league, the 2^m corners and the
+centre, and the other constant plans do not play. That halves the cost; ``members=("all",)`` plays every constant
+member too. The search's default budget is 16 plans of 4 pieces, or its constant plans and 7 random ones where that
+is more. Streams: ``selection``, ``selection_coverage`` and ``selection_plans`` of `toolbox.streams` under the
+user's seed, disjoint from calibration, ``toolbox attack`` and every other stream. The report is the same bit for
+bit for a seed whatever the workers (wall times aside).
 
 `write_selected` makes the chosen candidate the finished artifact of its stage in the work directory, so that
 ``toolbox train --work-dir W`` reuses it (the value stage's cache key has no network input, so the pipeline
