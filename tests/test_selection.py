@@ -276,5 +276,12 @@ def test_the_command_prints_the_table_and_writes_only_when_asked(vp_candidates, 
     assert json.loads((tmp_path / "r.json").read_text())["chosen_iteration"] == 10
     assert main(argv + ["--write"]) == 2  # the value stage is not finished in this work dir: nothing to replace
     assert "not finished" in capsys.readouterr().err
+    from toolbox.networks.artifacts import save_network
+
+    sc = scenarios.get("vehicle_pedestrian")
+    save_network(sc.value, work / "value.safetensors", {"scenario": sc.name, "command": "c", "seed": 0, "commit": "x"})
+    assert main(argv + ["--write"]) == 0 and "written to" in capsys.readouterr().out
+    meta = json.loads((work / "value.json").read_text())
+    assert meta["selection"]["chosen_iteration"] == 10 and meta["command"] == "c"
     assert main(["select", "--work-dir", str(tmp_path / "none"), "--no-progress"]) == 2
     assert "candidates" in capsys.readouterr().err

@@ -206,7 +206,9 @@ def _cmd_select(args: argparse.Namespace) -> int:
     if report.chosen_iteration is None:
         return 1
     if args.write:
-        print(f"{args.stage}: iteration {report.chosen_iteration} written to {write_selected(report, args.work_dir, args.stage)}")
+        print(f"{args.stage}: iteration {report.chosen_iteration} written to {write_selected(report, args.work_dir, args.stage)}"
+              f"; next: toolbox train --work-dir {args.work_dir} (the same preset and seed) trains the stages after it "
+              f"from it and installs the bundle")
     else:
         print(f"pass --write to make iteration {report.chosen_iteration} the {args.stage} artifact of {args.work_dir}")
     return 0
