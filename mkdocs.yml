@@ -141,6 +141,7 @@ nav:
           - toolbox.conformal.certification: api/conformal-certification.md
           - toolbox.conformal.sampler: api/conformal-sampler.md
           - toolbox.conformal.shards: api/conformal-shards.md
+          - toolbox.conformal.league_shards: api/conformal-league_shards.md
           - toolbox.conformal.ray_executor: api/conformal-ray_executor.md
           - toolbox.conformal.checkpoint: api/conformal-checkpoint.md
           - toolbox.conformal.studies: api/conformal-studies.md
@@ -167,3 +168,4 @@ nav:
           - toolbox.synthesis.sign_errors: api/synthesis-sign_errors.md
           - toolbox.synthesis.conservative: api/synthesis-conservative.md
           - toolbox.synthesis.diagnostics: api/synthesis-diagnostics.md
+          - toolbox.synthesis.selection: api/synthesis-selection.md
