@@ -22,6 +22,8 @@ def test_the_cap_is_outside_the_checkpoint_key_only(tmp_path, name):
     base = PRESETS["smoke"]
     capped = base.with_overrides(time_cap=1234.0)
     assert capped.value.time_budget_s == 1234.0 and capped.value.max_iterations == base.value.max_iterations
+    assert capped.physical_value.time_budget_s == 1234.0
+    assert capped.fallback == base.fallback and capped.adversary == base.adversary  # only the value stages
     assert dict(capped.overrides)["time_cap"] == 1234.0
     value = next(s for s in stage_table(base) if s.name == "value")
     value_capped = next(s for s in stage_table(capped) if s.name == "value")

@@ -301,8 +301,8 @@ def _add_train_command(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--depth", type=_positive_int, default=None,
                    help="hidden layers of every trained network (default: the preset's)")
     p.add_argument("--time-cap", type=_positive_float, default=None, metavar="SECONDS",
-                   help="every stage's wall-clock cap, in seconds (the iterations and γ schedule are unchanged: a "
-                        "value stage resumes its checkpoint under another cap); default: the preset's")
+                   help="the value stages' wall-clock cap, in seconds (their iterations and γ schedule are unchanged: "
+                        "a value stage resumes its checkpoint under another cap); default: the preset's")
     p.add_argument("--budget-scale", type=_positive_float, default=None, metavar="S",
                    help="multiply every stage's budget by S: the wall-clock caps, and value iteration's "
                         "iterations with its γ schedule (default: the preset's)")

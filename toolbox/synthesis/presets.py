@@ -113,9 +113,10 @@ class TrainingPreset:
             budget_scale: multiplies every stage's budget: each wall-clock cap ``time_budget_s`` (h_L has none:
                 its N is fixed), and value iteration's iterations with its γ schedule (``max_iterations``,
                 ``gamma_mid_iteration``, ``gamma_end_iteration``, rounded; at least one iteration).
-            time_cap: sets every stage's wall-clock cap ``time_budget_s`` (s), after ``budget_scale``; the
+            time_cap: sets the value stages' wall-clock cap ``time_budget_s`` (s), after ``budget_scale``; their
                 iterations and γ schedule are unchanged, so it only lets a run go on longer (or stop earlier) on
-                a slower (or faster) machine, and a value stage's checkpoint resumes under another cap.
+                a slower (or faster) machine, and a value stage's checkpoint resumes under another cap. The
+                other stages keep their caps (their budgets are steps whose cap is part of the preset).
 
         Raises:
             ValueError: a width or depth that is not a positive integer, or a scale that is not positive
@@ -145,7 +146,7 @@ class TrainingPreset:
                         update[count] = int(round(getattr(settings, count) * budget_scale))
                 if "max_iterations" in names:
                     update["max_iterations"] = max(1, update["max_iterations"])
-            if time_cap is not None and "time_budget_s" in names:
+            if time_cap is not None and "max_iterations" in names:  # the value stages only
                 update["time_budget_s"] = float(time_cap)
             changes[k] = dataclasses.replace(settings, **update)
         given = {"width": width, "depth": depth, "budget_scale": budget_scale, "time_cap": time_cap}
