@@ -42,7 +42,7 @@ from toolbox.rollout.closed_loop import RolloutResult, rollout
 from toolbox.rollout.opponents import GreedyOpponent, NominalOpponent, check_opponent_model, confine, opponent_box
 from toolbox.scenarios.base import InitialStates, InteractionScenario
 
-__all__ = ["LeagueMember", "NominalMember", "GreedyMember", "LeadPursuit", "ConstantPlan", "DeceiveThenStrike",
+__all__ = ["search_constants", "LeagueMember", "NominalMember", "GreedyMember", "LeadPursuit", "ConstantPlan", "DeceiveThenStrike",
            "LearnedAdversary", "ModelPredictiveSearch", "MemberResult", "LeagueResult", "League",
            "default_constant_coordinates", "default_members", "filtered_task_policy"]
 
@@ -302,6 +302,15 @@ class LearnedAdversary(LeagueMember):
 def default_constant_coordinates(m: int) -> list[tuple[float, ...]]:
     """The 3^m box-relative points {0, ½, 1}^m: vertices, edge midpoints and the centre."""
     return [tuple(c) for c in itertools.product((0.0, 0.5, 1.0), repeat=m)]
+
+
+def search_constants(m: int) -> list[tuple[float, ...]]:
+    """The model-predictive search's constant plans for an m-dimensional opponent control: the 3^m points
+    {0, ½, 1}^m of the box for m ≤ 2 (:func:`default_constant_coordinates`), else its 2^m corners and its centre
+    (box-relative coordinates), so that a 4-D opponent's search does not spend 81 plans on constants."""
+    if m <= 2:
+        return default_constant_coordinates(m)
+    return [tuple(float(v) for v in c) for c in itertools.product((0.0, 1.0), repeat=m)] + [(0.5,) * m]
 
 
 class _PlanOpponent:

@@ -23,8 +23,9 @@ from toolbox.checks import check_positive_int
 from toolbox.conformal.league_shards import MEMBER_GROUPS, member_outcomes, select_members
 from toolbox.conformal.regions import SafeSetRegion, sample_region
 from toolbox.pools import spawn_pool, worker_count
-from toolbox.rollout.league import League, MemberResult, default_members
+from toolbox.rollout.league import League, MemberResult, default_members, search_constants
 from toolbox.streams import check_seed
+from toolbox.synthesis.scripted_opponents import lead_pursuit_applies
 
 __all__ = ["ATTACK_STREAM", "AttackReport", "MEMBER_GROUPS", "attack_stream", "member_outcomes", "run_attack",
            "select_members"]
@@ -157,7 +158,8 @@ def run_attack(*, filter_name: str = "switch", physical: bool = False, n_samples
                             hint="pass adversary=").adversary
     pool = default_members(sc, flt, adversary=adversary,
                            mpc_plans=mpc_plans, mpc_pieces=mpc_pieces, seed=attack_stream(seed, 1),
-                           opponent_model=opponent_model)
+                           opponent_model=opponent_model, include_lead_pursuit=lead_pursuit_applies(sc),
+                           mpc_constants=search_constants(sc.opponent_control_dim))
     chosen = select_members(pool, list(members) if members is not None else None)
     if not chosen:
         raise ValueError(f"members: {members!r} selects no league member")

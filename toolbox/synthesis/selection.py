@@ -46,7 +46,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import itertools
 import json
 import math
 import re
@@ -64,7 +63,7 @@ from toolbox.conformal.regions import RegionSamplingError, SafeSetRegion, sample
 from toolbox.networks.artifacts import git_commit, network_hash, save_network
 from toolbox.networks.modules import NetworkSpec, build_network
 from toolbox.pools import spawn_pool, worker_count
-from toolbox.rollout.league import League, default_constant_coordinates, default_members
+from toolbox.rollout.league import League, default_members, search_constants
 from toolbox.streams import check_seed, generator, stream
 from toolbox.synthesis.scripted_opponents import lead_pursuit_applies
 
@@ -76,14 +75,6 @@ SELECTION_STREAM = "selection"
 from ``selection_coverage`` and ``selection_plans``."""
 
 _ITERATION = re.compile(r"iteration_(\d+)\.safetensors$")
-
-
-def search_constants(m: int) -> list[tuple[float, ...]]:
-    """The search's constant plans for an m-dimensional opponent control: the 3^m points {0, ½, 1}^m of the box for
-    m ≤ 2, else its 2^m corners and its centre (box-relative coordinates)."""
-    if m <= 2:
-        return default_constant_coordinates(m)
-    return [tuple(c) for c in itertools.product((0.0, 1.0), repeat=m)] + [(0.5,) * m]
 
 
 @dataclass(frozen=True)
