@@ -98,4 +98,4 @@ def test_the_parser_is_one_short_function_per_command():
             assert node.end_lineno - body[0].lineno + 1 <= 60, node.name
     assert not hasattr(cli, "_EXTRA_COMMANDS")
     assert set(cli.build_parser()._subparsers._group_actions[0].choices) == {
-        "certify", "simulate", "train", "study", "regimes", "evaluate", "attack", "verify", "export"}
+        "certify", "simulate", "train", "select", "study", "regimes", "evaluate", "attack", "verify", "export"}

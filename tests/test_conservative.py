@@ -55,13 +55,21 @@ def _network(scenario, settings, seed=0):
 
 
 # ---- defaults are today's behaviour -------------------------------------------------------------------------------
-def test_defaults_are_off_in_every_preset():
+def test_defaults_are_off_in_every_preset_but_conservative():
+    """Every option is off by default and in every preset but ``conservative``, whose BeliefSF value has exactly
+    the asymmetric loss and counterexample replay on and keeps a plain MLP (interval bounds, export, early exit)."""
     from toolbox.synthesis.pipeline import PRESETS
 
     assert not ValueIterationSettings().conservative
     for preset in PRESETS.values():
         for settings in (preset.value, preset.physical_value):
+            if preset.name == "conservative" and settings is preset.value:
+                continue
             assert not settings.conservative and not needs_conservative_network(settings), preset.name
+    value = PRESETS["conservative"].value
+    assert value.loss == "asymmetric" and value.counterexample_replay > 0 and not needs_conservative_network(value)
+    assert dataclasses.replace(value, loss="mse", over_weight=1.0, asymmetric_band=None,
+                               counterexample_replay=0) == PRESETS["full"].value
 
 
 def test_default_network_is_the_plain_value_network(pursuit):

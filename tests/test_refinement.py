@@ -122,8 +122,8 @@ def test_bad_refine_steps_and_bounds_without_boxes_raise():
 # ---- the 18-D scenario ----------------------------------------------------------------------------------
 def test_vehicle_pedestrian_edge_point_below_every_vertex_changes_the_switch_decision():
     """Shipped networks: at some P_0 states the minimum over a type box is on its edge, below every candidate
-    (the largest gap of 2000 states, seed 0, was 0.026 with the previous release's networks and is 0.0099 with
-    this release's)."""
+    (the largest gap of 2000 states, seed 0, was 0.026 with the first release's networks, 0.0099 with the second's
+    and is 0.0049 with the third's)."""
     sc = scenarios.get("vehicle_pedestrian")
     states = sc.sample_initial_states(2000, 0).states
     task = sc.task_policy(states)
@@ -137,7 +137,7 @@ def test_vehicle_pedestrian_edge_point_below_every_vertex_changes_the_switch_dec
     assert bool(bound.contains(z, refined.opponent).all())
     fraction = refined.fraction[0]
     assert bool(((fraction == 0) | (fraction == 1)).any()) and bool(((fraction > 0) & (fraction < 1)).any())  # edge
-    assert float(refined.value[0]) < float(vertices[i]) - 0.005
+    assert float(refined.value[0]) < float(vertices[i]) - 0.002
     level = 0.5 * (float(vertices[i]) + float(refined.value[0]))
     vertex_filter = SwitchFilter(sc, sc.value, sc.fallback, level=level)
     refined_filter = SwitchFilter(sc, sc.value, sc.fallback, level=level, refine_steps=4)

@@ -8,6 +8,7 @@ from safetensors import safe_open
 
 from toolbox import scenarios
 from toolbox.networks.artifacts import load_network
+from toolbox.scenarios.capabilities import Trainable, require
 from toolbox.synthesis.keys import feature_hashes
 from toolbox.synthesis.pipeline import PRESETS, STAGES, stage_key, stage_table, train_all
 
@@ -148,10 +149,14 @@ def test_shipped_cache_keys_are_recomputed_or_refused():
         meta = json.loads(meta_path.read_text())
         if "cache_key" not in meta:
             continue
-        table = {s.name: s for s in stage_table(PRESETS[meta["preset"]].with_seed(meta["seed"]))}
-        stage = table[meta_path.stem]
-        key = stage_key(stage.name, meta["preset"], stage.settings, meta["seed"], scenarios.get(meta["scenario"]),
-                        meta["inputs"], overrides=meta.get("overrides"))
+        preset = PRESETS[meta["preset"]].with_seed(meta["seed"])
+        if "time_cap" in (meta.get("overrides") or {}):  # the only override the shipped runs used
+            preset = preset.with_overrides(time_cap=meta["overrides"]["time_cap"])
+        stage = {s.name: s for s in stage_table(preset)}[meta_path.stem]
+        sc = scenarios.get(meta["scenario"])
+        key = stage_key(stage.name, meta["preset"], stage.settings, meta["seed"], sc, meta["inputs"],
+                        overrides=meta.get("overrides"),
+                        features=feature_hashes(require(sc, Trainable, purpose="test"), stage.features))
         if "scenario_fingerprint" not in meta:
             assert key != meta["cache_key"], meta_path
             refused += 1
