@@ -135,11 +135,9 @@ class TrainingRun:
         return networks, hashes
 
     def key(self, stage: Stage, hashes: dict[str, str]) -> str:
-        if stage.name not in self._feature_hashes:
-            self._feature_hashes[stage.name] = feature_hashes(self.trainable, stage.features)
         return stage_key(stage.name, self.preset.name, stage.settings, self.seed, self.scenario, hashes,
                          fingerprint=self.fingerprint, overrides=dict(self.preset.overrides),
-                         features=self._feature_hashes[stage.name])
+                         features=self._features_of(stage))
 
     def _refused(self, what: str) -> ValueError:
         return ValueError(f"{what} was made by other inputs (preset, overrides, settings, seed, the scenario's "
