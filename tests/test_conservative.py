@@ -56,20 +56,26 @@ def _network(scenario, settings, seed=0):
 
 # ---- defaults are today's behaviour -------------------------------------------------------------------------------
 def test_defaults_are_off_in_every_preset_but_conservative():
-    """Every option is off by default and in every preset but ``conservative``, whose BeliefSF value has exactly
-    the asymmetric loss and counterexample replay on and keeps a plain MLP (interval bounds, export, early exit)."""
+    """Every option is off by default and in every preset but ``conservative``, whose two values (BeliefSF's and
+    the physical baseline's) have exactly the asymmetric loss and counterexample replay on and keep a plain MLP
+    (interval bounds, export, early exit)."""
     from toolbox.synthesis.pipeline import PRESETS
 
     assert not ValueIterationSettings().conservative
     for preset in PRESETS.values():
+        if preset.name == "conservative":
+            continue
         for settings in (preset.value, preset.physical_value):
-            if preset.name == "conservative" and settings is preset.value:
-                continue
             assert not settings.conservative and not needs_conservative_network(settings), preset.name
-    value = PRESETS["conservative"].value
-    assert value.loss == "asymmetric" and value.counterexample_replay > 0 and not needs_conservative_network(value)
-    assert dataclasses.replace(value, loss="mse", over_weight=1.0, asymmetric_band=None,
-                               counterexample_replay=0) == PRESETS["full"].value
+    conservative = PRESETS["conservative"]
+    for stage in ("value", "physical_value"):
+        value = getattr(conservative, stage)
+        assert value.loss == "asymmetric" and value.counterexample_replay > 0, stage
+        assert not needs_conservative_network(value), stage
+        assert dataclasses.replace(value, loss="mse", over_weight=1.0, asymmetric_band=None,
+                                   counterexample_replay=0) == getattr(PRESETS["full"], stage), stage
+    for stage in ("fallback", "physical_fallback", "adversary", "inference_score"):
+        assert getattr(conservative, stage) == getattr(PRESETS["full"], stage), stage
 
 
 def test_default_network_is_the_plain_value_network(pursuit):

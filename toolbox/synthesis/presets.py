@@ -222,10 +222,13 @@ SHORT = FULL.derive(
 
 # the third release's networks: full, with the two conservative options of issue 21 that keep V a plain MLP
 # (so it keeps its interval bounds, export and early exit), chosen on the oracle games
-# (examples/conservative_ablation.py): an asymmetric loss near V = 0 and counterexample replay
+# (examples/conservative_ablation.py): an asymmetric loss near V = 0 and counterexample replay. The physical
+# baseline's value gets the same two, so the baseline is the same synthesis without the belief
+_CONSERVATIVE_OPTIONS = {"loss": "asymmetric", "over_weight": 10.0, "asymmetric_band": 0.25,
+                         "counterexample_replay": 256}
 CONSERVATIVE = FULL.derive(
-    "conservative", "full, with an asymmetric loss near V = 0 and counterexample replay in the BeliefSF value",
-    value={"loss": "asymmetric", "over_weight": 10.0, "asymmetric_band": 0.25, "counterexample_replay": 256},
+    "conservative", "full, with an asymmetric loss near V = 0 and counterexample replay in both values",
+    value=_CONSERVATIVE_OPTIONS, physical_value=_CONSERVATIVE_OPTIONS,
 )
 
 PRESETS: dict[str, TrainingPreset] = {p.name: p for p in (FULL, SMOKE, SHORT, CONSERVATIVE)}
