@@ -16,6 +16,11 @@ is reported:
 
 Every repeat checks that "after" equals "before" bit for bit (and stops if not). The V evaluations of the grid
 and of the search are printed for the batch. Times are wall seconds; ``--threads`` sets torch's threads.
+
+``--sweep 32,128,512`` also times the collection ("after") at several trajectory counts, alternating within each
+repeat: a step's cost is nearly fixed (its lowered CasADi programs and network calls cost about the same for 10
+live rows as for 100), so targets per second grow with the live rows per step. This is what limits the collected
+rollouts at the full preset's 32 trajectories.
 """
 
 import argparse
@@ -63,6 +68,30 @@ def _evaluations(sc, states, separable, chunk_rows):
     return full, found.evaluations
 
 
+def _sweep(sc, separable, counts, repeats: int) -> None:
+    """Targets/s of one collection ("after") at each trajectory count of ``counts``, medians of ``repeats``."""
+    seconds: dict = {}
+    kept: dict = {}
+    steps: dict = {}
+    with torch.no_grad():
+        for _ in range(repeats):
+            for n in counts:
+                settings = ValueIterationSettings(rollouts=n)
+                start = time.perf_counter()
+                z, _ = collect_rollouts(sc, sc.value, sc.inferred_bound(), settings, generator(0, "value_data"), 0.99,
+                                        torch.Generator().manual_seed(0), separable, fast=True)
+                seconds.setdefault(n, []).append(time.perf_counter() - start)
+                kept[n], steps[n] = int(z.shape[0]), settings.rollout_horizon
+    base = counts[0]
+    print(f"\ncollection by trajectories (after; median of {repeats}; rows/step = targets / horizon {steps[base]})")
+    print(f"{'trajectories':>12} {'targets':>8} {'rows/step':>9} {'seconds':>8} {'targets/s':>9} "
+          f"{'vs ' + str(base):>8}")
+    rate = {n: kept[n] / statistics.median(seconds[n]) for n in counts}
+    for n in counts:
+        print(f"{n:>12} {kept[n]:>8} {kept[n] / steps[n]:>9.1f} {statistics.median(seconds[n]):>8.2f} "
+              f"{rate[n]:>9.0f} {rate[n] / rate[base]:>7.2f}×")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", default="vehicle_pedestrian")
@@ -70,6 +99,8 @@ def main() -> None:
     parser.add_argument("--rollouts", type=int, default=32, help="trajectories of measurement 2 (the full preset's)")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", default="1", help="comma-separated torch thread counts, e.g. 1,2")
+    parser.add_argument("--sweep", default=None,
+                        help="comma-separated trajectory counts: also time one collection at each (e.g. 32,128,512)")
     parser.add_argument("--levers", action="store_true",
                         help="also time the rollouts with the search on every step (what SEARCH_FROM_ROWS buys)")
     args = parser.parse_args()
@@ -121,6 +152,12 @@ def main() -> None:
                   f"{statistics.median(times[('rollouts/before', t)]) / lever:>11.2f}×")
         print(f"{'iteration':<12} {n_all:>8} {b_all:>9.2f} {a_all:>8.2f} {n_all / b_all:>9.0f} {n_all / a_all:>9.0f} "
               f"{b_all / a_all:>11.2f}×   (one batch + one collection, as an iteration's targets)")
+    if args.sweep:
+        counts = [int(c) for c in args.sweep.split(",")]
+        if not counts or min(counts) < 1:
+            raise SystemExit(f"--sweep takes positive trajectory counts, got {args.sweep!r}")
+        torch.set_num_threads(threads[0])
+        _sweep(sc, separable, counts, args.repeats)
 
 
 if __name__ == "__main__":
