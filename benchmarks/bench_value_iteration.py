@@ -72,23 +72,23 @@ def _sweep(sc, separable, counts, repeats: int) -> None:
     """Targets/s of one collection ("after") at each trajectory count of ``counts``, medians of ``repeats``."""
     seconds: dict = {}
     kept: dict = {}
-    steps: dict = {}
+    horizon = ValueIterationSettings().rollout_horizon
     with torch.no_grad():
         for _ in range(repeats):
             for n in counts:
-                settings = ValueIterationSettings(rollouts=n)
                 start = time.perf_counter()
-                z, _ = collect_rollouts(sc, sc.value, sc.inferred_bound(), settings, generator(0, "value_data"), 0.99,
-                                        torch.Generator().manual_seed(0), separable, fast=True)
+                z, _ = collect_rollouts(sc, sc.value, sc.inferred_bound(), ValueIterationSettings(rollouts=n),
+                                        generator(0, "value_data"), 0.99, torch.Generator().manual_seed(0), separable,
+                                        fast=True)
                 seconds.setdefault(n, []).append(time.perf_counter() - start)
-                kept[n], steps[n] = int(z.shape[0]), settings.rollout_horizon
+                kept[n] = int(z.shape[0])
     base = counts[0]
-    print(f"\ncollection by trajectories (after; median of {repeats}; rows/step = targets / horizon {steps[base]})")
+    print(f"\ncollection by trajectories (after; median of {repeats}; rows/step = targets / horizon {horizon})")
     print(f"{'trajectories':>12} {'targets':>8} {'rows/step':>9} {'seconds':>8} {'targets/s':>9} "
           f"{'vs ' + str(base):>8}")
     rate = {n: kept[n] / statistics.median(seconds[n]) for n in counts}
     for n in counts:
-        print(f"{n:>12} {kept[n]:>8} {kept[n] / steps[n]:>9.1f} {statistics.median(seconds[n]):>8.2f} "
+        print(f"{n:>12} {kept[n]:>8} {kept[n] / horizon:>9.1f} {statistics.median(seconds[n]):>8.2f} "
               f"{rate[n]:>9.0f} {rate[n] / rate[base]:>7.2f}×")
 
 

@@ -149,9 +149,8 @@ def test_shipped_cache_keys_are_recomputed_or_refused():
         meta = json.loads(meta_path.read_text())
         if "cache_key" not in meta:
             continue
-        preset = PRESETS[meta["preset"]].with_seed(meta["seed"])
-        if "time_cap" in (meta.get("overrides") or {}):  # the only override the shipped runs used
-            preset = preset.with_overrides(time_cap=meta["overrides"]["time_cap"])
+        # the recorded overrides are with_overrides' own arguments (width, depth, budget scale, time cap)
+        preset = PRESETS[meta["preset"]].with_seed(meta["seed"]).with_overrides(**(meta.get("overrides") or {}))
         stage = {s.name: s for s in stage_table(preset)}[meta_path.stem]
         sc = scenarios.get(meta["scenario"])
         key = stage_key(stage.name, meta["preset"], stage.settings, meta["seed"], sc, meta["inputs"],
